@@ -1,0 +1,51 @@
+# zenrl: `make demo` trains the default experiment on the embedded stack; `make test` runs the
+# whole suite. Both build .venv themselves.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.zenrl-installed
+UPLOT_VERSION := 1.6.32
+VENDOR := services/api/static/vendor
+SEEDS ?= 0 1 2
+
+.PHONY: demo test lint bench reproduce-cartpole up clean vendor
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	# torch first and pinned: 2.13.0 is the CPU wheel; anything looser may pull a CUDA build.
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $@
+
+# The dashboard's chart library, from the npm registry at a pinned version (never a CDN).
+$(VENDOR)/uPlot.iife.min.js:
+	mkdir -p build/npm $(VENDOR)
+	cd build/npm && npm install --silent --no-audit --no-fund --no-save uplot@$(UPLOT_VERSION)
+	cp build/npm/node_modules/uplot/dist/uPlot.iife.min.js build/npm/node_modules/uplot/dist/uPlot.min.css $(VENDOR)/
+
+vendor: $(VENDOR)/uPlot.iife.min.js
+
+demo: $(STAMP) vendor
+	$(VENV)/bin/zenrl train experiments/cartpole_ppo.toml --actors 2
+
+up: $(STAMP) vendor
+	$(VENV)/bin/zenrl up --actors 2
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check shared services tests bench
+	$(VENV)/bin/ruff format --check shared services tests bench
+	$(VENV)/bin/mypy
+
+test: $(STAMP) vendor lint
+	$(VENV)/bin/pytest -q
+
+reproduce-cartpole: $(STAMP) vendor
+	$(PY) -m bench.reproduce_cartpole --seeds $(SEEDS)
+
+bench: $(STAMP) vendor
+	$(PY) -m pip install --quiet -e '.[dev,bench]'
+	$(PY) -m bench.run
+
+clean:
+	rm -rf build var .pytest_cache .ruff_cache .mypy_cache

@@ -1,0 +1,1 @@
+"""zenrl services: thin adapters that wire the pure core in ``shared`` to the bus, disk and HTTP."""

@@ -1,0 +1,1 @@
+"""What every service needs: deployment settings, the zenoh bus, logging."""

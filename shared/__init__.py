@@ -1,0 +1,1 @@
+"""zenrl's pure core: bus messages, tasks, policies. No I/O, no environment variables, no zenoh."""

@@ -1,0 +1,1 @@
+"""The bus contract: key expressions, message types, the codec and the Bus interface."""

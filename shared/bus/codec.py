@@ -1,0 +1,89 @@
+"""msgpack codec for bus messages: numpy arrays travel as raw bytes with dtype and shape.
+
+An array is encoded as the map ``{"dtype": "<f4", "shape": [n, d], "data": <bin>}`` where
+``data`` is the C-order little-endian buffer. Python lists of numbers never cross the bus:
+encoding a 1,000-row batch that way costs milliseconds, the raw-bytes form microseconds.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Mapping
+from typing import Any
+
+import msgpack
+import numpy as np
+
+# The dtypes a message may carry. Anything else (object arrays, big-endian, complex) is refused
+# so that a client in another language only has to handle this small set.
+ALLOWED_DTYPES = frozenset(
+    ["<f4", "<f8", "<i8", "<i4", "<i2", "|i1", "|u1", "<u2", "<u4", "<u8", "|b1"]
+)
+
+
+class DecodeError(ValueError):
+    """A payload that does not decode or validate; ``reason`` is the counter it is filed under."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+def encode_array(array: np.ndarray) -> dict[str, Any]:
+    """Encode one array as ``{"dtype", "shape", "data"}`` (little-endian, C order)."""
+    arr = np.ascontiguousarray(array)
+    if arr.dtype.byteorder == ">":
+        arr = arr.astype(arr.dtype.newbyteorder("<"))
+    dtype = arr.dtype.str
+    if dtype not in ALLOWED_DTYPES:
+        raise TypeError(f"dtype {dtype} cannot travel on the bus")
+    return {"dtype": dtype, "shape": list(arr.shape), "data": arr.tobytes()}
+
+
+def decode_array(obj: Any, field: str) -> np.ndarray:
+    """Decode the map made by :func:`encode_array`, checking that the bytes fit dtype and shape."""
+    if not isinstance(obj, Mapping) or set(obj) != {"dtype", "shape", "data"}:
+        raise DecodeError("schema", f"{field}: not an array map")
+    dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
+    if dtype not in ALLOWED_DTYPES:
+        raise DecodeError("schema", f"{field}: dtype {dtype!r} not allowed")
+    if not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
+        raise DecodeError("shape", f"{field}: bad shape {shape!r}")
+    if not isinstance(data, bytes):
+        raise DecodeError("schema", f"{field}: data is not binary")
+    np_dtype = np.dtype(dtype)
+    expected = int(np.prod(shape, dtype=np.int64)) * np_dtype.itemsize
+    if len(data) != expected:
+        raise DecodeError("shape", f"{field}: {len(data)} bytes for shape {shape} of {dtype}")
+    return np.frombuffer(data, dtype=np_dtype).reshape(shape)
+
+
+def pack(obj: Mapping[str, Any]) -> bytes:
+    """msgpack a message map (bin type for bytes, str type for text)."""
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def unpack(payload: bytes, max_bytes: int) -> dict[str, Any]:
+    """Unpack a payload into a map, refusing oversized or undecodable input."""
+    if len(payload) > max_bytes:
+        raise DecodeError("too_large", f"{len(payload)} bytes > limit {max_bytes}")
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types for garbage
+        raise DecodeError("garbage", f"not msgpack: {type(exc).__name__}") from None
+    if not isinstance(obj, dict):
+        raise DecodeError("garbage", "top level is not a map")
+    return obj
+
+
+def arrays_digest(arrays: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 over the arrays in name order: name, dtype, shape and raw bytes of each."""
+    digest = hashlib.sha256()
+    for name in sorted(arrays):
+        arr = np.ascontiguousarray(arrays[name])
+        digest.update(name.encode())
+        digest.update(arr.dtype.str.encode())
+        digest.update(repr(tuple(arr.shape)).encode())
+        digest.update(arr.tobytes())
+    return digest.hexdigest()

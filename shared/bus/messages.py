@@ -1,0 +1,567 @@
+"""Message types that travel on the bus, with their encoding and validation.
+
+Every message is a msgpack map with ``"v"`` (schema version) and ``"kind"``; the remaining fields
+are listed in ``docs/protocol.md``. ``decode_message`` never raises anything but ``DecodeError``,
+whose ``reason`` is the drop counter the receiver files it under.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from shared.bus.codec import DecodeError, arrays_digest, decode_array, encode_array, pack, unpack
+
+SCHEMA_VERSION = 1
+
+# Receivers refuse payloads above this size before unpacking (weights of a large MLP are a few MiB).
+DEFAULT_MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
+
+# Drop-counter names used throughout the system; the API shows them per job.
+DROP_REASONS = (
+    "garbage",  # not msgpack, or not a map
+    "version",  # schema version this build does not speak
+    "schema",  # missing/extra field, wrong type, unknown kind
+    "shape",  # array bytes or row counts inconsistent
+    "nonfinite",  # NaN or inf in reward/observation/return
+    "too_large",  # payload above the size limit
+    "checksum",  # weights whose sha256 does not match
+    "overflow",  # a receive queue was full
+    "stale",  # on-policy data from an older policy version
+    "foreign",  # message for another job
+)
+
+
+def _require(obj: Mapping[str, Any], name: str, types: type | tuple[type, ...]) -> Any:
+    if name not in obj:
+        raise DecodeError("schema", f"missing field {name!r}")
+    value = obj[name]
+    # bool is an int subclass: a bool where an int is expected is a schema error, not a value.
+    if isinstance(value, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
+        raise DecodeError("schema", f"field {name!r} has type bool")
+    if not isinstance(value, types):
+        raise DecodeError("schema", f"field {name!r} has type {type(value).__name__}")
+    return value
+
+
+def _finite(name: str, value: float) -> float:
+    if not math.isfinite(value):
+        raise DecodeError("nonfinite", f"{name} is {value}")
+    return float(value)
+
+
+def _check_json_like(value: Any, where: str, depth: int = 0) -> None:
+    """Meta/metrics maps hold only JSON-like values so that any client can read them."""
+    if depth > 8:
+        raise DecodeError("schema", f"{where}: nested too deep")
+    if value is None or isinstance(value, (str, int, float, bool)):
+        return
+    if isinstance(value, list):
+        for item in value:
+            _check_json_like(item, where, depth + 1)
+        return
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise DecodeError("schema", f"{where}: non-string key")
+            _check_json_like(item, where, depth + 1)
+        return
+    raise DecodeError("schema", f"{where}: value of type {type(value).__name__}")
+
+
+@dataclass(frozen=True)
+class TransitionBatch:
+    """A batch of step transitions (s, a, r, s') from one actor, columnar."""
+
+    kind: ClassVar[str] = "transitions"
+    job_id: str
+    actor_id: str
+    run_id: str  # fresh per actor process start
+    seq: int  # per (sender, key) sequence number, starts at 0
+    obs: np.ndarray  # float32 [n, *obs_shape]
+    action: np.ndarray  # int64 [n] (discrete) or float32 [n, *act_shape]
+    reward: np.ndarray  # float32 [n]
+    next_obs: np.ndarray  # float32 [n, *obs_shape]
+    terminated: np.ndarray  # bool [n]
+    truncated: np.ndarray  # bool [n]
+    episode_id: np.ndarray  # int64 [n], unique within run_id
+    step_index: np.ndarray  # int64 [n], 0 for the first step of an episode
+    policy_version: np.ndarray  # int64 [n], weights version that chose the action
+    extras: dict[str, np.ndarray] = field(default_factory=dict)  # e.g. "logp": float32 [n]
+
+    ARRAYS: ClassVar[tuple[str, ...]] = (
+        "obs",
+        "action",
+        "reward",
+        "next_obs",
+        "terminated",
+        "truncated",
+        "episode_id",
+        "step_index",
+        "policy_version",
+    )
+
+    def __len__(self) -> int:
+        return int(self.reward.shape[0])
+
+    def to_map(self) -> dict[str, Any]:
+        body: dict[str, Any] = {
+            "job_id": self.job_id,
+            "actor_id": self.actor_id,
+            "run_id": self.run_id,
+            "seq": self.seq,
+        }
+        for name in self.ARRAYS:
+            body[name] = encode_array(getattr(self, name))
+        body["extras"] = {k: encode_array(v) for k, v in self.extras.items()}
+        return body
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> TransitionBatch:
+        strings = {k: _require(obj, k, str) for k in ("job_id", "actor_id", "run_id")}
+        seq = _require(obj, "seq", int)
+        arrays = {name: decode_array(_require(obj, name, dict), name) for name in cls.ARRAYS}
+        extras_raw = _require(obj, "extras", dict)
+        extras = {str(k): decode_array(v, f"extras.{k}") for k, v in extras_raw.items()}
+        n = arrays["reward"].shape[0] if arrays["reward"].ndim == 1 else -1
+        if n < 0:
+            raise DecodeError("shape", "reward must be one-dimensional")
+        for name, arr in [*arrays.items(), *extras.items()]:
+            if arr.ndim == 0 or arr.shape[0] != n:
+                raise DecodeError("shape", f"{name} has {arr.shape}, expected {n} rows")
+        if arrays["obs"].shape != arrays["next_obs"].shape:
+            raise DecodeError("shape", "obs and next_obs differ in shape")
+        for name in ("terminated", "truncated"):
+            if arrays[name].dtype != np.bool_ or arrays[name].ndim != 1:
+                raise DecodeError("schema", f"{name} must be bool [n]")
+        for name in ("episode_id", "step_index", "policy_version"):
+            if arrays[name].dtype.kind not in "iu" or arrays[name].ndim != 1:
+                raise DecodeError("schema", f"{name} must be int [n]")
+        for name in ("obs", "next_obs", "reward"):
+            if arrays[name].dtype.kind != "f":
+                raise DecodeError("schema", f"{name} must be float")
+            if not np.all(np.isfinite(arrays[name])):
+                raise DecodeError("nonfinite", f"{name} holds NaN or inf")
+        if arrays["action"].dtype.kind == "f" and not np.all(np.isfinite(arrays["action"])):
+            raise DecodeError("nonfinite", "action holds NaN or inf")
+        return cls(**strings, seq=seq, extras=extras, **arrays)
+
+
+@dataclass(frozen=True)
+class RolloutBatch:
+    """Whole-episode results for episodic learners (REPS): one row per episode."""
+
+    kind: ClassVar[str] = "rollouts"
+    job_id: str
+    actor_id: str
+    run_id: str
+    seq: int
+    context: np.ndarray  # float32 [n, context_dim] (context_dim may be 0)
+    params: np.ndarray  # float32 [n, param_dim], the upper-level policy's sample
+    returns: np.ndarray  # float32 [n]
+    policy_version: np.ndarray  # int64 [n]
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
+
+    ARRAYS: ClassVar[tuple[str, ...]] = ("context", "params", "returns", "policy_version")
+
+    def __len__(self) -> int:
+        return int(self.returns.shape[0])
+
+    def to_map(self) -> dict[str, Any]:
+        body: dict[str, Any] = {
+            "job_id": self.job_id,
+            "actor_id": self.actor_id,
+            "run_id": self.run_id,
+            "seq": self.seq,
+        }
+        for name in self.ARRAYS:
+            body[name] = encode_array(getattr(self, name))
+        body["extras"] = {k: encode_array(v) for k, v in self.extras.items()}
+        return body
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> RolloutBatch:
+        strings = {k: _require(obj, k, str) for k in ("job_id", "actor_id", "run_id")}
+        seq = _require(obj, "seq", int)
+        arrays = {name: decode_array(_require(obj, name, dict), name) for name in cls.ARRAYS}
+        extras = {
+            str(k): decode_array(v, f"extras.{k}")
+            for k, v in _require(obj, "extras", dict).items()
+        }
+        n = arrays["returns"].shape[0] if arrays["returns"].ndim == 1 else -1
+        if n < 0:
+            raise DecodeError("shape", "returns must be one-dimensional")
+        for name in ("context", "params"):
+            if arrays[name].ndim != 2 or arrays[name].dtype.kind != "f":
+                raise DecodeError("shape", f"{name} must be float [n, d]")
+        for name, arr in [*arrays.items(), *extras.items()]:
+            if arr.ndim == 0 or arr.shape[0] != n:
+                raise DecodeError("shape", f"{name} has {arr.shape}, expected {n} rows")
+        for name in ("context", "params", "returns"):
+            if not np.all(np.isfinite(arrays[name])):
+                raise DecodeError("nonfinite", f"{name} holds NaN or inf")
+        return cls(**strings, seq=seq, extras=extras, **arrays)
+
+
+@dataclass(frozen=True)
+class EpisodeSummary:
+    """One finished episode as seen by an actor; feeds the learning curve."""
+
+    kind: ClassVar[str] = "episode"
+    job_id: str
+    actor_id: str
+    run_id: str
+    seq: int
+    episode_id: int
+    episode_return: float
+    length: int  # env steps
+    outcome: str  # task-specific label, e.g. "goal", "timeout", "collision"
+    success: bool
+    terminated: bool  # False when the episode ended by truncation
+    policy_version: int
+    env_steps: int  # this actor run's total env steps when the episode ended
+
+    def to_map(self) -> dict[str, Any]:
+        return {
+            "job_id": self.job_id,
+            "actor_id": self.actor_id,
+            "run_id": self.run_id,
+            "seq": self.seq,
+            "episode_id": self.episode_id,
+            "episode_return": self.episode_return,
+            "length": self.length,
+            "outcome": self.outcome,
+            "success": self.success,
+            "terminated": self.terminated,
+            "policy_version": self.policy_version,
+            "env_steps": self.env_steps,
+        }
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> EpisodeSummary:
+        return cls(
+            job_id=_require(obj, "job_id", str),
+            actor_id=_require(obj, "actor_id", str),
+            run_id=_require(obj, "run_id", str),
+            seq=_require(obj, "seq", int),
+            episode_id=_require(obj, "episode_id", int),
+            episode_return=_finite("episode_return", _require(obj, "episode_return", (int, float))),
+            length=_require(obj, "length", int),
+            outcome=_require(obj, "outcome", str),
+            success=_require(obj, "success", bool),
+            terminated=_require(obj, "terminated", bool),
+            policy_version=_require(obj, "policy_version", int),
+            env_steps=_require(obj, "env_steps", int),
+        )
+
+
+@dataclass(frozen=True)
+class Weights:
+    """A policy's parameters at one version, with a checksum over the arrays."""
+
+    kind: ClassVar[str] = "weights"
+    job_id: str
+    learner_id: str
+    seq: int
+    version: int  # strictly increasing per job, across learner restarts
+    params: dict[str, np.ndarray]
+    meta: dict[str, Any]  # JSON-like: policy family, spaces, architecture
+    sha256: str = ""
+
+    def to_map(self) -> dict[str, Any]:
+        return {
+            "job_id": self.job_id,
+            "learner_id": self.learner_id,
+            "seq": self.seq,
+            "version": self.version,
+            "params": {k: encode_array(v) for k, v in self.params.items()},
+            "meta": self.meta,
+            "sha256": self.sha256 or arrays_digest(self.params),
+        }
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> Weights:
+        params = {
+            str(k): decode_array(v, f"params.{k}")
+            for k, v in _require(obj, "params", dict).items()
+        }
+        meta = _require(obj, "meta", dict)
+        _check_json_like(meta, "meta")
+        sha = _require(obj, "sha256", str)
+        if arrays_digest(params) != sha:
+            raise DecodeError("checksum", "weights sha256 does not match the arrays")
+        for name, arr in params.items():
+            if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+                raise DecodeError("nonfinite", f"param {name} holds NaN or inf")
+        return cls(
+            job_id=_require(obj, "job_id", str),
+            learner_id=_require(obj, "learner_id", str),
+            seq=_require(obj, "seq", int),
+            version=_require(obj, "version", int),
+            params=params,
+            meta=meta,
+            sha256=sha,
+        )
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """A job as the API hands it to the services: id plus the validated experiment map."""
+
+    kind: ClassVar[str] = "job"
+    job_id: str
+    experiment: dict[str, Any]  # the experiment TOML as validated JSON-like data
+
+    def to_map(self) -> dict[str, Any]:
+        return {"job_id": self.job_id, "experiment": self.experiment}
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> JobSpec:
+        experiment = _require(obj, "experiment", dict)
+        _check_json_like(experiment, "experiment")
+        return cls(job_id=_require(obj, "job_id", str), experiment=experiment)
+
+
+CONTROL_COMMANDS = ("start", "stop")
+
+
+@dataclass(frozen=True)
+class Control:
+    """Start or stop a job. ``start`` carries the spec so that a service can join from it."""
+
+    kind: ClassVar[str] = "control"
+    job_id: str
+    command: str
+    reason: str = ""
+    spec: JobSpec | None = None
+
+    def to_map(self) -> dict[str, Any]:
+        return {
+            "job_id": self.job_id,
+            "command": self.command,
+            "reason": self.reason,
+            "spec": self.spec.to_map() if self.spec else None,
+        }
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> Control:
+        command = _require(obj, "command", str)
+        if command not in CONTROL_COMMANDS:
+            raise DecodeError("schema", f"unknown command {command!r}")
+        spec_raw = obj.get("spec")
+        if spec_raw is not None and not isinstance(spec_raw, dict):
+            raise DecodeError("schema", "spec must be a map or nil")
+        return cls(
+            job_id=_require(obj, "job_id", str),
+            command=command,
+            reason=_require(obj, "reason", str),
+            spec=JobSpec.from_map(spec_raw) if spec_raw is not None else None,
+        )
+
+
+LEARNER_STATES = ("starting", "running", "done", "failed", "stopped")
+
+
+@dataclass(frozen=True)
+class LearnerStatus:
+    """The learner's periodic report on a job: progress, counters and last metrics."""
+
+    kind: ClassVar[str] = "status"
+    job_id: str
+    learner_id: str
+    seq: int
+    state: str
+    env_steps: int
+    episodes: int
+    updates: int
+    weights_version: int
+    dropped: dict[str, int]  # drop reason -> count, at the learner
+    metrics: dict[str, float]  # namespaced, e.g. "losses/value"
+    message: str = ""  # why a job failed or stopped
+
+    def to_map(self) -> dict[str, Any]:
+        return {
+            "job_id": self.job_id,
+            "learner_id": self.learner_id,
+            "seq": self.seq,
+            "state": self.state,
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "updates": self.updates,
+            "weights_version": self.weights_version,
+            "dropped": self.dropped,
+            "metrics": self.metrics,
+            "message": self.message,
+        }
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> LearnerStatus:
+        state = _require(obj, "state", str)
+        if state not in LEARNER_STATES:
+            raise DecodeError("schema", f"unknown learner state {state!r}")
+        dropped = _require(obj, "dropped", dict)
+        metrics = _require(obj, "metrics", dict)
+        if not all(isinstance(k, str) and isinstance(v, int) for k, v in dropped.items()):
+            raise DecodeError("schema", "dropped must map str to int")
+        if not all(isinstance(k, str) and isinstance(v, (int, float)) for k, v in metrics.items()):
+            raise DecodeError("schema", "metrics must map str to number")
+        return cls(
+            job_id=_require(obj, "job_id", str),
+            learner_id=_require(obj, "learner_id", str),
+            seq=_require(obj, "seq", int),
+            state=state,
+            env_steps=_require(obj, "env_steps", int),
+            episodes=_require(obj, "episodes", int),
+            updates=_require(obj, "updates", int),
+            weights_version=_require(obj, "weights_version", int),
+            dropped=dict(dropped),
+            metrics={k: float(v) for k, v in metrics.items()},
+            message=_require(obj, "message", str),
+        )
+
+
+@dataclass(frozen=True)
+class EvaluationRow:
+    """One policy's result over a set of seeded evaluation episodes."""
+
+    policy: str
+    episodes: int
+    mean_return: float
+    ci95_return: float  # half-width of the 95% confidence interval of the mean
+    mean_length: float
+    success_rate: float
+    outcomes: dict[str, int]
+
+    def to_map(self) -> dict[str, Any]:
+        return {
+            "policy": self.policy,
+            "episodes": self.episodes,
+            "mean_return": self.mean_return,
+            "ci95_return": self.ci95_return,
+            "mean_length": self.mean_length,
+            "success_rate": self.success_rate,
+            "outcomes": self.outcomes,
+        }
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> EvaluationRow:
+        outcomes = _require(obj, "outcomes", dict)
+        if not all(isinstance(k, str) and isinstance(v, int) for k, v in outcomes.items()):
+            raise DecodeError("schema", "outcomes must map str to int")
+        return cls(
+            policy=_require(obj, "policy", str),
+            episodes=_require(obj, "episodes", int),
+            mean_return=_finite("mean_return", _require(obj, "mean_return", (int, float))),
+            ci95_return=_finite("ci95_return", _require(obj, "ci95_return", (int, float))),
+            mean_length=_finite("mean_length", _require(obj, "mean_length", (int, float))),
+            success_rate=_finite("success_rate", _require(obj, "success_rate", (int, float))),
+            outcomes=dict(outcomes),
+        )
+
+
+EVALUATION_PHASES = ("periodic", "final")
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Evaluator result: ``periodic`` for the current weights, ``final`` for the closing match."""
+
+    kind: ClassVar[str] = "evaluation"
+    job_id: str
+    evaluator_id: str
+    seq: int
+    phase: str
+    weights_version: int
+    env_steps: int  # learner env steps when the evaluated weights were published
+    rows: tuple[EvaluationRow, ...]
+
+    def to_map(self) -> dict[str, Any]:
+        return {
+            "job_id": self.job_id,
+            "evaluator_id": self.evaluator_id,
+            "seq": self.seq,
+            "phase": self.phase,
+            "weights_version": self.weights_version,
+            "env_steps": self.env_steps,
+            "rows": [row.to_map() for row in self.rows],
+        }
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> Evaluation:
+        phase = _require(obj, "phase", str)
+        if phase not in EVALUATION_PHASES:
+            raise DecodeError("schema", f"unknown evaluation phase {phase!r}")
+        rows_raw = _require(obj, "rows", list)
+        if not all(isinstance(r, dict) for r in rows_raw):
+            raise DecodeError("schema", "rows must be maps")
+        return cls(
+            job_id=_require(obj, "job_id", str),
+            evaluator_id=_require(obj, "evaluator_id", str),
+            seq=_require(obj, "seq", int),
+            phase=phase,
+            weights_version=_require(obj, "weights_version", int),
+            env_steps=_require(obj, "env_steps", int),
+            rows=tuple(EvaluationRow.from_map(r) for r in rows_raw),
+        )
+
+
+Message = (
+    TransitionBatch
+    | RolloutBatch
+    | EpisodeSummary
+    | Weights
+    | JobSpec
+    | Control
+    | LearnerStatus
+    | Evaluation
+)
+
+MESSAGE_TYPES: dict[str, Any] = {
+    cls.kind: cls
+    for cls in (
+        TransitionBatch,
+        RolloutBatch,
+        EpisodeSummary,
+        Weights,
+        JobSpec,
+        Control,
+        LearnerStatus,
+        Evaluation,
+    )
+}
+
+
+def encode_message(message: Message) -> bytes:
+    """Encode a message with its schema version and kind."""
+    return pack({"v": SCHEMA_VERSION, "kind": message.kind, **message.to_map()})
+
+
+def decode_message(
+    payload: bytes,
+    expected: type[Message] | tuple[type[Message], ...] | None = None,
+    max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES,
+) -> Any:
+    """Decode and validate a payload; raises ``DecodeError`` (never anything else) on bad input."""
+    obj = unpack(payload, max_bytes)
+    version = obj.get("v")
+    if version != SCHEMA_VERSION:
+        raise DecodeError("version", f"schema version {version!r}, this build speaks 1")
+    kind = obj.get("kind")
+    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise DecodeError("schema", f"unknown kind {kind!r}")
+    if expected is not None:
+        allowed = expected if isinstance(expected, tuple) else (expected,)
+        if cls not in allowed:
+            raise DecodeError("schema", f"kind {kind!r} not expected here")
+    body = {k: v for k, v in obj.items() if k not in ("v", "kind")}
+    try:
+        return cls.from_map(body)
+    except DecodeError:
+        raise
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+        raise DecodeError("schema", f"{kind}: {exc}") from None

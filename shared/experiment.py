@@ -1,0 +1,86 @@
+"""Experiment files: TOML validated by pydantic, unknown keys rejected at every level.
+
+An experiment names a task, an algorithm with its config section, a budget, a stop rule and how
+to evaluate. The algorithm section is validated against that algorithm's frozen config dataclass
+by the learner registry (``services.learner.algorithms``); here it stays a plain table so that
+``shared`` does not depend on torch.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class AlgorithmSection(_Strict):
+    name: str = Field(description="learner algorithm, e.g. 'ppo'")
+    config: dict[str, Any] = Field(default_factory=dict, description="the algorithm's config")
+
+
+class BudgetSection(_Strict):
+    env_steps: int = Field(gt=0, description="stop after this many env steps reach the learner")
+    wall_seconds: float = Field(default=3600.0, gt=0, description="stop after this long")
+
+
+class StopSection(_Strict):
+    eval_mean_return: float | None = Field(
+        default=None, description="stop once a periodic evaluation's mean return reaches this"
+    )
+
+
+class ActorsSection(_Strict):
+    count: int = Field(default=2, ge=1, le=256, description="actors the launcher starts")
+    batch_size: int = Field(default=256, ge=1, le=65536, description="transitions per message")
+
+
+class EvaluationSection(_Strict):
+    every_updates: int = Field(default=5, ge=1, description="evaluate current weights every K")
+    episodes: int = Field(default=10, ge=1, description="episodes per periodic evaluation")
+    final_episodes: int = Field(default=25, ge=1, description="episodes per policy, final match")
+    seed: int = Field(default=10_000, ge=0, description="first evaluation episode seed")
+    baselines: tuple[str, ...] = Field(
+        default=(), description="hand-crafted controllers the final match plays against"
+    )
+
+
+class CheckpointSection(_Strict):
+    every_updates: int = Field(default=10, ge=1, description="checkpoint every N updates")
+
+
+class Experiment(_Strict):
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")
+    task: str = Field(description="task name from the task registry, e.g. 'cartpole'")
+    seed: int = Field(default=0, ge=0)
+    task_args: dict[str, Any] = Field(default_factory=dict, description="task keyword arguments")
+    algorithm: AlgorithmSection
+    budget: BudgetSection
+    stop: StopSection = StopSection()
+    actors: ActorsSection = ActorsSection()
+    evaluation: EvaluationSection = EvaluationSection()
+    checkpoint: CheckpointSection = CheckpointSection()
+
+    @field_validator("task")
+    @classmethod
+    def _known_task(cls, value: str) -> str:
+        from shared.tasks import TASKS  # local: the registry imports the task packages
+
+        if value not in TASKS:
+            raise ValueError(f"unknown task {value!r}; known: {sorted(TASKS)}")
+        return value
+
+
+def parse_experiment(data: dict[str, Any]) -> Experiment:
+    """Validate a parsed TOML/JSON experiment; raises ``pydantic.ValidationError``."""
+    return Experiment.model_validate(data)
+
+
+def load_experiment(path: str | Path) -> Experiment:
+    with open(path, "rb") as handle:
+        return parse_experiment(tomllib.load(handle))

@@ -1,0 +1,1 @@
+"""Policies that act from published weights: pure numpy, no torch, no I/O."""

@@ -1,0 +1,18 @@
+"""The task registry: every task zenrl can train and evaluate, by name."""
+
+from __future__ import annotations
+
+from shared.tasks.base import Controller, Outcome, TaskSpec
+from shared.tasks.cartpole import CARTPOLE
+
+TASKS: dict[str, TaskSpec] = {task.name: task for task in (CARTPOLE,)}
+
+
+def get_task(name: str) -> TaskSpec:
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise KeyError(f"unknown task {name!r}; known: {sorted(TASKS)}") from None
+
+
+__all__ = ["TASKS", "Controller", "Outcome", "TaskSpec", "get_task"]

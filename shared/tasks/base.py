@@ -1,0 +1,46 @@
+"""What a task is: an env factory, hand-crafted controllers and how an episode is judged."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+
+class Controller(Protocol):
+    """A policy that acts from observations: a hand-crafted controller or a learned policy."""
+
+    def reset(self) -> None: ...
+
+    def act(self, obs: Any, rng: np.random.Generator) -> Any: ...
+
+
+ControllerFactory = Callable[[gym.Env], Controller]
+
+
+@dataclass(frozen=True)
+class Outcome:
+    label: str  # e.g. "goal", "timeout", "fell"
+    success: bool
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A task zenrl can train and evaluate on."""
+
+    name: str
+    make_env: Callable[..., gym.Env]  # keyword arguments come from the experiment's task_args
+    controllers: Mapping[str, ControllerFactory] = field(default_factory=dict)
+    # Judges a finished episode from its last step; the default says success = not terminated.
+    judge: Callable[[bool, bool, Mapping[str, Any], float], Outcome] | None = None
+    description: str = ""
+
+    def outcome(
+        self, terminated: bool, truncated: bool, info: Mapping[str, Any], episode_return: float
+    ) -> Outcome:
+        if self.judge is not None:
+            return self.judge(terminated, truncated, info, episode_return)
+        return Outcome("truncated" if truncated else "terminated", success=not terminated)
