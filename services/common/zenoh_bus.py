@@ -34,7 +34,9 @@ _PRIORITY = {
 
 def zenoh_config(settings: Settings) -> zenoh.Config:
     """Translate deployment settings into a zenoh config."""
-    config = zenoh.Config()
+    config = (
+        zenoh.Config.from_file(settings.zenoh_config) if settings.zenoh_config else zenoh.Config()
+    )
 
     def put(path: str, value: Any) -> None:
         config.insert_json5(path, json.dumps(value))

@@ -189,8 +189,7 @@ class RolloutBatch:
         seq = _require(obj, "seq", int)
         arrays = {name: decode_array(_require(obj, name, dict), name) for name in cls.ARRAYS}
         extras = {
-            str(k): decode_array(v, f"extras.{k}")
-            for k, v in _require(obj, "extras", dict).items()
+            str(k): decode_array(v, f"extras.{k}") for k, v in _require(obj, "extras", dict).items()
         }
         n = arrays["returns"].shape[0] if arrays["returns"].ndim == 1 else -1
         if n < 0:
@@ -286,8 +285,7 @@ class Weights:
     @classmethod
     def from_map(cls, obj: Mapping[str, Any]) -> Weights:
         params = {
-            str(k): decode_array(v, f"params.{k}")
-            for k, v in _require(obj, "params", dict).items()
+            str(k): decode_array(v, f"params.{k}") for k, v in _require(obj, "params", dict).items()
         }
         meta = _require(obj, "meta", dict)
         _check_json_like(meta, "meta")

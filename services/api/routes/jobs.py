@@ -1,0 +1,163 @@
+"""Jobs: submit, list, inspect, follow the learning curve, stop."""
+
+from __future__ import annotations
+
+import collections
+import csv
+import io
+import secrets
+from datetime import UTC, datetime
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, HTTPException, Query, Response, status
+from pydantic import ValidationError
+
+from services.api.bridge import Bridge
+from services.api.deps import AlgorithmCheck, AlgorithmCheckDep, Authorized, BridgeDep, JobDep
+from services.api.deps import StoreDep
+from services.api.schemas import (
+    CurvePublic,
+    EpisodePoint,
+    EvaluationPoint,
+    JobCreate,
+    JobPublic,
+    describe_errors,
+)
+from services.api.store import TERMINAL_STATES, JobRecord, Store
+from shared.bus.messages import Control, JobSpec
+from shared.experiment import Experiment, parse_experiment
+
+router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+CSV_HEADER = ("series", "env_steps", "value", "ci95", "weights_version", "actor_id", "policy")
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=JobPublic)
+def create_job(
+    _: Authorized, body: JobCreate, store: StoreDep, bridge: BridgeDep, check: AlgorithmCheckDep
+) -> JobPublic:
+    experiment = _validate(body, check)
+    # 55 + 1 + 8 characters keeps the id within the 64 that a key segment allows.
+    job_id = f"{experiment.name[:55]}-{secrets.token_hex(4)}"
+    spec = experiment.model_dump(mode="json")
+    job = store.create_job(job_id, experiment.name, spec)
+    bridge.send_control(Control(job_id=job.id, command="start", spec=JobSpec(job.id, spec)))
+    return to_public(job, bridge)
+
+
+@router.get("", response_model=list[JobPublic])
+def list_jobs(store: StoreDep, bridge: BridgeDep) -> list[JobPublic]:
+    """All jobs, newest first."""
+    return [to_public(job, bridge) for job in store.list_jobs()]
+
+
+@router.get("/{job_id}", response_model=JobPublic)
+def get_job(job: JobDep, bridge: BridgeDep) -> JobPublic:
+    return to_public(job, bridge)
+
+
+@router.get("/{job_id}/curve", response_model=CurvePublic)
+def get_curve(
+    job: JobDep,
+    store: StoreDep,
+    fmt: Annotated[Literal["json", "csv"], Query(alias="format")] = "json",
+) -> CurvePublic | Response:
+    curve = _curve(store, job.id)
+    if fmt == "json":
+        return curve
+    headers = {"Content-Disposition": f'attachment; filename="{job.id}-curve.csv"'}
+    return Response(_csv(curve), media_type="text/csv", headers=headers)
+
+
+@router.post("/{job_id}/stop", response_model=JobPublic)
+def stop_job(_: Authorized, job: JobDep, store: StoreDep, bridge: BridgeDep) -> JobPublic:
+    """A queued job stops at once; a running one when its learner confirms."""
+    if job.state in TERMINAL_STATES:
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"job {job.id!r} is {job.state}")
+    bridge.send_control(Control(job_id=job.id, command="stop", reason="stopped through the API"))
+    stopped = store.stop_queued(job.id, "stopped before it started")
+    if stopped is not None and stopped.state == "running":
+        store.set_message(job.id, "stop requested")
+    return to_public(store.get_job(job.id) or job, bridge)
+
+
+def to_public(job: JobRecord, bridge: Bridge) -> JobPublic:
+    """A job as clients see it: the stored record plus what the bridge knows live."""
+    members = bridge.members(job.id)
+    dropped = collections.Counter(job.dropped)
+    dropped.update(bridge.dropped(job.id))
+    budget = job.spec["budget"]["env_steps"]
+    return JobPublic(
+        id=job.id,
+        name=job.name,
+        task=job.spec["task"],
+        algorithm=job.spec["algorithm"]["name"],
+        state=job.state,
+        phase=job.phase,
+        progress=min(1.0, job.env_steps / budget),
+        env_steps=job.env_steps,
+        episodes=job.episodes,
+        updates=job.updates,
+        weights_version=job.weights_version,
+        actors_alive=members["actor"],
+        learners_alive=members["learner"],
+        evaluators_alive=members["evaluator"],
+        dropped=dict(dropped),
+        metrics=job.metrics,
+        last_evaluation=job.last_evaluation,
+        final_evaluation=job.final_evaluation,
+        message=job.message,
+        experiment=job.spec,
+        created_at=datetime.fromtimestamp(job.created_at, UTC),
+        updated_at=datetime.fromtimestamp(job.updated_at, UTC),
+    )
+
+
+def _validate(body: JobCreate, check: AlgorithmCheck | None) -> Experiment:
+    """The experiment with overrides applied, or 422 with a detail that names the bad field."""
+    try:
+        experiment = parse_experiment(body.experiment_data())
+    except ValidationError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, describe_errors(exc)) from None
+    if check is not None:
+        try:
+            check(experiment.algorithm.name, experiment.algorithm.config)
+        except ValidationError as exc:  # before ValueError: it is one
+            detail = describe_errors(exc, prefix="algorithm.config")
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail) from None
+        except (KeyError, ValueError) as exc:
+            detail = f"algorithm: {exc.args[0] if exc.args else exc}"
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail) from None
+    return experiment
+
+
+def _curve(store: Store, job_id: str) -> CurvePublic:
+    episodes = [
+        EpisodePoint(env_steps=row["cum_env_steps"], **row) for row in store.episodes(job_id)
+    ]
+    evaluations = [
+        EvaluationPoint(
+            env_steps=evaluation["env_steps"],
+            weights_version=evaluation["weights_version"],
+            phase=evaluation["phase"],
+            **{k: row[k] for k in ("mean_return", "ci95_return", "success_rate", "policy")},
+        )
+        for evaluation in store.evaluations(job_id)
+        for row in evaluation["rows"]
+    ]
+    return CurvePublic(episodes=episodes, evaluations=evaluations)
+
+
+def _csv(curve: CurvePublic) -> str:
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(CSV_HEADER)
+    for e in curve.episodes:
+        writer.writerow(
+            ("episode", e.env_steps, e.episode_return, "", e.policy_version, e.actor_id, "")
+        )
+    for v in curve.evaluations:
+        writer.writerow(
+            ("evaluation", v.env_steps, v.mean_return, v.ci95_return, v.weights_version, "", v.policy)
+        )
+    return out.getvalue()

@@ -1,0 +1,354 @@
+"""The API's SQLite store: jobs, the episodes of their learning curves and their evaluations.
+
+The only module that touches the database. The API process is its sole writer: one connection
+shared by the HTTP threads and the bus bridge's worker, serialised by a lock. WAL mode lets other
+processes (a notebook, ``sqlite3`` on the command line) read while the API writes.
+
+Job states: ``queued`` (created) → ``running`` (the learner reports running) → ``done`` (the final
+evaluation arrives). ``failed`` and ``stopped`` come from the learner, or ``stopped`` at once when
+a queued job is stopped. Terminal states never change again.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sqlite3
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from shared.bus.messages import EpisodeSummary, Evaluation, LearnerStatus
+
+JOB_STATES = ("queued", "running", "done", "failed", "stopped")
+TERMINAL_STATES = ("done", "failed", "stopped")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY,
+    name TEXT NOT NULL,
+    spec TEXT NOT NULL,
+    state TEXT NOT NULL,
+    learner_state TEXT NOT NULL DEFAULT '',
+    created_at REAL NOT NULL,
+    updated_at REAL NOT NULL,
+    env_steps INTEGER NOT NULL DEFAULT 0,
+    episodes INTEGER NOT NULL DEFAULT 0,
+    updates INTEGER NOT NULL DEFAULT 0,
+    weights_version INTEGER NOT NULL DEFAULT 0,
+    metrics TEXT NOT NULL DEFAULT '{}',
+    dropped TEXT NOT NULL DEFAULT '{}',
+    message TEXT NOT NULL DEFAULT '',
+    last_evaluation TEXT,
+    final_evaluation TEXT
+);
+CREATE TABLE IF NOT EXISTS episodes (
+    job_id TEXT NOT NULL REFERENCES jobs (id),
+    actor_id TEXT NOT NULL,
+    run_id TEXT NOT NULL,
+    episode_id INTEGER NOT NULL,
+    episode_return REAL NOT NULL,
+    length INTEGER NOT NULL,
+    outcome TEXT NOT NULL,
+    success INTEGER NOT NULL,
+    terminated INTEGER NOT NULL,
+    policy_version INTEGER NOT NULL,
+    cum_env_steps INTEGER NOT NULL,
+    received_at REAL NOT NULL,
+    PRIMARY KEY (job_id, run_id, episode_id)
+);
+CREATE INDEX IF NOT EXISTS episodes_by_steps ON episodes (job_id, cum_env_steps);
+CREATE TABLE IF NOT EXISTS evaluations (
+    job_id TEXT NOT NULL REFERENCES jobs (id),
+    evaluator_id TEXT NOT NULL,
+    phase TEXT NOT NULL,
+    weights_version INTEGER NOT NULL,
+    env_steps INTEGER NOT NULL,
+    rows TEXT NOT NULL,
+    received_at REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS evaluations_by_job ON evaluations (job_id);
+"""
+
+
+@dataclass(frozen=True)
+class JobRecord:
+    """One row of ``jobs`` with its JSON columns decoded."""
+
+    id: str
+    name: str
+    spec: dict[str, Any]  # the validated experiment, as JSON
+    state: str
+    learner_state: str  # the learner's last reported state, "" before its first report
+    created_at: float
+    updated_at: float
+    env_steps: int
+    episodes: int
+    updates: int
+    weights_version: int
+    metrics: dict[str, float | None]  # None where the learner reported NaN or inf
+    dropped: dict[str, int]  # drop counts reported by the learner
+    message: str
+    last_evaluation: dict[str, Any] | None  # {phase, weights_version, env_steps, rows}
+    final_evaluation: list[dict[str, Any]] | None  # rows of the final evaluation
+
+    @property
+    def phase(self) -> str | None:
+        """What a live job is doing now; None once it has ended."""
+        if self.state == "queued":
+            return "starting" if self.learner_state == "starting" else "waiting"
+        if self.state == "running":
+            return "final_evaluation" if self.learner_state == "done" else "training"
+        return None
+
+
+def state_after_status(state: str, learner_state: str) -> str:
+    """The job state after a learner status report (the learner saying done keeps it running)."""
+    if state in TERMINAL_STATES:
+        return state
+    if learner_state in ("running", "done"):
+        return "running"
+    if learner_state in ("failed", "stopped"):
+        return learner_state
+    return state
+
+
+class Store:
+    """Thread-safe access to the API's SQLite database at ``path`` (created if missing)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._db.row_factory = sqlite3.Row
+        self._db.execute("PRAGMA journal_mode=WAL")
+        # In WAL mode NORMAL survives a process crash; only an OS crash can lose the last commits.
+        self._db.execute("PRAGMA synchronous=NORMAL")
+        self._db.execute("PRAGMA busy_timeout=5000")
+        self._db.executescript(_SCHEMA)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def journal_mode(self) -> str:
+        with self._lock:
+            return str(self._db.execute("PRAGMA journal_mode").fetchone()[0])
+
+    # -- jobs ------------------------------------------------------------------------------
+    def create_job(self, job_id: str, name: str, spec: dict[str, Any]) -> JobRecord:
+        now = time.time()
+        with self._lock:
+            self._db.execute(
+                "INSERT INTO jobs (id, name, spec, state, created_at, updated_at)"
+                " VALUES (?, ?, ?, 'queued', ?, ?)",
+                (job_id, name, json.dumps(spec), now, now),
+            )
+            return self._get(job_id)  # type: ignore[return-value]
+
+    def get_job(self, job_id: str) -> JobRecord | None:
+        with self._lock:
+            return self._get(job_id)
+
+    def list_jobs(self) -> list[JobRecord]:
+        """All jobs, newest first."""
+        with self._lock:
+            rows = self._db.execute("SELECT * FROM jobs ORDER BY created_at DESC, rowid DESC")
+            return [_job(row) for row in rows.fetchall()]
+
+    def active_jobs(self) -> list[JobRecord]:
+        """Queued and running jobs, oldest first."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT * FROM jobs WHERE state IN ('queued', 'running') ORDER BY created_at, rowid"
+            )
+            return [_job(row) for row in rows.fetchall()]
+
+    def stop_queued(self, job_id: str, message: str) -> JobRecord | None:
+        """Stop a job at once if it is still queued; returns the job as it is afterwards."""
+        with self._lock:
+            self._db.execute(
+                "UPDATE jobs SET state = 'stopped', message = ?, updated_at = ?"
+                " WHERE id = ? AND state = 'queued'",
+                (message, time.time(), job_id),
+            )
+            return self._get(job_id)
+
+    def set_message(self, job_id: str, message: str) -> None:
+        with self._lock:
+            self._db.execute(
+                "UPDATE jobs SET message = ?, updated_at = ? WHERE id = ?",
+                (message, time.time(), job_id),
+            )
+
+    # -- what the bus reports ----------------------------------------------------------------
+    def record_status(self, status: LearnerStatus) -> bool:
+        """Apply a learner status report; False if the job is unknown."""
+        with self._lock:
+            job = self._get(status.job_id)
+            if job is None:
+                return False
+            self._db.execute(
+                "UPDATE jobs SET state = ?, learner_state = ?, env_steps = ?, episodes = ?,"
+                " updates = ?, weights_version = ?, metrics = ?, dropped = ?, message = ?,"
+                " updated_at = ? WHERE id = ?",
+                (
+                    state_after_status(job.state, status.state),
+                    status.state,
+                    status.env_steps,
+                    status.episodes,
+                    status.updates,
+                    status.weights_version,
+                    json.dumps(_finite_or_none(status.metrics)),
+                    json.dumps(status.dropped),
+                    status.message or job.message,
+                    time.time(),
+                    status.job_id,
+                ),
+            )
+            return True
+
+    def record_episode(self, episode: EpisodeSummary) -> bool:
+        """Append an episode to its job's curve; False if the job is unknown or it is a repeat."""
+        now = time.time()
+        with self._lock:
+            cursor = self._db.execute(
+                "INSERT OR IGNORE INTO episodes (job_id, actor_id, run_id, episode_id,"
+                " episode_return, length, outcome, success, terminated, policy_version,"
+                " cum_env_steps, received_at)"
+                " SELECT ?, ?, ?, ?, ?, ?, ?, ?, ?, ?,"
+                " ? + (SELECT COALESCE(MAX(cum_env_steps), 0) FROM episodes WHERE job_id = ?), ?"
+                " WHERE EXISTS (SELECT 1 FROM jobs WHERE id = ?)",
+                (
+                    episode.job_id,
+                    episode.actor_id,
+                    episode.run_id,
+                    episode.episode_id,
+                    episode.episode_return,
+                    episode.length,
+                    episode.outcome,
+                    int(episode.success),
+                    int(episode.terminated),
+                    episode.policy_version,
+                    episode.length,
+                    episode.job_id,
+                    now,
+                    episode.job_id,
+                ),
+            )
+            return cursor.rowcount == 1
+
+    def record_evaluation(self, evaluation: Evaluation) -> bool:
+        """Store an evaluation; a final one ends the job as done. False if the job is unknown."""
+        now = time.time()
+        rows = [row.to_map() for row in evaluation.rows]
+        summary = {
+            "phase": evaluation.phase,
+            "weights_version": evaluation.weights_version,
+            "env_steps": evaluation.env_steps,
+            "rows": rows,
+        }
+        with self._lock:
+            job = self._get(evaluation.job_id)
+            if job is None:
+                return False
+            self._db.execute("BEGIN")
+            try:
+                self._insert_evaluation(evaluation, rows, now)
+                if evaluation.phase == "final":
+                    state = job.state if job.state in ("failed", "stopped") else "done"
+                    self._db.execute(
+                        "UPDATE jobs SET state = ?, last_evaluation = ?, final_evaluation = ?,"
+                        " updated_at = ? WHERE id = ?",
+                        (state, json.dumps(summary), json.dumps(rows), now, job.id),
+                    )
+                else:
+                    self._db.execute(
+                        "UPDATE jobs SET last_evaluation = ?, updated_at = ? WHERE id = ?",
+                        (json.dumps(summary), now, job.id),
+                    )
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
+            return True
+
+    def _insert_evaluation(self, evaluation: Evaluation, rows: list[Any], now: float) -> None:
+        self._db.execute(
+            "INSERT INTO evaluations (job_id, evaluator_id, phase, weights_version,"
+            " env_steps, rows, received_at) VALUES (?, ?, ?, ?, ?, ?, ?)",
+            (
+                evaluation.job_id,
+                evaluation.evaluator_id,
+                evaluation.phase,
+                evaluation.weights_version,
+                evaluation.env_steps,
+                json.dumps(rows),
+                now,
+            ),
+        )
+
+    # -- curves ----------------------------------------------------------------------------
+    def episodes(self, job_id: str) -> list[dict[str, Any]]:
+        """A job's episodes in the order they arrived, with ``cum_env_steps``."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT actor_id, run_id, episode_id, episode_return, length, outcome, success,"
+                " terminated, policy_version, cum_env_steps, received_at FROM episodes"
+                " WHERE job_id = ? ORDER BY cum_env_steps, rowid",
+                (job_id,),
+            )
+            return [
+                {
+                    **dict(row),
+                    "success": bool(row["success"]),
+                    "terminated": bool(row["terminated"]),
+                }
+                for row in rows.fetchall()
+            ]
+
+    def evaluations(self, job_id: str) -> list[dict[str, Any]]:
+        """A job's evaluations in the order they arrived, ``rows`` decoded."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT evaluator_id, phase, weights_version, env_steps, rows, received_at"
+                " FROM evaluations WHERE job_id = ? ORDER BY rowid",
+                (job_id,),
+            )
+            return [{**dict(row), "rows": json.loads(row["rows"])} for row in rows.fetchall()]
+
+    def _get(self, job_id: str) -> JobRecord | None:
+        row = self._db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return _job(row) if row is not None else None
+
+
+def _finite_or_none(metrics: dict[str, float]) -> dict[str, float | None]:
+    # JSON has no NaN; a diverged loss shows as null rather than breaking every response.
+    return {k: v if math.isfinite(v) else None for k, v in metrics.items()}
+
+
+def _job(row: sqlite3.Row) -> JobRecord:
+    def decoded(name: str) -> Any:
+        return json.loads(row[name]) if row[name] is not None else None
+
+    return JobRecord(
+        id=row["id"],
+        name=row["name"],
+        spec=decoded("spec"),
+        state=row["state"],
+        learner_state=row["learner_state"],
+        created_at=row["created_at"],
+        updated_at=row["updated_at"],
+        env_steps=row["env_steps"],
+        episodes=row["episodes"],
+        updates=row["updates"],
+        weights_version=row["weights_version"],
+        metrics=decoded("metrics"),
+        dropped=decoded("dropped"),
+        message=row["message"],
+        last_evaluation=decoded("last_evaluation"),
+        final_evaluation=decoded("final_evaluation"),
+    )

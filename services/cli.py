@@ -1,0 +1,283 @@
+"""``zenrl``: every service is a subcommand; ``train``, ``eval`` and ``match`` are for people.
+
+With ``--json``, the last line of stdout is one JSON object; progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import threading
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from services.common.jobs import new_instance_id, stop_on_signals
+from services.common.settings import Settings, load_settings
+
+
+def _configure_logging(settings: Settings) -> None:
+    logging.basicConfig(
+        level=settings.log_level.upper(),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def _open_bus(settings: Settings) -> Any:
+    from services.common.zenoh_bus import open_bus
+
+    return open_bus(settings, wait_s=60.0)
+
+
+# -- services ---------------------------------------------------------------------------------
+def cmd_router(args: argparse.Namespace, settings: Settings) -> int:
+    if not settings.listen:
+        settings = settings.with_overrides(listen=("tcp/127.0.0.1:7447",))
+    bus = _open_bus(settings.with_overrides(mode="router"))
+    stop = threading.Event()
+    stop_on_signals(stop)
+    logging.getLogger("zenrl.router").info("router listening on %s", ", ".join(settings.listen))
+    stop.wait()
+    bus.close()
+    return 0
+
+
+def cmd_api(args: argparse.Namespace, settings: Settings) -> int:
+    from services.api.main import run_api
+
+    bus = _open_bus(settings)
+    try:
+        run_api(settings, bus)
+    finally:
+        bus.close()
+    return 0
+
+
+def _run_service(service: Any, max_jobs: int | None) -> int:
+    stop = threading.Event()
+    stop_on_signals(stop)
+    try:
+        service.run(stop, max_jobs=max_jobs)
+    finally:
+        service.bus.close()
+    return 0
+
+
+def cmd_learner(args: argparse.Namespace, settings: Settings) -> int:
+    from services.learner.service import LearnerOptions, LearnerService
+
+    options = LearnerOptions(
+        learner_id=args.id or new_instance_id("learner"), checkpoint_root=settings.checkpoint_root
+    )
+    return _run_service(LearnerService(_open_bus(settings), options), args.max_jobs)
+
+
+def cmd_evaluator(args: argparse.Namespace, settings: Settings) -> int:
+    from services.evaluator.service import EvaluatorOptions, EvaluatorService
+
+    options = EvaluatorOptions(evaluator_id=args.id or new_instance_id("evaluator"))
+    return _run_service(EvaluatorService(_open_bus(settings), options), args.max_jobs)
+
+
+def cmd_actor(args: argparse.Namespace, settings: Settings) -> int:
+    from services.sim_actor.actor import ActorOptions, SimActor
+
+    options = ActorOptions(actor_id=args.id or new_instance_id("actor"))
+    return _run_service(SimActor(_open_bus(settings), options), args.max_jobs)
+
+
+# -- the embedded stack -----------------------------------------------------------------------
+def cmd_up(args: argparse.Namespace, settings: Settings) -> int:
+    from services.launcher import Stack
+
+    stack = Stack(
+        var_dir=Path(settings.var_dir), actors=args.actors, api_port=args.port,
+        zenoh_port=args.zenoh_port, token=settings.api_token,
+    )  # fmt: skip
+    stop = threading.Event()
+    stop_on_signals(stop)
+    with stack:
+        print(f"zenrl stack up: dashboard {stack.api_url}/", flush=True)
+        print(f"API token: {stack.token}", flush=True)
+        print(f"zenoh router: {stack.router_endpoint}; logs in {stack.log_dir}", flush=True)
+        print("Ctrl-C to stop.", flush=True)
+        stop.wait()
+    return 0
+
+
+def _load_toml(path: str) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as handle:
+            return tomllib.load(handle)
+    except OSError as exc:
+        raise SystemExit(f"zenrl: cannot read {path}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SystemExit(f"zenrl: {path} is not valid TOML: {exc}") from None
+
+
+def _validate_experiment(data: dict[str, Any], path: str) -> Any:
+    from services.learner.registry import algorithm_config
+    from shared.experiment import parse_experiment
+
+    try:
+        experiment = parse_experiment(data)
+        algorithm_config(experiment)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}" for err in exc.errors()
+        )
+        raise SystemExit(f"zenrl: {path}: {problems}") from None
+    except ValueError as exc:
+        raise SystemExit(f"zenrl: {path}: {exc}") from None
+    return experiment
+
+
+def cmd_train(args: argparse.Namespace, settings: Settings) -> int:
+    from tqdm import tqdm
+
+    from services.common.api_client import ApiClient
+    from services.common.report import format_table
+    from services.launcher import Stack
+
+    data = _load_toml(args.experiment)
+    experiment = _validate_experiment(data, args.experiment)
+    client = ApiClient(settings.base_url, settings.api_token)
+    stack = None
+    if not (settings.api_token and client.healthy()):
+        var_dir = Path(settings.var_dir)
+        actors = args.actors or experiment.actors.count
+        stack = Stack(var_dir=var_dir, actors=actors, log_level="WARNING")
+        print(f"starting the embedded stack ({actors} actors, logs in {stack.log_dir})",
+              file=sys.stderr)  # fmt: skip
+        stack.start()
+        client = ApiClient(stack.api_url, stack.token)
+    try:
+        job = client.submit(data, seed=args.seed, actors=args.actors)
+        print(f"job {job['id']} submitted", file=sys.stderr)
+        total = experiment.budget.env_steps
+        bar = tqdm(total=total, unit="step", file=sys.stderr, dynamic_ncols=True)
+
+        def show(state: dict[str, Any]) -> None:
+            bar.update(min(total, int(state.get("env_steps", 0))) - bar.n)
+            last = state.get("last_evaluation") or {}
+            rows = last.get("rows") or []
+            if rows:
+                bar.set_postfix_str(f"eval {rows[0]['mean_return']:.1f} state {state['state']}")
+
+        job = client.wait(job["id"], experiment.budget.wall_seconds + 600, show)
+        bar.close()
+    finally:
+        client.close()
+        if stack is not None:
+            stack.stop()
+    final = (job.get("final_evaluation") or {}).get("rows") or []
+    print(f"job {job['id']}: {job['state']} after {job['env_steps']} env steps, "
+          f"{job['updates']} updates; {job.get('message', '')}", file=sys.stderr)  # fmt: skip
+    if final:
+        print(format_table(final), file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(json.dumps(job, sort_keys=True))
+    return 0 if job["state"] == "done" else 1
+
+
+# -- evaluation without a stack ---------------------------------------------------------------
+def _evaluate_rows(task_name: str, policies: list[str], episodes: int, seed: int) -> list[Any]:
+    from services.evaluator.contenders import PolicyNotFound, resolve_policy
+    from shared.evaluation import match
+    from shared.tasks import get_task
+
+    try:
+        task = get_task(task_name)
+        contenders = {name: resolve_policy(task, name) for name in policies}
+    except (KeyError, PolicyNotFound) as exc:
+        raise SystemExit(f"zenrl: {exc.args[0]}") from None
+    return match(task, contenders, episodes, seed)
+
+
+def cmd_eval(args: argparse.Namespace, settings: Settings) -> int:
+    from services.common.report import format_table, row_json
+
+    [row] = _evaluate_rows(args.task, [args.policy], args.episodes, args.seed)
+    result = row_json(args.task, row)
+    print(format_table([result]), file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(json.dumps(result, sort_keys=True))
+    return 0
+
+
+def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
+    from services.common.report import format_table, row_json
+
+    names = [p.strip() for p in args.policies.split(",") if p.strip()]
+    if not names:
+        raise SystemExit("zenrl: --policies needs at least one policy")
+    rows = [
+        row_json(args.task, r) for r in _evaluate_rows(args.task, names, args.episodes, args.seed)
+    ]
+    print(format_table(rows), file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(json.dumps({"task": args.task, "episodes": args.episodes, "seed": args.seed,
+                          "results": rows}, sort_keys=True))  # fmt: skip
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="zenrl", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("router", help="zenoh router").set_defaults(func=cmd_router)
+    sub.add_parser("api", help="job API and dashboard").set_defaults(func=cmd_api)
+    for name, func in (
+        ("learner", cmd_learner),
+        ("evaluator", cmd_evaluator),
+        ("actor", cmd_actor),
+    ):
+        p = sub.add_parser(name, help=f"the {name} service")
+        p.add_argument("--id", help="instance id (default: generated)")
+        p.add_argument("--max-jobs", type=int, default=None, help="exit after this many jobs")
+        p.set_defaults(func=func)
+    p = sub.add_parser("up", help="embedded stack until Ctrl-C")
+    p.add_argument("--actors", type=int, default=2)
+    p.add_argument("--port", type=int, default=8642, help="API port")
+    p.add_argument("--zenoh-port", type=int, default=7447)
+    p.set_defaults(func=cmd_up)
+    p = sub.add_parser("train", help="train an experiment and print its evaluation table")
+    p.add_argument("experiment")
+    p.add_argument("--actors", type=int, default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_train)
+    p = sub.add_parser("eval", help="evaluate one policy")
+    p.add_argument("--task", required=True)
+    p.add_argument("--policy", required=True, help="controller name or checkpoint:PATH")
+    p.add_argument("--episodes", type=int, default=25)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_eval)
+    p = sub.add_parser("match", help="play policies on the same seeded episodes")
+    p.add_argument("--task", required=True)
+    p.add_argument("--policies", required=True, help="comma-separated policies")
+    p.add_argument("--episodes", type=int, default=25)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_match)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        settings = load_settings()
+    except ValueError as exc:
+        print(f"zenrl: {exc}", file=sys.stderr)
+        return 2
+    _configure_logging(settings)
+    return int(args.func(args, settings))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

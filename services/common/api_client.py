@@ -1,0 +1,63 @@
+"""A small HTTP client for the job API, used by ``zenrl train``."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import httpx
+
+
+class ApiError(RuntimeError):
+    pass
+
+
+class ApiClient:
+    def __init__(self, base_url: str, token: str = "", timeout: float = 10.0) -> None:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self._http = httpx.Client(base_url=base_url, headers=headers, timeout=timeout)
+
+    def healthy(self) -> bool:
+        try:
+            return self._http.get("/healthz").status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def submit(
+        self, experiment: dict[str, Any], seed: int | None = None, actors: int | None = None
+    ) -> dict[str, Any]:
+        response = self._http.post(
+            "/jobs", json={"experiment": experiment, "seed": seed, "actors": actors}
+        )
+        if response.status_code >= 400:
+            raise ApiError(f"job refused ({response.status_code}): {response.text}")
+        return dict(response.json())
+
+    def job(self, job_id: str) -> dict[str, Any]:
+        response = self._http.get(f"/jobs/{job_id}")
+        if response.status_code >= 400:
+            raise ApiError(f"GET /jobs/{job_id} failed ({response.status_code}): {response.text}")
+        return dict(response.json())
+
+    def stop(self, job_id: str) -> None:
+        self._http.post(f"/jobs/{job_id}/stop")
+
+    def wait(self, job_id: str, timeout: float, on_update: Any = None) -> dict[str, Any]:
+        """Poll the job until it is done, failed or stopped; ``TimeoutError`` past ``timeout``."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                job = self.job(job_id)
+            except httpx.HTTPError:
+                job = None  # the API may restart; keep polling until the deadline
+            if job is not None:
+                if on_update is not None:
+                    on_update(job)
+                if job["state"] in ("done", "failed", "stopped"):
+                    return job
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"job {job_id} not finished within {timeout:.0f} s")
+            time.sleep(0.5)
+
+    def close(self) -> None:
+        self._http.close()

@@ -1,0 +1,120 @@
+"""How a service finds work: the API's active-jobs queryable plus control messages.
+
+A service that starts late, or restarts, asks ``jobs/active`` at once instead of waiting for the
+next start message; control messages wake it sooner than the next poll.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import signal
+import threading
+from dataclasses import dataclass, field
+
+from shared.bus import keys
+from shared.bus.codec import DecodeError
+from shared.bus.inbox import Inbox
+from shared.bus.interface import Bus, Handle
+from shared.bus.messages import Control, JobSpec, LearnerStatus, decode_message
+
+log = logging.getLogger(__name__)
+
+
+def fetch_active_jobs(bus: Bus, timeout: float = 1.0) -> list[JobSpec]:
+    """The queued/running jobs the API knows, oldest first; empty if no API answers in time."""
+    specs = []
+    for _, payload in bus.query(keys.jobs_active(), timeout):
+        try:
+            specs.append(decode_message(payload, expected=JobSpec))
+        except DecodeError as exc:
+            log.warning("dropped a bad active-jobs reply: %s", exc)
+    return specs
+
+
+@dataclass
+class DropCounter:
+    """Messages dropped per reason; shown in the job status."""
+
+    counts: collections.Counter[str] = field(default_factory=collections.Counter)
+
+    def add(self, reason: str, n: int = 1) -> None:
+        self.counts[reason] += n
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.counts)
+
+
+class JobEvents:
+    """Control messages and the learner's status for one job, read without blocking the bus."""
+
+    def __init__(self, bus: Bus, job_id: str, drops: DropCounter) -> None:
+        self.job_id = job_id
+        self.stop_requested = threading.Event()
+        self.learner_state = ""
+        self.last_status: LearnerStatus | None = None
+        self._drops = drops
+        self._inbox = Inbox(256)
+        self._handles: list[Handle] = [
+            bus.subscribe(keys.control(job_id), self._inbox.offer),
+            bus.subscribe(keys.status(job_id), self._inbox.offer),
+        ]
+
+    def poll(self) -> None:
+        """Apply every queued control/status message."""
+        for _, payload in self._inbox.drain():
+            try:
+                message = decode_message(payload, expected=(Control, LearnerStatus))
+            except DecodeError as exc:
+                self._drops.add(exc.reason)
+                continue
+            if message.job_id != self.job_id:
+                self._drops.add("foreign")
+            elif isinstance(message, Control) and message.command == "stop":
+                self.stop_requested.set()
+            elif isinstance(message, LearnerStatus):
+                self.learner_state = message.state
+                self.last_status = message
+        if self._inbox.overflow:
+            self._drops.add("overflow", self._inbox.overflow)
+            self._inbox.overflow = 0
+
+    @property
+    def finished(self) -> bool:
+        return self.stop_requested.is_set() or self.learner_state in ("done", "failed", "stopped")
+
+    def close(self) -> None:
+        for handle in self._handles:
+            handle.close()
+
+
+class JobWaker:
+    """Wakes a waiting service when a start control message arrives (any job)."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.event = threading.Event()
+        self._handle = bus.subscribe(keys.control("*"), lambda key, payload: self.event.set())
+
+    def wait(self, timeout: float) -> None:
+        self.event.wait(timeout)
+        self.event.clear()
+
+    def close(self) -> None:
+        self._handle.close()
+
+
+def stop_on_signals(stop: threading.Event) -> None:
+    """SIGTERM and SIGINT set ``stop`` so that loops finish their step and close cleanly."""
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, handler)
+
+
+def new_instance_id(role: str) -> str:
+    """A fresh id for a service instance, e.g. ``actor-1a2b3c4d``."""
+    import uuid
+
+    return f"{role}-{uuid.uuid4().hex[:8]}"

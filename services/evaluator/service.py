@@ -1,0 +1,176 @@
+"""The evaluator service: evaluates a job's weights every K updates and plays the final match.
+
+Periodic evaluations give the evaluation curve and the learner's stop signal. When the learner
+reports the job done, the final match plays the final weights against the experiment's
+hand-crafted baselines on the same seeded episodes; its table closes the job.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+from services.common.jobs import DropCounter, JobEvents, JobWaker, fetch_active_jobs
+from services.common.weights import WeightsFollower
+from services.evaluator.contenders import PolicyNotFound, resolve_policy
+from shared.bus import keys, qos
+from shared.bus.codec import DecodeError
+from shared.bus.interface import Bus
+from shared.bus.messages import (
+    Evaluation,
+    EvaluationRow,
+    JobSpec,
+    Weights,
+    decode_message,
+    encode_message,
+)
+from shared.evaluation import evaluate
+from shared.experiment import Experiment, parse_experiment
+from shared.policies.loading import learned_controller_factory
+from shared.tasks import get_task
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class EvaluatorOptions:
+    evaluator_id: str
+    idle_poll_s: float = 1.0
+    final_weights_timeout_s: float = 30.0
+
+
+class EvaluatorService:
+    def __init__(self, bus: Bus, options: EvaluatorOptions) -> None:
+        keys.check_id(options.evaluator_id, "evaluator id")
+        self.bus = bus
+        self.options = options
+
+    def run(self, stop: threading.Event, max_jobs: int | None = None) -> None:
+        token = self.bus.declare_alive(keys.alive("evaluator", self.options.evaluator_id))
+        waker = JobWaker(self.bus)
+        finished: set[str] = set()
+        try:
+            while not stop.is_set() and (max_jobs is None or len(finished) < max_jobs):
+                spec = next(
+                    (s for s in fetch_active_jobs(self.bus) if s.job_id not in finished), None
+                )
+                if spec is None:
+                    waker.wait(self.options.idle_poll_s)
+                    continue
+                try:
+                    JobEvaluator(self.bus, self.options, spec).run(stop)
+                except Exception:
+                    log.exception("evaluator failed on job %s", spec.job_id)
+                finished.add(spec.job_id)
+        finally:
+            waker.close()
+            token.close()
+
+
+class JobEvaluator:
+    def __init__(self, bus: Bus, options: EvaluatorOptions, spec: JobSpec) -> None:
+        self.bus, self.options, self.job_id = bus, options, spec.job_id
+        self.experiment: Experiment = parse_experiment(spec.experiment)
+        self.task = get_task(self.experiment.task)
+        self.drops = DropCounter()
+        self.seq = 0
+        self.last_evaluated = -1
+        self.last_block = 0
+
+    def _publish(self, phase: str, weights: Weights, rows: list[EvaluationRow]) -> None:
+        evaluation = Evaluation(
+            job_id=self.job_id,
+            evaluator_id=self.options.evaluator_id,
+            seq=self.seq,
+            phase=phase,
+            weights_version=weights.version,
+            env_steps=int(weights.meta.get("env_steps", 0)),
+            rows=tuple(rows),
+        )
+        self.seq += 1
+        self.publisher.put(encode_message(evaluation))
+
+    def _due(self, weights: Weights) -> bool:
+        """Due once per ``every_updates`` block: a version skipped while busy is not lost."""
+        updates = int(weights.meta.get("updates", weights.version))
+        block = updates // self.experiment.evaluation.every_updates
+        return weights.version != self.last_evaluated and block > self.last_block
+
+    def _periodic(self, weights: Weights) -> None:
+        section = self.experiment.evaluation
+        row = evaluate(
+            self.task, "learned", learned_controller_factory(weights), section.episodes,
+            section.seed, self.experiment.task_args,
+        )  # fmt: skip
+        self.last_evaluated = weights.version
+        updates = int(weights.meta.get("updates", weights.version))
+        self.last_block = updates // section.every_updates
+        log.info("job %s v%d: mean return %.1f ± %.1f", self.job_id, weights.version,
+                 row.mean_return, row.ci95_return)  # fmt: skip
+        self._publish("periodic", weights, [row])
+
+    def _final(self, follower: WeightsFollower, events: JobEvents) -> None:
+        status = events.last_status
+        final_version = int(status.metrics.get("final/weights_version", -1)) if status else -1
+        # The learner serves the final weights on its queryable once it is done.
+        deadline = time.monotonic() + self.options.final_weights_timeout_s
+        final: Weights | None = None
+        while time.monotonic() < deadline:
+            for _, payload in self.bus.query(keys.weights_latest(self.job_id), 1.0):
+                try:
+                    candidate = decode_message(payload, expected=Weights)
+                except DecodeError as exc:
+                    self.drops.add(exc.reason)
+                    continue
+                if final_version < 0 or candidate.version == final_version:
+                    final = candidate
+            if final is not None:
+                break
+        if final is None:
+            final = follower.current
+        if final is None:
+            log.error("job %s: no final weights to evaluate", self.job_id)
+            return
+        section = self.experiment.evaluation
+        contenders = {"learned": learned_controller_factory(final)}
+        for name in section.baselines:
+            try:
+                contenders[name] = resolve_policy(self.task, name)
+            except PolicyNotFound as exc:
+                log.error("job %s: baseline skipped: %s", self.job_id, exc)
+        rows = [
+            evaluate(self.task, name, factory, section.final_episodes, section.seed,
+                     self.experiment.task_args)
+            for name, factory in contenders.items()
+        ]  # fmt: skip
+        self._publish("final", final, rows)
+
+    def run(self, stop: threading.Event) -> None:
+        job = self.job_id
+        member = self.bus.declare_alive(
+            keys.job_member(job, "evaluator", self.options.evaluator_id)
+        )
+        self.publisher = self.bus.publisher(keys.evaluations(job), qos.REPORTS)
+        events = JobEvents(self.bus, job, self.drops)
+        follower = WeightsFollower(self.bus, job, self.drops, capacity=64)
+        try:
+            follower.fetch(1.0)
+            while not stop.is_set():
+                events.poll()
+                if events.stop_requested.is_set() or events.learner_state in ("failed", "stopped"):
+                    return
+                if events.learner_state == "done":
+                    self._final(follower, events)
+                    return
+                follower.poll()
+                if follower.current is not None and self._due(follower.current):
+                    self._periodic(follower.current)
+                else:
+                    follower.wait_newer(0.2)
+                    if follower.current is not None and self._due(follower.current):
+                        self._periodic(follower.current)
+        finally:
+            for handle in (follower, events, self.publisher, member):
+                handle.close()

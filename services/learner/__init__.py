@@ -1,0 +1,1 @@
+"""The learner service: ingests experience from the bus, updates, publishes versioned weights."""

@@ -1,0 +1,1 @@
+"""Learning algorithms: pure update maths behind a small interface (observe, ready, update)."""

@@ -1,0 +1,62 @@
+"""The learners zenrl hosts, by name: config dataclass and algorithm class.
+
+Each algorithm module in ``services/learner/algorithms`` offers one frozen config dataclass and
+one class with the small learner interface (``observe``, ``ready``, ``update``,
+``get_variables``, ``save``, ``restore``). The learner service knows nothing else about them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+from pydantic import ValidationError
+
+from shared.experiment import Experiment
+
+
+@dataclass(frozen=True)
+class AlgorithmEntry:
+    config_type: type
+    build: Callable[[Any, gym.Space, gym.Space], Any]
+
+
+def _ppo() -> AlgorithmEntry:
+    from services.learner.algorithms.ppo import PPO, PPOConfig
+
+    return AlgorithmEntry(PPOConfig, PPO)
+
+
+ALGORITHMS: dict[str, Callable[[], AlgorithmEntry]] = {"ppo": _ppo}
+
+
+def algorithm_config(experiment: Experiment) -> Any:
+    """The algorithm's frozen config; ``ValueError`` naming ``algorithm.config.<field>``."""
+    name = experiment.algorithm.name
+    if name not in ALGORITHMS:
+        raise ValueError(f"algorithm.name: unknown algorithm {name!r}; known: {sorted(ALGORITHMS)}")
+    entry = ALGORITHMS[name]()
+    values = dict(experiment.algorithm.config)
+    if "seed" in _fields(entry.config_type):
+        values.setdefault("seed", experiment.seed)  # the job's seed, unless the section sets one
+    try:
+        return entry.config_type(**values)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"algorithm.config.{'.'.join(str(p) for p in err['loc'])}: {err['msg']}"
+            for err in exc.errors()
+        )
+        raise ValueError(problems) from None
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"algorithm.config: {exc}") from None
+
+
+def build_algorithm(experiment: Experiment, obs_space: gym.Space, action_space: gym.Space) -> Any:
+    entry = ALGORITHMS[experiment.algorithm.name]()
+    return entry.build(algorithm_config(experiment), obs_space, action_space)
+
+
+def _fields(config_type: type) -> set[str]:
+    return set(getattr(config_type, "__dataclass_fields__", {}))

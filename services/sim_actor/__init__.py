@@ -1,0 +1,1 @@
+"""The sim actor: runs a task's env with the current policy and streams experience."""

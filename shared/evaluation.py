@@ -1,0 +1,106 @@
+"""Seeded evaluation episodes and their statistics: the maths behind the evaluator's tables.
+
+Episode ``i`` of an evaluation uses env seed ``seed + i`` and an action RNG seeded from the same
+number, so two policies evaluated with one seed face the same starting states.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from shared.bus.messages import EvaluationRow
+from shared.tasks.base import Controller, TaskSpec
+
+# Two-sided 95% Student-t quantiles for 1..30 degrees of freedom; 1.96 beyond.
+_T95 = (
+    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
+    2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
+    2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+)  # fmt: skip
+
+
+def ci95_half_width(values: Sequence[float]) -> float:
+    """Half-width of the 95% confidence interval of the mean (Student t; 0 for one value)."""
+    n = len(values)
+    if n < 2:
+        return 0.0
+    std = float(np.std(np.asarray(values, dtype=np.float64), ddof=1))
+    quantile = _T95[n - 2] if n - 1 <= len(_T95) else 1.96
+    return quantile * std / math.sqrt(n)
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    episode_return: float
+    length: int
+    outcome: str
+    success: bool
+
+
+def run_episode(
+    task: TaskSpec, env: gym.Env, controller: Controller, seed: int, max_steps: int = 1_000_000
+) -> EpisodeResult:
+    """Play one episode from ``env.reset(seed=seed)``; the controller's RNG comes from ``seed``."""
+    rng = np.random.default_rng(seed)
+    obs, info = env.reset(seed=seed)
+    controller.reset()
+    total, steps = 0.0, 0
+    terminated = truncated = False
+    while not (terminated or truncated) and steps < max_steps:
+        obs, reward, terminated, truncated, info = env.step(controller.act(obs, rng))
+        total += float(reward)
+        steps += 1
+    outcome = task.outcome(bool(terminated), bool(truncated), info, total)
+    return EpisodeResult(total, steps, outcome.label, outcome.success)
+
+
+def summarize(policy: str, results: Sequence[EpisodeResult]) -> EvaluationRow:
+    returns = [r.episode_return for r in results]
+    return EvaluationRow(
+        policy=policy,
+        episodes=len(results),
+        mean_return=float(np.mean(returns)) if returns else 0.0,
+        ci95_return=ci95_half_width(returns),
+        mean_length=float(np.mean([r.length for r in results])) if results else 0.0,
+        success_rate=float(np.mean([r.success for r in results])) if results else 0.0,
+        outcomes=dict(sorted(Counter(r.outcome for r in results).items())),
+    )
+
+
+def evaluate(
+    task: TaskSpec,
+    policy: str,
+    make_controller: Callable[[gym.Env], Controller],
+    episodes: int,
+    seed: int,
+    task_args: dict[str, Any] | None = None,
+) -> EvaluationRow:
+    """Evaluate one policy over ``episodes`` seeded episodes on a fresh env."""
+    env = task.make_env(**(task_args or {}))
+    try:
+        controller = make_controller(env)
+        results = [run_episode(task, env, controller, seed + i) for i in range(episodes)]
+    finally:
+        env.close()
+    return summarize(policy, results)
+
+
+def match(
+    task: TaskSpec,
+    contenders: dict[str, Callable[[gym.Env], Controller]],
+    episodes: int,
+    seed: int,
+    task_args: dict[str, Any] | None = None,
+) -> list[EvaluationRow]:
+    """Every contender plays the same seeded episodes; one row each, in the order given."""
+    return [
+        evaluate(task, name, factory, episodes, seed, task_args)
+        for name, factory in contenders.items()
+    ]

@@ -1,0 +1,69 @@
+"""From published weights to something that acts: one entry point for actors and the evaluator.
+
+Each learner family names itself in ``meta["family"]``; this module picks the policy class for
+it. A policy file on disk is an encoded :class:`shared.bus.messages.Weights` message, the same
+bytes the learner publishes, so any bus client can read checkpoints too.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+from shared.bus.messages import Weights, decode_message
+from shared.policies.mlp import MlpPolicy
+
+
+class Policy(Protocol):
+    """What a learned policy offers: sample (exploring) or pick (deterministic) one action."""
+
+    def select_action(
+        self, obs: np.ndarray, rng: np.random.Generator, deterministic: bool = False
+    ) -> tuple[Any, float]: ...
+
+
+PolicyBuilder = Callable[[Mapping[str, np.ndarray], Mapping[str, Any]], Policy]
+
+POLICY_FAMILIES: dict[str, PolicyBuilder] = {
+    "mlp": MlpPolicy.from_weights,
+}
+
+
+def policy_from_weights(params: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Policy:
+    family = meta.get("family")
+    builder = POLICY_FAMILIES.get(family) if isinstance(family, str) else None
+    if builder is None:
+        raise ValueError(f"unknown policy family {family!r}; known: {sorted(POLICY_FAMILIES)}")
+    return builder(params, meta)
+
+
+def decode_policy_file(payload: bytes) -> Weights:
+    """Decode a policy file (an encoded Weights message); raises DecodeError if it is not one."""
+    weights: Weights = decode_message(payload, expected=Weights)
+    return weights
+
+
+class LearnedController:
+    """A learned policy behind the Controller interface (greedy by default: evaluation)."""
+
+    def __init__(self, policy: Policy, deterministic: bool = True) -> None:
+        self.policy = policy
+        self.deterministic = deterministic
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs: Any, rng: np.random.Generator) -> Any:
+        action, _ = self.policy.select_action(
+            np.asarray(obs, np.float32), rng, deterministic=self.deterministic
+        )
+        clip = getattr(self.policy, "clip_action", None)
+        return clip(action) if clip is not None else action
+
+
+def learned_controller_factory(weights: Weights) -> Callable[[gym.Env], LearnedController]:
+    policy = policy_from_weights(weights.params, weights.meta)
+    return lambda env: LearnedController(policy)

@@ -1,0 +1,63 @@
+"""Learner, evaluator and two actors on one in-memory bus: a whole job in one process."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from services.evaluator.service import EvaluatorOptions, EvaluatorService
+from services.learner.service import LearnerOptions, LearnerService
+from services.sim_actor.actor import ActorOptions, SimActor
+from shared.bus import keys
+from shared.bus.memory import InMemoryBus
+from shared.bus.messages import Evaluation, LearnerStatus, decode_message
+from tests.fakes import FakeJobSource, tiny_cartpole_experiment
+
+
+def run_job(tmp_path, experiment, job_id="job-1"):
+    bus = InMemoryBus()
+    source = FakeJobSource(bus)
+    statuses: list[LearnerStatus] = []
+    evaluations: list[Evaluation] = []
+    bus.subscribe(keys.status(job_id), lambda k, p: statuses.append(decode_message(p)))
+    bus.subscribe(keys.evaluations(job_id), lambda k, p: evaluations.append(decode_message(p)))
+    source.add(job_id, experiment)
+    stop = threading.Event()
+    learner = LearnerService(
+        bus, LearnerOptions(learner_id="learner-t", checkpoint_root=tmp_path, linger_s=30)
+    )
+    services = [
+        learner,
+        EvaluatorService(bus, EvaluatorOptions(evaluator_id="evaluator-t")),
+        SimActor(bus, ActorOptions(actor_id="actor-a", sync_wait_s=0.5)),
+        SimActor(bus, ActorOptions(actor_id="actor-b", sync_wait_s=0.5)),
+    ]
+    threads = [
+        threading.Thread(target=s.run, args=(stop,), kwargs={"max_jobs": 1}, daemon=True)
+        for s in services
+    ]
+    for thread in threads:
+        thread.start()
+    threads[0].join(timeout=120)
+    threads[1].join(timeout=60)
+    stop.set()
+    for thread in threads:
+        thread.join(timeout=30)
+    assert not any(t.is_alive() for t in threads), "a service did not finish"
+    return statuses, evaluations
+
+
+def test_job_runs_to_final_match(tmp_path):
+    statuses, evaluations = run_job(tmp_path, tiny_cartpole_experiment())
+    assert statuses[-1].state == "done"
+    assert statuses[-1].env_steps >= 1500
+    versions = [s.weights_version for s in statuses]
+    assert versions == sorted(versions) and versions[-1] >= 3
+    periodic = [e for e in evaluations if e.phase == "periodic"]
+    final = [e for e in evaluations if e.phase == "final"]
+    assert periodic, "no periodic evaluation"
+    assert len(final) == 1
+    assert [row.policy for row in final[0].rows] == ["learned", "pole_angle", "random"]
+    assert all(np.isfinite(row.mean_return) for row in final[0].rows)
+    assert (tmp_path / "job-1" / "policy-final.msgpack").exists()
