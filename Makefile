@@ -8,7 +8,7 @@ UPLOT_VERSION := 1.6.32
 VENDOR := services/api/static/vendor
 SEEDS ?= 0 1 2
 
-.PHONY: demo test lint bench reproduce-cartpole up clean vendor
+.PHONY: demo test lint bench reproduce-cartpole up clean vendor tools
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -37,7 +37,14 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check shared services tests bench
 	$(VENV)/bin/mypy
 
-test: $(STAMP) vendor lint
+# docker-compose (Debian's package) validates deploy/docker-compose.yml; its test skips with a
+# reason where the tool cannot be installed.
+tools:
+	@command -v docker-compose >/dev/null 2>&1 || \
+	  (command -v apt-get >/dev/null 2>&1 && apt-get install -y -qq docker-compose >/dev/null 2>&1) || \
+	  echo "note: docker-compose not installed; the compose test will skip"
+
+test: $(STAMP) vendor tools lint
 	$(VENV)/bin/pytest -q
 
 reproduce-cartpole: $(STAMP) vendor

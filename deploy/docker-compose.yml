@@ -87,6 +87,8 @@ services:
       <<: *client-environment
       ZENRL_API_HOST: 0.0.0.0
       ZENRL_API_PORT: "8642"
+      # For `docker compose exec api zenrl train ...`: talk to this API, not an embedded stack.
+      ZENRL_API_URL: http://127.0.0.1:8642
       # Bearer token for every mutating call; compose refuses to start without it.
       ZENRL_API_TOKEN: ${ZENRL_API_TOKEN:?set ZENRL_API_TOKEN to a secret bearer token}
     volumes:
@@ -123,6 +125,7 @@ services:
     environment: *client-environment
     volumes:
       - *client-config
+      - zenrl-var:/app/var:ro  # so `checkpoint:/app/var/...` contenders of a final match resolve
     depends_on: *after-router
     healthcheck: *client-healthcheck
 

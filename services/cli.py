@@ -49,10 +49,14 @@ def cmd_router(args: argparse.Namespace, settings: Settings) -> int:
 
 def cmd_api(args: argparse.Namespace, settings: Settings) -> int:
     from services.api.main import run_api
+    from services.learner.registry import validate_algorithm
+
+    def check_algorithm(name: str, config: dict[str, Any]) -> None:
+        validate_algorithm(name, config)
 
     bus = _open_bus(settings)
     try:
-        run_api(settings, bus)
+        run_api(settings, bus, algorithm_check=check_algorithm)
     finally:
         bus.close()
     return 0

@@ -68,6 +68,13 @@ class Bridge:
         self._stopping.clear()
         self._worker = threading.Thread(target=self._work, name="api-bridge", daemon=True)
         self._worker.start()
+        try:
+            self._declare()
+        except BaseException:
+            self.stop()
+            raise
+
+    def _declare(self) -> None:
         for key in (keys.episodes("*"), keys.status("*"), keys.evaluations("*")):
             self._handles.append(self.bus.subscribe(key, self._on_sample))
         self._handles.append(self.bus.watch_alive(MEMBERS_KEY, self._on_member))
@@ -122,13 +129,17 @@ class Bridge:
 
         A service that misses a start still finds the job through the ``jobs/active`` queryable.
         """
-        publisher = self.bus.publisher(keys.control(control.job_id), qos.CONTROL)
         try:
-            matched = publisher.wait_for_subscribers(self.control_wait_s)
-            publisher.put(encode_message(control))
-            return matched
-        finally:
-            publisher.close()
+            publisher = self.bus.publisher(keys.control(control.job_id), qos.CONTROL)
+            try:
+                matched = publisher.wait_for_subscribers(self.control_wait_s)
+                publisher.put(encode_message(control))
+                return matched
+            finally:
+                publisher.close()
+        except Exception:  # the job is stored either way; the bus must not fail the request
+            log.exception("could not publish %s for job %s", control.command, control.job_id)
+            return False
 
     # -- bus callbacks: copy and return ------------------------------------------------------
     def _on_sample(self, key: str, payload: bytes) -> None:

@@ -1,16 +1,20 @@
 """Run the API: open the store (retrying until it is ready), build the app, serve it with uvicorn.
 
-``run_api`` blocks until SIGINT/SIGTERM (on the main thread) or ``ApiServer.stop()``. The launcher
-and tests use :class:`ApiServer` directly: ``start()`` serves on a background thread and returns
-once the port is bound and the bus bridge runs; ``stop()`` shuts it down gracefully.
+``run_api`` blocks until SIGINT/SIGTERM (on the main thread) or ``ApiServer.stop()``, then returns
+normally. In-process users (tests, an embedded stack) use :class:`ApiServer`: ``start()`` serves on
+a background thread and returns once the port is bound and the bus bridge runs; ``stop()`` shuts
+it down gracefully (the bridge records what it has queued, then the store is closed).
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import signal
 import sqlite3
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import uvicorn
@@ -37,17 +41,37 @@ def open_store(path: Path, attempts: int = 10, delay_s: float = 0.5) -> Store:
     raise AssertionError("unreachable")
 
 
+class _Uvicorn(uvicorn.Server):
+    """uvicorn that returns from ``run()`` after SIGINT/SIGTERM instead of re-raising the signal,
+    so that ``run_api``'s caller gets to close the store and the bus."""
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        signals = (signal.SIGINT, signal.SIGTERM)
+        previous = {sig: signal.signal(sig, self.handle_exit) for sig in signals}
+        try:
+            yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+
 class ApiServer:
     """The API served by uvicorn in this process, on ``settings.api_host:api_port``."""
 
     def __init__(
         self, settings: Settings, bus: Bus, algorithm_check: AlgorithmCheck | None = None
     ) -> None:
-        if not settings.api_token:
-            raise ValueError("the API needs settings.api_token (ZENRL_API_TOKEN); refusing to start")
         self.settings = settings
         self.store = open_store(settings.store_path)
-        self.app = create_app(settings, bus, self.store, algorithm_check=algorithm_check)
+        try:
+            self.app = create_app(settings, bus, self.store, algorithm_check=algorithm_check)
+        except BaseException:
+            self.store.close()
+            raise
         config = uvicorn.Config(
             self.app,
             host=settings.api_host,
@@ -57,8 +81,13 @@ class ApiServer:
             log_level=settings.log_level.lower(),
             access_log=False,  # the dashboard polls every 2 s
         )
-        self._server = uvicorn.Server(config)
+        self._server = _Uvicorn(config)
         self._thread: threading.Thread | None = None
+
+    @property
+    def started(self) -> bool:
+        """True once the port is bound and the bus bridge runs."""
+        return bool(self._server.started)
 
     @property
     def port(self) -> int:
@@ -81,7 +110,7 @@ class ApiServer:
         self._thread = threading.Thread(target=self.serve, name="api-server", daemon=True)
         self._thread.start()
         deadline = time.monotonic() + timeout
-        while not self._server.started:
+        while not self.started:
             if not self._thread.is_alive() or time.monotonic() > deadline:
                 self.stop()
                 raise RuntimeError(f"the API did not start on {self.settings.base_url}")

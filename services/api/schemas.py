@@ -25,7 +25,9 @@ class JobCreate(BaseModel):
             data["seed"] = self.seed
         if self.actors is not None:
             actors = data.get("actors", {})
-            data["actors"] = {**actors, "count": self.actors} if isinstance(actors, dict) else actors
+            # A non-table "actors" is left as it is for the experiment schema to reject.
+            if isinstance(actors, dict):
+                data["actors"] = {**actors, "count": self.actors}
         return data
 
 
@@ -64,7 +66,7 @@ class JobPublic(BaseModel):
     dropped: dict[str, int] = Field(description="drop reason -> count, learner's plus the API's")
     metrics: dict[str, float | None]
     last_evaluation: EvaluationPublic | None
-    final_evaluation: list[EvaluationRowPublic] | None
+    final_evaluation: EvaluationPublic | None
     message: str
     experiment: dict[str, Any]
     created_at: datetime

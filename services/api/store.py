@@ -92,7 +92,7 @@ class JobRecord:
     dropped: dict[str, int]  # drop counts reported by the learner
     message: str
     last_evaluation: dict[str, Any] | None  # {phase, weights_version, env_steps, rows}
-    final_evaluation: list[dict[str, Any]] | None  # rows of the final evaluation
+    final_evaluation: dict[str, Any] | None  # the same for the final evaluation
 
     @property
     def phase(self) -> str | None:
@@ -167,22 +167,21 @@ class Store:
             )
             return [_job(row) for row in rows.fetchall()]
 
-    def stop_queued(self, job_id: str, message: str) -> JobRecord | None:
-        """Stop a job at once if it is still queued; returns the job as it is afterwards."""
+    def request_stop(self, job_id: str) -> JobRecord | None:
+        """A queued job stops at once; a running one is marked until its learner confirms."""
+        now = time.time()
         with self._lock:
             self._db.execute(
-                "UPDATE jobs SET state = 'stopped', message = ?, updated_at = ?"
-                " WHERE id = ? AND state = 'queued'",
-                (message, time.time(), job_id),
+                "UPDATE jobs SET state = 'stopped', message = 'stopped before it started',"
+                " updated_at = ? WHERE id = ? AND state = 'queued'",
+                (now, job_id),
+            )
+            self._db.execute(
+                "UPDATE jobs SET message = 'stop requested', updated_at = ?"
+                " WHERE id = ? AND state = 'running'",
+                (now, job_id),
             )
             return self._get(job_id)
-
-    def set_message(self, job_id: str, message: str) -> None:
-        with self._lock:
-            self._db.execute(
-                "UPDATE jobs SET message = ?, updated_at = ? WHERE id = ?",
-                (message, time.time(), job_id),
-            )
 
     # -- what the bus reports ----------------------------------------------------------------
     def record_status(self, status: LearnerStatus) -> bool:
@@ -263,7 +262,7 @@ class Store:
                     self._db.execute(
                         "UPDATE jobs SET state = ?, last_evaluation = ?, final_evaluation = ?,"
                         " updated_at = ? WHERE id = ?",
-                        (state, json.dumps(summary), json.dumps(rows), now, job.id),
+                        (state, json.dumps(summary), json.dumps(summary), now, job.id),
                     )
                 else:
                     self._db.execute(

@@ -32,15 +32,14 @@ def _ppo() -> AlgorithmEntry:
 ALGORITHMS: dict[str, Callable[[], AlgorithmEntry]] = {"ppo": _ppo}
 
 
-def algorithm_config(experiment: Experiment) -> Any:
+def validate_algorithm(name: str, config: dict[str, Any], seed: int = 0) -> Any:
     """The algorithm's frozen config; ``ValueError`` naming ``algorithm.config.<field>``."""
-    name = experiment.algorithm.name
     if name not in ALGORITHMS:
         raise ValueError(f"algorithm.name: unknown algorithm {name!r}; known: {sorted(ALGORITHMS)}")
     entry = ALGORITHMS[name]()
-    values = dict(experiment.algorithm.config)
+    values = dict(config)
     if "seed" in _fields(entry.config_type):
-        values.setdefault("seed", experiment.seed)  # the job's seed, unless the section sets one
+        values.setdefault("seed", seed)  # the job's seed, unless the section sets one
     try:
         return entry.config_type(**values)
     except ValidationError as exc:
@@ -51,6 +50,12 @@ def algorithm_config(experiment: Experiment) -> Any:
         raise ValueError(problems) from None
     except (TypeError, ValueError) as exc:
         raise ValueError(f"algorithm.config: {exc}") from None
+
+
+def algorithm_config(experiment: Experiment) -> Any:
+    return validate_algorithm(
+        experiment.algorithm.name, dict(experiment.algorithm.config), experiment.seed
+    )
 
 
 def build_algorithm(experiment: Experiment, obs_space: gym.Space, action_space: gym.Space) -> Any:

@@ -13,8 +13,14 @@ from fastapi import APIRouter, HTTPException, Query, Response, status
 from pydantic import ValidationError
 
 from services.api.bridge import Bridge
-from services.api.deps import AlgorithmCheck, AlgorithmCheckDep, Authorized, BridgeDep, JobDep
-from services.api.deps import StoreDep
+from services.api.deps import (
+    AlgorithmCheck,
+    AlgorithmCheckDep,
+    Authorized,
+    BridgeDep,
+    JobDep,
+    StoreDep,
+)
 from services.api.schemas import (
     CurvePublic,
     EpisodePoint,
@@ -75,10 +81,7 @@ def stop_job(_: Authorized, job: JobDep, store: StoreDep, bridge: BridgeDep) -> 
     if job.state in TERMINAL_STATES:
         raise HTTPException(status.HTTP_409_CONFLICT, detail=f"job {job.id!r} is {job.state}")
     bridge.send_control(Control(job_id=job.id, command="stop", reason="stopped through the API"))
-    stopped = store.stop_queued(job.id, "stopped before it started")
-    if stopped is not None and stopped.state == "running":
-        store.set_message(job.id, "stop requested")
-    return to_public(store.get_job(job.id) or job, bridge)
+    return to_public(store.request_stop(job.id) or job, bridge)
 
 
 def to_public(job: JobRecord, bridge: Bridge) -> JobPublic:
@@ -87,29 +90,31 @@ def to_public(job: JobRecord, bridge: Bridge) -> JobPublic:
     dropped = collections.Counter(job.dropped)
     dropped.update(bridge.dropped(job.id))
     budget = job.spec["budget"]["env_steps"]
-    return JobPublic(
-        id=job.id,
-        name=job.name,
-        task=job.spec["task"],
-        algorithm=job.spec["algorithm"]["name"],
-        state=job.state,
-        phase=job.phase,
-        progress=min(1.0, job.env_steps / budget),
-        env_steps=job.env_steps,
-        episodes=job.episodes,
-        updates=job.updates,
-        weights_version=job.weights_version,
-        actors_alive=members["actor"],
-        learners_alive=members["learner"],
-        evaluators_alive=members["evaluator"],
-        dropped=dict(dropped),
-        metrics=job.metrics,
-        last_evaluation=job.last_evaluation,
-        final_evaluation=job.final_evaluation,
-        message=job.message,
-        experiment=job.spec,
-        created_at=datetime.fromtimestamp(job.created_at, UTC),
-        updated_at=datetime.fromtimestamp(job.updated_at, UTC),
+    return JobPublic.model_validate(
+        dict(
+            id=job.id,
+            name=job.name,
+            task=job.spec["task"],
+            algorithm=job.spec["algorithm"]["name"],
+            state=job.state,
+            phase=job.phase,
+            progress=max(0.0, min(1.0, job.env_steps / budget)),
+            env_steps=job.env_steps,
+            episodes=job.episodes,
+            updates=job.updates,
+            weights_version=job.weights_version,
+            actors_alive=members["actor"],
+            learners_alive=members["learner"],
+            evaluators_alive=members["evaluator"],
+            dropped=dict(dropped),
+            metrics=job.metrics,
+            last_evaluation=job.last_evaluation,
+            final_evaluation=job.final_evaluation,
+            message=job.message,
+            experiment=job.spec,
+            created_at=datetime.fromtimestamp(job.created_at, UTC),
+            updated_at=datetime.fromtimestamp(job.updated_at, UTC),
+        )
     )
 
 
@@ -157,7 +162,6 @@ def _csv(curve: CurvePublic) -> str:
             ("episode", e.env_steps, e.episode_return, "", e.policy_version, e.actor_id, "")
         )
     for v in curve.evaluations:
-        writer.writerow(
-            ("evaluation", v.env_steps, v.mean_return, v.ci95_return, v.weights_version, "", v.policy)
-        )
+        row = (v.env_steps, v.mean_return, v.ci95_return, v.weights_version, "", v.policy)
+        writer.writerow(("evaluation", *row))
     return out.getvalue()

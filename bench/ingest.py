@@ -1,0 +1,483 @@
+"""Bus ingest: transitions per second one learner-side receiver accepts from two actor processes.
+
+Two paths are measured with the same publishers and the same bytes, in separate runs:
+
+- ``learner``: the learner's real path. The receiver subscribes exactly as
+  :class:`services.learner.service.JobLearner` does (``ZenohBus.subscribe`` -> its zenoh callback
+  copies the payload into the learner's :class:`~shared.bus.inbox.Inbox`), and its main loop
+  takes and drains the inbox as ``JobLearner._train`` does, calling ``JobLearner._ingest``
+  (``decode_message`` with full validation, job check, ``SequenceTracker``, on-policy version
+  check) on a real ``JobLearner`` whose algorithm is replaced by one that only counts rows.
+- ``raw``: a plain zenoh subscriber on the same session type whose callback only counts bytes.
+
+Each run is its own set of processes: a zenoh router on a free loopback port, the receiver and
+two publishers as zenoh clients (as in the real stack), all started with ``spawn``. Publishers
+encode a fresh :class:`~shared.bus.messages.TransitionBatch` per message (increasing ``seq``)
+and put it with :data:`shared.bus.qos.EXPERIENCE` (BLOCK). The receiver counts what it accepts
+in a fixed window after a warm-up.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import queue
+import shutil
+import tempfile
+import threading
+import time
+import tomllib
+from multiprocessing.synchronize import Event
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench._common import (
+    SPAWN,
+    client_settings,
+    median,
+    reap,
+    start_router,
+    wait_events,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+JOB_ID = "bench-ingest"
+OBS_DIM = 8
+MODES = ("learner", "raw")
+
+
+class CountingAlgorithm:
+    """A stand-in for the job's algorithm: on-policy like PPO, it only counts what it is given."""
+
+    on_policy = True
+
+    def __init__(self) -> None:
+        self.rows = 0
+        self.batches = 0
+
+    def observe(self, batch: Any) -> int:
+        n = len(batch)
+        self.rows += n
+        self.batches += 1
+        return n
+
+    def ready(self) -> bool:
+        return False
+
+
+def make_batch_arrays(rows: int, seed: int) -> dict[str, Any]:
+    """Finite columns of ``rows`` 8-dim float32 transitions, like a sim actor's batch."""
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((rows, OBS_DIM)).astype(np.float32)
+    step_index = np.arange(rows, dtype=np.int64) % 200
+    return {
+        "obs": obs,
+        "action": rng.integers(0, 2, rows).astype(np.int64),
+        "reward": np.ones(rows, np.float32),
+        "next_obs": np.roll(obs, -1, axis=0),
+        "terminated": step_index == 199,
+        "truncated": np.zeros(rows, np.bool_),
+        "episode_id": np.arange(rows, dtype=np.int64) // 200,
+        "step_index": step_index,
+        "policy_version": np.zeros(rows, np.int64),  # the learner's version 0: none is stale
+        "extras": {"logp": np.full(rows, -0.69, np.float32)},
+    }
+
+
+def encoded_batch(actor_id: str, run_id: str, seq: int, arrays: dict[str, Any]) -> bytes:
+    from shared.bus.messages import TransitionBatch, encode_message
+
+    return encode_message(
+        TransitionBatch(job_id=JOB_ID, actor_id=actor_id, run_id=run_id, seq=seq, **arrays)
+    )
+
+
+def make_job_learner(bus: Any, checkpoint_root: Path) -> Any:
+    """A real ``JobLearner`` on the CartPole PPO experiment, with a counting algorithm."""
+    from services.learner.service import JobLearner, LearnerOptions
+    from shared.bus.messages import JobSpec
+
+    with open(ROOT / "experiments" / "cartpole_ppo.toml", "rb") as handle:
+        experiment = tomllib.load(handle)
+    options = LearnerOptions(learner_id="bench-learner", checkpoint_root=checkpoint_root)
+    learner = JobLearner(bus, options, JobSpec(job_id=JOB_ID, experiment=experiment))
+    learner.algorithm = CountingAlgorithm()
+    return learner
+
+
+# -- processes --------------------------------------------------------------------------------
+
+
+def publisher_main(
+    index: int,
+    port: int,
+    shm: bool,
+    rows: int,
+    max_messages: int,
+    ready: Event,
+    go: Event,
+    stop: Event,
+    results: Any,
+) -> None:
+    """One actor: publish encoded batches with EXPERIENCE QoS until ``stop`` (or the cap)."""
+    from services.common.zenoh_bus import ZenohBus
+    from shared.bus import keys, qos
+
+    bus = ZenohBus(client_settings(port, shm))
+    actor_id = f"actor-{index}"
+    run_id = f"run{index}-{time.time_ns() % 10**9}"
+    try:
+        pub = bus.publisher(keys.transitions(JOB_ID, actor_id), qos.EXPERIENCE)
+        if not pub.wait_for_subscribers(30.0):
+            raise TimeoutError("no receiver subscribed")
+        arrays = make_batch_arrays(rows, seed=index)
+        payload_bytes = len(encoded_batch(actor_id, run_id, 0, arrays))
+        ready.set()
+        go.wait()
+        seq = 0
+        started = time.perf_counter()
+        while seq < max_messages and not stop.is_set():
+            for _ in range(8):  # check the stop event every few messages only
+                pub.put(encoded_batch(actor_id, run_id, seq, arrays))
+                seq += 1
+                if seq >= max_messages:
+                    break
+        elapsed = time.perf_counter() - started
+        results.put(
+            {
+                "role": "publisher",
+                "index": index,
+                "messages": seq,
+                "seconds": elapsed,
+                "payload_bytes": payload_bytes,
+            }
+        )
+        stop.wait(30.0)  # stay connected until the receiver has counted
+        pub.close()
+    finally:
+        bus.close()
+
+
+def receiver_main(
+    mode: str,
+    port: int,
+    shm: bool,
+    rows: int,
+    expected_messages: int,
+    warmup_s: float,
+    window_s: float,
+    ready: Event,
+    go: Event,
+    results: Any,
+) -> None:
+    """The learner side: count what is accepted in ``[warmup, warmup + window]`` after ``go``.
+
+    The window also ends once ``expected_messages`` are accounted for (accepted, overflowed or
+    dropped), which is how a capped run (the smoke test) finishes early.
+    """
+    from services.common.zenoh_bus import ZenohBus
+    from shared.bus import keys
+
+    bus = ZenohBus(client_settings(port, shm))
+    checkpoint_root = Path(tempfile.mkdtemp(prefix="zenrl-bench-ingest-"))
+    try:
+        if mode == "learner":
+            result = _receive_learner(
+                bus, checkpoint_root, expected_messages, warmup_s, window_s, ready, go
+            )
+        elif mode == "raw":
+            counts = {"bytes": 0, "messages": 0}
+
+            def on_sample(sample: Any) -> None:
+                counts["bytes"] += len(sample.payload)
+                counts["messages"] += 1
+
+            subscriber = bus.session.declare_subscriber(keys.transitions(JOB_ID), on_sample)
+            result = _measure(
+                lambda: (counts["messages"] * rows, counts["messages"], counts["bytes"]),
+                lambda: counts["messages"],
+                expected_messages,
+                warmup_s,
+                window_s,
+                ready,
+                go,
+            )
+            subscriber.undeclare()
+        else:
+            raise ValueError(f"unknown mode {mode!r}")
+        result.update(role="receiver", mode=mode)
+        results.put(result)
+    finally:
+        bus.close()
+        shutil.rmtree(checkpoint_root, ignore_errors=True)
+
+
+def _measure(
+    snapshot: Any,
+    accounted: Any,
+    expected_messages: int,
+    warmup_s: float,
+    window_s: float,
+    ready: Event,
+    go: Event,
+    step: Any = None,
+) -> dict[str, Any]:
+    """Snapshot ``(rows, messages, bytes)`` at the window's edges; ``step`` runs the loop body."""
+    ready.set()
+    go.wait()
+    start = time.perf_counter()
+    t0, c0 = None, (0, 0, 0)
+    while True:
+        if step is not None:
+            step()
+        else:
+            time.sleep(0.005)
+        now = time.perf_counter()
+        if t0 is None and now - start >= warmup_s:
+            t0, c0 = now, snapshot()
+        done = accounted() >= expected_messages
+        if t0 is not None and (now - t0 >= window_s or done):
+            t1, c1 = now, snapshot()
+            break
+        if done and t0 is None:  # everything arrived during the warm-up: measure from start
+            t0, c0 = start, (0, 0, 0)
+    seconds = max(t1 - t0, 1e-9)
+    return {
+        "rows": c1[0] - c0[0],
+        "messages": c1[1] - c0[1],
+        "bytes": c1[2] - c0[2],
+        "seconds": seconds,
+        "rows_per_s": (c1[0] - c0[0]) / seconds,
+        "messages_per_s": (c1[1] - c0[1]) / seconds,
+    }
+
+
+def _receive_learner(
+    bus: Any,
+    checkpoint_root: Path,
+    expected_messages: int,
+    warmup_s: float,
+    window_s: float,
+    ready: Event,
+    go: Event,
+) -> dict[str, Any]:
+    from shared.bus import keys
+
+    learner = make_job_learner(bus, checkpoint_root)
+    algorithm: CountingAlgorithm = learner.algorithm
+    received = {"bytes": 0, "messages": 0}
+    lock = threading.Lock()
+
+    def offer(key: str, payload: bytes) -> None:  # the learner's callback, plus counters
+        learner.data.offer(key, payload)
+        with lock:
+            received["bytes"] += len(payload)
+            received["messages"] += 1
+
+    # The subscription JobLearner.run declares: ZenohBus.subscribe -> Inbox.offer.
+    handle = bus.subscribe(keys.transitions(JOB_ID), offer)
+
+    def step() -> None:  # one pass of JobLearner._train's ingest part
+        item = learner.data.take(0.05)
+        if item is not None:
+            learner._ingest(*item)
+            for key, payload in learner.data.drain(64):
+                learner._ingest(key, payload)
+
+    def accounted() -> int:
+        drops = sum(learner.drops.as_dict().values())
+        return algorithm.batches + learner.data.overflow + drops + learner.sequences.duplicates
+
+    offered: list[tuple[float, int]] = []  # (time, messages the callback saw) per snapshot
+
+    def snapshot() -> tuple[int, int, int]:
+        offered.append((time.perf_counter(), received["messages"]))
+        return algorithm.rows, algorithm.batches, received["bytes"]
+
+    result = _measure(
+        snapshot,
+        accounted,
+        expected_messages,
+        warmup_s,
+        window_s,
+        ready,
+        go,
+        step,
+    )
+    handle.close()
+    (t0, m0), (t1, m1) = offered[0], offered[-1]
+    offered_per_s = (m1 - m0) / (t1 - t0) if len(offered) > 1 and t1 > t0 else float("nan")
+    result.update(
+        offered_messages_per_s=offered_per_s,
+        inbox_overflow=learner.data.overflow,
+        inbox_capacity=learner.data.capacity,
+        drops=learner.drops.as_dict(),
+        sequence_gaps=learner.sequences.gaps,
+        duplicates=learner.sequences.duplicates,
+        rows_total=algorithm.rows,
+        env_steps=learner.env_steps,
+    )
+    return result
+
+
+# -- one run and the benchmark ----------------------------------------------------------------
+
+
+def run_once(
+    mode: str,
+    rows: int = 1000,
+    publishers: int = 2,
+    warmup_s: float = 1.0,
+    window_s: float = 3.0,
+    max_messages: int = 10**9,
+    shm: bool = True,
+    timeout_s: float = 120.0,
+) -> dict[str, Any]:
+    """One measurement: router, receiver and publishers as fresh processes."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}")
+    port, router, router_stop = start_router(shm)
+    results = SPAWN.Queue()
+    go, stop = SPAWN.Event(), SPAWN.Event()
+    receiver_ready = SPAWN.Event()
+    receiver = SPAWN.Process(
+        target=receiver_main,
+        args=(
+            mode,
+            port,
+            shm,
+            rows,
+            publishers * max_messages,
+            warmup_s,
+            window_s,
+            receiver_ready,
+            go,
+            results,
+        ),  # fmt: skip
+        name=f"bench-receiver-{mode}",
+    )
+    pubs_ready = [SPAWN.Event() for _ in range(publishers)]
+    pubs = [
+        SPAWN.Process(
+            target=publisher_main,
+            args=(i, port, shm, rows, max_messages, pubs_ready[i], go, stop, results),
+            name=f"bench-publisher-{i}",
+        )
+        for i in range(publishers)
+    ]
+    processes = [receiver, *pubs]
+    try:
+        receiver.start()
+        wait_events([receiver_ready], timeout_s, processes)  # subscribed before anyone publishes
+        for process in pubs:
+            process.start()
+        wait_events(pubs_ready, timeout_s, processes)
+        go.set()
+        collected: list[dict[str, Any]] = []
+        deadline = time.monotonic() + warmup_s + window_s + timeout_s
+        receiver_result: dict[str, Any] | None = None
+        while receiver_result is None:
+            try:
+                item = results.get(timeout=0.2)
+            except queue.Empty:
+                if time.monotonic() > deadline:
+                    raise TimeoutError("ingest benchmark did not finish in time") from None
+                if receiver.exitcode not in (None, 0):
+                    raise RuntimeError(f"receiver exited with {receiver.exitcode}") from None
+                continue
+            collected.append(item)
+            if item["role"] == "receiver":
+                receiver_result = item
+        stop.set()
+        while sum(1 for c in collected if c["role"] == "publisher") < publishers:
+            try:
+                collected.append(results.get(timeout=max(0.1, deadline - time.monotonic())))
+            except queue.Empty:
+                raise TimeoutError("publishers did not report") from None
+    finally:
+        stop.set()
+        go.set()
+        reap(processes)
+        router_stop.set()
+        reap([router])
+    sent = [c for c in collected if c["role"] == "publisher"]
+    receiver_result["published_messages"] = sum(c["messages"] for c in sent)
+    receiver_result["payload_bytes"] = sent[0]["payload_bytes"] if sent else 0
+    return receiver_result
+
+
+def ingest_cpu_cost(rows: int = 1000, messages: int = 2000) -> dict[str, float]:
+    """``JobLearner._ingest`` alone, one thread, no bus: microseconds per batch (a ceiling)."""
+    checkpoint_root = Path(tempfile.mkdtemp(prefix="zenrl-bench-ingest-"))
+    try:
+        learner = make_job_learner(None, checkpoint_root)
+        arrays = make_batch_arrays(rows, seed=0)
+        payloads = [encoded_batch("actor-0", "run0", seq, arrays) for seq in range(messages)]
+        started = time.perf_counter()
+        for payload in payloads:
+            learner._ingest("k", payload)
+        seconds = time.perf_counter() - started
+        assert learner.algorithm.rows == rows * messages, "the learner refused bench batches"
+        encode_started = time.perf_counter()
+        for seq in range(messages):
+            encoded_batch("actor-0", "run0", seq, arrays)
+        encode_seconds = time.perf_counter() - encode_started
+    finally:
+        shutil.rmtree(checkpoint_root, ignore_errors=True)
+    return {
+        "ingest_us_per_batch": seconds / messages * 1e6,
+        "ingest_rows_per_s_ceiling": rows * messages / seconds,
+        "encode_us_per_batch": encode_seconds / messages * 1e6,
+    }
+
+
+def run(
+    quick: bool = False,
+    repeats: int = 3,
+    rows: int = 1000,
+    publishers: int = 2,
+    shm: bool = True,
+    warmup_s: float | None = None,
+    window_s: float | None = None,
+    max_messages: int = 10**9,
+) -> dict[str, Any]:
+    """The benchmark: ``repeats`` runs of each path, interleaved; medians and their ratio."""
+    warmup_s = (0.5 if quick else 1.0) if warmup_s is None else warmup_s
+    window_s = (1.5 if quick else 3.0) if window_s is None else window_s
+    runs: dict[str, list[dict[str, Any]]] = {mode: [] for mode in MODES}
+    for _ in range(repeats):
+        for mode in MODES:
+            runs[mode].append(
+                run_once(mode, rows, publishers, warmup_s, window_s, max_messages, shm)
+            )
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=SPAWN) as pool:
+        cpu_cost = pool.submit(ingest_cpu_cost, rows).result(timeout=300)
+    learner = median([r["rows_per_s"] for r in runs["learner"]])
+    raw = median([r["rows_per_s"] for r in runs["raw"]])
+    return {
+        "description": (
+            f"{publishers} publisher processes -> 1 receiver process via a zenoh router "
+            f"(clients, tcp loopback), TransitionBatch of {rows} rows x {OBS_DIM}-dim float32 obs, "
+            "EXPERIENCE QoS (BLOCK); learner = ZenohBus.subscribe -> Inbox -> JobLearner._ingest "
+            "(decode_message + validation, SequenceTracker, counting algorithm); raw = zenoh "
+            "subscriber counting bytes"
+        ),
+        "rows_per_batch": rows,
+        "publishers": publishers,
+        "payload_bytes": runs["raw"][0]["payload_bytes"],
+        "shm": shm,
+        "warmup_s": warmup_s,
+        "window_s": window_s,
+        "repeats": repeats,
+        "learner_rows_per_s": learner,
+        "raw_rows_per_s": raw,
+        "ratio": learner / raw if raw else float("nan"),
+        "target_ratio": 0.8,
+        "learner_offered_messages_per_s": median(
+            [r["offered_messages_per_s"] for r in runs["learner"]]
+        ),
+        "learner_inbox_overflow": [r["inbox_overflow"] for r in runs["learner"]],
+        "single_thread_cost": cpu_cost,
+        "runs": runs,
+    }

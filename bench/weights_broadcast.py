@@ -1,0 +1,285 @@
+"""Weights broadcast: from the learner's put of a 1 MiB Weights message to every actor holding it.
+
+Processes (all ``spawn``): a zenoh router on a free loopback port, one learner-side publisher and
+N actors, all zenoh clients as in the real stack. The publisher puts an encoded
+:class:`~shared.bus.messages.Weights` message (``pi/w0`` and ``vf/w0``, float32, 1 MiB of arrays
+in all) with :data:`shared.bus.qos.WEIGHTS`. Each actor follows the job with the actors' real
+:class:`services.common.weights.WeightsFollower` (zenoh callback -> Inbox -> ``decode_message``,
+which verifies the sha256 over the arrays) and, once the new version is current, replies with a
+small ack carrying its clock reading. The next version is published only after every ack (or a
+timeout) plus a short gap, so no publish queues behind the previous one.
+
+Clocks: ``time.monotonic_ns()`` is ``CLOCK_MONOTONIC``, one clock for every process on a Linux
+host, so the actor's "verified" reading minus the publisher's "before put" reading is a one-way
+latency. (``perf_counter`` is not documented as comparable across processes, so it is not used
+for that.) The ack round trip (put -> last ack received) is reported too, as a cross-check that
+needs no shared clock; it includes the ack's own trip back.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from multiprocessing.synchronize import Event
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from bench._common import SPAWN, client_settings, percentile, reap, start_router, wait_events
+
+JOB_ID = "bench-weights"
+ARRAY_SHAPE = (512, 256)  # float32: two of these are 1 MiB
+
+
+def ack_key(actor_id: str = "*") -> str:
+    return f"zenrl/v1/bench/{JOB_ID}/acks/{actor_id}"
+
+
+def make_params(version: int) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(0)
+    params = {
+        "pi/w0": rng.standard_normal(ARRAY_SHAPE).astype(np.float32),
+        "vf/w0": rng.standard_normal(ARRAY_SHAPE).astype(np.float32),
+    }
+    params["pi/w0"][0, 0] = float(version)  # every version's checksum differs
+    return params
+
+
+def actor_main(index: int, port: int, shm: bool, ready: Event, stop: Event, results: Any) -> None:
+    """Follow the job's weights; ack each new version with the time it was verified."""
+    from services.common.jobs import DropCounter
+    from services.common.weights import WeightsFollower
+    from services.common.zenoh_bus import ZenohBus
+    from shared.bus import qos
+
+    actor_id = f"actor-{index}"
+    bus = ZenohBus(client_settings(port, shm))
+    drops = DropCounter()
+    try:
+        follower = WeightsFollower(bus, JOB_ID, drops)
+        acks = bus.publisher(ack_key(actor_id), qos.CONTROL)
+        if not acks.wait_for_subscribers(30.0):
+            raise TimeoutError("the publisher's ack subscriber never matched")
+        ready.set()
+        received = 0
+        while not stop.is_set():
+            if follower.wait_newer(0.1):
+                verified_ns = time.monotonic_ns()
+                assert follower.current is not None
+                ack = {"actor": actor_id, "version": follower.current.version, "t": verified_ns}
+                acks.put(msgpack.packb(ack))
+                received += 1
+        results.put({"role": "actor", "actor": actor_id, "received": received,
+                     "drops": drops.as_dict()})  # fmt: skip
+        follower.close()
+        acks.close()
+    finally:
+        bus.close()
+
+
+def publisher_main(
+    port: int,
+    shm: bool,
+    actors: int,
+    publishes: int,
+    warmup: int,
+    gap_s: float,
+    ack_timeout_s: float,
+    ready: Event,
+    go: Event,
+    results: Any,
+) -> None:
+    """Publish ``warmup + publishes`` versions, one at a time; report per-publish latencies."""
+    from services.common.zenoh_bus import ZenohBus
+    from shared.bus import keys, qos
+    from shared.bus.messages import Weights, decode_message, encode_message
+
+    bus = ZenohBus(client_settings(port, shm))
+    inbox: queue.SimpleQueue[tuple[int, bytes]] = queue.SimpleQueue()
+    try:
+        ack_handle = bus.subscribe(ack_key(), lambda key, p: inbox.put((time.monotonic_ns(), p)))
+        pub = bus.publisher(keys.weights(JOB_ID), qos.WEIGHTS)
+        meta = {"family": "mlp", "bench": True}
+        ready.set()
+        go.wait()
+        if not pub.wait_for_subscribers(30.0):
+            raise TimeoutError("no actor subscribed to the weights")
+        records: list[dict[str, Any]] = []
+        version = 0
+        payload_bytes = 0
+
+        def publish_one(version: int) -> dict[str, Any]:
+            nonlocal payload_bytes
+            weights = Weights(JOB_ID, "bench-learner", version, version, make_params(version), meta)
+            encode_start = time.perf_counter()
+            payload = encode_message(weights)  # includes the sha256 over the arrays
+            encode_s = time.perf_counter() - encode_start
+            payload_bytes = len(payload)
+            put_ns = time.monotonic_ns()
+            pub.put(payload)
+            verified: dict[str, int] = {}
+            acked: dict[str, int] = {}
+            deadline = time.monotonic() + ack_timeout_s
+            while len(acked) < actors and time.monotonic() < deadline:
+                try:
+                    recv_ns, raw = inbox.get(timeout=max(0.001, deadline - time.monotonic()))
+                except queue.Empty:
+                    break
+                ack = msgpack.unpackb(raw)
+                if ack["version"] == version:
+                    verified[ack["actor"]] = ack["t"]
+                    acked[ack["actor"]] = recv_ns
+            return {
+                "version": version,
+                "encode_ms": encode_s * 1e3,
+                "one_way_ms": {a: (t - put_ns) / 1e6 for a, t in verified.items()},
+                "round_trip_ms": (max(acked.values()) - put_ns) / 1e6 if acked else None,
+                "complete": len(acked) == actors,
+            }
+
+        # Warm-up until every actor acks (their subscriptions reach the router at their own
+        # pace), then the counted publishes.
+        warm_deadline = time.monotonic() + 30.0
+        warm_done = 0
+        while warm_done < warmup or not records or not records[-1]["complete"]:
+            version += 1
+            records.append(publish_one(version))
+            warm_done += 1
+            time.sleep(gap_s)
+            if time.monotonic() > warm_deadline:
+                raise TimeoutError("actors never all acked during the warm-up")
+        measured = []
+        for _ in range(publishes):
+            version += 1
+            measured.append(publish_one(version))
+            time.sleep(gap_s)
+        # What an actor spends on decode + sha256 check, measured here, off the clock above.
+        payload = encode_message(Weights(JOB_ID, "bench-learner", 0, 0, make_params(0), meta))
+        decode_ms = []
+        for _ in range(10):
+            started = time.perf_counter()
+            decode_message(payload, expected=Weights)
+            decode_ms.append((time.perf_counter() - started) * 1e3)
+        results.put({"role": "publisher", "records": measured, "warmup": warm_done,
+                     "payload_bytes": payload_bytes,
+                     "decode_verify_ms_p50": percentile(decode_ms, 50)})  # fmt: skip
+        pub.close()
+        ack_handle.close()
+    finally:
+        bus.close()
+
+
+def run(
+    actors: int = 2,
+    publishes: int = 50,
+    warmup: int = 5,
+    gap_s: float = 0.02,
+    ack_timeout_s: float = 5.0,
+    shm: bool = True,
+    timeout_s: float = 120.0,
+) -> dict[str, Any]:
+    port, router, router_stop = start_router(shm)
+    results = SPAWN.Queue()
+    go, stop = SPAWN.Event(), SPAWN.Event()
+    actor_ready = [SPAWN.Event() for _ in range(actors)]
+    pub_ready = SPAWN.Event()
+    publisher = SPAWN.Process(
+        target=publisher_main,
+        args=(
+            port,
+            shm,
+            actors,
+            publishes,
+            warmup,
+            gap_s,
+            ack_timeout_s,
+            pub_ready,
+            go,
+            results,
+        ),  # fmt: skip
+        name="bench-weights-publisher",
+    )
+    actor_procs = [
+        SPAWN.Process(
+            target=actor_main,
+            args=(i, port, shm, actor_ready[i], stop, results),
+            name=f"bench-weights-actor-{i}",
+        )
+        for i in range(actors)
+    ]
+    processes = [publisher, *actor_procs]
+    collected: list[dict[str, Any]] = []
+    try:
+        publisher.start()  # its ack subscriber exists before any actor waits for it
+        wait_events([pub_ready], timeout_s, processes)
+        for process in actor_procs:
+            process.start()
+        wait_events(actor_ready, timeout_s, processes)
+        go.set()
+        deadline = time.monotonic() + timeout_s + publishes * (ack_timeout_s + gap_s)
+        while not any(c["role"] == "publisher" for c in collected):
+            try:
+                collected.append(results.get(timeout=0.2))
+            except queue.Empty:
+                if time.monotonic() > deadline:
+                    raise TimeoutError("weights benchmark did not finish in time") from None
+                if publisher.exitcode not in (None, 0):
+                    raise RuntimeError(f"publisher exited with {publisher.exitcode}") from None
+        stop.set()
+        while sum(1 for c in collected if c["role"] == "actor") < actors:
+            try:
+                collected.append(results.get(timeout=max(0.1, deadline - time.monotonic())))
+            except queue.Empty:
+                raise TimeoutError("actors did not report") from None
+    finally:
+        stop.set()
+        go.set()
+        reap(processes)
+        router_stop.set()
+        reap([router])
+    published = next(c for c in collected if c["role"] == "publisher")
+    records = published["records"]
+    all_actors = [max(r["one_way_ms"].values()) for r in records if r["complete"]]
+    round_trips = [r["round_trip_ms"] for r in records if r["complete"]]
+    per_actor: dict[str, list[float]] = {}
+    for record in records:
+        for actor, ms in record["one_way_ms"].items():
+            per_actor.setdefault(actor, []).append(ms)
+
+    def stats(values: list[float]) -> dict[str, float]:
+        if not values:
+            return {"p50": float("nan"), "p95": float("nan"), "max": float("nan")}
+        return {
+            "p50": percentile(values, 50),
+            "p95": percentile(values, 95),
+            "max": max(values),
+        }
+
+    return {
+        "description": (
+            f"1 publisher -> {actors} actor processes via a zenoh router (clients, tcp "
+            "loopback), Weights with 1 MiB of float32 arrays, WEIGHTS QoS; actors use "
+            "WeightsFollower (Inbox -> decode_message with sha256 check); one publish at a time"
+        ),
+        "clock": (
+            "one_way: actor's time.monotonic_ns() after the new version is decoded and "
+            "checksum-verified minus the publisher's time.monotonic_ns() just before put "
+            "(CLOCK_MONOTONIC is system-wide on Linux, so readings from different processes on "
+            "one host compare); all_actors = the slowest actor per publish. round_trip: put -> "
+            "last ack received, on the publisher's clock alone (includes the ack's trip back)"
+        ),
+        "actors": actors,
+        "publishes": publishes,
+        "complete_publishes": len(all_actors),
+        "warmup_publishes": published["warmup"],
+        "payload_bytes": published["payload_bytes"],
+        "shm": shm,
+        "gap_s": gap_s,
+        "all_actors_ms": stats(all_actors),
+        "round_trip_ms": stats(round_trips),
+        "per_actor_p50_ms": {a: percentile(v, 50) for a, v in sorted(per_actor.items())},
+        "encode_ms_p50": percentile([r["encode_ms"] for r in records], 50),
+        "decode_verify_ms_p50": published["decode_verify_ms_p50"],
+        "actor_reports": [c for c in collected if c["role"] == "actor"],
+    }

@@ -1,0 +1,130 @@
+"""True end-to-end runs: router, API, learner, evaluator and actors as separate processes over
+zenoh on loopback, started exactly as ``zenrl up`` starts them."""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+import tomllib
+from pathlib import Path
+
+import httpx
+import pytest
+
+from services.common.api_client import ApiClient
+from services.launcher import Stack
+from tests.fakes import tiny_cartpole_experiment
+
+pytestmark = pytest.mark.e2e
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def wait_for(predicate, timeout: float, what: str, period: float = 0.1):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(period)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def small_job(**budget) -> dict:
+    experiment = tiny_cartpole_experiment(name="e2e")
+    experiment["algorithm"]["config"] = {"n_steps": 512, "batch_size": 128, "n_epochs": 4}
+    experiment["budget"] = {"env_steps": 12_000, **budget}
+    experiment["actors"] = {"count": 2, "batch_size": 128}
+    return experiment
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    with Stack(var_dir=tmp_path_factory.mktemp("var"), actors=2) as running:
+        yield running
+
+
+@pytest.fixture
+def client(stack):
+    api = ApiClient(stack.api_url, stack.token)
+    yield api
+    api.close()
+
+
+def test_job_through_the_api(stack, client):
+    url = stack.api_url
+    assert httpx.post(f"{url}/jobs", json={"experiment": small_job()}).status_code == 401
+    bad = small_job()
+    bad["budget"]["env_steps"] = "lots"
+    response = httpx.post(
+        f"{url}/jobs",
+        json={"experiment": bad},
+        headers={"Authorization": f"Bearer {stack.token}"},
+    )
+    assert response.status_code == 422
+    assert "budget.env_steps" in response.text
+    job = client.submit(small_job())
+    done = client.wait(job["id"], timeout=300)
+    assert done["state"] == "done", done
+    assert done["env_steps"] >= 12_000
+    assert [row["policy"] for row in done["final_evaluation"]["rows"]] == [
+        "learned",
+        "pole_angle",
+        "random",
+    ]
+    curve = httpx.get(f"{url}/jobs/{job['id']}/curve").json()
+    assert len(curve["episodes"]) > 20
+    assert curve["evaluations"]
+    rows = list(
+        csv.DictReader(io.StringIO(httpx.get(f"{url}/jobs/{job['id']}/curve?format=csv").text))
+    )
+    assert {row["series"] for row in rows} == {"episode", "evaluation"}
+    assert (stack.var_dir / "checkpoints" / job["id"] / "policy-final.msgpack").exists()
+
+
+def test_sigkilled_actor_is_gone_within_5s_and_job_finishes(stack, client):
+    job = client.submit(small_job(env_steps=20_000))
+    wait_for(lambda: len(client.job(job["id"])["actors_alive"]) == 2, 60, "two actors")
+    wait_for(lambda: client.job(job["id"])["env_steps"] > 2000, 120, "progress")
+    stack.kill("actor-1")
+    killed_at = time.monotonic()
+    wait_for(lambda: len(client.job(job["id"])["actors_alive"]) == 1, 5, "the actor to go")
+    assert time.monotonic() - killed_at < 5
+    done = client.wait(job["id"], timeout=300)
+    assert done["state"] == "done", done
+    stack.spawn("actor-1", "sim_actor")  # leave the stack as it was for later tests
+    wait_for(lambda: True, 1, "")
+
+
+def test_learner_restart_resumes_from_checkpoint(stack, client):
+    job = client.submit(small_job(env_steps=24_000))
+    before = wait_for(
+        lambda: (j := client.job(job["id"]))["updates"] >= 6 and j, 180, "six updates"
+    )
+    stack.kill("learner")
+    time.sleep(1.0)
+    stack.spawn("learner", "learner")
+    after = wait_for(
+        lambda: (j := client.job(job["id"]))["weights_version"] > before["weights_version"] and j,
+        120,
+        "a newer weights version from the restarted learner",
+    )
+    # Resumed, not restarted: the counters continue from the checkpoint, not from zero.
+    assert after["updates"] >= 4
+    assert after["env_steps"] >= 2048
+    done = client.wait(job["id"], timeout=300)
+    assert done["state"] == "done", done
+    assert done["weights_version"] > before["weights_version"]
+
+
+def test_cartpole_ppo_reaches_450(stack, client):
+    """One seed of experiments/cartpole_ppo.toml, stopping as soon as the target is reached."""
+    with open(ROOT / "experiments" / "cartpole_ppo.toml", "rb") as handle:
+        experiment = tomllib.load(handle)
+    job = client.submit(experiment, seed=0)
+    done = client.wait(job["id"], timeout=1500)
+    assert done["state"] == "done", done
+    assert done["env_steps"] <= 300_000 + 4096
+    learned = done["final_evaluation"]["rows"][0]
+    assert learned["policy"] == "learned"
+    assert done["last_evaluation"]["rows"][0]["mean_return"] >= 450, done["last_evaluation"]

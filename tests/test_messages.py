@@ -1,0 +1,193 @@
+"""Codec round trips and the rejection of every malformed case, each filed under its reason."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from shared.bus.codec import DecodeError, decode_array, encode_array, pack
+from shared.bus.messages import (
+    SCHEMA_VERSION,
+    Control,
+    EpisodeSummary,
+    Evaluation,
+    EvaluationRow,
+    JobSpec,
+    LearnerStatus,
+    RolloutBatch,
+    TransitionBatch,
+    Weights,
+    decode_message,
+    encode_message,
+)
+
+
+def transition_batch(n: int = 5, obs_dim: int = 8, **changes) -> TransitionBatch:
+    rng = np.random.default_rng(0)
+    fields = dict(
+        job_id="job-1",
+        actor_id="actor-1",
+        run_id="run1",
+        seq=7,
+        obs=rng.normal(size=(n, obs_dim)).astype(np.float32),
+        action=rng.integers(0, 2, size=n).astype(np.int64),
+        reward=rng.normal(size=n).astype(np.float32),
+        next_obs=rng.normal(size=(n, obs_dim)).astype(np.float32),
+        terminated=np.array([False] * (n - 1) + [True]),
+        truncated=np.zeros(n, bool),
+        episode_id=np.zeros(n, np.int64),
+        step_index=np.arange(n, dtype=np.int64),
+        policy_version=np.full(n, 3, np.int64),
+        extras={"logp": np.full(n, -0.69, np.float32)},
+    )
+    fields.update(changes)
+    return TransitionBatch(**fields)
+
+
+def weights() -> Weights:
+    return Weights(
+        job_id="job-1",
+        learner_id="learner-1",
+        seq=0,
+        version=4,
+        params={"pi/w0": np.ones((4, 2), np.float32), "pi/b0": np.zeros(2, np.float32)},
+        meta={"family": "mlp", "hidden_sizes": [64, 64], "nested": {"a": [1, 2.5, None]}},
+    )
+
+
+ROW = EvaluationRow("learned", 10, 480.5, 12.0, 480.5, 0.9, {"balanced": 9, "fell": 1})
+MESSAGES = [
+    transition_batch(),
+    RolloutBatch(
+        job_id="job-1",
+        actor_id="actor-1",
+        run_id="run1",
+        seq=0,
+        context=np.zeros((3, 2), np.float32),
+        params=np.ones((3, 5), np.float32),
+        returns=np.array([1.0, 2.0, 3.0], np.float32),
+        policy_version=np.zeros(3, np.int64),
+    ),
+    EpisodeSummary("job-1", "actor-1", "run1", 0, 2, 37.0, 37, "fell", False, True, 3, 120),
+    weights(),
+    JobSpec("job-1", {"name": "x", "budget": {"env_steps": 10}}),
+    Control("job-1", "start", "", JobSpec("job-1", {"name": "x"})),
+    Control("job-1", "stop", "user"),
+    LearnerStatus("job-1", "l1", 3, "running", 100, 4, 2, 2, {"stale": 3}, {"losses/v": 0.5}),
+    Evaluation("job-1", "e1", 0, "final", 4, 1000, (ROW,)),
+]
+
+
+@pytest.mark.parametrize("message", MESSAGES, ids=lambda m: m.kind)
+def test_round_trip(message):
+    decoded = decode_message(encode_message(message))
+    assert type(decoded) is type(message)
+    for name, value in vars(message).items():
+        got = getattr(decoded, name)
+        if isinstance(value, np.ndarray):
+            np.testing.assert_array_equal(got, value)
+            assert got.dtype == value.dtype
+        elif (
+            isinstance(value, dict) and value and isinstance(next(iter(value.values())), np.ndarray)
+        ):
+            assert set(got) == set(value)
+            for key in value:
+                np.testing.assert_array_equal(got[key], value[key])
+        elif name != "sha256":
+            assert got == value, name
+
+
+def reason_of(payload: bytes, **kwargs) -> str:
+    with pytest.raises(DecodeError) as info:
+        decode_message(payload, **kwargs)
+    return info.value.reason
+
+
+def mutate(message, **changes) -> bytes:
+    body = {"v": SCHEMA_VERSION, "kind": message.kind, **message.to_map()}
+    body.update(changes)
+    return pack(body)
+
+
+def test_garbage_bytes():
+    assert reason_of(b"\xc1\xff\x00garbage") == "garbage"
+    assert reason_of(b"") == "garbage"
+    assert reason_of(msgpack.packb([1, 2, 3])) == "garbage"
+
+
+def test_wrong_schema_version():
+    assert reason_of(mutate(transition_batch(), v=99)) == "version"
+    assert reason_of(mutate(transition_batch(), v=None)) == "version"
+
+
+def test_unknown_kind_and_unexpected_kind():
+    assert reason_of(mutate(transition_batch(), kind="nope")) == "schema"
+    payload = encode_message(MESSAGES[2])
+    assert reason_of(payload, expected=TransitionBatch) == "schema"
+
+
+def test_missing_and_mistyped_fields():
+    body = {"v": 1, "kind": "transitions", **transition_batch().to_map()}
+    del body["reward"]
+    assert reason_of(pack(body)) == "schema"
+    assert reason_of(mutate(transition_batch(), seq="7")) == "schema"
+    assert reason_of(mutate(transition_batch(), seq=True)) == "schema"
+
+
+def test_wrong_shapes():
+    batch = transition_batch()
+    short = encode_array(np.zeros(3, np.float32))
+    assert reason_of(mutate(batch, reward=short)) == "shape"
+    lying = dict(encode_array(batch.obs), shape=[5, 9])
+    assert reason_of(mutate(batch, obs=lying)) == "shape"
+    assert reason_of(mutate(batch, next_obs=encode_array(np.zeros((5, 3), np.float32)))) == "shape"
+
+
+def test_nan_and_inf_rejected():
+    reward = np.array([0, 1, math.nan, 0, 0], np.float32)
+    assert reason_of(encode_message(transition_batch(reward=reward))) == "nonfinite"
+    obs = np.full((5, 8), np.inf, np.float32)
+    assert reason_of(encode_message(transition_batch(obs=obs))) == "nonfinite"
+    episode = EpisodeSummary("j", "a", "r", 0, 0, math.nan, 1, "x", False, True, 0, 1)
+    assert reason_of(encode_message(episode)) == "nonfinite"
+
+
+def test_too_large():
+    payload = encode_message(transition_batch(n=1000))
+    assert reason_of(payload, max_bytes=len(payload) - 1) == "too_large"
+
+
+def test_weights_checksum_verified():
+    body = weights().to_map()
+    body["params"]["pi/b0"] = encode_array(np.ones(2, np.float32))  # tampered after hashing
+    assert reason_of(pack({"v": 1, "kind": "weights", **body})) == "checksum"
+
+
+def test_disallowed_dtype():
+    arr = {"dtype": "|O", "shape": [1], "data": b"x"}
+    with pytest.raises(DecodeError) as info:
+        decode_array(arr, "x")
+    assert info.value.reason == "schema"
+
+
+def test_big_endian_is_normalised():
+    arr = np.arange(4, dtype=">f4")
+    decoded = decode_array(encode_array(arr), "x")
+    assert decoded.dtype.str == "<f4"
+    np.testing.assert_array_equal(decoded, arr)
+
+
+def test_decode_never_raises_other_errors():
+    """Random and truncated payloads only ever raise DecodeError."""
+    rng = np.random.default_rng(1)
+    good = encode_message(transition_batch())
+    for i in range(300):
+        if i % 2:
+            payload = bytes(rng.integers(0, 256, size=int(rng.integers(0, 200)), dtype=np.uint8))
+        else:
+            payload = good[: int(rng.integers(0, len(good)))]
+        with pytest.raises(DecodeError):
+            decode_message(payload)
