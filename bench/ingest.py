@@ -229,13 +229,14 @@ def _measure(
     start = time.perf_counter()
     t0, c0 = None, (0, 0, 0)
     while True:
+        now = time.perf_counter()
+        if t0 is None and now - start >= warmup_s:
+            t0, c0 = now, snapshot()
         if step is not None:
             step()
         else:
             time.sleep(0.005)
         now = time.perf_counter()
-        if t0 is None and now - start >= warmup_s:
-            t0, c0 = now, snapshot()
         done = accounted() >= expected_messages
         if t0 is not None and (now - t0 >= window_s or done):
             t1, c1 = now, snapshot()

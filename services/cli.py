@@ -26,6 +26,8 @@ def _configure_logging(settings: Settings) -> None:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    # One line per HTTP poll would drown the progress bar.
+    logging.getLogger("httpx").setLevel(logging.WARNING)
 
 
 def _open_bus(settings: Settings) -> Any:

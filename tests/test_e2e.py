@@ -125,6 +125,9 @@ def test_cartpole_ppo_reaches_450(stack, client):
     done = client.wait(job["id"], timeout=1500)
     assert done["state"] == "done", done
     assert done["env_steps"] <= 300_000 + 4096
-    learned = done["final_evaluation"]["rows"][0]
-    assert learned["policy"] == "learned"
-    assert done["last_evaluation"]["rows"][0]["mean_return"] >= 450, done["last_evaluation"]
+    assert done["message"].startswith("evaluation reached"), done["message"]
+    assert done["final_evaluation"]["rows"][0]["policy"] == "learned"
+    curve = httpx.get(f"{stack.api_url}/jobs/{job['id']}/curve").json()
+    periodic = [e for e in curve["evaluations"] if e["phase"] == "periodic"]
+    assert periodic[-1]["mean_return"] >= 450, periodic[-1]
+    assert periodic[-1]["env_steps"] <= 300_000

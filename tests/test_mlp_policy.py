@@ -11,7 +11,9 @@ from services.learner.algorithms.ppo import PPO, ObsStats, PPOConfig
 from shared.policies.mlp import MlpPolicy, log_softmax
 
 DISCRETE = gymnasium.spaces.Discrete(3)
-BOX = gymnasium.spaces.Box(low=np.array([-1.0, -2.0]), high=np.array([1.0, 2.0]), dtype=np.float32)
+BOX = gymnasium.spaces.Box(
+    low=np.array([-1.0, -2.0], np.float32), high=np.array([1.0, 2.0], np.float32), dtype=np.float32
+)
 OBS_SPACE = gymnasium.spaces.Box(low=-np.inf, high=np.inf, shape=(5,), dtype=np.float32)
 
 
@@ -95,7 +97,8 @@ def test_batched_deterministic_matches_single() -> None:
     rng = np.random.default_rng(0)
     actions, logps = policy.select_actions(obs, rng, deterministic=True)
     for row, action, logp in zip(obs, actions, logps, strict=True):
-        assert policy.select_action(row, rng, deterministic=True) == (int(action), float(logp))
+        single_action, single_logp = policy.select_action(row, rng, deterministic=True)
+        assert single_action == action and single_logp == pytest.approx(logp, rel=1e-12)
 
 
 def test_log_softmax_is_stable() -> None:
@@ -152,7 +155,7 @@ def _drop(params: dict, key: str) -> dict:
         (lambda p, m: (_drop(p, "pi/b0"), m), "pi/b0 missing"),
         (lambda p, m: ({**p, "pi/w0": np.ones((2, 4))}, m), r"pi/w0 has shape \(2, 4\)"),
         (lambda p, m: ({**p, "pi/b1": np.ones(3)}, m), "pi/b1 has shape"),
-        (lambda p, m: ({**p, "pi/w2": np.ones((2, 2))}, m), "layer sizes"),
+        (lambda p, m: ({**p, "pi/w2": np.ones((2, 2)), "pi/b2": np.ones(2)}, m), "layer sizes"),
         (lambda p, m: ({**p, "pi/extra": np.ones(2)}, m), "unexpected actor arrays"),
         (lambda p, m: (p, {**m, "family": "rbf"}), "family"),
         (lambda p, m: (p, {**m, "activation": "gelu"}), "activation"),

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import threading
+import time
 
+import msgpack
 import numpy as np
 
 from services.evaluator.service import EvaluatorOptions, EvaluatorService
@@ -11,11 +13,13 @@ from services.learner.service import LearnerOptions, LearnerService
 from services.sim_actor.actor import ActorOptions, SimActor
 from shared.bus import keys
 from shared.bus.memory import InMemoryBus
-from shared.bus.messages import Evaluation, LearnerStatus, decode_message
+from shared.bus.messages import Evaluation, LearnerStatus, decode_message, encode_message
+from shared.bus.qos import EXPERIENCE
 from tests.fakes import FakeJobSource, tiny_cartpole_experiment
+from tests.test_messages import transition_batch
 
 
-def run_job(tmp_path, experiment, job_id="job-1"):
+def run_job(tmp_path, experiment, job_id="job-1", inject=None):
     bus = InMemoryBus()
     source = FakeJobSource(bus)
     statuses: list[LearnerStatus] = []
@@ -39,6 +43,8 @@ def run_job(tmp_path, experiment, job_id="job-1"):
     ]
     for thread in threads:
         thread.start()
+    if inject is not None:
+        inject(bus, statuses)
     threads[0].join(timeout=120)
     threads[1].join(timeout=60)
     stop.set()
@@ -49,9 +55,10 @@ def run_job(tmp_path, experiment, job_id="job-1"):
 
 
 def test_job_runs_to_final_match(tmp_path):
-    statuses, evaluations = run_job(tmp_path, tiny_cartpole_experiment())
+    experiment = tiny_cartpole_experiment(budget={"env_steps": 2500})
+    statuses, evaluations = run_job(tmp_path, experiment)
     assert statuses[-1].state == "done"
-    assert statuses[-1].env_steps >= 1500
+    assert statuses[-1].env_steps >= 2500
     versions = [s.weights_version for s in statuses]
     assert versions == sorted(versions) and versions[-1] >= 3
     periodic = [e for e in evaluations if e.phase == "periodic"]
@@ -61,3 +68,25 @@ def test_job_runs_to_final_match(tmp_path):
     assert [row.policy for row in final[0].rows] == ["learned", "pole_angle", "random"]
     assert all(np.isfinite(row.mean_return) for row in final[0].rows)
     assert (tmp_path / "job-1" / "policy-final.msgpack").exists()
+
+
+def test_bad_messages_are_counted_and_the_job_goes_on(tmp_path):
+    def inject(bus, statuses):
+        deadline = time.monotonic() + 30
+        while not statuses and time.monotonic() < deadline:
+            time.sleep(0.01)
+        pub = bus.publisher(keys.transitions("job-1", "intruder"), EXPERIENCE)
+        pub.put(b"\x00garbage")
+        pub.put(encode_message(transition_batch(reward=np.array([0, 1, np.nan, 0, 0], np.float32))))
+        pub.put(encode_message(transition_batch(job_id="other-job")))
+        bad_version = msgpack.packb({"v": 2, "kind": "transitions"})
+        pub.put(bad_version)
+
+    statuses, evaluations = run_job(tmp_path, tiny_cartpole_experiment(), inject=inject)
+    assert statuses[-1].state == "done"
+    dropped = statuses[-1].dropped
+    assert dropped["garbage"] == 1
+    assert dropped["nonfinite"] == 1
+    assert dropped["foreign"] == 1
+    assert dropped["version"] == 1
+    assert any(e.phase == "final" for e in evaluations)

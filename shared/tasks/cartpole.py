@@ -14,8 +14,9 @@ from shared.tasks.base import Outcome, TaskSpec
 class PoleAngleController:
     """Push the cart toward the side the pole is falling to (angle plus damped angular rate).
 
-    A textbook hand-written rule: it balances for a while and then drifts off the track, so it
-    is a baseline a learner should beat.
+    A textbook hand-written rule, and a strong one on CartPole-v1: `zenrl match --task cartpole
+    --policies pole_angle,random` shows it balancing the full 500 steps. The learner has to match
+    it, not beat it; the later robot tasks are where hand-crafted play is beatable.
     """
 
     def reset(self) -> None:

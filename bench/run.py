@@ -1,0 +1,206 @@
+"""``python -m bench.run [--quick]``: run the benchmarks, write ``bench/results.json``, print.
+
+Benchmarks: bus ingest (:mod:`bench.ingest`), weights broadcast (:mod:`bench.weights_broadcast`)
+and PPO wall-clock against Stable-Baselines3 (:mod:`bench.ppo_wallclock`). ``--quick`` shortens
+every one (PPO to 30k steps); ``--only`` picks some.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib.metadata
+import json
+import math
+import os
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+BENCHMARKS = ("ingest", "weights", "ppo")
+DEFAULT_OUT = Path(__file__).resolve().parent / "results.json"
+
+
+def _version(package: str) -> str | None:
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as handle:
+            for line in handle:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_info(shm: bool) -> dict[str, Any]:
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count() or 0
+    return {
+        "cpu_model": cpu_model(),
+        "cores": os.cpu_count(),
+        "cores_usable": usable,
+        "load_average_at_start": list(os.getloadavg()),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "torch": _version("torch"),
+        "zenoh": _version("eclipse-zenoh"),
+        "numpy": _version("numpy"),
+        "gymnasium": _version("gymnasium"),
+        "stable_baselines3": _version("stable-baselines3"),
+        "shm": shm,
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    }
+
+
+def _fmt(value: Any, unit: str = "") -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if abs(value) >= 1e6:
+            text = f"{value / 1e6:.2f}M"
+        elif abs(value) >= 1e4:
+            text = f"{value / 1e3:.1f}k"
+        elif abs(value) >= 100:
+            text = f"{value:.0f}"
+        else:
+            text = f"{value:.3g}"
+    else:
+        text = str(value)
+    return f"{text} {unit}".rstrip()
+
+
+def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """``(benchmark, measure, value)`` rows for the printed table."""
+    rows: list[tuple[str, str, str]] = []
+    ingest = results["benchmarks"].get("ingest")
+    if ingest:
+        name = f"ingest ({ingest['publishers']} pubs, {ingest['rows_per_batch']} rows/batch)"
+        rows += [
+            (name, "learner path (median of 3)", _fmt(ingest["learner_rows_per_s"], "rows/s")),
+            (name, "raw zenoh (median of 3)", _fmt(ingest["raw_rows_per_s"], "rows/s")),
+            (name, "ratio learner/raw (target >= 0.8)", _fmt(ingest["ratio"])),
+            (name, "learner inbox overflow (per run)", str(ingest["learner_inbox_overflow"])),
+            (
+                name,
+                "_ingest alone, one thread",
+                _fmt(ingest["single_thread_cost"]["ingest_rows_per_s_ceiling"], "rows/s"),
+            ),
+        ]
+    for key in sorted(k for k in results["benchmarks"] if k.startswith("weights")):
+        weights = results["benchmarks"][key]
+        name = f"weights 1 MiB -> {weights['actors']} actors"
+        rows += [
+            (name, "all actors verified p50", _fmt(weights["all_actors_ms"]["p50"], "ms")),
+            (name, "all actors verified p95", _fmt(weights["all_actors_ms"]["p95"], "ms")),
+            (
+                name,
+                "ack round trip p50 / p95",
+                f"{_fmt(weights['round_trip_ms']['p50'])} / "
+                f"{_fmt(weights['round_trip_ms']['p95'], 'ms')}",
+            ),  # fmt: skip
+            (name, "complete publishes", f"{weights['complete_publishes']}/{weights['publishes']}"),
+        ]
+    ppo = results["benchmarks"].get("ppo")
+    if ppo:
+        name = f"ppo cartpole {ppo['budget_env_steps'] // 1000}k steps"
+        for side in ("zenrl", "sb3"):
+            r = ppo[side]
+            rows += [
+                (name, f"{side} train seconds", _fmt(r["seconds"], "s")),
+                (name, f"{side} final eval return", _fmt(r["final_eval"]["mean_return"])),
+            ]
+        rows.append((name, "ratio zenrl/sb3 seconds", _fmt(ppo["ratio_zenrl_over_sb3"])))
+    rows.append(("run", "duration", _fmt(results["duration_s"], "s")))
+    return rows
+
+
+def format_table(rows: list[tuple[str, str, str]]) -> str:
+    widths = [max(len(r[i]) for r in rows) for i in range(3)]
+    header = ("benchmark", "measure", "value")
+    widths = [max(w, len(h)) for w, h in zip(widths, header, strict=True)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True))]
+    lines.append("  ".join("-" * w for w in widths))
+    for row in rows:
+        lines.append("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)))
+    return "\n".join(lines)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="short runs (PPO to 30k steps)")
+    parser.add_argument("--only", nargs="+", choices=BENCHMARKS, default=list(BENCHMARKS))
+    parser.add_argument("--shm", choices=("on", "off"), default="on",
+                        help="zenoh shared memory for the bus benchmarks (default on)")  # fmt: skip
+    parser.add_argument("--torch-threads", type=int, default=1,
+                        help="torch threads for both PPO implementations")  # fmt: skip
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    args = parser.parse_args(argv)
+    shm = args.shm == "on"
+
+    from bench import ingest, ppo_wallclock, weights_broadcast
+
+    command = shlex.join(getattr(sys, "orig_argv", [sys.executable, *sys.argv]))
+    started = time.monotonic()
+    results: dict[str, Any] = {
+        "command": command,
+        "cwd": os.getcwd(),
+        "quick": args.quick,
+        "machine": machine_info(shm),
+        "benchmarks": {},
+        "durations_s": {},
+    }
+
+    def timed(name: str, fn: Any, **kwargs: Any) -> None:
+        print(f"[bench] {name} ...", file=sys.stderr, flush=True)
+        t0 = time.monotonic()
+        results["benchmarks"][name] = fn(**kwargs)
+        results["durations_s"][name] = time.monotonic() - t0
+        print(f"[bench] {name} done in {results['durations_s'][name]:.1f} s",
+              file=sys.stderr, flush=True)  # fmt: skip
+
+    if "ingest" in args.only:
+        timed("ingest", ingest.run, quick=args.quick, shm=shm)
+    if "weights" in args.only:
+        timed("weights_2_actors", weights_broadcast.run, actors=2, shm=shm)
+        if not args.quick:
+            timed("weights_4_actors", weights_broadcast.run, actors=4, shm=shm)
+    if "ppo" in args.only:
+        timed("ppo", ppo_wallclock.run, quick=args.quick, torch_threads=args.torch_threads)
+    results["duration_s"] = time.monotonic() - started
+    results["machine"]["load_average_at_end"] = list(os.getloadavg())
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(_jsonable(results), indent=2, sort_keys=True) + "\n")
+    print(format_table(table_rows(results)))
+    print(f"\nwrote {args.out} ({command}; {results['duration_s']:.0f} s; "
+          f"shm {'on' if shm else 'off'}; {results['machine']['cpu_model']}, "
+          f"{results['machine']['cores']} cores)")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

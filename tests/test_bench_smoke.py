@@ -1,0 +1,43 @@
+"""Tiny-budget runs of the bus benchmarks' core functions: they work, count and report; no timing
+assertions (``python -m bench.run`` is where the figures come from)."""
+
+from __future__ import annotations
+
+import pytest
+
+from bench import ingest, weights_broadcast
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.mark.parametrize("mode", ["learner", "raw"])
+def test_ingest_counts_what_the_publishers_send(mode):
+    result = ingest.run_once(mode, rows=100, warmup_s=0.0, window_s=10.0, max_messages=150)
+    assert result["mode"] == mode
+    assert result["published_messages"] == 300
+    assert result["messages"] > 0 and result["rows"] == result["messages"] * 100
+    assert result["rows_per_s"] > 0
+    assert result["payload_bytes"] > 100 * 8 * 4
+    if mode == "learner":
+        # Everything sent is accounted for: accepted or counted as an inbox overflow.
+        assert result["messages"] + result["inbox_overflow"] == 300
+        assert result["drops"] == {}
+        assert result["env_steps"] == result["rows_total"]
+
+
+def test_ingest_cpu_cost_runs_the_learner_path():
+    cost = ingest.ingest_cpu_cost(rows=100, messages=50)
+    assert set(cost) == {"ingest_us_per_batch", "ingest_rows_per_s_ceiling", "encode_us_per_batch"}
+    assert cost["ingest_us_per_batch"] > 0
+
+
+def test_weights_broadcast_reaches_every_actor():
+    result = weights_broadcast.run(actors=2, publishes=5, warmup=1, gap_s=0.0)
+    assert result["complete_publishes"] == 5
+    assert set(result["per_actor_p50_ms"]) == {"actor-0", "actor-1"}
+    for key in ("all_actors_ms", "round_trip_ms"):
+        assert set(result[key]) == {"p50", "p95", "max"}
+        assert result[key]["p50"] > 0
+    assert result["payload_bytes"] > 1024 * 1024
+    assert all(report["drops"] == {} for report in result["actor_reports"])
+    assert all(report["received"] >= 6 for report in result["actor_reports"])
