@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import io
+import signal
 import time
 import tomllib
 from pathlib import Path
@@ -94,6 +95,24 @@ def test_sigkilled_actor_is_gone_within_5s_and_job_finishes(stack, client):
     assert done["state"] == "done", done
     stack.spawn("actor-1", "sim_actor")  # leave the stack as it was for later tests
     wait_for(lambda: True, 1, "")
+
+
+def test_hung_actor_is_declared_gone_within_3s_and_rejoins(stack, client):
+    job = client.submit(small_job(env_steps=20_000))
+    wait_for(lambda: len(client.job(job["id"])["actors_alive"]) == 2, 60, "two actors")
+    wait_for(lambda: client.job(job["id"])["env_steps"] > 2000, 120, "progress")
+    hung = stack.processes["actor-2"]
+    hung.send_signal(signal.SIGSTOP)  # hung, not dead: its TCP link stays open
+    try:
+        stopped_at = time.monotonic()
+        wait_for(lambda: len(client.job(job["id"])["actors_alive"]) == 1, 4, "the lease to expire")
+        assert time.monotonic() - stopped_at < 3.5
+    finally:
+        hung.send_signal(signal.SIGCONT)
+    # The actor's session reconnects by itself and its tokens come back.
+    wait_for(lambda: len(client.job(job["id"])["actors_alive"]) == 2, 30, "the actor to rejoin")
+    done = client.wait(job["id"], timeout=300)
+    assert done["state"] == "done", done
 
 
 def test_learner_restart_resumes_from_checkpoint(stack, client):

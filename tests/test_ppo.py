@@ -391,7 +391,7 @@ def train_cartpole(config: PPOConfig, max_steps: int, target: float, n_actors: i
                     rows[i] = []
             ppo.update()
             policy = MlpPolicy.from_weights(*ppo.get_variables())
-            if evaluate(policy, 5) >= target:
+            if evaluate(policy, 10) >= target:
                 return steps
     return -1
 
@@ -417,7 +417,7 @@ def test_learns_cartpole() -> None:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        steps = train_cartpole(PPOConfig(seed=0), max_steps=150_000, target=400.0)
-        assert 0 < steps <= 150_000, "no mean eval return >= 400 within 150k steps"
+        steps = train_cartpole(PPOConfig(seed=0), max_steps=150_000, target=450.0)
+        assert 0 < steps <= 150_000, "no mean eval return >= 450 within 150k steps"
     finally:
         torch.set_num_threads(threads)

@@ -83,7 +83,8 @@ class InMemoryBus:
             handlers = [e for e in self._queryables if intersects(e.key, key)]
         replies: list[tuple[str, bytes]] = []
         for entry in handlers:
-            replies.extend(entry.target(key))
+            answer: list[tuple[str, bytes]] = entry.target(key)  # type: ignore[assignment]
+            replies.extend(answer)
         return replies
 
     def declare_alive(self, key: str) -> _TokenHandle:

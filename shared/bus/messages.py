@@ -148,7 +148,7 @@ class TransitionBatch:
                 raise DecodeError("nonfinite", f"{name} holds NaN or inf")
         if arrays["action"].dtype.kind == "f" and not np.all(np.isfinite(arrays["action"])):
             raise DecodeError("nonfinite", "action holds NaN or inf")
-        return cls(**strings, seq=seq, extras=extras, **arrays)
+        return cls(**strings, seq=seq, extras=extras, **arrays)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
@@ -203,7 +203,7 @@ class RolloutBatch:
         for name in ("context", "params", "returns"):
             if not np.all(np.isfinite(arrays[name])):
                 raise DecodeError("nonfinite", f"{name} holds NaN or inf")
-        return cls(**strings, seq=seq, extras=extras, **arrays)
+        return cls(**strings, seq=seq, extras=extras, **arrays)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
