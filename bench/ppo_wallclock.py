@@ -22,6 +22,7 @@ same number of steps. The final evaluation plays the same seeded episodes greedi
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import time
 import tomllib
 from pathlib import Path
@@ -37,15 +38,27 @@ EVAL_EPISODES = 20
 EVAL_SEED = 10_000
 
 
-def ppo_config(seed: int) -> Any:
-    """The PPOConfig that ``experiments/cartpole_ppo.toml`` gives the learner."""
+def ppo_config_values(seed: int) -> dict[str, Any]:
+    """The PPOConfig fields that ``experiments/cartpole_ppo.toml`` gives the learner.
+
+    Read once, in the parent, and handed to both children, so that both train (and the results
+    record) the same settings even if the file changes during the run.
+    """
     from services.learner.registry import algorithm_config
     from shared.experiment import parse_experiment
 
     with open(ROOT / "experiments" / "cartpole_ppo.toml", "rb") as handle:
         data = tomllib.load(handle)
     data["seed"] = seed
-    return algorithm_config(parse_experiment(data))
+    values = dataclasses.asdict(algorithm_config(parse_experiment(data)))
+    values["hidden_sizes"] = list(values["hidden_sizes"])
+    return values
+
+
+def _config(values: dict[str, Any]) -> Any:
+    from services.learner.algorithms.ppo import PPOConfig
+
+    return PPOConfig(**{**values, "hidden_sizes": tuple(values["hidden_sizes"])})
 
 
 def _evaluate(act: Any, episodes: int = EVAL_EPISODES) -> dict[str, float]:
@@ -66,7 +79,9 @@ def _evaluate(act: Any, episodes: int = EVAL_EPISODES) -> dict[str, float]:
             "episodes": episodes}  # fmt: skip
 
 
-def train_zenrl(total_steps: int, seed: int, torch_threads: int) -> dict[str, Any]:
+def train_zenrl(
+    total_steps: int, config_values: dict[str, Any], torch_threads: int
+) -> dict[str, Any]:
     import gymnasium as gym
     import torch
 
@@ -75,7 +90,8 @@ def train_zenrl(total_steps: int, seed: int, torch_threads: int) -> dict[str, An
     from shared.policies.mlp import MlpPolicy
 
     torch.set_num_threads(torch_threads)
-    config = ppo_config(seed)
+    config = _config(config_values)
+    seed = config.seed
     envs = [gym.make("CartPole-v1") for _ in range(N_ENVS)]
     algorithm = PPO(config, envs[0].observation_space, envs[0].action_space)
     per_env = config.n_steps // N_ENVS
@@ -144,9 +160,9 @@ def train_zenrl(total_steps: int, seed: int, torch_threads: int) -> dict[str, An
     }
 
 
-def sb3_hyperparameters(seed: int) -> dict[str, Any]:
+def sb3_hyperparameters(config_values: dict[str, Any]) -> dict[str, Any]:
     """SB3 PPO keyword arguments equal to zenrl's config (``n_steps`` per env)."""
-    config = ppo_config(seed)
+    config = _config(config_values)
     unsupported = {
         "anneal_lr": False,
         "normalize_obs": False,
@@ -173,7 +189,9 @@ def sb3_hyperparameters(seed: int) -> dict[str, Any]:
     }
 
 
-def train_sb3(total_steps: int, seed: int, torch_threads: int) -> dict[str, Any]:
+def train_sb3(
+    total_steps: int, config_values: dict[str, Any], torch_threads: int
+) -> dict[str, Any]:
     import stable_baselines3
     import torch
     from stable_baselines3 import PPO as SB3PPO
@@ -181,7 +199,8 @@ def train_sb3(total_steps: int, seed: int, torch_threads: int) -> dict[str, Any]
     from torch import nn
 
     torch.set_num_threads(torch_threads)
-    hp = sb3_hyperparameters(seed)
+    seed = int(config_values["seed"])
+    hp = sb3_hyperparameters(config_values)
     arch = hp.pop("net_arch")
     activation = nn.Tanh if hp.pop("activation") == "tanh" else nn.ReLU
     env = make_vec_env("CartPole-v1", n_envs=N_ENVS, seed=seed)
@@ -226,8 +245,9 @@ def run(
     timeout_s: float = 3600.0,
 ) -> dict[str, Any]:
     total = total_steps or (30_000 if quick else 300_000)
-    zenrl = _in_fresh_process(train_zenrl, total, seed, torch_threads, timeout=timeout_s)
-    sb3 = _in_fresh_process(train_sb3, total, seed, torch_threads, timeout=timeout_s)
+    values = ppo_config_values(seed)
+    zenrl = _in_fresh_process(train_zenrl, total, values, torch_threads, timeout=timeout_s)
+    sb3 = _in_fresh_process(train_sb3, total, values, torch_threads, timeout=timeout_s)
     return {
         "description": (
             f"CartPole-v1, {N_ENVS} envs, {total} env-step budget, seed {seed}; zenrl PPO "
@@ -238,7 +258,8 @@ def run(
         "budget_env_steps": total,
         "seed": seed,
         "torch_threads": torch_threads,
-        "hyperparameters": sb3_hyperparameters(seed),
+        "zenrl_config": values,
+        "sb3_hyperparameters": sb3_hyperparameters(values),
         "zenrl": zenrl,
         "sb3": sb3,
         "ratio_zenrl_over_sb3": zenrl["seconds"] / sb3["seconds"],

@@ -6,11 +6,13 @@ With ``--json``, the last line of stdout is one JSON object; progress goes to st
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
 import threading
 import tomllib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -143,26 +145,37 @@ def _validate_experiment(data: dict[str, Any], path: str) -> Any:
     return experiment
 
 
-def cmd_train(args: argparse.Namespace, settings: Settings) -> int:
-    from tqdm import tqdm
-
+@contextlib.contextmanager
+def _stack_client(settings: Settings, actors: int) -> Iterator[Any]:
+    """A client of the running stack (``ZENRL_API_URL`` + token), else of an embedded one."""
     from services.common.api_client import ApiClient
-    from services.common.report import format_table
     from services.launcher import Stack
 
-    data = _load_toml(args.experiment)
-    experiment = _validate_experiment(data, args.experiment)
     client = ApiClient(settings.base_url, settings.api_token)
     stack = None
     if not (settings.api_token and client.healthy()):
-        var_dir = Path(settings.var_dir)
-        actors = args.actors or experiment.actors.count
-        stack = Stack(var_dir=var_dir, actors=actors, log_level="WARNING")
+        client.close()
+        stack = Stack(var_dir=Path(settings.var_dir), actors=actors, log_level="WARNING")
         print(f"starting the embedded stack ({actors} actors, logs in {stack.log_dir})",
               file=sys.stderr)  # fmt: skip
         stack.start()
         client = ApiClient(stack.api_url, stack.token)
     try:
+        yield client
+    finally:
+        client.close()
+        if stack is not None:
+            stack.stop()
+
+
+def cmd_train(args: argparse.Namespace, settings: Settings) -> int:
+    from tqdm import tqdm
+
+    from services.common.report import format_table
+
+    data = _load_toml(args.experiment)
+    experiment = _validate_experiment(data, args.experiment)
+    with _stack_client(settings, args.actors or experiment.actors.count) as client:
         job = client.submit(data, seed=args.seed, actors=args.actors)
         print(f"job {job['id']} submitted", file=sys.stderr)
         total = experiment.budget.env_steps
@@ -175,12 +188,13 @@ def cmd_train(args: argparse.Namespace, settings: Settings) -> int:
             if rows:
                 bar.set_postfix_str(f"eval {rows[0]['mean_return']:.1f} state {state['state']}")
 
-        job = client.wait(job["id"], experiment.budget.wall_seconds + 600, show)
-        bar.close()
-    finally:
-        client.close()
-        if stack is not None:
-            stack.stop()
+        try:
+            job = client.wait(job["id"], experiment.budget.wall_seconds + 600, show)
+        except KeyboardInterrupt:
+            client.stop(job["id"])
+            raise
+        finally:
+            bar.close()
     final = (job.get("final_evaluation") or {}).get("rows") or []
     print(f"job {job['id']}: {job['state']} after {job['env_steps']} env steps, "
           f"{job['updates']} updates; {job.get('message', '')}", file=sys.stderr)  # fmt: skip
@@ -189,6 +203,36 @@ def cmd_train(args: argparse.Namespace, settings: Settings) -> int:
     if args.json:
         print(json.dumps(job, sort_keys=True))
     return 0 if job["state"] == "done" else 1
+
+
+def _parse_set(items: list[str]) -> dict[str, Any]:
+    """``path=value`` pairs, the value in TOML syntax (``budget.env_steps=40000``)."""
+    values = {}
+    for item in items:
+        path, sep, raw = item.partition("=")
+        if not sep:
+            raise SystemExit(f"zenrl: --set {item!r} is not PATH=VALUE")
+        try:
+            values[path.strip()] = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            values[path.strip()] = raw  # a bare string
+    return values
+
+
+def cmd_sweep(args: argparse.Namespace, settings: Settings) -> int:
+    from services.sweep import run_sweep
+
+    with _stack_client(settings, args.actors) as client:
+        results = run_sweep(
+            args.sweep, client, Path(settings.var_dir) / "sweeps", Path(args.out),
+            seeds=args.seeds, set_values=_parse_set(args.set),
+        )  # fmt: skip
+    failed = [r for r in results if r["state"] != "done"]
+    print(f"{len(results)} runs recorded, {len(failed)} not done; tables in {args.out}",
+          file=sys.stderr)  # fmt: skip
+    if args.json:
+        print(json.dumps({"runs": len(results), "not_done": len(failed), "out": args.out}))
+    return 0
 
 
 # -- evaluation without a stack ---------------------------------------------------------------
@@ -257,6 +301,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_train)
+    p = sub.add_parser("sweep", help="run a sweep of experiments (resumable) and write tables")
+    p.add_argument("sweep")
+    p.add_argument("--actors", type=int, default=2)
+    p.add_argument("--seeds", type=int, nargs="*", default=None, help="override the seeds")
+    p.add_argument("--set", action="append", default=[], help="PATH=VALUE for every run")
+    p.add_argument("--out", default="docs/results", help="where the tables go")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_sweep)
     p = sub.add_parser("eval", help="evaluate one policy")
     p.add_argument("--task", required=True)
     p.add_argument("--policy", required=True, help="controller name or checkpoint:PATH")

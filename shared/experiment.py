@@ -48,6 +48,11 @@ class EvaluationSection(_Strict):
     baselines: tuple[str, ...] = Field(
         default=(), description="hand-crafted controllers the final match plays against"
     )
+    task_args: dict[str, Any] = Field(
+        default_factory=dict,
+        description="task arguments for evaluation episodes, over the experiment's task_args "
+        "(e.g. score with the paper's reward while training on a shaped one)",
+    )
 
 
 class CheckpointSection(_Strict):
@@ -65,6 +70,10 @@ class Experiment(_Strict):
     actors: ActorsSection = ActorsSection()
     evaluation: EvaluationSection = EvaluationSection()
     checkpoint: CheckpointSection = CheckpointSection()
+
+    @property
+    def evaluation_task_args(self) -> dict[str, Any]:
+        return {**self.task_args, **self.evaluation.task_args}
 
     @field_validator("task")
     @classmethod

@@ -102,7 +102,7 @@ class JobEvaluator:
         section = self.experiment.evaluation
         row = evaluate(
             self.task, "learned", learned_controller_factory(weights), section.episodes,
-            section.seed, self.experiment.task_args,
+            section.seed, self.experiment.evaluation_task_args,
         )  # fmt: skip
         self.last_evaluated = weights.version
         updates = int(weights.meta.get("updates", weights.version))
@@ -142,7 +142,7 @@ class JobEvaluator:
                 log.error("job %s: baseline skipped: %s", self.job_id, exc)
         rows = [
             evaluate(self.task, name, factory, section.final_episodes, section.seed,
-                     self.experiment.task_args)
+                     self.experiment.evaluation_task_args)
             for name, factory in contenders.items()
         ]  # fmt: skip
         self._publish("final", final, rows)

@@ -115,6 +115,7 @@ class _JobRun:
         self.transitions, self.episodes = transitions, episodes
         self.task = get_task(experiment.task)
         self.env = self.task.make_env(**experiment.task_args)
+        self.budget_steps = experiment.budget.env_steps
         seed_seq = np.random.SeedSequence([experiment.seed, zlib.crc32(actor.run_id.encode())])
         self.rng = np.random.default_rng(seed_seq)
         self.env_seed = int(seed_seq.generate_state(1)[0])
@@ -137,6 +138,11 @@ class _JobRun:
         assert weights is not None
         self.policy: Policy = policy_from_weights(weights.params, weights.meta)
         self.version = weights.version
+        # Curricula that depend on training progress (e.g. the emitter task's threshold
+        # schedule) read the learner's global step count, not this actor's own.
+        set_progress = getattr(self.env.unwrapped, "set_training_progress", None)
+        if set_progress is not None:
+            set_progress(int(weights.meta.get("env_steps", 0)), self.budget_steps)
         self.rows_at_version = 0
         rows = weights.meta.get("rows_per_version")
         self.quota: int | None = None

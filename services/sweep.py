@@ -1,0 +1,122 @@
+"""``zenrl sweep``: run every variant of a sweep as a job on the stack, resumably.
+
+Each finished run is appended to ``<var>/sweeps/<name>/results.jsonl`` as soon as it ends, so an
+interrupted sweep (Ctrl-C, a killed machine) resumes where it stopped: runs already recorded are
+skipped. The tables are rewritten after every run.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from services.common.api_client import ApiClient
+from shared.sweep import Sweep, SweepRun, expand, load_sweep, markdown, set_path, tables
+
+log = logging.getLogger(__name__)
+
+
+def read_results(path: Path) -> dict[str, dict[str, Any]]:
+    done: dict[str, dict[str, Any]] = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                try:
+                    record = json.loads(line)
+                except json.JSONDecodeError:
+                    log.warning("skipping a torn line in %s", path)  # a kill mid-write
+                    continue
+                done[record["run_id"]] = record
+    return done
+
+
+def final_value(job: dict[str, Any]) -> float | None:
+    rows = (job.get("final_evaluation") or {}).get("rows") or []
+    learned = [r for r in rows if r["policy"] == "learned"]
+    return float(learned[0]["mean_return"]) if job["state"] == "done" and learned else None
+
+
+def run_one(client: ApiClient, run: SweepRun, timeout: float) -> dict[str, Any]:
+    started = time.monotonic()
+    job = client.submit(run.experiment)
+    try:
+        job = client.wait(job["id"], timeout)
+    except BaseException:
+        client.stop(job["id"])  # leave the stack free for the resumed sweep
+        raise
+    rows = (job.get("final_evaluation") or {}).get("rows") or []
+    return {
+        "run_id": run.run_id,
+        "labels": run.labels,
+        "seed": run.seed,
+        "job_id": job["id"],
+        "state": job["state"],
+        "env_steps": job["env_steps"],
+        "value": final_value(job),
+        "final_rows": rows,
+        "wall_s": round(time.monotonic() - started, 1),
+    }
+
+
+def write_outputs(sweep: Sweep, results: list[dict[str, Any]], out_dir: Path) -> Path:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    grouped = tables(sweep, results)
+    md = out_dir / f"{sweep.name}_tables.md"
+    md.write_text(markdown(sweep, grouped))
+    with open(out_dir / f"{sweep.name}_tables.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["axis", "label", "runs", *(c.name for c in sweep.criteria)])
+        for axis_name, rows in grouped.items():
+            for row in rows:
+                writer.writerow(
+                    [axis_name, row[axis_name], row["runs"], *(row[c.name] for c in sweep.criteria)]
+                )
+    with open(out_dir / f"{sweep.name}_runs.csv", "w", newline="") as handle:
+        axes = [axis.name for axis in sweep.axes]
+        writer = csv.writer(handle)
+        writer.writerow(["run_id", *axes, "seed", "state", "env_steps", "final_mean_return"])
+        for r in results:
+            labels = [r["labels"][a] for a in axes]
+            writer.writerow(
+                [r["run_id"], *labels, r["seed"], r["state"], r["env_steps"], r["value"]]
+            )
+    return md
+
+
+def run_sweep(
+    sweep_path: str,
+    client: ApiClient,
+    state_dir: Path,
+    out_dir: Path,
+    seeds: list[int] | None = None,
+    set_values: dict[str, Any] | None = None,
+    timeout_per_run: float = 7200.0,
+) -> list[dict[str, Any]]:
+    sweep, base = load_sweep(sweep_path)
+    if seeds:
+        sweep = sweep.model_copy(update={"seeds": seeds})
+    for dotted, value in (set_values or {}).items():
+        set_path(base, dotted, value)
+    runs = expand(sweep, base)
+    results_path = state_dir / sweep.name / "results.jsonl"
+    results_path.parent.mkdir(parents=True, exist_ok=True)
+    done = read_results(results_path)
+    todo = [run for run in runs if run.run_id not in done]
+    print(f"sweep {sweep.name}: {len(runs)} runs, {len(runs) - len(todo)} already done",
+          file=sys.stderr)  # fmt: skip
+    for i, run in enumerate(todo, 1):
+        print(f"[{i}/{len(todo)}] {run.run_id}", file=sys.stderr, flush=True)
+        record = run_one(client, run, timeout_per_run)
+        with open(results_path, "a") as handle:
+            handle.write(json.dumps(record) + "\n")
+        done[run.run_id] = record
+        print(f"    {record['state']}: final mean return {record['value']}", file=sys.stderr)
+        write_outputs(sweep, [done[r.run_id] for r in runs if r.run_id in done], out_dir)
+    results = [done[r.run_id] for r in runs if r.run_id in done]
+    write_outputs(sweep, results, out_dir)
+    return results
