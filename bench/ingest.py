@@ -23,7 +23,6 @@ import concurrent.futures
 import queue
 import shutil
 import tempfile
-import threading
 import time
 import tomllib
 from multiprocessing.synchronize import Event
@@ -267,17 +266,12 @@ def _receive_learner(
 
     learner = make_job_learner(bus, checkpoint_root)
     algorithm: CountingAlgorithm = learner.algorithm
-    received = {"bytes": 0, "messages": 0}
-    lock = threading.Lock()
+    # The subscription JobLearner.run declares: ZenohBus.subscribe_inbox into its data inbox.
+    handle = bus.subscribe_inbox(keys.transitions(JOB_ID), learner.data)
 
-    def offer(key: str, payload: bytes) -> None:  # the learner's callback, plus counters
-        learner.data.offer(key, payload)
-        with lock:
-            received["bytes"] += len(payload)
-            received["messages"] += 1
-
-    # The subscription JobLearner.run declares: ZenohBus.subscribe -> Inbox.offer.
-    handle = bus.subscribe(keys.transitions(JOB_ID), offer)
+    def seen() -> int:  # messages the callback saw: accepted, refused, dropped or still queued
+        drops = sum(learner.drops.as_dict().values())
+        return algorithm.batches + learner.data.overflow + len(learner.data) + drops
 
     def step() -> None:  # one pass of JobLearner._train's ingest part
         item = learner.data.take(0.05)
@@ -293,8 +287,8 @@ def _receive_learner(
     offered: list[tuple[float, int]] = []  # (time, messages the callback saw) per snapshot
 
     def snapshot() -> tuple[int, int, int]:
-        offered.append((time.perf_counter(), received["messages"]))
-        return algorithm.rows, algorithm.batches, received["bytes"]
+        offered.append((time.perf_counter(), seen()))
+        return algorithm.rows, algorithm.batches, 0  # bytes: the raw path reports them
 
     result = _measure(
         snapshot,
@@ -460,7 +454,8 @@ def run(
         "description": (
             f"{publishers} publisher processes -> 1 receiver process via a zenoh router "
             f"(clients, tcp loopback), TransitionBatch of {rows} rows x {OBS_DIM}-dim float32 obs, "
-            "EXPERIENCE QoS (BLOCK); learner = ZenohBus.subscribe -> Inbox -> JobLearner._ingest "
+            "EXPERIENCE QoS (BLOCK); learner = ZenohBus.subscribe_inbox -> Inbox -> "
+            "JobLearner._ingest "
             "(decode_message + validation, SequenceTracker, counting algorithm); raw = zenoh "
             "subscriber counting bytes"
         ),

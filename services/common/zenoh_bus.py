@@ -17,6 +17,7 @@ from typing import Any
 import zenoh
 
 from services.common.settings import Settings
+from shared.bus.inbox import Inbox
 from shared.bus.interface import AliveCallback, BusTimeout, QueryHandler, SampleCallback
 from shared.bus.qos import QoS
 
@@ -146,6 +147,17 @@ class ZenohBus:
                 callback(str(sample.key_expr), sample.payload.to_bytes())
             except Exception:  # a failing callback must not kill zenoh's receive thread
                 log.exception("subscriber callback on %s failed", key)
+
+        return _Declared(self._session.declare_subscriber(key, on_sample))
+
+    def subscribe_inbox(self, key: str, inbox: Inbox) -> _Declared:
+        # Under overload the receive thread would spend its time copying payloads only to drop
+        # them, starving the consumer of the GIL; checking first keeps overload cheap.
+        def on_sample(sample: zenoh.Sample) -> None:
+            if inbox.is_full():
+                inbox.count_overflow()
+            else:
+                inbox.offer(str(sample.key_expr), sample.payload.to_bytes())
 
         return _Declared(self._session.declare_subscriber(key, on_sample))
 

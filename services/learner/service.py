@@ -265,8 +265,8 @@ class JobLearner:
         self.weights_pub = self.bus.publisher(keys.weights(job), qos.WEIGHTS)
         self.status_pub = self.bus.publisher(keys.status(job), qos.REPORTS)
         handles = [
-            self.bus.subscribe(keys.transitions(job), self.data.offer),
-            self.bus.subscribe(keys.rollouts(job), self.data.offer),
+            self.bus.subscribe_inbox(keys.transitions(job), self.data),
+            self.bus.subscribe_inbox(keys.rollouts(job), self.data),
             self.bus.subscribe(keys.control(job), self.side.offer),
             self.bus.subscribe(keys.evaluations(job), self.side.offer),
         ]

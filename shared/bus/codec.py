@@ -8,6 +8,7 @@ encoding a 1,000-row batch that way costs milliseconds, the raw-bytes form micro
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -41,21 +42,30 @@ def encode_array(array: np.ndarray) -> dict[str, Any]:
     return {"dtype": dtype, "shape": list(arr.shape), "data": arr.tobytes()}
 
 
+_ARRAY_KEYS = frozenset(["dtype", "shape", "data"])
+_NP_DTYPES = {name: np.dtype(name) for name in ALLOWED_DTYPES}
+
+
 def decode_array(obj: Any, field: str) -> np.ndarray:
-    """Decode the map made by :func:`encode_array`, checking that the bytes fit dtype and shape."""
-    if not isinstance(obj, Mapping) or set(obj) != {"dtype", "shape", "data"}:
+    """Decode the map made by :func:`encode_array`, checking that the bytes fit dtype and shape.
+
+    The array is a read-only view of the payload (no copy). This runs for every column of every
+    batch, so it avoids numpy calls on scalars (``math.prod``, not ``np.prod``).
+    """
+    if not isinstance(obj, dict) or obj.keys() != _ARRAY_KEYS:
         raise DecodeError("schema", f"{field}: not an array map")
-    dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
-    if dtype not in ALLOWED_DTYPES:
-        raise DecodeError("schema", f"{field}: dtype {dtype!r} not allowed")
-    if not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
+    np_dtype = _NP_DTYPES.get(obj["dtype"])
+    if np_dtype is None:
+        raise DecodeError("schema", f"{field}: dtype {obj['dtype']!r} not allowed")
+    shape, data = obj["shape"], obj["data"]
+    if not isinstance(shape, list) or not all(type(n) is int and n >= 0 for n in shape):
         raise DecodeError("shape", f"{field}: bad shape {shape!r}")
     if not isinstance(data, bytes):
         raise DecodeError("schema", f"{field}: data is not binary")
-    np_dtype = np.dtype(dtype)
-    expected = int(np.prod(shape, dtype=np.int64)) * np_dtype.itemsize
-    if len(data) != expected:
-        raise DecodeError("shape", f"{field}: {len(data)} bytes for shape {shape} of {dtype}")
+    if len(data) != math.prod(shape) * np_dtype.itemsize:
+        raise DecodeError(
+            "shape", f"{field}: {len(data)} bytes for shape {shape} of {np_dtype.str}"
+        )
     return np.frombuffer(data, dtype=np_dtype).reshape(shape)
 
 

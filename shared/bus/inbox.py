@@ -33,6 +33,14 @@ class Inbox:
             self._cond.notify()
             return True
 
+    def is_full(self) -> bool:
+        """A racy but cheap check, so a transport can skip copying a sample it would drop."""
+        return len(self._items) >= self.capacity
+
+    def count_overflow(self) -> None:
+        with self._cond:
+            self.overflow += 1
+
     def take(self, timeout: float) -> tuple[str, bytes] | None:
         """Wait up to ``timeout`` seconds for one item; None if none came."""
         with self._cond:

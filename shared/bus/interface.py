@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Protocol
 
+from shared.bus.inbox import Inbox
 from shared.bus.qos import QoS
 
 SampleCallback = Callable[[str, bytes], None]
@@ -46,6 +47,10 @@ class Bus(Protocol):
     def publisher(self, key: str, qos: QoS) -> Publisher: ...
 
     def subscribe(self, key: str, callback: SampleCallback) -> Handle: ...
+
+    def subscribe_inbox(self, key: str, inbox: Inbox) -> Handle:
+        """Copy samples on ``key`` into ``inbox``; when it is full, count overflow, copy nothing."""
+        ...
 
     def serve(self, key: str, handler: QueryHandler) -> Handle:
         """Answer queries on ``key``: ``handler(selector_key)`` returns ``[(key, payload)]``."""

@@ -10,6 +10,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from shared.bus.inbox import Inbox
 from shared.bus.interface import AliveCallback, QueryHandler, SampleCallback
 from shared.bus.keyexpr import intersects
 from shared.bus.qos import QoS
@@ -74,6 +75,9 @@ class InMemoryBus:
 
     def subscribe(self, key: str, callback: SampleCallback) -> _Handle:
         return self._add(self._subscribers, key, callback)
+
+    def subscribe_inbox(self, key: str, inbox: Inbox) -> _Handle:
+        return self.subscribe(key, inbox.offer)
 
     def serve(self, key: str, handler: QueryHandler) -> _Handle:
         return self._add(self._queryables, key, handler)

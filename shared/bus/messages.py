@@ -54,6 +54,15 @@ def _finite(name: str, value: float) -> float:
     return float(value)
 
 
+def all_finite(arr: np.ndarray) -> bool:
+    """No NaN or inf in a float array. The sum of finite values is finite unless it overflows,
+    so one reduction settles the common case; the exact (slower) test runs only after that."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        if math.isfinite(float(arr.sum(dtype=np.float64))):
+            return True
+    return bool(np.isfinite(arr).all())
+
+
 def _check_json_like(value: Any, where: str, depth: int = 0) -> None:
     """Meta/metrics maps hold only JSON-like values so that any client can read them."""
     if depth > 8:
@@ -144,9 +153,9 @@ class TransitionBatch:
         for name in ("obs", "next_obs", "reward"):
             if arrays[name].dtype.kind != "f":
                 raise DecodeError("schema", f"{name} must be float")
-            if not np.all(np.isfinite(arrays[name])):
+            if not all_finite(arrays[name]):
                 raise DecodeError("nonfinite", f"{name} holds NaN or inf")
-        if arrays["action"].dtype.kind == "f" and not np.all(np.isfinite(arrays["action"])):
+        if arrays["action"].dtype.kind == "f" and not all_finite(arrays["action"]):
             raise DecodeError("nonfinite", "action holds NaN or inf")
         return cls(**strings, seq=seq, extras=extras, **arrays)  # type: ignore[arg-type]
 

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from shared.tasks.base import Controller, Outcome, TaskSpec
 from shared.tasks.cartpole import CARTPOLE
+from shared.tasks.emitter import EMITTER
 
-TASKS: dict[str, TaskSpec] = {task.name: task for task in (CARTPOLE,)}
+TASKS: dict[str, TaskSpec] = {task.name: task for task in (CARTPOLE, EMITTER)}
 
 
 def get_task(name: str) -> TaskSpec:

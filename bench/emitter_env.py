@@ -1,0 +1,82 @@
+"""``python -m bench.emitter_env``: ``zenrl/Emitter-v0`` steps per second on one core.
+
+Random actions through ``gym.make`` (so the registration's wrappers are timed too), episodes
+reset as they end; no torch. Run as a script, the module pins numpy's BLAS/OpenMP pools to one
+thread before numpy is imported; imported from a bench driver, the caller's process settings
+apply (the env itself does no BLAS-sized work: its sums are dot products of <= 500 numbers).
+"""
+
+from __future__ import annotations
+
+import os
+
+if __name__ == "__main__":
+    for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[_var] = "1"
+
+import argparse
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+
+def measure_env_steps_per_second(
+    seconds: float = 5.0, seed: int = 0, warmup_steps: int = 500, **env_kwargs: Any
+) -> dict[str, Any]:
+    """Step the env with uniformly random actions for ``seconds``; steps/s and episode counts."""
+    import gymnasium as gym
+
+    from shared.tasks.emitter import ENV_ID
+
+    env = gym.make(ENV_ID, **env_kwargs)
+    rng = np.random.default_rng(seed)
+    n_actions = int(env.action_space.n)  # type: ignore[attr-defined]
+    actions = rng.integers(n_actions, size=65_536)
+    env.reset(seed=seed)
+    for i in range(warmup_steps):
+        _, _, terminated, truncated, _ = env.step(actions[i])
+        if terminated or truncated:
+            env.reset()
+    env.reset(seed=seed + 1)
+    steps = episodes = localized = 0
+    start = time.perf_counter()
+    deadline = start + seconds
+    while True:
+        for _ in range(256):
+            _, _, terminated, truncated, _ = env.step(actions[steps & 65_535])
+            steps += 1
+            if terminated or truncated:
+                episodes += 1
+                localized += bool(terminated)
+                env.reset()
+        now = time.perf_counter()
+        if now >= deadline:
+            break
+    elapsed = now - start
+    env.close()
+    return {
+        "env": ENV_ID,
+        "policy": "random",
+        "steps": steps,
+        "seconds": round(elapsed, 3),
+        "steps_per_s": round(steps / elapsed, 1),
+        "us_per_step": round(1e6 * elapsed / steps, 2),
+        "episodes": episodes,
+        "localized_episodes": localized,
+        "threads": os.environ.get("OMP_NUM_THREADS"),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    print(json.dumps(measure_env_steps_per_second(args.seconds, args.seed), sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
