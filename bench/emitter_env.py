@@ -65,7 +65,8 @@ def measure_env_steps_per_second(
         "us_per_step": round(1e6 * elapsed / steps, 2),
         "episodes": episodes,
         "localized_episodes": localized,
-        "threads": os.environ.get("OMP_NUM_THREADS"),
+        "omp_threads": os.environ.get("OMP_NUM_THREADS"),
+        "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
     }
 
 
@@ -73,7 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--cpu", type=int, default=None, help="pin to this CPU (default: one)")
     args = parser.parse_args(argv)
+    if hasattr(os, "sched_setaffinity"):
+        cpu = args.cpu if args.cpu is not None else min(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpu})
     print(json.dumps(measure_env_steps_per_second(args.seconds, args.seed), sort_keys=True))
     return 0
 

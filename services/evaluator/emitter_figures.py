@@ -86,7 +86,9 @@ def _pyplot() -> Any:
     return plt
 
 
-def plot_mismatch(rows: Sequence[Mapping[str, Any]], path: Path, true_limit_deg: float = 20.0) -> None:
+def plot_mismatch(
+    rows: Sequence[Mapping[str, Any]], path: Path, true_limit_deg: float = 20.0
+) -> None:
     plt = _pyplot()
     limits = [row["believed_limit_deg"] for row in rows]
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
@@ -100,7 +102,9 @@ def plot_mismatch(rows: Sequence[Mapping[str, Any]], path: Path, true_limit_deg:
     ax.axvline(true_limit_deg, color="grey", linestyle=":", label="true limit")
     ax.set_xlabel("believed maximal steering U = -L (deg)")
     ax.set_ylabel("mean steps to localization")
-    ax.set_title(f"myopic planner, platform limit {true_limit_deg:g} deg ({rows[0]['episodes']} runs)")
+    ax.set_title(
+        f"myopic planner, platform limit {true_limit_deg:g} deg ({rows[0]['episodes']} runs)"
+    )
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -109,7 +113,10 @@ def plot_mismatch(rows: Sequence[Mapping[str, Any]], path: Path, true_limit_deg:
 
 
 def trajectory(
-    factory: ControllerFactory, target: Sequence[float], seed: int = 0, task_args: Mapping[str, Any] | None = None
+    factory: ControllerFactory,
+    target: Sequence[float],
+    seed: int = 0,
+    task_args: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """One episode with the emitter at ``target``: platform path, final estimate, steps."""
     env = EMITTER.make_env(**dict(task_args or {}))
@@ -143,7 +150,7 @@ def plot_trajectories(
 ) -> list[dict[str, Any]]:
     """Figs. 8-9: every policy's platform path for each target, one panel per target."""
     plt = _pyplot()
-    fig, axes = plt.subplots(1, len(targets), figsize=(5.0 * len(targets), 5.0), squeeze=False)
+    fig, axes = plt.subplots(1, len(targets), figsize=(4.2 * len(targets), 6.0), squeeze=False)
     summary = []
     angle = np.linspace(0.0, 2.0 * math.pi, 100)
     for ax, target in zip(axes[0], targets, strict=True):
@@ -173,8 +180,11 @@ def _floats(text: str) -> list[float]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="emitter_figures", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser = argparse.ArgumentParser(
+        prog="emitter_figures",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = parser.add_subparsers(dest="figure", required=True)
     p = sub.add_parser("mismatch", help="Fig. 10: myopic planner with a wrong steering limit")
     p.add_argument("--limits", type=_floats, default=list(PAPER_LIMITS_DEG), help="U list, deg")

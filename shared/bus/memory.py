@@ -77,7 +77,10 @@ class InMemoryBus:
         return self._add(self._subscribers, key, callback)
 
     def subscribe_inbox(self, key: str, inbox: Inbox) -> _Handle:
-        return self.subscribe(key, inbox.offer)
+        def offer(sample_key: str, payload: bytes) -> None:
+            inbox.offer(sample_key, payload)
+
+        return self.subscribe(key, offer)
 
     def serve(self, key: str, handler: QueryHandler) -> _Handle:
         return self._add(self._queryables, key, handler)

@@ -139,8 +139,8 @@ class EmitterEnv(gym.Env[np.ndarray, np.int64]):
     |---|---|---|
     | 0 | x^r, estimate ahead of the platform | m |
     | 1 | y^r, estimate to the platform's left | m |
-    | 2 | var(x^r) | m^2 |
-    | 3 | var(y^r) | m^2 |
+    | 2 | var(x^r), at most P_0^e's largest eigenvalue | m^2 |
+    | 3 | var(y^r), likewise | m^2 |
     | 4 | rho, correlation of x^r and y^r | - |
 
     The features are not scaled; the paper's "scaling" is the learner's running normaliser.
@@ -171,7 +171,8 @@ class EmitterEnv(gym.Env[np.ndarray, np.int64]):
     follows :func:`curriculum_threshold` from ``curriculum_start_threshold`` down to
     ``threshold`` at ``curriculum_end_fraction`` of the training budget; the trainer reports its
     progress through :meth:`set_training_progress` (the sim actor does, with the learner's global
-    step count). ``lm_step_tolerance`` and ``lm_max_iterations`` tune the localizer's solver.
+    step count). ``lm_step_tolerance`` (m), ``lm_relative_step_tolerance`` (fraction of the
+    RMSE) and ``lm_max_iterations`` tune the localizer's solver (see ``LocalizerParams``).
 
     ## Version History
     * v0: initial version, Section III and Table I of the paper.
@@ -197,6 +198,7 @@ class EmitterEnv(gym.Env[np.ndarray, np.int64]):
         curriculum_start_threshold: float = 100.0,
         curriculum_end_fraction: float = 0.5,
         lm_step_tolerance: float = 1e-3,
+        lm_relative_step_tolerance: float = 1e-3,
         lm_max_iterations: int = 50,
         render_mode: str | None = None,
     ) -> None:
@@ -211,6 +213,7 @@ class EmitterEnv(gym.Env[np.ndarray, np.int64]):
             prior_covariance,
             math.radians(bearing_std_deg),
             step_tolerance=lm_step_tolerance,
+            relative_step_tolerance=lm_relative_step_tolerance,
             max_iterations=lm_max_iterations,
         )
         self._prior_mean = np.array(self.params.prior_mean)
@@ -229,10 +232,11 @@ class EmitterEnv(gym.Env[np.ndarray, np.int64]):
         self._progress = 0.0
 
         self.action_space = spaces.Discrete(n_actions)
-        inf = np.float32(np.inf)
+        # P_k^-1 = P0^-1 + (PSD terms), so P_k <= P0: no variance exceeds P0's largest eigenvalue.
+        max_var = float(np.linalg.eigvalsh(np.asarray(prior_covariance, np.float64))[-1]) * 1.000001
         self.observation_space = spaces.Box(
-            low=np.array([-inf, -inf, 0.0, 0.0, -1.0], dtype=np.float32),
-            high=np.array([inf, inf, inf, inf, 1.0], dtype=np.float32),
+            low=np.array([-np.inf, -np.inf, 0.0, 0.0, -1.0], dtype=np.float32),
+            high=np.array([np.inf, np.inf, max_var, max_var, 1.0], dtype=np.float32),
             dtype=np.float32,
         )
         self._target = (0.0, 0.0)

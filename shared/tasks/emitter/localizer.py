@@ -1,4 +1,4 @@
-"""The emitter localizer of Section III-B/C: bearing model, batch maximum likelihood, Fisher information.
+"""The emitter localizer of Section III-B/C: bearing model, batch ML estimate, Fisher information.
 
 Pure functions over an explicit :class:`LocalizerState`; nothing here draws randomness except
 :func:`measure_bearing`, which takes the caller's generator.
@@ -69,7 +69,10 @@ class LocalizerParams:
     max_iterations: int = 50
     """Levenberg-Marquardt iterations (accepted or rejected steps) per solve."""
     step_tolerance: float = 1e-3
-    """Stop when the proposed LM step is shorter than this, metres."""
+    """Stop when the proposed LM step is shorter than this, metres..."""
+    relative_step_tolerance: float = 1e-3
+    """...or shorter than this fraction of the estimate's RMSE sqrt(tr P): far below what the
+    estimate is worth, and it saves the slow linear tail of Gauss-Newton at long range."""
     initial_damping: float = 1e-3
     """Marquardt's lambda at the start of each solve."""
     min_range_sq: float = 1.0
@@ -197,9 +200,7 @@ def negative_log_likelihood(
     px, py = np.asarray(point, dtype=np.float64)
     mx, my = px - params.prior_mean[0], py - params.prior_mean[1]
     ixx, ixy, iyy = params.prior_information
-    residual = wrap_angle(
-        np.asarray(bearings, np.float64) - bearing((px, py), sensor_x, sensor_y)
-    )
+    residual = wrap_angle(np.asarray(bearings, np.float64) - bearing((px, py), sensor_x, sensor_y))
     return float(
         mx * (ixx * mx + ixy * my)
         + my * (ixy * mx + iyy * my)
@@ -254,13 +255,17 @@ def localize(
     ``initial`` defaults to the prior mean; the env warm-starts from the previous estimate, which
     one more bearing moves little, so a solve usually takes two or three iterations.
     """
-    x, y = (params.prior_mean if initial is None else (float(initial[0]), float(initial[1])))
+    x, y = params.prior_mean if initial is None else (float(initial[0]), float(initial[1]))
     cost, hxx, hxy, hyy, bx, by = _normal_equations(x, y, sensor_x, sensor_y, bearings, params)
     damping = params.initial_damping
-    tol_sq = params.step_tolerance * params.step_tolerance
+    abs_tol_sq = params.step_tolerance * params.step_tolerance
+    rel_tol_sq = params.relative_step_tolerance * params.relative_step_tolerance
     iterations = 0
     while iterations < params.max_iterations:
         iterations += 1
+        # tr(H^-1) = (hxx + hyy) / det H: the squared RMSE at the current point.
+        det_h = hxx * hyy - hxy * hxy
+        tol_sq = max(abs_tol_sq, rel_tol_sq * (hxx + hyy) / det_h) if det_h > 0.0 else abs_tol_sq
         # Marquardt's scaling: (H + lambda diag(H)) delta = -b; the tiny floor keeps a singular H
         # (no prior, one bearing) solvable.
         axx = hxx + damping * max(hxx, 1e-12)
@@ -285,7 +290,7 @@ def localize(
 def update(
     state: LocalizerState, measurement: tuple[float, float, float], params: LocalizerParams
 ) -> LocalizerState:
-    """Add one bearing ``(sensor_x, sensor_y, z)`` and re-solve, warm-started at the old estimate."""
+    """Add the bearing ``(sensor_x, sensor_y, z)``; re-solve, warm-started at the old estimate."""
     sx, sy, z = measurement
     sensor_x = np.append(state.sensor_x, sx)
     sensor_y = np.append(state.sensor_y, sy)
