@@ -15,12 +15,13 @@ import math
 import os
 import platform
 import shlex
+import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-BENCHMARKS = ("ingest", "weights", "ppo")
+BENCHMARKS = ("ingest", "weights", "ppo", "emitter_env")
 DEFAULT_OUT = Path(__file__).resolve().parent / "results.json"
 
 
@@ -83,6 +84,17 @@ def _fmt(value: Any, unit: str = "") -> str:
     return f"{text} {unit}".rstrip()
 
 
+def emitter_env_one_core(seconds: float) -> dict[str, Any]:
+    """zenrl/Emitter-v0 steps/s with random actions in a fresh process pinned to one core
+    (BLAS threads 1), so that the figure is per core whatever else this process holds."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    command = [sys.executable, "-m", "bench.emitter_env", "--seconds", str(seconds), "--cpu", "0"]
+    out = subprocess.run(command, env=env, capture_output=True, text=True, check=True).stdout
+    result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+    result["target_steps_per_s"] = 3000
+    return result
+
+
 def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
     """``(benchmark, measure, value)`` rows for the printed table."""
     rows: list[tuple[str, str, str]] = []
@@ -100,6 +112,12 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
                 _fmt(ingest["single_thread_cost"]["ingest_rows_per_s_ceiling"], "rows/s"),
             ),
         ]
+    emitter = results["benchmarks"].get("emitter_env")
+    if emitter:
+        rows.append(
+            ("zenrl/Emitter-v0, one core", "steps/s, random actions (target >= 3000)",
+             _fmt(emitter["steps_per_s"], "steps/s"))
+        )  # fmt: skip
     for key in sorted(k for k in results["benchmarks"] if k.startswith("weights")):
         weights = results["benchmarks"][key]
         name = f"weights 1 MiB -> {weights['actors']} actors"
@@ -190,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
             timed("weights_4_actors", weights_broadcast.run, actors=4, shm=shm)
     if "ppo" in args.only:
         timed("ppo", ppo_wallclock.run, quick=args.quick, torch_threads=args.torch_threads)
+    if "emitter_env" in args.only:
+        timed("emitter_env", emitter_env_one_core, seconds=3.0 if args.quick else 10.0)
     results["duration_s"] = time.monotonic() - started
     results["machine"]["load_average_at_end"] = list(os.getloadavg())
 

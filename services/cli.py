@@ -276,6 +276,14 @@ def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
     return 0
 
 
+def cmd_figures(args: argparse.Namespace, settings: Settings) -> int:
+    if args.task != "emitter":
+        raise SystemExit(f"zenrl: no figures for task {args.task!r} (known: emitter)")
+    from services.evaluator.emitter_figures import main as emitter_figures
+
+    return int(emitter_figures(args.rest) or 0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="zenrl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -309,6 +317,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="docs/results", help="where the tables go")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_sweep)
+    p = sub.add_parser("figures", help="a task's figures, e.g. `zenrl figures emitter mismatch`")
+    p.add_argument("task")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="the figure command and its options")
+    p.set_defaults(func=cmd_figures)
     p = sub.add_parser("eval", help="evaluate one policy")
     p.add_argument("--task", required=True)
     p.add_argument("--policy", required=True, help="controller name or checkpoint:PATH")

@@ -137,6 +137,22 @@ def test_learner_restart_resumes_from_checkpoint(stack, client):
     assert done["weights_version"] > before["weights_version"]
 
 
+def test_short_emitter_ppo_improves_on_its_initial_policy(stack, client):
+    """experiments/emitter_ppo.toml cut to 40k steps over zenoh: the greedy initial policy never
+    localizes (-500); PPO on the localization-gain reward soon does."""
+    with open(ROOT / "experiments" / "emitter_ppo.toml", "rb") as handle:
+        experiment = tomllib.load(handle)
+    experiment["budget"]["env_steps"] = 40_000
+    experiment["evaluation"].update(final_episodes=20, baselines=[])
+    job = client.submit(experiment, seed=1)
+    done = client.wait(job["id"], timeout=600)
+    assert done["state"] == "done", done
+    curve = httpx.get(f"{stack.api_url}/jobs/{job['id']}/curve").json()
+    periodic = [e["mean_return"] for e in curve["evaluations"] if e["phase"] == "periodic"]
+    assert len(periodic) >= 10
+    assert max(periodic) >= periodic[0] + 100, periodic
+
+
 def test_cartpole_ppo_reaches_450(stack, client):
     """One seed of experiments/cartpole_ppo.toml, stopping as soon as the target is reached."""
     with open(ROOT / "experiments" / "cartpole_ppo.toml", "rb") as handle:
