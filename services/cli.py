@@ -270,6 +270,19 @@ def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
         row_json(args.task, r) for r in _evaluate_rows(args.task, names, args.episodes, args.seed)
     ]
     print(format_table(rows), file=sys.stderr if args.json else sys.stdout)
+    if args.trajectories:
+        if args.task != "emitter":
+            raise SystemExit("zenrl: --trajectories is available for the emitter task")
+        from services.evaluator.contenders import resolve_policy
+        from services.evaluator.emitter_figures import plot_trajectories
+        from shared.tasks import get_task
+
+        task = get_task(args.task)
+        plot_trajectories(
+            {name: resolve_policy(task, name) for name in names}, Path(args.trajectories),
+            seed=args.seed,
+        )  # fmt: skip
+        print(f"trajectories for two fixed emitters: {args.trajectories}", file=sys.stderr)
     if args.json:
         print(json.dumps({"task": args.task, "episodes": args.episodes, "seed": args.seed,
                           "results": rows}, sort_keys=True))  # fmt: skip
@@ -331,6 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("match", help="play policies on the same seeded episodes")
     p.add_argument("--task", required=True)
     p.add_argument("--policies", required=True, help="comma-separated policies")
+    p.add_argument("--trajectories", metavar="PNG", help="emitter: also plot Figs. 8-9 paths")
     p.add_argument("--episodes", type=int, default=25)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
