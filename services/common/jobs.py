@@ -10,12 +10,13 @@ import collections
 import logging
 import signal
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from shared.bus import keys
 from shared.bus.codec import DecodeError
 from shared.bus.inbox import Inbox
-from shared.bus.interface import Bus, Handle
+from shared.bus.interface import Bus, BusTimeout, Handle
 from shared.bus.messages import Control, JobSpec, LearnerStatus, decode_message
 
 log = logging.getLogger(__name__)
@@ -111,6 +112,45 @@ def stop_on_signals(stop: threading.Event) -> None:
 
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, handler)
+
+
+def serve_jobs(
+    bus: Bus,
+    role: str,
+    instance_id: str,
+    stop: threading.Event,
+    run_job: Callable[[JobSpec], None],
+    max_jobs: int | None = None,
+    idle_poll_s: float = 1.0,
+    accept: Callable[[JobSpec], bool] = lambda spec: True,
+) -> None:
+    """The loop every worker service runs: hold a liveliness token, take the oldest active job
+    it has not done (and ``accept``s), run it, repeat until ``stop`` (or ``max_jobs`` jobs).
+
+    A job that fails is logged and counted as done here; one failing job never stops the service.
+    """
+    token = bus.declare_alive(keys.alive(role, instance_id))
+    waker = JobWaker(bus)
+    finished: set[str] = set()
+    try:
+        while not stop.is_set() and (max_jobs is None or len(finished) < max_jobs):
+            spec = next(
+                (s for s in fetch_active_jobs(bus) if s.job_id not in finished and accept(s)),
+                None,
+            )
+            if spec is None:
+                waker.wait(idle_poll_s)
+                continue
+            try:
+                run_job(spec)
+            except BusTimeout as exc:
+                log.warning("%s %s left job %s: %s", role, instance_id, spec.job_id, exc)
+            except Exception:
+                log.exception("%s %s failed on job %s", role, instance_id, spec.job_id)
+            finished.add(spec.job_id)
+    finally:
+        waker.close()
+        token.close()
 
 
 def new_instance_id(role: str) -> str:

@@ -12,7 +12,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-from services.common.jobs import DropCounter, JobEvents, JobWaker, fetch_active_jobs
+from services.common.jobs import DropCounter, JobEvents, serve_jobs
 from services.common.weights import WeightsFollower
 from services.evaluator.contenders import PolicyNotFound, resolve_policy
 from shared.bus import keys, qos
@@ -48,25 +48,11 @@ class EvaluatorService:
         self.options = options
 
     def run(self, stop: threading.Event, max_jobs: int | None = None) -> None:
-        token = self.bus.declare_alive(keys.alive("evaluator", self.options.evaluator_id))
-        waker = JobWaker(self.bus)
-        finished: set[str] = set()
-        try:
-            while not stop.is_set() and (max_jobs is None or len(finished) < max_jobs):
-                spec = next(
-                    (s for s in fetch_active_jobs(self.bus) if s.job_id not in finished), None
-                )
-                if spec is None:
-                    waker.wait(self.options.idle_poll_s)
-                    continue
-                try:
-                    JobEvaluator(self.bus, self.options, spec).run(stop)
-                except Exception:
-                    log.exception("evaluator failed on job %s", spec.job_id)
-                finished.add(spec.job_id)
-        finally:
-            waker.close()
-            token.close()
+        serve_jobs(
+            self.bus, "evaluator", self.options.evaluator_id, stop,
+            lambda spec: JobEvaluator(self.bus, self.options, spec).run(stop),
+            max_jobs=max_jobs, idle_poll_s=self.options.idle_poll_s,
+        )  # fmt: skip
 
 
 class JobEvaluator:

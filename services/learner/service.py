@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.common.jobs import DropCounter, JobWaker, fetch_active_jobs
+from services.common.jobs import DropCounter, serve_jobs
 from services.learner.checkpoints import CheckpointDir
 from services.learner.registry import build_algorithm
 from shared.bus import keys, qos
@@ -60,32 +60,15 @@ class LearnerService:
         self.options = options
 
     def run(self, stop: threading.Event, max_jobs: int | None = None) -> None:
-        token = self.bus.declare_alive(keys.alive("learner", self.options.learner_id))
-        waker = JobWaker(self.bus)
-        finished: set[str] = set()
-        try:
-            while not stop.is_set() and (max_jobs is None or len(finished) < max_jobs):
-                spec = self._next_job(finished)
-                if spec is None:
-                    waker.wait(self.options.idle_poll_s)
-                    continue
-                try:
-                    JobLearner(self.bus, self.options, spec).run(stop)
-                except Exception:
-                    log.exception("learner failed on job %s", spec.job_id)
-                finished.add(spec.job_id)
-        finally:
-            waker.close()
-            token.close()
+        serve_jobs(
+            self.bus, "learner", self.options.learner_id, stop,
+            lambda spec: JobLearner(self.bus, self.options, spec).run(stop),
+            max_jobs=max_jobs, idle_poll_s=self.options.idle_poll_s, accept=self._unclaimed,
+        )  # fmt: skip
 
-    def _next_job(self, finished: set[str]) -> JobSpec | None:
-        for spec in fetch_active_jobs(self.bus):
-            if spec.job_id in finished:
-                continue
-            # One learner per job: skip a job whose learner is alive.
-            if not self.bus.alive(keys.job_member(spec.job_id, "learner", "*"), 0.5):
-                return spec
-        return None
+    def _unclaimed(self, spec: JobSpec) -> bool:
+        """One learner per job: skip a job whose learner is alive."""
+        return not self.bus.alive(keys.job_member(spec.job_id, "learner", "*"), 0.5)
 
 
 class JobLearner:

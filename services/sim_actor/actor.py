@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.common.jobs import DropCounter, JobEvents, JobWaker, fetch_active_jobs
+from services.common.jobs import DropCounter, JobEvents, serve_jobs
 from services.common.weights import WeightsFollower
 from shared.bus import keys, qos
 from shared.bus.interface import Bus, BusTimeout, Publisher
@@ -51,27 +51,11 @@ class SimActor:
 
     def run(self, stop: threading.Event, max_jobs: int | None = None) -> None:
         """Serve jobs until ``stop`` is set (or ``max_jobs`` jobs are finished)."""
-        token = self.bus.declare_alive(keys.alive("actor", self.options.actor_id))
-        waker = JobWaker(self.bus)
-        finished: set[str] = set()
-        try:
-            while not stop.is_set() and (max_jobs is None or len(finished) < max_jobs):
-                spec = next(
-                    (s for s in fetch_active_jobs(self.bus) if s.job_id not in finished), None
-                )
-                if spec is None:
-                    waker.wait(self.options.idle_poll_s)
-                    continue
-                try:
-                    self.run_job(spec, stop)
-                except BusTimeout as exc:
-                    log.warning("left job %s: %s", spec.job_id, exc)
-                except Exception:
-                    log.exception("job %s failed in actor %s", spec.job_id, self.options.actor_id)
-                finished.add(spec.job_id)
-        finally:
-            waker.close()
-            token.close()
+        serve_jobs(
+            self.bus, "actor", self.options.actor_id, stop,
+            lambda spec: self.run_job(spec, stop),
+            max_jobs=max_jobs, idle_poll_s=self.options.idle_poll_s,
+        )  # fmt: skip
 
     def run_job(self, spec: JobSpec, stop: threading.Event) -> None:
         experiment = parse_experiment(spec.experiment)

@@ -82,6 +82,38 @@ def _check_json_like(value: Any, where: str, depth: int = 0) -> None:
     raise DecodeError("schema", f"{where}: value of type {type(value).__name__}")
 
 
+_SENDER_FIELDS = ("job_id", "actor_id", "run_id")
+
+
+def _columns_to_map(batch: Any) -> dict[str, Any]:
+    """Sender fields, the batch's named columns and its extras, as one message map."""
+    body: dict[str, Any] = {name: getattr(batch, name) for name in _SENDER_FIELDS}
+    body["seq"] = batch.seq
+    for name in batch.ARRAYS:
+        body[name] = encode_array(getattr(batch, name))
+    body["extras"] = {k: encode_array(v) for k, v in batch.extras.items()}
+    return body
+
+
+def _columns_from_map(
+    obj: Mapping[str, Any], names: tuple[str, ...], rows_from: str
+) -> tuple[dict[str, Any], dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Decode sender fields, columns and extras; all columns must have ``rows_from``'s rows."""
+    header: dict[str, Any] = {k: _require(obj, k, str) for k in _SENDER_FIELDS}
+    header["seq"] = _require(obj, "seq", int)
+    arrays = {name: decode_array(_require(obj, name, dict), name) for name in names}
+    extras = {
+        str(k): decode_array(v, f"extras.{k}") for k, v in _require(obj, "extras", dict).items()
+    }
+    if arrays[rows_from].ndim != 1:
+        raise DecodeError("shape", f"{rows_from} must be one-dimensional")
+    n = arrays[rows_from].shape[0]
+    for name, arr in [*arrays.items(), *extras.items()]:
+        if arr.ndim == 0 or arr.shape[0] != n:
+            raise DecodeError("shape", f"{name} has {arr.shape}, expected {n} rows")
+    return header, arrays, extras
+
+
 @dataclass(frozen=True)
 class TransitionBatch:
     """A batch of step transitions (s, a, r, s') from one actor, columnar."""
@@ -118,30 +150,11 @@ class TransitionBatch:
         return int(self.reward.shape[0])
 
     def to_map(self) -> dict[str, Any]:
-        body: dict[str, Any] = {
-            "job_id": self.job_id,
-            "actor_id": self.actor_id,
-            "run_id": self.run_id,
-            "seq": self.seq,
-        }
-        for name in self.ARRAYS:
-            body[name] = encode_array(getattr(self, name))
-        body["extras"] = {k: encode_array(v) for k, v in self.extras.items()}
-        return body
+        return _columns_to_map(self)
 
     @classmethod
     def from_map(cls, obj: Mapping[str, Any]) -> TransitionBatch:
-        strings = {k: _require(obj, k, str) for k in ("job_id", "actor_id", "run_id")}
-        seq = _require(obj, "seq", int)
-        arrays = {name: decode_array(_require(obj, name, dict), name) for name in cls.ARRAYS}
-        extras_raw = _require(obj, "extras", dict)
-        extras = {str(k): decode_array(v, f"extras.{k}") for k, v in extras_raw.items()}
-        n = arrays["reward"].shape[0] if arrays["reward"].ndim == 1 else -1
-        if n < 0:
-            raise DecodeError("shape", "reward must be one-dimensional")
-        for name, arr in [*arrays.items(), *extras.items()]:
-            if arr.ndim == 0 or arr.shape[0] != n:
-                raise DecodeError("shape", f"{name} has {arr.shape}, expected {n} rows")
+        header, arrays, extras = _columns_from_map(obj, cls.ARRAYS, rows_from="reward")
         if arrays["obs"].shape != arrays["next_obs"].shape:
             raise DecodeError("shape", "obs and next_obs differ in shape")
         for name in ("terminated", "truncated"):
@@ -157,7 +170,7 @@ class TransitionBatch:
                 raise DecodeError("nonfinite", f"{name} holds NaN or inf")
         if arrays["action"].dtype.kind == "f" and not all_finite(arrays["action"]):
             raise DecodeError("nonfinite", "action holds NaN or inf")
-        return cls(**strings, seq=seq, extras=extras, **arrays)  # type: ignore[arg-type]
+        return cls(**header, extras=extras, **arrays)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
@@ -181,38 +194,18 @@ class RolloutBatch:
         return int(self.returns.shape[0])
 
     def to_map(self) -> dict[str, Any]:
-        body: dict[str, Any] = {
-            "job_id": self.job_id,
-            "actor_id": self.actor_id,
-            "run_id": self.run_id,
-            "seq": self.seq,
-        }
-        for name in self.ARRAYS:
-            body[name] = encode_array(getattr(self, name))
-        body["extras"] = {k: encode_array(v) for k, v in self.extras.items()}
-        return body
+        return _columns_to_map(self)
 
     @classmethod
     def from_map(cls, obj: Mapping[str, Any]) -> RolloutBatch:
-        strings = {k: _require(obj, k, str) for k in ("job_id", "actor_id", "run_id")}
-        seq = _require(obj, "seq", int)
-        arrays = {name: decode_array(_require(obj, name, dict), name) for name in cls.ARRAYS}
-        extras = {
-            str(k): decode_array(v, f"extras.{k}") for k, v in _require(obj, "extras", dict).items()
-        }
-        n = arrays["returns"].shape[0] if arrays["returns"].ndim == 1 else -1
-        if n < 0:
-            raise DecodeError("shape", "returns must be one-dimensional")
+        header, arrays, extras = _columns_from_map(obj, cls.ARRAYS, rows_from="returns")
         for name in ("context", "params"):
             if arrays[name].ndim != 2 or arrays[name].dtype.kind != "f":
                 raise DecodeError("shape", f"{name} must be float [n, d]")
-        for name, arr in [*arrays.items(), *extras.items()]:
-            if arr.ndim == 0 or arr.shape[0] != n:
-                raise DecodeError("shape", f"{name} has {arr.shape}, expected {n} rows")
         for name in ("context", "params", "returns"):
-            if not np.all(np.isfinite(arrays[name])):
+            if not all_finite(arrays[name]):
                 raise DecodeError("nonfinite", f"{name} holds NaN or inf")
-        return cls(**strings, seq=seq, extras=extras, **arrays)  # type: ignore[arg-type]
+        return cls(**header, extras=extras, **arrays)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
