@@ -8,6 +8,7 @@ skipped. The tables are rewritten after every run.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import logging
 import sys
@@ -98,8 +99,14 @@ def run_sweep(
     timeout_per_run: float = 7200.0,
 ) -> list[dict[str, Any]]:
     sweep, base = load_sweep(sweep_path)
-    if seeds:
-        sweep = sweep.model_copy(update={"seeds": seeds})
+    if seeds or set_values:
+        # A variant of the sweep (e.g. the reduced grid) keeps its own results and tables, so
+        # that resuming the full sweep never mistakes a reduced run for a finished one.
+        tag = json.dumps({"seeds": seeds, "set": set_values}, sort_keys=True)
+        digest = hashlib.sha256(tag.encode()).hexdigest()[:8]
+        sweep = sweep.model_copy(
+            update={"name": f"{sweep.name}-{digest}", "seeds": seeds or sweep.seeds}
+        )
     for dotted, value in (set_values or {}).items():
         set_path(base, dotted, value)
     runs = expand(sweep, base)

@@ -132,3 +132,14 @@ def test_sweep_resumes_after_interruption(sweep_file, tmp_path):
     assert "| 60x60 | 4 | 1.000 |" in table
     assert "| 10 | 4 | 0.000 |" in table
     assert (out / "mini_runs.csv").read_text().count("\n") == 9
+
+
+def test_a_reduced_variant_keeps_its_own_results(sweep_file, tmp_path):
+    state, out = tmp_path / "state", tmp_path / "out"
+    run_sweep(str(sweep_file), FakeClient(), state, out, seeds=[0], set_values={"budget.x": 1})
+    [variant] = [p.name for p in state.iterdir()]
+    assert variant.startswith("mini-")
+    full = FakeClient()
+    run_sweep(str(sweep_file), full, state, out)
+    assert len(full.submitted) == 8  # nothing from the reduced variant counts as done
+    assert (out / f"{variant}_tables.md").exists() and (out / "mini_tables.md").exists()
