@@ -9,6 +9,7 @@ import argparse
 import contextlib
 import json
 import logging
+import signal
 import sys
 import threading
 import tomllib
@@ -145,12 +146,19 @@ def _validate_experiment(data: dict[str, Any], path: str) -> Any:
     return experiment
 
 
+def _raise_system_exit(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
 @contextlib.contextmanager
 def _stack_client(settings: Settings, actors: int) -> Iterator[Any]:
     """A client of the running stack (``ZENRL_API_URL`` + token), else of an embedded one."""
     from services.common.api_client import ApiClient
     from services.launcher import Stack
 
+    # SIGTERM (a timeout, a supervisor) must unwind through ``finally`` and stop the embedded
+    # stack's processes, which run in their own sessions and would otherwise be left behind.
+    signal.signal(signal.SIGTERM, _raise_system_exit)
     client = ApiClient(settings.base_url, settings.api_token)
     stack = None
     if not (settings.api_token and client.healthy()):
