@@ -10,13 +10,13 @@ import pytest
 
 from shared.evaluation import evaluate, run_episode
 from shared.tasks import get_task
+from shared.tasks.base import RandomController
 from shared.tasks.emitter import ENV_ID
 from shared.tasks.emitter.env import heading_changes, move_platform
 from shared.tasks.emitter.localizer import LocalizerState
 from shared.tasks.emitter.planners import (
     MyopicController,
     PlannerModel,
-    RandomController,
     RolloutController,
     myopic_action,
     rollout_action,

@@ -21,6 +21,19 @@ class Controller(Protocol):
 ControllerFactory = Callable[[gym.Env], Controller]
 
 
+class RandomController:
+    """Uniformly random actions of a discrete action space: the floor any policy should clear."""
+
+    def __init__(self, env: gym.Env) -> None:
+        self._n = int(env.action_space.n)  # type: ignore[attr-defined]
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs: Any, rng: np.random.Generator) -> int:
+        return int(rng.integers(self._n))
+
+
 @dataclass(frozen=True)
 class Outcome:
     label: str  # e.g. "goal", "timeout", "fell"

@@ -8,7 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from shared.tasks.base import Outcome, TaskSpec
+from shared.tasks.base import Outcome, RandomController, TaskSpec
 
 
 class PoleAngleController:
@@ -25,19 +25,6 @@ class PoleAngleController:
     def act(self, obs: Any, rng: np.random.Generator) -> int:
         theta, theta_dot = float(obs[2]), float(obs[3])
         return 1 if theta + 0.5 * theta_dot > 0.0 else 0
-
-
-class RandomController:
-    """Uniformly random pushes: the floor of what any policy should achieve."""
-
-    def __init__(self, env: gym.Env) -> None:
-        self._n = int(env.action_space.n)  # type: ignore[attr-defined]
-
-    def reset(self) -> None:
-        pass
-
-    def act(self, obs: Any, rng: np.random.Generator) -> int:
-        return int(rng.integers(self._n))
 
 
 def make_cartpole(**kwargs: Any) -> gym.Env:

@@ -14,13 +14,9 @@ from typing import Any
 
 import gymnasium as gym
 
-from shared.tasks.base import Outcome, TaskSpec
+from shared.tasks.base import Outcome, RandomController, TaskSpec
 from shared.tasks.emitter.env import ENV_ID, MAX_EPISODE_STEPS, EmitterEnv
-from shared.tasks.emitter.planners import (
-    MyopicController,
-    RandomController,
-    RolloutController,
-)
+from shared.tasks.emitter.planners import MyopicController, RolloutController
 
 
 def register_env() -> None:

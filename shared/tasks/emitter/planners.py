@@ -280,16 +280,3 @@ class RolloutController:
             self.branch_depth,
             self._base,
         )
-
-
-class RandomController:
-    """Uniformly random turns: the floor any policy should clear."""
-
-    def __init__(self, env: gym.Env) -> None:
-        self._n = int(env.action_space.n)  # type: ignore[attr-defined]
-
-    def reset(self) -> None:
-        pass
-
-    def act(self, obs: Any, rng: np.random.Generator) -> int:
-        return int(rng.integers(self._n))
