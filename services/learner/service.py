@@ -94,6 +94,7 @@ class JobLearner:
         self.recent: collections.OrderedDict[int, Weights] = collections.OrderedDict()
         self.stop_reason = ""
         self.final_version: int | None = None
+        self.final_evaluated = False  # the evaluator's final match for this job has arrived
         self._restore()
         self.data = Inbox(options.inbox_capacity)
         self.side = Inbox(256)  # control and evaluations: never behind bulk data
@@ -243,7 +244,6 @@ class JobLearner:
     # -- the loop ---------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
         job = self.job_id
-        self.final_evaluated = False
         member = self.bus.declare_alive(keys.job_member(job, "learner", self.options.learner_id))
         self.weights_pub = self.bus.publisher(keys.weights(job), qos.WEIGHTS)
         self.status_pub = self.bus.publisher(keys.status(job), qos.REPORTS)
