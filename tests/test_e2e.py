@@ -84,7 +84,8 @@ def test_job_through_the_api(stack, client):
 
 
 def test_sigkilled_actor_is_gone_within_5s_and_job_finishes(stack, client):
-    job = client.submit(small_job(env_steps=20_000))
+    # Long enough that both actors are on it before it ends (20k steps took 4 s on an idle box).
+    job = client.submit(small_job(env_steps=60_000))
     wait_for(lambda: len(client.job(job["id"])["actors_alive"]) == 2, 60, "two actors")
     wait_for(lambda: client.job(job["id"])["env_steps"] > 2000, 120, "progress")
     stack.kill("actor-1")
@@ -98,7 +99,7 @@ def test_sigkilled_actor_is_gone_within_5s_and_job_finishes(stack, client):
 
 
 def test_hung_actor_is_declared_gone_within_3s_and_rejoins(stack, client):
-    job = client.submit(small_job(env_steps=20_000))
+    job = client.submit(small_job(env_steps=60_000))
     wait_for(lambda: len(client.job(job["id"])["actors_alive"]) == 2, 60, "two actors")
     wait_for(lambda: client.job(job["id"])["env_steps"] > 2000, 120, "progress")
     hung = stack.processes["actor-2"]

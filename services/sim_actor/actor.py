@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 import uuid
 import zlib
 from dataclasses import dataclass
@@ -147,7 +148,9 @@ class _JobRun:
         newer = self.follower.poll()
         if not newer and self.quota is not None and self.rows_at_version >= self.quota:
             self._ship()
-            newer = self.follower.wait_newer(self.actor.options.sync_wait_s)
+            newer = self._wait_for_next_version()
+            if self.events.finished:
+                return  # the job ended while waiting: the loop leaves at its next check
             if not newer:
                 newer = self.follower.fetch(0.5)
             if not newer:
@@ -155,6 +158,18 @@ class _JobRun:
         if newer:
             self._ship()  # a batch never mixes versions across a switch it cannot see
             self._install_weights()
+
+    def _wait_for_next_version(self) -> bool:
+        """Wait up to ``sync_wait_s`` for newer weights, in short slices so that the end of the
+        job (no newer weights will ever come) is noticed at once, not after the whole wait."""
+        deadline = time.monotonic() + self.actor.options.sync_wait_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            if self.follower.wait_newer(min(0.2, remaining)):
+                return True
+            self.events.poll()
+            if self.events.finished:
+                return False
+        return False
 
     def loop(self, stop: threading.Event) -> None:
         obs, _ = self.env.reset(seed=self.env_seed)
