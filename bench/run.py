@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-BENCHMARKS = ("ingest", "weights", "ppo", "emitter_env")
+BENCHMARKS = ("ingest", "weights", "ppo", "emitter_env", "sonar_env", "q_table_deltas")
 DEFAULT_OUT = Path(__file__).resolve().parent / "results.json"
 
 
@@ -84,14 +84,15 @@ def _fmt(value: Any, unit: str = "") -> str:
     return f"{text} {unit}".rstrip()
 
 
-def emitter_env_one_core(seconds: float) -> dict[str, Any]:
-    """zenrl/Emitter-v0 steps/s with random actions in a fresh process pinned to one core
-    (BLAS threads 1), so that the figure is per core whatever else this process holds."""
+def env_one_core(seconds: float, env_id: str, target: int | None) -> dict[str, Any]:
+    """An env's steps/s with random actions in a fresh process pinned to one core (BLAS
+    threads 1), so that the figure is per core whatever else this process holds."""
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    command = [sys.executable, "-m", "bench.emitter_env", "--seconds", str(seconds), "--cpu", "0"]
+    command = [sys.executable, "-m", "bench.env_speed", "--env", env_id,
+               "--seconds", str(seconds), "--cpu", "0"]  # fmt: skip
     out = subprocess.run(command, env=env, capture_output=True, text=True, check=True).stdout
     result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
-    result["target_steps_per_s"] = 3000
+    result["target_steps_per_s"] = target
     return result
 
 
@@ -118,6 +119,22 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
             ("zenrl/Emitter-v0, one core", "steps/s, random actions (target >= 3000)",
              _fmt(emitter["steps_per_s"], "steps/s"))
         )  # fmt: skip
+    sonar = results["benchmarks"].get("sonar_env")
+    if sonar:
+        rows.append(
+            ("zenrl/SonarNav-v0, one core", "steps/s, random actions (pybullet rays)",
+             _fmt(sonar["steps_per_s"], "steps/s"))
+        )  # fmt: skip
+    deltas = results["benchmarks"].get("q_table_deltas")
+    if deltas:
+        name = f"replay-Q table over {deltas['episodes']} episodes"
+        rows += [
+            (name, "delta per update, mean / p95", f"{_fmt(deltas['delta_bytes']['mean'])} / "
+             f"{_fmt(deltas['delta_bytes']['p95'], 'B')}"),
+            (name, "full snapshot at the end", _fmt(float(deltas["final_snapshot_bytes"]), "B")),
+            (name, "dense float32 table", _fmt(float(deltas["dense_table_bytes"]), "B")),
+            (name, "mean delta / dense", _fmt(deltas["delta_over_dense"])),
+        ]  # fmt: skip
     for key in sorted(k for k in results["benchmarks"] if k.startswith("weights")):
         weights = results["benchmarks"][key]
         name = f"weights 1 MiB -> {weights['actors']} actors"
@@ -179,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     shm = args.shm == "on"
 
-    from bench import ingest, ppo_wallclock, weights_broadcast
+    from bench import ingest, ppo_wallclock, q_table_deltas, weights_broadcast
 
     command = shlex.join(getattr(sys, "orig_argv", [sys.executable, *sys.argv]))
     started = time.monotonic()
@@ -209,7 +226,13 @@ def main(argv: list[str] | None = None) -> int:
     if "ppo" in args.only:
         timed("ppo", ppo_wallclock.run, quick=args.quick, torch_threads=args.torch_threads)
     if "emitter_env" in args.only:
-        timed("emitter_env", emitter_env_one_core, seconds=3.0 if args.quick else 10.0)
+        timed("emitter_env", env_one_core, seconds=3.0 if args.quick else 10.0,
+              env_id="zenrl/Emitter-v0", target=3000)  # fmt: skip
+    if "sonar_env" in args.only:
+        timed("sonar_env", env_one_core, seconds=3.0 if args.quick else 10.0,
+              env_id="zenrl/SonarNav-v0", target=None)  # fmt: skip
+    if "q_table_deltas" in args.only:
+        timed("q_table_deltas", q_table_deltas.run, episodes=50 if args.quick else 300)
     results["duration_s"] = time.monotonic() - started
     results["machine"]["load_average_at_end"] = list(os.getloadavg())
 

@@ -214,17 +214,12 @@ def cmd_train(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def _parse_set(items: list[str]) -> dict[str, Any]:
-    """``path=value`` pairs, the value in TOML syntax (``budget.env_steps=40000``)."""
-    values = {}
-    for item in items:
-        path, sep, raw = item.partition("=")
-        if not sep:
-            raise SystemExit(f"zenrl: --set {item!r} is not PATH=VALUE")
-        try:
-            values[path.strip()] = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
-            values[path.strip()] = raw  # a bare string
-    return values
+    from shared.sweep import parse_set_items
+
+    try:
+        return parse_set_items(items)
+    except ValueError as exc:
+        raise SystemExit(f"zenrl: {exc}") from None
 
 
 def cmd_sweep(args: argparse.Namespace, settings: Settings) -> int:
@@ -298,11 +293,13 @@ def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def cmd_figures(args: argparse.Namespace, settings: Settings) -> int:
-    if args.task != "emitter":
-        raise SystemExit(f"zenrl: no figures for task {args.task!r} (known: emitter)")
-    from services.evaluator.emitter_figures import main as emitter_figures
-
-    return int(emitter_figures(args.rest) or 0)
+    if args.task == "emitter":
+        from services.evaluator.emitter_figures import main as figures
+    elif args.task == "sonar_nav":
+        from services.evaluator.sonar_figures import main as figures
+    else:
+        raise SystemExit(f"zenrl: no figures for task {args.task!r} (known: emitter, sonar_nav)")
+    return int(figures(args.rest) or 0)
 
 
 def build_parser() -> argparse.ArgumentParser:

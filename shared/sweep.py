@@ -65,6 +65,20 @@ def set_path(table: dict[str, Any], dotted: str, value: Any) -> None:
     table[last] = copy.deepcopy(value)
 
 
+def parse_set_items(items: list[str]) -> dict[str, Any]:
+    """``path=value`` pairs, the value in TOML syntax (``budget.env_steps=40000``)."""
+    values = {}
+    for item in items:
+        path, sep, raw = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r} is not PATH=VALUE")
+        try:
+            values[path.strip()] = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            values[path.strip()] = raw  # a bare string
+    return values
+
+
 def load_sweep(path: str | Path) -> tuple[Sweep, dict[str, Any]]:
     """The sweep and its base experiment (as a raw table, validated per run later)."""
     path = Path(path)

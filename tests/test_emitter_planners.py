@@ -178,7 +178,7 @@ def test_steering_mismatch_study_and_figures_smoke(tmp_path):
 
 
 def test_env_benchmark_smoke():
-    from bench.emitter_env import measure_env_steps_per_second
+    from bench.env_speed import measure_env_steps_per_second
 
     result = measure_env_steps_per_second(seconds=0.2, warmup_steps=10)
     assert result["steps"] > 0 and result["steps_per_s"] > 0

@@ -10,13 +10,18 @@ from shared.bus import keys
 from shared.bus.codec import DecodeError
 from shared.bus.inbox import Inbox
 from shared.bus.interface import Bus, BusTimeout
-from shared.bus.messages import Weights, decode_message
+from shared.bus.messages import Weights, WeightsDelta, decode_message
+from shared.policies.loading import DELTA_FAMILIES
 
 log = logging.getLogger(__name__)
 
 
 class WeightsFollower:
-    """Holds the newest weights seen for one job; never goes back to an older version."""
+    """Holds the newest weights seen for one job; never goes back to an older version.
+
+    A :class:`WeightsDelta` is applied when it starts from the version held; a delta from any
+    other version means one was missed, and the follower queries the full latest version.
+    """
 
     def __init__(self, bus: Bus, job_id: str, drops: DropCounter, capacity: int = 8) -> None:
         self.job_id = job_id
@@ -24,22 +29,49 @@ class WeightsFollower:
         self._bus = bus
         self._drops = drops
         self._inbox = Inbox(capacity)
+        self._missed_delta = False
         self._handle = bus.subscribe(keys.weights(job_id), self._inbox.offer)
 
     def _consider(self, payload: bytes) -> bool:
         try:
-            weights = decode_message(payload, expected=Weights)
+            message = decode_message(payload, expected=(Weights, WeightsDelta))
         except DecodeError as exc:
             self._drops.add(exc.reason)
             log.warning("dropped weights: %s", exc)
             return False
-        if weights.job_id != self.job_id:
+        if message.job_id != self.job_id:
             self._drops.add("foreign")
             return False
-        if self.current is not None and weights.version <= self.current.version:
+        if self.current is not None and message.version <= self.current.version:
             return False
+        if isinstance(message, WeightsDelta):
+            weights = self._apply(message)
+            if weights is None:
+                return False
+        else:
+            weights = message
         self.current = weights
         return True
+
+    def _apply(self, delta: WeightsDelta) -> Weights | None:
+        current = self.current
+        if current is None or current.version != delta.base_version:
+            self._missed_delta = True  # the full version comes from the queryable
+            return None
+        applier = DELTA_FAMILIES.get(str(current.meta.get("family")))
+        try:
+            if applier is None:
+                raise ValueError(f"family {current.meta.get('family')!r} takes no deltas")
+            params = applier(current.params, delta.params, delta.meta)
+        except (ValueError, KeyError, TypeError) as exc:
+            self._drops.add("delta")
+            log.warning("dropped a weights delta: %s", exc)
+            self._missed_delta = True
+            return None
+        return Weights(
+            job_id=delta.job_id, learner_id=delta.learner_id, seq=delta.seq,
+            version=delta.version, params=params, meta=delta.meta,
+        )  # fmt: skip
 
     def poll(self) -> bool:
         """Take any pushed weights; True if a newer version is now current."""
@@ -50,6 +82,9 @@ class WeightsFollower:
             # Only the newest version matters: an overflowed older version is harmless.
             self._drops.add("overflow", self._inbox.overflow)
             self._inbox.overflow = 0
+        if self._missed_delta:
+            self._missed_delta = False
+            newer = self.fetch(0.5) or newer
         return newer
 
     def wait_newer(self, timeout: float) -> bool:

@@ -16,7 +16,6 @@ Plots need matplotlib (imported only when plotting).
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import sys
@@ -26,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from services.evaluator.figure_files import pyplot, write_csv
 from shared.evaluation import ci95_half_width, run_episode
 from shared.tasks.base import Controller, ControllerFactory
 from shared.tasks.emitter import EMITTER
@@ -66,30 +66,10 @@ def steering_mismatch_study(
     return rows
 
 
-def write_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
-    with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-
-
-def _pyplot() -> Any:
-    try:
-        import matplotlib
-    except ImportError:
-        raise SystemExit(
-            "emitter_figures: plotting needs matplotlib (pip install matplotlib)"
-        ) from None
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_mismatch(
     rows: Sequence[Mapping[str, Any]], path: Path, true_limit_deg: float = 20.0
 ) -> None:
-    plt = _pyplot()
+    plt = pyplot()
     limits = [row["believed_limit_deg"] for row in rows]
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     ax.errorbar(
@@ -149,7 +129,7 @@ def plot_trajectories(
     seed: int = 0,
 ) -> list[dict[str, Any]]:
     """Figs. 8-9: every policy's platform path for each target, one panel per target."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(targets), figsize=(4.2 * len(targets), 6.0), squeeze=False)
     summary = []
     angle = np.linspace(0.0, 2.0 * math.pi, 100)

@@ -15,21 +15,48 @@ import gymnasium as gym
 from pydantic import ValidationError
 
 from shared.experiment import Experiment
+from shared.tasks import TaskSpec, get_task
+
+
+@dataclass(frozen=True)
+class TaskContext:
+    """What some learners need beyond the spaces: the task (its discrete state, its teacher),
+    the experiment's task arguments and seed (to record the teacher's lessons)."""
+
+    task: TaskSpec
+    task_args: dict[str, Any]
+    seed: int
 
 
 @dataclass(frozen=True)
 class AlgorithmEntry:
     config_type: type
-    build: Callable[[Any, gym.Space, gym.Space], Any]
+    build: Callable[[Any, gym.Space, gym.Space, TaskContext], Any]
 
 
 def _ppo() -> AlgorithmEntry:
     from services.learner.algorithms.ppo import PPO, PPOConfig
 
-    return AlgorithmEntry(PPOConfig, PPO)
+    return AlgorithmEntry(PPOConfig, lambda config, obs, act, context: PPO(config, obs, act))
 
 
-ALGORITHMS: dict[str, Callable[[], AlgorithmEntry]] = {"ppo": _ppo}
+def _replay_q() -> AlgorithmEntry:
+    from services.learner.algorithms.replay_q import ReplayQConfig, build_replay_q
+
+    return AlgorithmEntry(ReplayQConfig, build_replay_q)
+
+
+def _neural_q() -> AlgorithmEntry:
+    from services.learner.algorithms.neural_q import NeuralQConfig, build_neural_q
+
+    return AlgorithmEntry(NeuralQConfig, build_neural_q)
+
+
+ALGORITHMS: dict[str, Callable[[], AlgorithmEntry]] = {
+    "ppo": _ppo,
+    "replay_q": _replay_q,
+    "neural_q": _neural_q,
+}
 
 
 def validate_algorithm(name: str, config: dict[str, Any], seed: int = 0) -> Any:
@@ -60,7 +87,8 @@ def algorithm_config(experiment: Experiment) -> Any:
 
 def build_algorithm(experiment: Experiment, obs_space: gym.Space, action_space: gym.Space) -> Any:
     entry = ALGORITHMS[experiment.algorithm.name]()
-    return entry.build(algorithm_config(experiment), obs_space, action_space)
+    context = TaskContext(get_task(experiment.task), dict(experiment.task_args), experiment.seed)
+    return entry.build(algorithm_config(experiment), obs_space, action_space, context)
 
 
 def _fields(config_type: type) -> set[str]:

@@ -32,6 +32,7 @@ from shared.bus.messages import (
     RolloutBatch,
     TransitionBatch,
     Weights,
+    WeightsDelta,
     decode_message,
     encode_message,
 )
@@ -95,6 +96,7 @@ class JobLearner:
         self.stop_reason = ""
         self.final_version: int | None = None
         self.final_evaluated = False  # the evaluator's final match for this job has arrived
+        self.pushed_version: int | None = None  # last version pushed (a delta's base)
         self._restore()
         self.data = Inbox(options.inbox_capacity)
         self.side = Inbox(256)  # control and evaluations: never behind bulk data
@@ -152,9 +154,25 @@ class JobLearner:
         self.recent[weights.version] = weights
         while len(self.recent) > self.options.weights_ring:
             self.recent.popitem(last=False)
-        self.latest_payload = encode_message(weights)
+        self.latest_payload = encode_message(weights)  # the queryable always serves it whole
         self.checkpoints.record_version(self.version)
-        self.weights_pub.put(self.latest_payload)
+        self.weights_pub.put(self._push_payload(weights))
+
+    def _push_payload(self, weights: Weights) -> bytes:
+        """Whole weights, or for a learner with ``take_delta`` (a large table) only the rows
+        that changed since the version pushed before; the first push is always whole."""
+        take_delta = getattr(self.algorithm, "take_delta", None)
+        if take_delta is None:
+            return self.latest_payload
+        delta_params = take_delta()
+        base, self.pushed_version = self.pushed_version, weights.version
+        if base is None:
+            return self.latest_payload
+        delta = WeightsDelta(
+            job_id=weights.job_id, learner_id=weights.learner_id, seq=weights.seq,
+            version=weights.version, base_version=base, params=delta_params, meta=weights.meta,
+        )  # fmt: skip
+        return encode_message(delta)
 
     def _publish_status(self, state: str, message: str = "") -> None:
         dropped = self.drops.as_dict()

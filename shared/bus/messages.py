@@ -279,24 +279,12 @@ class Weights:
             "learner_id": self.learner_id,
             "seq": self.seq,
             "version": self.version,
-            "params": {k: encode_array(v) for k, v in self.params.items()},
-            "meta": self.meta,
-            "sha256": self.sha256 or arrays_digest(self.params),
+            **_params_to_map(self.params, self.meta, self.sha256),
         }
 
     @classmethod
     def from_map(cls, obj: Mapping[str, Any]) -> Weights:
-        params = {
-            str(k): decode_array(v, f"params.{k}") for k, v in _require(obj, "params", dict).items()
-        }
-        meta = _require(obj, "meta", dict)
-        _check_json_like(meta, "meta")
-        sha = _require(obj, "sha256", str)
-        if arrays_digest(params) != sha:
-            raise DecodeError("checksum", "weights sha256 does not match the arrays")
-        for name, arr in params.items():
-            if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
-                raise DecodeError("nonfinite", f"param {name} holds NaN or inf")
+        params, meta, sha = _params_from_map(obj)
         return cls(
             job_id=_require(obj, "job_id", str),
             learner_id=_require(obj, "learner_id", str),
@@ -306,6 +294,77 @@ class Weights:
             meta=meta,
             sha256=sha,
         )
+
+
+@dataclass(frozen=True)
+class WeightsDelta:
+    """What changed from ``base_version`` to ``version``: the rows of a large table that moved.
+
+    Sent on the same key as :class:`Weights`, in order. A follower holding exactly
+    ``base_version`` applies it (the policy family says how); any other follower has missed a
+    version and queries the full :class:`Weights` of the latest version instead.
+    """
+
+    kind: ClassVar[str] = "weights_delta"
+    job_id: str
+    learner_id: str
+    seq: int
+    version: int
+    base_version: int
+    params: dict[str, np.ndarray]
+    meta: dict[str, Any]  # the full meta of ``version`` (small); params are the delta only
+    sha256: str = ""
+
+    def to_map(self) -> dict[str, Any]:
+        return {
+            "job_id": self.job_id,
+            "learner_id": self.learner_id,
+            "seq": self.seq,
+            "version": self.version,
+            "base_version": self.base_version,
+            **_params_to_map(self.params, self.meta, self.sha256),
+        }
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> WeightsDelta:
+        params, meta, sha = _params_from_map(obj)
+        version = _require(obj, "version", int)
+        base_version = _require(obj, "base_version", int)
+        if base_version >= version:
+            raise DecodeError("schema", f"base_version {base_version} is not before {version}")
+        return cls(
+            job_id=_require(obj, "job_id", str),
+            learner_id=_require(obj, "learner_id", str),
+            seq=_require(obj, "seq", int),
+            version=version,
+            base_version=base_version,
+            params=params,
+            meta=meta,
+            sha256=sha,
+        )
+
+
+def _params_to_map(params: dict[str, np.ndarray], meta: dict[str, Any], sha: str) -> dict:
+    return {
+        "params": {k: encode_array(v) for k, v in params.items()},
+        "meta": meta,
+        "sha256": sha or arrays_digest(params),
+    }
+
+
+def _params_from_map(obj: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], dict, str]:
+    params = {
+        str(k): decode_array(v, f"params.{k}") for k, v in _require(obj, "params", dict).items()
+    }
+    meta = _require(obj, "meta", dict)
+    _check_json_like(meta, "meta")
+    sha = _require(obj, "sha256", str)
+    if arrays_digest(params) != sha:
+        raise DecodeError("checksum", "weights sha256 does not match the arrays")
+    for name, arr in params.items():
+        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+            raise DecodeError("nonfinite", f"param {name} holds NaN or inf")
+    return params, meta, sha
 
 
 @dataclass(frozen=True)
@@ -514,6 +573,7 @@ Message = (
     | RolloutBatch
     | EpisodeSummary
     | Weights
+    | WeightsDelta
     | JobSpec
     | Control
     | LearnerStatus
@@ -527,6 +587,7 @@ MESSAGE_TYPES: dict[str, Any] = {
         RolloutBatch,
         EpisodeSummary,
         Weights,
+        WeightsDelta,
         JobSpec,
         Control,
         LearnerStatus,

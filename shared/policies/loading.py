@@ -15,6 +15,8 @@ import numpy as np
 
 from shared.bus.messages import Weights, decode_message
 from shared.policies.mlp import MlpPolicy
+from shared.policies.mlp_q import MlpQPolicy
+from shared.policies.q_table import QTablePolicy, apply_delta
 
 
 class Policy(Protocol):
@@ -29,6 +31,17 @@ PolicyBuilder = Callable[[Mapping[str, np.ndarray], Mapping[str, Any]], Policy]
 
 POLICY_FAMILIES: dict[str, PolicyBuilder] = {
     "mlp": MlpPolicy.from_weights,
+    "mlp_q": MlpQPolicy.from_weights,
+    "q_table": QTablePolicy.from_weights,
+}
+
+DeltaApplier = Callable[
+    [Mapping[str, np.ndarray], Mapping[str, np.ndarray], Mapping[str, Any]], dict[str, np.ndarray]
+]
+
+# Families whose learners publish WeightsDelta messages, and how a delta becomes a snapshot.
+DELTA_FAMILIES: dict[str, DeltaApplier] = {
+    "q_table": apply_delta,
 }
 
 

@@ -41,6 +41,15 @@ class Outcome:
 
 
 @dataclass(frozen=True)
+class DiscreteState:
+    """How a tabular learner sees a task: ``index`` maps a batch of observations [n, ...] to
+    state numbers int64 [n] in ``[0, n_states)``."""
+
+    n_states: int
+    index: Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
 class TaskSpec:
     """A task zenrl can train and evaluate on."""
 
@@ -50,6 +59,10 @@ class TaskSpec:
     # Judges a finished episode from its last step; the default says success = not terminated.
     judge: Callable[[bool, bool, Mapping[str, Any], float], Outcome] | None = None
     description: str = ""
+    # For tabular learners (replay Q): the task's own discretisation of its observations.
+    discrete_state: DiscreteState | None = None
+    # The hand-crafted controller whose runs are recorded as lessons for learners with a teacher.
+    teacher: str | None = None
 
     def outcome(
         self, terminated: bool, truncated: bool, info: Mapping[str, Any], episode_return: float

@@ -1,4 +1,4 @@
-"""``python -m bench.emitter_env``: ``zenrl/Emitter-v0`` steps per second on one core.
+"""``python -m bench.env_speed [--env ID]``: a zenrl env's steps per second on one core.
 
 Random actions through ``gym.make`` (so the registration's wrappers are timed too), episodes
 reset as they end; no torch. Run as a script, the module pins numpy's BLAS/OpenMP pools to one
@@ -23,14 +23,18 @@ import numpy as np
 
 
 def measure_env_steps_per_second(
-    seconds: float = 5.0, seed: int = 0, warmup_steps: int = 500, **env_kwargs: Any
+    seconds: float = 5.0,
+    seed: int = 0,
+    warmup_steps: int = 500,
+    env_id: str = "zenrl/Emitter-v0",
+    **env_kwargs: Any,
 ) -> dict[str, Any]:
     """Step the env with uniformly random actions for ``seconds``; steps/s and episode counts."""
     import gymnasium as gym
 
-    from shared.tasks.emitter import ENV_ID
+    import shared.tasks  # noqa: F401  (registers every zenrl env id)
 
-    env = gym.make(ENV_ID, **env_kwargs)
+    env = gym.make(env_id, **env_kwargs)
     rng = np.random.default_rng(seed)
     n_actions = int(env.action_space.n)  # type: ignore[attr-defined]
     actions = rng.integers(n_actions, size=65_536)
@@ -40,7 +44,7 @@ def measure_env_steps_per_second(
         if terminated or truncated:
             env.reset()
     env.reset(seed=seed + 1)
-    steps = episodes = localized = 0
+    steps = episodes = terminated_episodes = 0
     start = time.perf_counter()
     deadline = start + seconds
     while True:
@@ -49,7 +53,7 @@ def measure_env_steps_per_second(
             steps += 1
             if terminated or truncated:
                 episodes += 1
-                localized += bool(terminated)
+                terminated_episodes += bool(terminated)
                 env.reset()
         now = time.perf_counter()
         if now >= deadline:
@@ -57,14 +61,14 @@ def measure_env_steps_per_second(
     elapsed = now - start
     env.close()
     return {
-        "env": ENV_ID,
+        "env": env_id,
         "policy": "random",
         "steps": steps,
         "seconds": round(elapsed, 3),
         "steps_per_s": round(steps / elapsed, 1),
         "us_per_step": round(1e6 * elapsed / steps, 2),
         "episodes": episodes,
-        "localized_episodes": localized,
+        "terminated_episodes": terminated_episodes,
         "omp_threads": os.environ.get("OMP_NUM_THREADS"),
         "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
     }
@@ -72,6 +76,7 @@ def measure_env_steps_per_second(
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--env", default="zenrl/Emitter-v0")
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cpu", type=int, default=None, help="pin to this CPU (default: one)")
@@ -79,7 +84,11 @@ def main(argv: list[str] | None = None) -> int:
     if hasattr(os, "sched_setaffinity"):
         cpu = args.cpu if args.cpu is not None else min(os.sched_getaffinity(0))
         os.sched_setaffinity(0, {cpu})
-    print(json.dumps(measure_env_steps_per_second(args.seconds, args.seed), sort_keys=True))
+    print(
+        json.dumps(
+            measure_env_steps_per_second(args.seconds, args.seed, env_id=args.env), sort_keys=True
+        )
+    )
     return 0
 
 

@@ -1,0 +1,81 @@
+"""``python -m bench.q_table_deltas [--episodes N]``: bytes the replay-Q learner puts on the bus.
+
+Trains the sonar navigation replay-Q learner (``experiments/sonar_nav_q_teacher.toml``'s
+algorithm section) on exploring episodes in this process and, after every update, encodes
+what the learner service would send: the pushed :class:`WeightsDelta` (rows changed since the
+last version) and the :class:`Weights` snapshot the queryable serves (every written row). Both
+are the exact wire bytes (msgpack, with checksum); the dense float32 table is what a naive
+learner would publish instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+EXPERIMENT = Path(__file__).resolve().parent.parent / "experiments" / "sonar_nav_q_teacher.toml"
+
+
+def run(episodes: int = 300, seed: int = 0) -> dict[str, Any]:
+    from services.evaluator.phases import build_learner, train_episode
+    from shared.bus.messages import Weights, WeightsDelta, encode_message
+    from shared.tasks import get_task
+
+    with EXPERIMENT.open("rb") as handle:
+        experiment = tomllib.load(handle)
+    task = get_task("sonar_nav")
+    env = task.make_env()
+    learner = build_learner(task, {}, "replay_q", experiment["algorithm"]["config"], seed,
+                            env.observation_space, env.action_space)  # fmt: skip
+    learner.take_delta()  # version 0 is pushed whole
+    delta_bytes, snapshot_bytes, delta_rows = [], [], []
+    seeds = np.random.SeedSequence(seed).generate_state(episodes)
+    try:
+        for i in range(episodes):
+            train_episode(task, env, learner, int(seeds[i]), i)
+            params, meta = learner.get_variables()
+            delta = learner.take_delta()
+            delta_rows.append(len(delta["rows"]))
+            delta_bytes.append(len(encode_message(WeightsDelta(
+                job_id="bench", learner_id="bench", seq=i + 1, version=i + 1, base_version=i,
+                params=delta, meta=meta))))  # fmt: skip
+            snapshot_bytes.append(len(encode_message(Weights(
+                job_id="bench", learner_id="bench", seq=i + 1, version=i + 1, params=params,
+                meta=meta))))  # fmt: skip
+    finally:
+        env.close()
+    dense = learner.table.dense_nbytes()
+    return {
+        "experiment": str(EXPERIMENT.name),
+        "episodes": episodes,
+        "updates": learner.updates,
+        "delta_rows": {"mean": float(np.mean(delta_rows)), "max": int(np.max(delta_rows))},
+        "delta_bytes": {
+            "mean": float(np.mean(delta_bytes)),
+            "p95": float(np.percentile(delta_bytes, 95)),
+            "max": int(np.max(delta_bytes)),
+        },
+        "final_snapshot_bytes": snapshot_bytes[-1],
+        "final_rows_written": len(learner.table.written),
+        "dense_table_bytes": dense,
+        "delta_over_dense": float(np.mean(delta_bytes)) / dense,
+        "delta_over_snapshot": float(np.mean(delta_bytes)) / float(np.mean(snapshot_bytes)),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--episodes", type=int, default=300)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    print(json.dumps(run(args.episodes, args.seed), indent=2, sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,286 @@
+"""Replay Q-learning: the sparse table and its wire forms, the update maths, lessons, deltas."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pydantic
+import pytest
+
+from services.common.jobs import DropCounter
+from services.common.weights import WeightsFollower
+from services.learner.algorithms.replay_q import (
+    ReplayQ,
+    ReplayQConfig,
+    StateEpisode,
+    q_update,
+    replay_backward,
+)
+from shared.bus import keys, qos
+from shared.bus.codec import DecodeError
+from shared.bus.memory import InMemoryBus
+from shared.bus.messages import Weights, WeightsDelta, decode_message, encode_message
+from shared.lessons import Episode
+from shared.policies.q_table import (
+    SparseQTable,
+    apply_delta,
+    initial_q,
+    sigmoid_action_probs,
+)
+
+# A chain of 6 states: 0 is the start, 5 the goal; action 1 moves right, action 0 left.
+N, GOAL, GAMMA = 6, 5, 0.9
+
+
+def chain_index(obs: np.ndarray) -> np.ndarray:
+    return np.asarray(obs, np.float32).reshape(len(obs), -1)[:, 0].astype(np.int64)
+
+
+@dataclasses.dataclass
+class Batch:
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    episode_id: np.ndarray
+    step_index: np.ndarray
+    run_id: str = "run"
+
+
+def chain_episode(actions: list[int], episode_id: int = 0, start: int = 0) -> Batch:
+    obs, next_obs, rewards, terminated = [], [], [], []
+    s = start
+    for a in actions:
+        s2 = min(GOAL, s + 1) if a == 1 else max(0, s - 1)
+        obs.append([s])
+        next_obs.append([s2])
+        rewards.append(10.0 if s2 == GOAL else -1.0)
+        terminated.append(s2 == GOAL)
+        s = s2
+        if s == GOAL:
+            break
+    n = len(obs)
+    truncated = [False] * n
+    if not terminated[-1]:
+        truncated[-1] = True
+    return Batch(
+        np.asarray(obs, np.float32), np.asarray(actions[:n], np.int64),
+        np.asarray(rewards, np.float32), np.asarray(next_obs, np.float32),
+        np.asarray(terminated), np.asarray(truncated),
+        np.full(n, episode_id, np.int64), np.arange(n, dtype=np.int64),
+    )  # fmt: skip
+
+
+def make_learner(**config) -> ReplayQ:
+    cfg = ReplayQConfig(**{"gamma": GAMMA, "seed": 3, **config})
+    return ReplayQ(cfg, N, 2, chain_index, "chain")
+
+
+def test_initial_values_are_a_pure_function_of_seed_and_row():
+    rows = np.arange(1000)
+    a, b = initial_q(7, rows, 3), initial_q(7, rows, 3)
+    assert a.dtype == np.float32 and a.shape == (1000, 3)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, initial_q(8, rows, 3))
+    assert a.min() >= -1.0 and a.max() < 1.0
+    assert abs(float(a.mean())) < 0.05 and 0.3 < float(a.std()) < 0.7  # uniform(-1, 1): sd 0.577
+    np.testing.assert_array_equal(initial_q(7, rows[500:501], 3)[0], a[500])
+
+
+def test_snapshot_and_delta_reproduce_the_table():
+    table = SparseQTable(100, 3, init_seed=1)
+    table.set(5, 1, 2.5)
+    table.set(9, 0, -3.0)
+    snap = table.snapshot()
+    table.mark_published()
+    table.set(9, 2, 4.0)
+    table.set(50, 1, 1.0)
+    delta = table.delta()
+    assert delta["rows"].tolist() == [9, 50]
+    meta = {"n_states": 100, "n_actions": 3}
+    merged = apply_delta(snap, delta, meta)
+    other = SparseQTable(100, 3, init_seed=1)
+    other.load(merged)
+    for state in range(100):
+        np.testing.assert_allclose(other.row(state), table.row(state), rtol=1e-6)
+    with pytest.raises(ValueError, match="outside"):
+        apply_delta(snap, {"rows": np.array([100]), "values": np.zeros((1, 3))}, meta)
+    with pytest.raises(ValueError, match="NaN"):
+        other.merge({"rows": np.array([1]), "values": np.full((1, 3), np.nan)})
+
+
+def test_q_update_bootstraps_only_when_not_terminated():
+    table = SparseQTable(N, 2, init_seed=0)
+    table.set(2, 0, 4.0)
+    table.set(2, 1, 6.0)
+    table.set(1, 1, 0.0)
+    q_update(table, 1, 1, -1.0, 2, False, learning_rate=1.0, gamma=GAMMA)
+    assert table.row(1)[1] == pytest.approx(-1.0 + GAMMA * 6.0)
+    q_update(table, 1, 1, -1.0, 2, True, learning_rate=1.0, gamma=GAMMA)
+    assert table.row(1)[1] == pytest.approx(-1.0)
+
+
+def test_backward_replay_carries_the_goal_back_in_one_pass():
+    table = SparseQTable(N, 2, init_seed=0)
+    for s in range(N):
+        table.set(s, 0, 0.0)
+        table.set(s, 1, 0.0)
+    batch = chain_episode([1] * 5)
+    learner = make_learner()
+    episode = learner._to_states(batch.obs, batch.action, batch.reward, batch.next_obs,
+                                 batch.terminated)  # fmt: skip
+    replay_backward(table, episode, learning_rate=1.0, gamma=GAMMA)
+    exact = [10.0 * GAMMA ** (4 - s) - sum(GAMMA**k for k in range(4 - s)) for s in range(5)]
+    np.testing.assert_allclose([table.row(s)[1] for s in range(5)], exact, rtol=1e-9)
+
+
+def test_learner_finds_the_optimal_chain_policy_from_exploration():
+    learner = make_learner(epsilon_start=1.0, epsilon_decay=0.9, memory_episodes=10)
+    rng = np.random.default_rng(0)
+    for episode_id in range(60):
+        actions = [int(a) for a in rng.integers(0, 2, size=30)]
+        learner.observe(chain_episode(actions, episode_id))
+        assert learner.ready()
+        metrics = learner.update()
+    assert not learner.ready()
+    assert metrics["charts/epsilon"] == pytest.approx(0.02)  # at its floor
+    greedy = [learner.greedy_action(np.array([s], np.float32)) for s in range(GOAL)]
+    assert greedy == [1] * GOAL
+    # The values converge to the optimal Q of the deterministic chain.
+    optimal = [10.0 * GAMMA ** (4 - s) - sum(GAMMA**k for k in range(4 - s)) for s in range(5)]
+    np.testing.assert_allclose([learner.table.row(s)[1] for s in range(5)], optimal, atol=0.5)
+
+
+def test_an_episode_split_over_batches_is_reassembled_in_step_order():
+    learner = make_learner()
+    whole = chain_episode([1, 1, 0, 1, 1, 1, 1])
+    first = Batch(*(getattr(whole, f.name)[4:] if isinstance(getattr(whole, f.name), np.ndarray)
+                    else getattr(whole, f.name) for f in dataclasses.fields(Batch)))  # fmt: skip
+    second = Batch(*(getattr(whole, f.name)[:4] if isinstance(getattr(whole, f.name), np.ndarray)
+                     else getattr(whole, f.name) for f in dataclasses.fields(Batch)))  # fmt: skip
+    learner.observe(first)  # the end arrives first: the episode is complete only with both
+    assert learner.ready()  # ... but the ending row closes what it has
+    learner2 = make_learner()
+    learner2.observe(second)
+    assert not learner2.ready()
+    learner2.observe(first)
+    assert learner2.ready()
+    assert len(learner2._complete[0]) == len(whole.reward)
+    assert learner2._complete[0].state.tolist() == chain_index(whole.obs).tolist()
+
+
+def test_bad_batches_are_refused_whole():
+    learner = make_learner()
+    batch = chain_episode([1, 1])
+    batch.reward = np.array([np.nan, 1.0], np.float32)
+    with pytest.raises(ValueError, match="non-finite"):
+        learner.observe(batch)
+    batch = chain_episode([1, 1])
+    batch.action = np.array([0, 5])
+    with pytest.raises(ValueError, match="out of range"):
+        learner.observe(batch)
+    batch = chain_episode([1, 1])
+    batch.obs = np.array([[0], [99]], np.float32)
+    with pytest.raises(ValueError, match="states"):
+        learner.observe(batch)
+    assert not learner._partial and not learner.ready()
+
+
+def test_lessons_seed_the_table_before_learning():
+    lesson_batch = chain_episode([1] * 5)
+    lesson = Episode(lesson_batch.obs, lesson_batch.action, lesson_batch.reward.astype(float),
+                     lesson_batch.next_obs, lesson_batch.terminated,
+                     lesson_batch.truncated)  # fmt: skip
+    cfg = ReplayQConfig(gamma=GAMMA, lessons=1, lesson_replays=20, seed=3)
+    learner = ReplayQ(cfg, N, 2, chain_index, "chain", [lesson])
+    assert [learner.greedy_action(np.array([s], np.float32)) for s in range(GOAL)] == [1] * GOAL
+    assert learner.lessons and isinstance(learner.lessons[0], StateEpisode)
+
+
+def test_config_rejects_unknown_and_bad_values():
+    with pytest.raises((pydantic.ValidationError, TypeError)):
+        ReplayQConfig(learning_rat=0.1)  # type: ignore[call-arg]
+    with pytest.raises(pydantic.ValidationError):
+        ReplayQConfig(gamma=1.0)
+    with pytest.raises(pydantic.ValidationError):
+        ReplayQConfig(epsilon_start=1.5)
+
+
+def test_save_restore_round_trip_continues_identically():
+    a = make_learner(epsilon_start=1.0)
+    rng = np.random.default_rng(1)
+    for episode_id in range(5):
+        a.observe(chain_episode([int(x) for x in rng.integers(0, 2, 20)], episode_id))
+        a.update()
+    b = make_learner(epsilon_start=1.0)
+    b.restore(a.save())
+    follow_up = chain_episode([1, 0, 1, 1, 1, 1, 1], 99)
+    for learner in (a, b):
+        learner.observe(follow_up)
+        learner.update()
+    assert a.get_variables()[1] == b.get_variables()[1]
+    for key in ("rows", "values"):
+        np.testing.assert_array_equal(a.get_variables()[0][key], b.get_variables()[0][key])
+    with pytest.raises(ValueError, match="format"):
+        b.restore({"format": "other"})
+
+
+def test_sigmoid_rule_prefers_the_best_action_at_any_scale():
+    for scale in (1.0, 100.0):
+        probs = sigmoid_action_probs(np.array([1.0, 3.0, 0.0]) * scale, temperature=scale)
+        assert probs.argmax() == 1 and probs.sum() == pytest.approx(1.0)
+        assert probs[1] > probs[0] > probs[2]
+
+
+def _weights(version: int, params: dict, meta: dict) -> Weights:
+    return Weights(job_id="j", learner_id="l", seq=version, version=version, params=params,
+                   meta=meta)  # fmt: skip
+
+
+def test_delta_message_round_trip_and_validation():
+    delta = WeightsDelta(job_id="j", learner_id="l", seq=3, version=4, base_version=3,
+                         params={"rows": np.array([1, 2]), "values": np.zeros((2, 3), np.float32)},
+                         meta={"family": "q_table"})  # fmt: skip
+    back = decode_message(encode_message(delta), expected=WeightsDelta)
+    assert back.base_version == 3 and back.params["rows"].tolist() == [1, 2]
+    bad = dataclasses.replace(delta, base_version=4)
+    with pytest.raises(DecodeError):
+        decode_message(encode_message(bad))
+
+
+def test_follower_applies_deltas_and_recovers_from_a_missed_one():
+    bus = InMemoryBus()
+    meta = {"family": "q_table", "n_states": 100, "n_actions": 3}
+    table = SparseQTable(100, 3, init_seed=0)
+    table.set(1, 0, 1.0)
+    latest = {"payload": encode_message(_weights(0, table.snapshot(), meta))}
+    handle = bus.serve(keys.weights_latest("j"), lambda sel: [(keys.weights_latest("j"),
+                                                               latest["payload"])])  # fmt: skip
+    pub = bus.publisher(keys.weights("j"), qos.WEIGHTS)
+    drops = DropCounter()
+    follower = WeightsFollower(bus, "j", drops)
+    follower.require(2.0)
+    assert follower.current is not None and follower.current.version == 0
+
+    def push(version: int, base: int) -> None:
+        table.mark_published()
+        table.set(version + 10, 1, float(version))
+        delta = WeightsDelta(job_id="j", learner_id="l", seq=version, version=version,
+                             base_version=base, params=table.delta(), meta=meta)  # fmt: skip
+        latest["payload"] = encode_message(_weights(version, table.snapshot(), meta))
+        pub.put(encode_message(delta))
+
+    push(1, 0)
+    assert follower.poll() and follower.current.version == 1
+    assert follower.current.params["rows"].tolist() == [1, 11]
+    push(2, 1)
+    push(3, 2)
+    follower._inbox.drain()  # lose both deltas on the way
+    push(4, 3)  # starts from a version the follower never saw: it must query the whole table
+    assert follower.poll() and follower.current.version == 4
+    assert follower.current.params["rows"].tolist() == [1, 11, 12, 13, 14]
+    follower.close()
+    handle.close()
