@@ -8,7 +8,7 @@ UPLOT_VERSION := 1.6.32
 VENDOR := services/api/static/vendor
 SEEDS ?= 0 1 2
 
-.PHONY: demo test lint bench reproduce-cartpole up clean vendor tools
+.PHONY: demo test lint bench reproduce-cartpole reproduce-sonar up clean vendor tools
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -49,6 +49,17 @@ test: $(STAMP) vendor tools lint
 
 reproduce-cartpole: $(STAMP) vendor
 	$(PY) -m bench.reproduce_cartpole --seeds $(SEEDS)
+
+# The thesis's protocol (Tables 3-4, Figs. 16-18) for the four sonar learners, in the paper's
+# room, in random rooms, and with a person walking; docs/results/sonar_navigation.md reads it.
+SONAR_EXPERIMENTS = $(foreach e,q q_teacher neural neural_teacher,--experiment experiments/sonar_nav_$(e).toml)
+SONAR_OUT = docs/results/sonar_navigation
+reproduce-sonar: $(STAMP)
+	$(VENV)/bin/zenrl figures sonar_nav protocol $(SONAR_EXPERIMENTS) --tag paper --out $(SONAR_OUT)
+	$(VENV)/bin/zenrl figures sonar_nav protocol $(SONAR_EXPERIMENTS) --tag randomized \
+		--set task_args.randomize=true --out $(SONAR_OUT)
+	$(VENV)/bin/zenrl figures sonar_nav protocol $(SONAR_EXPERIMENTS) --tag person \
+		--set task_args.moving_obstacle=true --out $(SONAR_OUT)
 
 bench: $(STAMP) vendor
 	$(PY) -m pip install --quiet -e '.[dev,bench]'

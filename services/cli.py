@@ -239,7 +239,9 @@ def cmd_sweep(args: argparse.Namespace, settings: Settings) -> int:
 
 
 # -- evaluation without a stack ---------------------------------------------------------------
-def _evaluate_rows(task_name: str, policies: list[str], episodes: int, seed: int) -> list[Any]:
+def _evaluate_rows(
+    task_name: str, policies: list[str], episodes: int, seed: int, task_args: list[str]
+) -> list[Any]:
     from services.evaluator.contenders import PolicyNotFound, resolve_policy
     from shared.evaluation import match
     from shared.tasks import get_task
@@ -249,13 +251,13 @@ def _evaluate_rows(task_name: str, policies: list[str], episodes: int, seed: int
         contenders = {name: resolve_policy(task, name) for name in policies}
     except (KeyError, PolicyNotFound) as exc:
         raise SystemExit(f"zenrl: {exc.args[0]}") from None
-    return match(task, contenders, episodes, seed)
+    return match(task, contenders, episodes, seed, _parse_set(task_args))
 
 
 def cmd_eval(args: argparse.Namespace, settings: Settings) -> int:
     from services.common.report import format_table, row_json
 
-    [row] = _evaluate_rows(args.task, [args.policy], args.episodes, args.seed)
+    [row] = _evaluate_rows(args.task, [args.policy], args.episodes, args.seed, args.task_arg)
     result = row_json(args.task, row)
     print(format_table([result]), file=sys.stderr if args.json else sys.stdout)
     if args.json:
@@ -269,9 +271,8 @@ def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
     names = [p.strip() for p in args.policies.split(",") if p.strip()]
     if not names:
         raise SystemExit("zenrl: --policies needs at least one policy")
-    rows = [
-        row_json(args.task, r) for r in _evaluate_rows(args.task, names, args.episodes, args.seed)
-    ]
+    played = _evaluate_rows(args.task, names, args.episodes, args.seed, args.task_arg)
+    rows = [row_json(args.task, r) for r in played]
     print(format_table(rows), file=sys.stderr if args.json else sys.stdout)
     if args.trajectories:
         if args.task != "emitter":
@@ -344,6 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="controller name or checkpoint:PATH")
     p.add_argument("--episodes", type=int, default=25)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task-arg", action="append", default=[], help="KEY=VALUE env argument")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
     p = sub.add_parser("match", help="play policies on the same seeded episodes")
@@ -352,6 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectories", metavar="PNG", help="emitter: also plot Figs. 8-9 paths")
     p.add_argument("--episodes", type=int, default=25)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task-arg", action="append", default=[], help="KEY=VALUE env argument")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_match)
     return parser

@@ -7,12 +7,13 @@ so the learner that needs lessons records them itself from the experiment it was
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from shared.bus.messages import TransitionBatch
 from shared.tasks.base import TaskSpec
 
 
@@ -31,6 +32,48 @@ class Episode:
     def __len__(self) -> int:
         return int(self.reward.shape[0])
 
+    def as_batch(self, run_id: str, episode_id: int, policy_version: int = 0) -> TransitionBatch:
+        """The episode as the transition batch an actor would have sent for it."""
+        n = len(self)
+        return TransitionBatch(
+            job_id="local", actor_id="local", run_id=run_id, seq=episode_id,
+            obs=self.obs, action=self.action, reward=self.reward.astype(np.float32),
+            next_obs=self.next_obs, terminated=self.terminated, truncated=self.truncated,
+            episode_id=np.full(n, episode_id, np.int64), step_index=np.arange(n, dtype=np.int64),
+            policy_version=np.full(n, policy_version, np.int64),
+        )  # fmt: skip
+
+
+def play_episode(
+    task: TaskSpec, env: Any, act: Callable[[Any, np.random.Generator], Any], seed: int
+) -> Episode:
+    """One episode from ``env.reset(seed=seed)``; ``act(obs, rng)`` picks each action."""
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    columns: tuple[list, ...] = ([], [], [], [], [], [])
+    total = 0.0
+    info: dict[str, Any] = {}
+    while True:
+        action = act(obs, rng)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        for column, value in zip(columns, (obs, action, reward, next_obs, terminated, truncated),
+                                 strict=True):  # fmt: skip
+            column.append(value)
+        total += float(reward)
+        obs = next_obs
+        if terminated or truncated:
+            break
+    outcome = task.outcome(bool(terminated), bool(truncated), info, total)
+    return Episode(
+        obs=np.asarray(columns[0], np.float32),
+        action=np.asarray(columns[1], np.int64),
+        reward=np.asarray(columns[2], np.float64),
+        next_obs=np.asarray(columns[3], np.float32),
+        terminated=np.asarray(columns[4], bool),
+        truncated=np.asarray(columns[5], bool),
+        outcome=outcome.label,
+    )
+
 
 def record_lessons(
     task: TaskSpec, task_args: Mapping[str, Any], n_lessons: int, seed: int,
@@ -43,39 +86,12 @@ def record_lessons(
                          f"controllers: {sorted(task.controllers)}")  # fmt: skip
     env = task.make_env(**task_args)
     seeds = np.random.SeedSequence([seed, 0x1E550]).generate_state(max(n_lessons, 1))
-    lessons = []
     try:
         controller = task.controllers[name](env)
+        lessons = []
         for i in range(n_lessons):
-            rng = np.random.default_rng(int(seeds[i]))
-            obs, _ = env.reset(seed=int(seeds[i]))
             controller.reset()
-            rows: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs",
-                                                      "terminated", "truncated")}  # fmt: skip
-            total = 0.0
-            info: dict[str, Any] = {}
-            while True:
-                action = controller.act(obs, rng)
-                next_obs, reward, terminated, truncated, info = env.step(action)
-                for key, value in zip(rows, (obs, action, reward, next_obs, terminated,
-                                             truncated), strict=True):  # fmt: skip
-                    rows[key].append(value)
-                total += float(reward)
-                obs = next_obs
-                if terminated or truncated:
-                    break
-            outcome = task.outcome(bool(terminated), bool(truncated), info, total)
-            lessons.append(
-                Episode(
-                    obs=np.asarray(rows["obs"], np.float32),
-                    action=np.asarray(rows["action"], np.int64),
-                    reward=np.asarray(rows["reward"], np.float64),
-                    next_obs=np.asarray(rows["next_obs"], np.float32),
-                    terminated=np.asarray(rows["terminated"], bool),
-                    truncated=np.asarray(rows["truncated"], bool),
-                    outcome=outcome.label,
-                )
-            )
+            lessons.append(play_episode(task, env, controller.act, int(seeds[i])))
+        return lessons
     finally:
         env.close()
-    return lessons

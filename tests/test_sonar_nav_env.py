@@ -313,3 +313,26 @@ def test_close_is_idempotent_and_clients_do_not_leak():
         env.close()
         env.close()
     assert not any(pybullet.getConnectionInfo(physicsClientId=c)["isConnected"] for c in client_ids)
+
+
+def test_a_yielding_person_waits_instead_of_walking_into_the_robot():
+    from shared.tasks.sonar_nav.env import YIELD_DISTANCE
+    from shared.tasks.sonar_nav.world import PersonPath
+
+    env = SonarNavEnv(moving_obstacle=True)
+    env.reset(seed=0)
+    # A person 0.8 m ahead, walking straight at the robot at 0.3 m/s (0.45 m per move).
+    env._person = PersonPath((0.8, 0.0), (-0.6, 0.0), 0.3, 0.0)
+    env._person_time = 0.0
+    waiting = env._person_for_move(0.0, 0.0)
+    assert waiting is not None and waiting is not env._person
+    assert waiting.position(0.0) == waiting.position(10.0) == (0.8, 0.0)
+    far = env._person_for_move(-3.0, 0.0)  # the robot is well out of the way: walk on
+    assert far is env._person
+    impolite = SonarNavEnv(moving_obstacle=True, person_yields=False)
+    impolite.reset(seed=0)
+    impolite._person = env._person
+    assert impolite._person_for_move(0.0, 0.0) is env._person
+    assert YIELD_DISTANCE > 0.4
+    env.close()
+    impolite.close()

@@ -22,25 +22,9 @@ import numpy as np
 
 from services.learner.registry import ALGORITHMS, TaskContext, validate_algorithm
 from shared.evaluation import run_episode
+from shared.lessons import play_episode
 from shared.policies.loading import LearnedController, policy_from_weights
 from shared.tasks.base import TaskSpec
-
-
-@dataclasses.dataclass
-class EpisodeRows:
-    """An episode's transitions, shaped like the TransitionBatch fields a learner reads."""
-
-    obs: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    next_obs: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    episode_id: np.ndarray
-    step_index: np.ndarray
-    run_id: str = "protocol"
-    policy_version: np.ndarray | None = None
-    extras: dict = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,37 +48,15 @@ def train_episode(task: TaskSpec, env: Any, learner: Any, seed: int, episode_id:
     """One exploring episode with the learner's published policy, fed back to it; the outcome."""
     params, meta = learner.get_variables()
     policy = policy_from_weights(params, meta)
-    rng = np.random.default_rng(seed)
-    obs, _ = env.reset(seed=seed)
-    rows: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated",
-                                             "truncated")}  # fmt: skip
-    total, info = 0.0, {}
-    while True:
-        action, _ = policy.select_action(np.asarray(obs, np.float32), rng)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        for key, value in zip(rows, (obs, action, reward, next_obs, terminated, truncated),
-                              strict=True):  # fmt: skip
-            rows[key].append(value)
-        total += float(reward)
-        obs = next_obs
-        if terminated or truncated:
-            break
-    n = len(rows["reward"])
-    learner.observe(
-        EpisodeRows(
-            obs=np.asarray(rows["obs"], np.float32),
-            action=np.asarray(rows["action"], np.int64),
-            reward=np.asarray(rows["reward"], np.float32),
-            next_obs=np.asarray(rows["next_obs"], np.float32),
-            terminated=np.asarray(rows["terminated"], bool),
-            truncated=np.asarray(rows["truncated"], bool),
-            episode_id=np.full(n, episode_id, np.int64),
-            step_index=np.arange(n, dtype=np.int64),
-        )
-    )
+
+    def act(obs: Any, rng: np.random.Generator) -> Any:
+        return policy.select_action(np.asarray(obs, np.float32), rng)[0]
+
+    episode = play_episode(task, env, act, seed)
+    learner.observe(episode.as_batch("protocol", episode_id))
     while learner.ready():
         learner.update()
-    return task.outcome(bool(terminated), bool(truncated), info, total).label
+    return episode.outcome
 
 
 def build_learner(

@@ -57,6 +57,9 @@ def load_variant(path: str, overrides: Mapping[str, Any]) -> Experiment:
 
 def _one_run(args: tuple[dict[str, Any], int, int, int, int]) -> list[PhaseResult]:
     experiment_map, seed, phases, train_episodes, eval_episodes = args
+    import torch
+
+    torch.set_num_threads(1)  # one worker per core: small nets only lose by threading
     experiment = parse_experiment(experiment_map)
     return run_experiment(
         get_task(TASK), experiment.algorithm.name, experiment.algorithm.config, seed,
@@ -124,6 +127,8 @@ def plot_columns(variants: Mapping[str, list[dict[str, Any]]], rule: Mapping[str
                     label=name)  # fmt: skip
         if rule.get(column) is not None:
             ax.axhline(rule[column], color="k", ls="--", lw=1, label="RuleNavigation")
+        if column == "goal_pct":
+            ax.set_ylim(-3, 105)  # keep a 100% line off the frame
         ax.set_xlabel("evaluation phase (after 10 training episodes each)")
         ax.set_ylabel(label)
         ax.set_xticks(range(0, len(next(iter(variants.values()))) + 1, 2))
@@ -157,8 +162,7 @@ def protocol(args: argparse.Namespace) -> int:
                                  **row})  # fmt: skip
     rule = rule_navigation_line(variants[0].task_args, args.rule_episodes, args.seed)
     summary = {
-        "command": "zenrl figures sonar_nav " + " ".join(sys.argv[3:] if args.argv is None
-                                                          else args.argv),  # fmt: skip
+        "command": "zenrl figures sonar_nav " + " ".join(args.argv),
         "runs": args.runs, "phases": args.phases, "train_episodes": args.train_episodes,
         "eval_episodes": args.eval_episodes, "task_args": variants[0].task_args,
         "rule_navigation": rule,
@@ -199,7 +203,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--rule-episodes", type=int, default=100)
     args = parser.parse_args(argv)
-    args.argv = list(argv) if argv is not None else None
+    args.argv = list(argv) if argv is not None else sys.argv[1:]
     return protocol(args)
 
 

@@ -27,6 +27,7 @@ from shared.tasks.sonar_nav.discretize import (
 from shared.tasks.sonar_nav.world import (
     DEFAULT_GOAL,
     LAYOUTS,
+    PERSON_RADIUS,
     ROBOT_RADIUS,
     PersonPath,
     World,
@@ -43,6 +44,10 @@ STATE_SLICE = slice(0, 9)
 SONAR_SLICE = slice(9, 25)
 GOAL_SLICE = slice(25, 27)
 OBS_SIZE = 27
+# A yielding person stops rather than pass closer than this to the robot (centre to centre):
+# the two bodies plus a step of 0.25 m. People step aside for robots; the robot can still
+# drive into a person who stands waiting, and the person fills the robot's sonar.
+YIELD_DISTANCE = ROBOT_RADIUS + PERSON_RADIUS + 0.25
 GOAL_BOUND = 20.0
 
 
@@ -162,7 +167,9 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
     boxes and a goal 0.8-1.6 m away (``world.random_layout``). ``moving_obstacle``: a person
     (cylinder, r = 0.2 m) paces at ``person_speed`` = 0.3 m/s across the start-goal line, each
     move lasting ``move_duration_s`` = 1.5 s of world time; the sonar sees it and the robot can
-    bump into it. The motion and sonar parameters above are arguments with those defaults.
+    bump into it. With ``person_yields`` (default) the person waits where it is rather than
+    walk within ``YIELD_DISTANCE`` of the robot during a move (``person_yields=False``: it walks
+    on regardless, and runs the robot over from the side). The motion and sonar parameters above are arguments with those defaults.
 
     ## Version History
     * v0: initial version, after Sections 2.6, 3 and 5 of the paper.
@@ -185,6 +192,7 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
         odom_distance_noise: float = 0.01,
         goal_radius: float = 0.15,
         person_speed: float = 0.3,
+        person_yields: bool = True,
         move_duration_s: float = 1.5,
         rays_per_sonar: int = 5,
         cone_deg: float = 25.0,
@@ -210,6 +218,7 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
         self.odom_turn_noise = math.radians(odom_turn_noise_deg)
         self.odom_distance_noise = float(odom_distance_noise)
         self.person_speed, self.move_duration = float(person_speed), float(move_duration_s)
+        self.person_yields = bool(person_yields)
         self.sonar = SonarModel(
             rays_per_sonar, cone_deg, min_range, max_range, specular_deg=specular_deg,
             specular_prob=specular_prob, dropout_prob=dropout_prob,
@@ -232,6 +241,7 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
         self._odom = (0.0, 0.0, 0.0)
         self._bias = 0.0
         self._time = 0.0
+        self._person_time = 0.0  # the person's own clock: it stands still while it yields
         self._moves = 0
         self._person: PersonPath | None = None
 
@@ -248,7 +258,7 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
         self._world.set_layout(layout)
         self._true = self._odom = (0.0, 0.0, 0.0)
         self._bias = float(rng.normal(0.0, self.turn_bias_std))
-        self._time, self._moves = 0.0, 0
+        self._time, self._person_time, self._moves = 0.0, 0.0, 0
         if self.moving_obstacle:
             a, b = crossing_segment(self._goal, layout.room)
             period = 2.0 * math.dist(a, b) / self.person_speed
@@ -265,8 +275,9 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
         x, y, heading = self._true
         heading = _wrap(heading + command + self.turn_noise * e_turn + self._bias)
         distance = max(0.0, self.step_length * (1.0 + self.distance_noise * e_dist))
+        person = self._person_for_move(x, y)
         sweep = self._world.sweep(
-            x, y, heading, distance, self._person, self._time, self.move_duration
+            x, y, heading, distance, person, self._person_time, self.move_duration
         )
         moved = sweep.fraction * distance
         self._true = (x + moved * math.cos(heading), y + moved * math.sin(heading), heading)
@@ -276,6 +287,8 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
         counted = sweep.fraction * self.step_length * (1.0 + self.odom_distance_noise * e_odom_dist)
         self._odom = (ox + counted * math.cos(oh), oy + counted * math.sin(oh), oh)
         self._time += self.move_duration
+        if person is not None and person is self._person:
+            self._person_time += self.move_duration
         self._moves += 1
 
         obs, state = self._observe()
@@ -293,6 +306,19 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
     def close(self) -> None:
         self._world.close()
 
+    def _person_for_move(self, x: float, y: float) -> PersonPath | None:
+        """The person's path during the next move; a yielding person who would come within
+        ``YIELD_DISTANCE`` of the robot's body stands still instead (a path of one point)."""
+        path = self._person
+        if path is None or not self.person_yields:
+            return path
+        for k in range(5):
+            px, py = path.position(self._person_time + self.move_duration * k / 4)
+            if math.hypot(px - x, py - y) < YIELD_DISTANCE:
+                here = path.position(self._person_time)
+                return PersonPath(here, here, 0.0, 0.0)
+        return path
+
     # -- sensing ---------------------------------------------------------------------------------
     def _odom_goal_distance(self) -> float:
         return math.hypot(self._goal[0] - self._odom[0], self._goal[1] - self._odom[1])
@@ -307,7 +333,7 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
     def _observe(self) -> tuple[np.ndarray, np.ndarray]:
         x, y, heading = self._true
         if self._person is not None:
-            self._world.set_person(*self._person.position(self._time))
+            self._world.set_person(*self._person.position(self._person_time))
         mounts = heading + self._mount_bearings
         origins = np.column_stack(
             [x + ROBOT_RADIUS * np.cos(mounts), y + ROBOT_RADIUS * np.sin(mounts)]
