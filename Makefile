@@ -55,7 +55,8 @@ reproduce-cartpole: $(STAMP) vendor
 SONAR_EXPERIMENTS = $(foreach e,q q_teacher neural neural_teacher,--experiment experiments/sonar_nav_$(e).toml)
 SONAR_OUT = docs/results/sonar_navigation
 reproduce-sonar: $(STAMP)
-	$(VENV)/bin/zenrl figures sonar_nav protocol $(SONAR_EXPERIMENTS) --tag paper --out $(SONAR_OUT)
+	$(VENV)/bin/zenrl figures sonar_nav protocol $(SONAR_EXPERIMENTS) --tag paper --out $(SONAR_OUT) \
+		--compare-thesis sonar_nav_q,sonar_nav_q_teacher
 	$(VENV)/bin/zenrl figures sonar_nav protocol $(SONAR_EXPERIMENTS) --tag randomized \
 		--set task_args.randomize=true --out $(SONAR_OUT)
 	$(VENV)/bin/zenrl figures sonar_nav protocol $(SONAR_EXPERIMENTS) --tag person \

@@ -168,3 +168,23 @@ def test_cartpole_ppo_reaches_450(stack, client):
     periodic = [e for e in curve["evaluations"] if e["phase"] == "periodic"]
     assert periodic[-1]["mean_return"] >= 450, periodic[-1]
     assert periodic[-1]["env_steps"] <= 300_000
+
+
+def test_sonar_replay_q_with_teacher_learns_over_zenoh(stack, client):
+    """experiments/sonar_nav_q_teacher.toml as shipped: the table goes out as a snapshot and then
+    as per-version deltas over zenoh; the greedy policy reaches the goal in most episodes."""
+    with open(ROOT / "experiments" / "sonar_nav_q_teacher.toml", "rb") as handle:
+        experiment = tomllib.load(handle)
+    experiment["evaluation"].update(final_episodes=50, baselines=["rule_navigation"])
+    job = client.submit(experiment, seed=0)
+    done = client.wait(job["id"], timeout=300)
+    assert done["state"] == "done", done
+    learned, teacher = done["final_evaluation"]["rows"]
+    assert (learned["policy"], teacher["policy"]) == ("learned", "rule_navigation")
+    assert learned["success_rate"] >= 0.6, learned
+    assert "delta" not in (done.get("dropped") or {})
+    policy = stack.var_dir / "checkpoints" / job["id"] / "policy-final.msgpack"
+    from shared.policies.loading import decode_policy_file
+
+    weights = decode_policy_file(policy.read_bytes())
+    assert weights.meta["family"] == "q_table" and 0 < weights.version <= done["weights_version"]

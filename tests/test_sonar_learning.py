@@ -40,7 +40,8 @@ def test_the_teacher_records_successful_lessons():
     assert len(lessons) == 3
     assert sum(lesson.outcome == "goal" for lesson in lessons) >= 2
     for lesson in lessons:
-        assert lesson.obs.shape == (len(lesson), 27) and lesson.terminated[-1] != lesson.truncated[-1]
+        assert lesson.obs.shape == (len(lesson), 27)
+        assert lesson.terminated[-1] != lesson.truncated[-1]
 
 
 def test_lessons_make_the_greedy_table_policy_follow_the_teacher():
@@ -78,8 +79,9 @@ def test_protocol_runs_phases_and_tables_them(algorithm):
 
 def test_protocol_is_reproducible_for_a_seed():
     config = _algorithm("sonar_nav_q.toml")["config"]
-    a = run_experiment(TASK, "replay_q", config, seed=4, phases=2, train_episodes=3, eval_episodes=2)
-    b = run_experiment(TASK, "replay_q", config, seed=4, phases=2, train_episodes=3, eval_episodes=2)
+    kwargs = {"seed": 4, "phases": 2, "train_episodes": 3, "eval_episodes": 2}
+    a = run_experiment(TASK, "replay_q", config, **kwargs)
+    b = run_experiment(TASK, "replay_q", config, **kwargs)
     assert a == b
 
 
@@ -122,8 +124,9 @@ def test_a_replay_q_job_streams_table_deltas_to_actors(tmp_path):
     deltas = [m for m in seen if isinstance(m, WeightsDelta)]
     assert deltas, "the learner pushed no deltas"
     assert all(d.base_version == d.version - 1 for d in deltas)
-    assert not any(isinstance(m, Weights) and m.version > 0 for m in seen[1:]), \
+    assert not any(isinstance(m, Weights) and m.version > 0 for m in seen[1:]), (
         "a later version was pushed whole"
+    )
     final = [e for e in evaluations if e.phase == "final"]
     assert final and [r.policy for r in final[0].rows] == ["learned", "rule_navigation"]
     policy_file = tmp_path / "job-1" / "policy-final.msgpack"

@@ -336,3 +336,18 @@ def test_a_yielding_person_waits_instead_of_walking_into_the_robot():
     assert YIELD_DISTANCE > 0.4
     env.close()
     impolite.close()
+
+
+def test_a_start_pose_moves_the_robot_and_keeps_the_goal_in_its_frame():
+    env = SonarNavEnv(layout="empty", start=(0.5, -0.5, 90.0), goal=(0.6, 0.0))
+    _, info = env.reset(seed=0)
+    assert info["true_pose"][:2] == (0.5, -0.5)
+    assert info["true_goal_distance"] == pytest.approx(0.6)
+    _, _, _, _, info = env.step(1)  # straight ahead: +y in the room when heading 90 deg
+    assert info["true_pose"][1] > -0.5 + 0.15 and abs(info["true_pose"][0] - 0.5) < 0.05
+    assert info["true_goal_distance"] < 0.45
+    with pytest.raises(ValueError, match="start"):
+        SonarNavEnv(start=(0.0, 0.0))
+    with pytest.raises(ValueError, match="randomize"):
+        SonarNavEnv(start=(0.1, 0.0, 0.0), randomize=True)
+    env.close()

@@ -14,7 +14,9 @@ RuleNavigation teacher for ``--rule-episodes`` episodes on the same task, and wr
 - ``<tag>_runs.csv``: the same per run;
 - ``<tag>_tables.md``: Tables 3-4 as markdown, plus the summary lines;
 - ``<tag>_summary.json``: per variant the final goal percentage and the first phase reaching 60%;
-- ``<tag>_fig16_goal.png``, ``<tag>_fig17_collision.png``, ``<tag>_fig18_goal_steps.png``.
+- ``<tag>_fig16_goal.png``, ``<tag>_fig17_collision.png``, ``<tag>_fig18_goal_steps.png``;
+- with ``--compare-thesis RL,TEACHER``, ``<tag>_vs_thesis.md``: those two variants' goal
+  percentages per phase next to the thesis's Tables 3 and 4.
 """
 
 from __future__ import annotations
@@ -40,6 +42,35 @@ TASK = "sonar_nav"
 COLUMNS = (("goal_pct", "Percentage of times goal reached", "fig16_goal"),
            ("steps_before_collision", "Average steps before collision", "fig17_collision"),
            ("steps_to_goal", "Average steps to reach goal", "fig18_goal_steps"))  # fmt: skip
+
+
+# The thesis's Tables 3 (RL alone) and 4 (RL with the teacher): goal-reached % per evaluation.
+THESIS_GOAL_PCT = {
+    "rl": (20, 0, 60, 0, 20, 0, 0, 40, 20, 40, 20, 20, 50, 60, 45, 53.33, 66.67, 65, 76, 80),
+    "teacher": (20, 20, 60, 33.33, 60, 40, 100, 53.33, 60, 60, 72, 80, 80, 80, 80, 80, 80, 80, 80,
+                80),
+}  # fmt: skip
+
+
+def thesis_comparison(tables: Mapping[str, list[dict[str, Any]]], rl: str, teacher: str) -> str:
+    """Per phase, the thesis's goal % next to ours for the two table learners."""
+
+    def cell(value: Any) -> str:
+        return "na" if value is None else f"{value:.1f}"
+
+    lines = ["| phase | thesis RL goal % | zenrl RL goal % | RL steps before collision | "
+             "RL steps to goal | thesis teacher goal % | zenrl teacher goal % | "
+             "teacher steps before collision | teacher steps to goal |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for i, (a, b) in enumerate(zip(tables[rl], tables[teacher], strict=True)):
+        if i >= len(THESIS_GOAL_PCT["rl"]):
+            break
+        cells = [str(a["phase"]), f"{THESIS_GOAL_PCT['rl'][i]:g}", cell(a["goal_pct"]),
+                 cell(a["steps_before_collision"]), cell(a["steps_to_goal"]),
+                 f"{THESIS_GOAL_PCT['teacher'][i]:g}", cell(b["goal_pct"]),
+                 cell(b["steps_before_collision"]), cell(b["steps_to_goal"])]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def load_variant(path: str, overrides: Mapping[str, Any]) -> Experiment:
@@ -182,6 +213,12 @@ def protocol(args: argparse.Namespace) -> int:
     (out / f"{args.tag}_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / f"{args.tag}_tables.md").write_text(tables_markdown(tables, summary))
     plot_columns(tables, rule, out, args.tag)
+    if args.compare_thesis:
+        rl, _, teacher = args.compare_thesis.partition(",")
+        if rl not in tables or teacher not in tables:
+            raise SystemExit(f"sonar_figures: --compare-thesis names {rl!r}, {teacher!r}; "
+                             f"variants: {sorted(tables)}")  # fmt: skip
+        (out / f"{args.tag}_vs_thesis.md").write_text(thesis_comparison(tables, rl, teacher))
     print(json.dumps(summary["variants"], indent=2))
     print(f"RuleNavigation: {rule}")
     return 0
@@ -202,6 +239,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", default="docs/results/sonar_navigation")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--rule-episodes", type=int, default=100)
+    p.add_argument(
+        "--compare-thesis", metavar="RL,TEACHER",
+        help="write <tag>_vs_thesis.md: these two variants against Tables 3-4",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     args.argv = list(argv) if argv is not None else sys.argv[1:]
     return protocol(args)

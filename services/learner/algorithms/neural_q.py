@@ -38,7 +38,7 @@ from pydantic import ConfigDict, Field, model_validator
 from pydantic.dataclasses import dataclass
 from torch import nn
 
-from services.learner.algorithms.ppo import _mlp
+from services.learner.algorithms.ppo import orthogonal_mlp
 from shared.lessons import Episode, record_lessons
 
 STATE_FORMAT = "zenrl.neural_q/1"
@@ -263,8 +263,8 @@ class NeuralQ:
         self.input_dim = stop - config.obs_start
         self._generator = torch.Generator().manual_seed(config.seed)
         self._np_rng = np.random.default_rng(config.seed)
-        self.q_net = _mlp([self.input_dim, *config.hidden_sizes, n_actions], "relu", 1.0,
-                          self._generator)  # fmt: skip
+        sizes = [self.input_dim, *config.hidden_sizes, n_actions]
+        self.q_net = orthogonal_mlp(sizes, "relu", 1.0, self._generator)
         self.target_net = copy.deepcopy(self.q_net).requires_grad_(False)
         # The fused kernel: a third of a small net's step time goes to Adam's per-tensor loop.
         self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=config.learning_rate,

@@ -182,7 +182,7 @@ def normalize_obs(stats: ObsStats, obs: np.ndarray, clip: float) -> np.ndarray:
 # -- networks ----------------------------------------------------------------------------------
 
 
-def _mlp(
+def orthogonal_mlp(
     sizes: Sequence[int], activation: str, out_gain: float, generator: torch.Generator
 ) -> nn.Sequential:
     """Linear layers with orthogonal init (gain sqrt(2) hidden, ``out_gain`` last), zero bias."""
@@ -214,8 +214,10 @@ class ActorCritic(nn.Module):
         super().__init__()
         self.discrete = discrete
         # Small last-layer gain keeps the initial policy near uniform (CleanRL, Andrychowicz 2021).
-        self.actor = _mlp([obs_dim, *hidden_sizes, action_size], activation, 0.01, generator)
-        self.critic = _mlp([obs_dim, *hidden_sizes, 1], activation, 1.0, generator)
+        self.actor = orthogonal_mlp(
+            [obs_dim, *hidden_sizes, action_size], activation, 0.01, generator
+        )
+        self.critic = orthogonal_mlp([obs_dim, *hidden_sizes, 1], activation, 1.0, generator)
         self.log_std = None if discrete else nn.Parameter(torch.zeros(action_size))
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:

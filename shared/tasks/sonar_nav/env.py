@@ -10,6 +10,7 @@ exactly as on the real robot (Section 2.6.3).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -163,13 +164,16 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
     ## Arguments
     ``layout``: "paper" (default: room x in [-0.6, 1.8], y in [-1.8, 0.6], one 0.3 m box at
     (0.75, -0.2)), "blocked" (plus a box at (0.5, -0.5) on the direct path) or "empty".
-    ``goal``: (x, y) in the start frame, default (1, -1). ``randomize``: every reset draws 1-4
-    boxes and a goal 0.8-1.6 m away (``world.random_layout``). ``moving_obstacle``: a person
+    ``start``: the robot's start pose (x, y, heading in degrees) in the room, default the origin
+    heading +x; odometry counts from it. ``goal``: (x, y) in the start frame, default (1, -1).
+    ``randomize``: every reset draws 1-4 boxes and a goal 0.8-1.6 m away
+    (``world.random_layout``). ``moving_obstacle``: a person
     (cylinder, r = 0.2 m) paces at ``person_speed`` = 0.3 m/s across the start-goal line, each
     move lasting ``move_duration_s`` = 1.5 s of world time; the sonar sees it and the robot can
     bump into it. With ``person_yields`` (default) the person waits where it is rather than
     walk within ``YIELD_DISTANCE`` of the robot during a move (``person_yields=False``: it walks
-    on regardless, and runs the robot over from the side). The motion and sonar parameters above are arguments with those defaults.
+    on regardless, and runs the robot over from the side). The motion and sonar parameters
+    above are arguments with those defaults.
 
     ## Version History
     * v0: initial version, after Sections 2.6, 3 and 5 of the paper.
@@ -180,6 +184,7 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
     def __init__(
         self,
         layout: str = "paper",
+        start: Sequence[float] | None = None,
         goal: tuple[float, float] | None = None,
         randomize: bool = False,
         moving_obstacle: bool = False,
@@ -210,6 +215,12 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
         self.render_mode = render_mode
         self.layout_name, self.randomize, self.moving_obstacle = layout, randomize, moving_obstacle
         self.fixed_goal = (float(goal[0]), float(goal[1])) if goal is not None else DEFAULT_GOAL
+        if start is not None and len(start) != 3:
+            raise ValueError(f"start must be (x, y, heading_deg), got {start!r}")
+        if start is not None and randomize:
+            raise ValueError("start is fixed at the origin when randomize draws the room")
+        sx, sy, sh = start if start is not None else (0.0, 0.0, 0.0)
+        self.start_pose = (float(sx), float(sy), math.radians(float(sh)))
         self.step_length, self.goal_radius = float(step_length), float(goal_radius)
         self.turns = tuple(math.radians(d) for d in (turn_deg, 0.0, -turn_deg))
         self.turn_noise = math.radians(turn_noise_deg)
@@ -237,6 +248,7 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
 
         self._world = World()
         self._goal = self.fixed_goal
+        self._goal_world = self.fixed_goal
         self._true = (0.0, 0.0, 0.0)
         self._odom = (0.0, 0.0, 0.0)
         self._bias = 0.0
@@ -256,11 +268,12 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
         else:
             layout, self._goal = LAYOUTS[self.layout_name], self.fixed_goal
         self._world.set_layout(layout)
-        self._true = self._odom = (0.0, 0.0, 0.0)
+        self._true, self._odom = self.start_pose, (0.0, 0.0, 0.0)
+        self._goal_world = self._start_to_world(self._goal)
         self._bias = float(rng.normal(0.0, self.turn_bias_std))
         self._time, self._person_time, self._moves = 0.0, 0.0, 0
         if self.moving_obstacle:
-            a, b = crossing_segment(self._goal, layout.room)
+            a, b = crossing_segment(self._goal_world, layout.room, start=self.start_pose[:2])
             period = 2.0 * math.dist(a, b) / self.person_speed
             self._person = PersonPath(a, b, self.person_speed, float(rng.uniform(0.0, period)))
         obs, state = self._observe()
@@ -320,6 +333,12 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
         return path
 
     # -- sensing ---------------------------------------------------------------------------------
+    def _start_to_world(self, point: tuple[float, float]) -> tuple[float, float]:
+        """A point of the start frame (where odometry begins) in room coordinates."""
+        sx, sy, sh = self.start_pose
+        c, s = math.cos(sh), math.sin(sh)
+        return sx + c * point[0] - s * point[1], sy + s * point[0] + c * point[1]
+
     def _odom_goal_distance(self) -> float:
         return math.hypot(self._goal[0] - self._odom[0], self._goal[1] - self._odom[1])
 
@@ -354,7 +373,7 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
         return obs, state
 
     def _info(self, state: np.ndarray, outcome: str, contact: float | None) -> dict[str, Any]:
-        gx, gy = self._goal
+        gx, gy = self._goal_world
         return {
             "outcome": outcome,
             "state_index": state_index(state),

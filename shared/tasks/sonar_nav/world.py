@@ -152,7 +152,10 @@ class PersonPath:
 
 
 def crossing_segment(
-    goal: tuple[float, float], room: Room = Room(), half_length: float = 1.0
+    goal: tuple[float, float],
+    room: Room = Room(),
+    half_length: float = 1.0,
+    start: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[tuple[float, float], tuple[float, float]]:
     """Where the person walks: across the start-goal line at its middle, at right angles.
 
@@ -160,10 +163,11 @@ def crossing_segment(
     robot; each half is shortened (along the line, which keeps that distance) to stay a
     person's radius inside the walls.
     """
-    distance = max(math.hypot(*goal), 1e-9)
-    ux, uy = goal[0] / distance, goal[1] / distance
+    gx, gy = goal[0] - start[0], goal[1] - start[1]
+    distance = max(math.hypot(gx, gy), 1e-9)
+    ux, uy = gx / distance, gy / distance
     along = max(0.45, 0.5 * distance)
-    cx, cy = along * ux, along * uy
+    cx, cy = start[0] + along * ux, start[1] + along * uy
     lo = (room.x_min + PERSON_RADIUS, room.y_min + PERSON_RADIUS)
     hi = (room.x_max - PERSON_RADIUS, room.y_max - PERSON_RADIUS)
     ends = []
