@@ -52,10 +52,23 @@ def _neural_q() -> AlgorithmEntry:
     return AlgorithmEntry(NeuralQConfig, build_neural_q)
 
 
+def _module_rl(config_name: str) -> Callable[[], AlgorithmEntry]:
+    def entry() -> AlgorithmEntry:
+        from services.learner.algorithms import module_rl
+
+        return AlgorithmEntry(getattr(module_rl, config_name), module_rl.build_module_learner)
+
+    return entry
+
+
 ALGORITHMS: dict[str, Callable[[], AlgorithmEntry]] = {
     "ppo": _ppo,
     "replay_q": _replay_q,
     "neural_q": _neural_q,
+    # The model-based family (module-level switching, modular-rl-khepera): ADP, ARTDP, RTQL.
+    "adp": _module_rl("ADPConfig"),
+    "artdp": _module_rl("ARTDPConfig"),
+    "rtql": _module_rl("RTQLConfig"),
 }
 
 

@@ -176,6 +176,17 @@ def sigmoid_action_probs(q_row: np.ndarray, temperature: float) -> np.ndarray:
     return weights / weights.sum()
 
 
+def boltzmann_action_probs(utility: np.ndarray, temperature: float) -> np.ndarray:
+    """P(a) proportional to exp(utility(a) / temperature), shifted by the max so it never
+    overflows; a temperature of 0 (or below 1e-9) is greedy, ties shared evenly."""
+    utility = np.asarray(utility, np.float64)
+    if temperature <= 1e-9:
+        weights = (utility == utility.max()).astype(np.float64)
+    else:
+        weights = np.exp((utility - utility.max()) / temperature)
+    return weights / weights.sum()
+
+
 def explore(q_row: np.ndarray, epsilon: float, temperature: float, rng: np.random.Generator) -> int:
     """A random move with probability ``epsilon``, otherwise the sigmoid rule."""
     n = len(q_row)
@@ -187,13 +198,29 @@ def explore(q_row: np.ndarray, epsilon: float, temperature: float, rng: np.rando
 StateIndex = Callable[[np.ndarray], np.ndarray]
 
 
-class QTablePolicy:
-    """Acts from a published Q-table snapshot: greedy, or exploring by :func:`explore`."""
+ActionMask = Callable[[np.ndarray], np.ndarray]
+RULES = ("sigmoid", "boltzmann")
 
-    def __init__(self, table: SparseQTable, state_index: StateIndex, epsilon: float,
-                 temperature: float) -> None:  # fmt: skip
+
+class QTablePolicy:
+    """Acts from a published Q-table snapshot: greedy, or exploring.
+
+    ``meta["objective"]`` is ``"reward"`` (the default: Q are returns, higher is better) or
+    ``"cost"`` (Q are costs-to-go, lower is better). ``meta["rule"]`` picks the exploration:
+    ``"sigmoid"`` (:func:`explore`, the sonar thesis's) or ``"boltzmann"``
+    (:func:`boltzmann_action_probs` at ``meta["temperature"]``). Where the task has an
+    ``action_mask``, only the actions it admits are ever chosen.
+    """
+
+    def __init__(
+        self, table: SparseQTable, state_index: StateIndex, epsilon: float, temperature: float,
+        minimize: bool = False, rule: str = "sigmoid", action_mask: ActionMask | None = None,
+    ) -> None:  # fmt: skip
+        if rule not in RULES:
+            raise ValueError(f"unknown exploration rule {rule!r}; known: {RULES}")
         self.table, self.state_index = table, state_index
         self.epsilon, self.temperature = epsilon, temperature
+        self.minimize, self.rule, self.action_mask = minimize, rule, action_mask
 
     @classmethod
     def from_weights(
@@ -213,11 +240,17 @@ class QTablePolicy:
             float(meta.get("init_low", -1.0)), float(meta.get("init_high", 1.0)),
         )  # fmt: skip
         table.load(params)
+        objective = meta.get("objective", "reward")
+        if objective not in ("reward", "cost"):
+            raise ValueError(f"meta['objective'] must be 'reward' or 'cost', got {objective!r}")
         return cls(
             table,
             task.discrete_state.index,
             float(meta.get("epsilon", 0.0)),
             float(meta.get("temperature", 1.0)),
+            minimize=objective == "cost",
+            rule=str(meta.get("rule", "sigmoid")),
+            action_mask=task.action_mask,
         )
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
@@ -227,7 +260,18 @@ class QTablePolicy:
     def select_action(
         self, obs: np.ndarray, rng: np.random.Generator, deterministic: bool = False
     ) -> tuple[int, float]:
-        q_row = self.q_values(obs)
+        utility = self.q_values(obs) * (-1.0 if self.minimize else 1.0)
+        allowed = np.arange(len(utility))
+        if self.action_mask is not None:
+            mask = np.asarray(self.action_mask(np.asarray(obs)), bool)
+            if mask.any():
+                allowed = np.flatnonzero(mask)
+        utility = utility[allowed]
         if deterministic:
-            return int(np.argmax(q_row)), 0.0
-        return explore(q_row, self.epsilon, self.temperature, rng), 0.0
+            return int(allowed[int(np.argmax(utility))]), 0.0
+        if self.rule == "boltzmann":
+            if rng.random() < self.epsilon:
+                return int(rng.choice(allowed)), 0.0
+            probs = boltzmann_action_probs(utility, self.temperature)
+            return int(allowed[int(rng.choice(len(allowed), p=probs))]), 0.0
+        return int(allowed[explore(utility, self.epsilon, self.temperature, rng)]), 0.0

@@ -63,6 +63,8 @@ class TaskSpec:
     discrete_state: DiscreteState | None = None
     # The hand-crafted controller whose runs are recorded as lessons for learners with a teacher.
     teacher: str | None = None
+    # Which actions one observation admits (bool [n_actions]); None: every action, always.
+    action_mask: Callable[[np.ndarray], np.ndarray] | None = None
 
     def outcome(
         self, terminated: bool, truncated: bool, info: Mapping[str, Any], episode_return: float
