@@ -80,6 +80,11 @@ def _run_service(service: Any, max_jobs: int | None) -> int:
 def cmd_learner(args: argparse.Namespace, settings: Settings) -> int:
     from services.learner.service import LearnerOptions, LearnerService
 
+    if settings.torch_threads > 0:
+        import torch
+
+        torch.set_num_threads(settings.torch_threads)
+
     options = LearnerOptions(
         learner_id=args.id or new_instance_id("learner"), checkpoint_root=settings.checkpoint_root
     )
