@@ -8,7 +8,7 @@ UPLOT_VERSION := 1.6.32
 VENDOR := services/api/static/vendor
 SEEDS ?= 0 1 2
 
-.PHONY: demo test lint bench reproduce-cartpole reproduce-sonar up clean vendor tools
+.PHONY: demo test lint bench reproduce-cartpole reproduce-sonar reproduce-khepera up clean vendor tools
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -61,6 +61,18 @@ reproduce-sonar: $(STAMP)
 		--set task_args.randomize=true --out $(SONAR_OUT)
 	$(VENV)/bin/zenrl figures sonar_nav protocol $(SONAR_EXPERIMENTS) --tag person \
 		--set task_args.moving_obstacle=true --out $(SONAR_OUT)
+
+# The modular-RL paper on the foraging robot: Fig. 2, Table 3 (one run per cell, as most of the
+# paper's, plus more runs of ADP and RTQL-3 for the t-test), the 300-trial comparison, and the
+# tilted arena; docs/results/khepera.md reads it. Figures: zenrl figures khepera --help.
+KHEPERA_OUT = docs/results/khepera
+reproduce-khepera: $(STAMP)
+	$(VENV)/bin/zenrl figures khepera fig2 --runs 3 --tag fig2 --out $(KHEPERA_OUT)
+	$(VENV)/bin/zenrl figures khepera regret --runs 1 --tag table3 --out $(KHEPERA_OUT)
+	$(VENV)/bin/zenrl figures khepera regret --runs 5 --seed 100 --algorithms ADP,RTQL-3 \
+		--t0-list 100 --tag table3_adp_rtql3 --out $(KHEPERA_OUT)
+	$(VENV)/bin/zenrl figures khepera compare --tag level --out $(KHEPERA_OUT)
+	$(VENV)/bin/zenrl figures khepera compare --set task_args.tilt_deg=1 --tag tilt --out $(KHEPERA_OUT)
 
 bench: $(STAMP) vendor
 	$(PY) -m pip install --quiet -e '.[dev,bench]'

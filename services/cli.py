@@ -303,8 +303,12 @@ def cmd_figures(args: argparse.Namespace, settings: Settings) -> int:
         from services.evaluator.emitter_figures import main as figures
     elif args.task == "sonar_nav":
         from services.evaluator.sonar_figures import main as figures
+    elif args.task == "khepera":
+        from services.evaluator.khepera_figures import main as figures
     else:
-        raise SystemExit(f"zenrl: no figures for task {args.task!r} (known: emitter, sonar_nav)")
+        raise SystemExit(
+            f"zenrl: no figures for task {args.task!r} (known: emitter, sonar_nav, khepera)"
+        )
     return int(figures(args.rest) or 0)
 
 

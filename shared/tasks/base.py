@@ -21,6 +21,13 @@ class Controller(Protocol):
 ControllerFactory = Callable[[gym.Env], Controller]
 
 
+def register_once(env_id: str, entry_point: str, max_episode_steps: int) -> None:
+    """Register a zenrl env id with its time limit, once: importing a task package again (or
+    two test modules importing it) must not re-register."""
+    if env_id not in gym.registry:
+        gym.register(id=env_id, entry_point=entry_point, max_episode_steps=max_episode_steps)
+
+
 class RandomController:
     """Uniformly random actions of a discrete action space: the floor any policy should clear."""
 

@@ -53,8 +53,8 @@ class ModuleRLConfig:
 class ADPConfig(ModuleRLConfig):
     """ADP: the estimated MDP solved to convergence after every step."""
 
-    tolerance: Annotated[float, Field(gt=0)] = 1e-6
-    """Value iteration stops when no value moves by more than this."""
+    tolerance: Annotated[float, Field(gt=0)] = 1e-4
+    """Value iteration stops when no value moves by more than this (costs are O(1..100))."""
     max_sweeps: Annotated[int, Field(gt=0)] = 10_000
     """A bound on value-iteration sweeps per step."""
 
@@ -106,9 +106,14 @@ class CostModel:
         return self.counts / safe[..., None], self.cost_sum / safe, tried
 
 
-def q_from_values(model: CostModel, values: np.ndarray, gamma: float) -> np.ndarray:
-    """Q(s, a) = c(s, a) + gamma sum_s' p(s, a, s') V(s') (eq. 1); 0 where (s, a) is untried."""
-    p, cost, tried = model.estimates()
+Estimates = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def q_from_values(model: CostModel | Estimates, values: np.ndarray, gamma: float) -> np.ndarray:
+    """Q(s, a) = c(s, a) + gamma sum_s' p(s, a, s') V(s') (eq. 1); 0 where (s, a) is untried.
+
+    ``model`` may be the model's :meth:`CostModel.estimates`, computed once for many sweeps."""
+    p, cost, tried = model.estimates() if isinstance(model, CostModel) else model
     extended = np.append(values, 0.0)  # the terminal "state" costs nothing more
     return np.where(tried, cost + gamma * p @ extended, 0.0)
 
@@ -125,8 +130,9 @@ def value_iteration(
     tolerance: float = 1e-6, max_sweeps: int = 10_000,
 ) -> tuple[np.ndarray, int]:  # fmt: skip
     """Solve the estimated MDP from ``values``; the converged V and the sweeps it took."""
+    estimates = model.estimates()
     for sweep in range(1, max_sweeps + 1):
-        new = state_values(q_from_values(model, values, gamma), admissible)
+        new = state_values(q_from_values(estimates, values, gamma), admissible)
         if np.max(np.abs(new - values)) <= tolerance:
             return new, sweep
         values = new

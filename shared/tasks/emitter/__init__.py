@@ -14,19 +14,14 @@ from typing import Any
 
 import gymnasium as gym
 
-from shared.tasks.base import Outcome, RandomController, TaskSpec
+from shared.tasks.base import Outcome, RandomController, TaskSpec, register_once
 from shared.tasks.emitter.env import ENV_ID, MAX_EPISODE_STEPS, EmitterEnv
 from shared.tasks.emitter.planners import MyopicController, RolloutController
 
 
 def register_env() -> None:
     """Register ``zenrl/Emitter-v0`` once (importing the package again must not re-register)."""
-    if ENV_ID not in gym.registry:
-        gym.register(
-            id=ENV_ID,
-            entry_point="shared.tasks.emitter.env:EmitterEnv",
-            max_episode_steps=MAX_EPISODE_STEPS,
-        )
+    register_once(ENV_ID, "shared.tasks.emitter.env:EmitterEnv", MAX_EPISODE_STEPS)
 
 
 register_env()

@@ -13,7 +13,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from shared.tasks.base import DiscreteState, Outcome, RandomController, TaskSpec
+from shared.tasks.base import DiscreteState, Outcome, RandomController, TaskSpec, register_once
 from shared.tasks.sonar_nav.discretize import (
     N_SONAR_BINS,
     N_STATES,
@@ -36,12 +36,7 @@ from shared.tasks.sonar_nav.rule_navigation import RuleNavigationController
 
 def register_env() -> None:
     """Register ``zenrl/SonarNav-v0`` once (importing the package again must not re-register)."""
-    if ENV_ID not in gym.registry:
-        gym.register(
-            id=ENV_ID,
-            entry_point="shared.tasks.sonar_nav.env:SonarNavEnv",
-            max_episode_steps=MAX_EPISODE_STEPS,
-        )
+    register_once(ENV_ID, "shared.tasks.sonar_nav.env:SonarNavEnv", MAX_EPISODE_STEPS)
 
 
 register_env()
