@@ -1,8 +1,15 @@
-"""Small fakes shared by the tests: a job source standing in for the API on a bus."""
+"""Small fakes shared by the tests: a job source standing in for the API on a bus, hand-built
+transition batches, and a strict check_env."""
 
 from __future__ import annotations
 
+import dataclasses
+import warnings
 from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils.env_checker import check_env
 
 from shared.bus import keys, qos
 from shared.bus.interface import Bus
@@ -55,3 +62,28 @@ def tiny_cartpole_experiment(**overrides: Any) -> dict[str, Any]:
     }
     experiment.update(overrides)
     return experiment
+
+
+@dataclasses.dataclass
+class TransitionRows:
+    """The fields of a TransitionBatch that the table learners read, for hand-built batches."""
+
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    episode_id: np.ndarray
+    step_index: np.ndarray
+    run_id: str = "run"
+
+
+def check_env_without_warnings(env_id: str, **kwargs: Any) -> None:
+    """gymnasium's check_env on the unwrapped env, failing on any warning it raises."""
+    env = gym.make(env_id, **kwargs)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+    assert not caught, [str(w.message) for w in caught]
+    env.close()

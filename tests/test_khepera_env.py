@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import math
-import warnings
 
 import gymnasium as gym
 import numpy as np
 import pybullet
 import pytest
-from gymnasium.utils.env_checker import check_env
 
 from shared.tasks.khepera import (
     ENV_ID,
@@ -33,6 +31,7 @@ from shared.tasks.khepera.features import FeatureParams, StuckWindow, stick_pixe
 from shared.tasks.khepera.modules import EXAMINE_GRASP, EXPLORE, GO_TO_STICK
 from shared.tasks.khepera.sensors import IR_MAX, N_IR, STICK, WALL, grey_levels, ir_readings
 from shared.tasks.khepera.world import World
+from tests.fakes import check_env_without_warnings
 
 FAR_BALLS = [(0.15, 0.15), (0.15, -0.15), (-0.15, 0.15)]
 TOWARD_STICK = math.atan2(STICK_XY[1], STICK_XY[0])  # seen from the arena's centre
@@ -52,12 +51,7 @@ def _episode(env, controller, seed, rng_seed=0):
 
 @pytest.mark.parametrize("kwargs", [{}, {"tilt_deg": 1.0, "features": {"near_reading": 300.0}}])
 def test_check_env(kwargs):
-    env = gym.make(ENV_ID, **kwargs)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env.unwrapped)
-    assert not caught, [str(w.message) for w in caught]
-    env.close()
+    check_env_without_warnings(ENV_ID, **kwargs)
 
 
 def test_registration_task_spec_and_judge():

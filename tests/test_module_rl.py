@@ -3,8 +3,6 @@ a small stochastic MDP with admissible actions, save/restore, and the cost-minim
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pydantic
 import pytest
@@ -22,6 +20,7 @@ from services.learner.algorithms.module_rl import (
     value_iteration,
 )
 from shared.policies.q_table import QTablePolicy, SparseQTable, boltzmann_action_probs
+from tests.fakes import TransitionRows
 
 GAMMA = 0.9
 
@@ -71,21 +70,8 @@ def test_rtql_update_and_terminal_target():
     assert q[0, 0] == 0.0
 
 
-@dataclasses.dataclass
-class Batch:
-    obs: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    next_obs: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    episode_id: np.ndarray
-    step_index: np.ndarray
-    run_id: str = "run"
-
-
-def one_step(s: int, a: int, cost: float, s_next: int | None) -> Batch:
-    return Batch(np.array([[s]], np.float32), np.array([a]), np.array([-cost], np.float32),
+def one_step(s: int, a: int, cost: float, s_next: int | None) -> TransitionRows:
+    return TransitionRows(np.array([[s]], np.float32), np.array([a]), np.array([-cost], np.float32),
                  np.array([[s_next if s_next is not None else s]], np.float32),
                  np.array([s_next is None]), np.array([False]), np.zeros(1, np.int64),
                  np.zeros(1, np.int64))  # fmt: skip

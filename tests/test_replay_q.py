@@ -28,6 +28,7 @@ from shared.policies.q_table import (
     initial_q,
     sigmoid_action_probs,
 )
+from tests.fakes import TransitionRows
 
 # A chain of 6 states: 0 is the start, 5 the goal; action 1 moves right, action 0 left.
 N, GOAL, GAMMA = 6, 5, 0.9
@@ -37,20 +38,7 @@ def chain_index(obs: np.ndarray) -> np.ndarray:
     return np.asarray(obs, np.float32).reshape(len(obs), -1)[:, 0].astype(np.int64)
 
 
-@dataclasses.dataclass
-class Batch:
-    obs: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    next_obs: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    episode_id: np.ndarray
-    step_index: np.ndarray
-    run_id: str = "run"
-
-
-def chain_episode(actions: list[int], episode_id: int = 0, start: int = 0) -> Batch:
+def chain_episode(actions: list[int], episode_id: int = 0, start: int = 0) -> TransitionRows:
     obs, next_obs, rewards, terminated = [], [], [], []
     s = start
     for a in actions:
@@ -66,7 +54,7 @@ def chain_episode(actions: list[int], episode_id: int = 0, start: int = 0) -> Ba
     truncated = [False] * n
     if not terminated[-1]:
         truncated[-1] = True
-    return Batch(
+    return TransitionRows(
         np.asarray(obs, np.float32), np.asarray(actions[:n], np.int64),
         np.asarray(rewards, np.float32), np.asarray(next_obs, np.float32),
         np.asarray(terminated), np.asarray(truncated),
@@ -157,10 +145,9 @@ def test_learner_finds_the_optimal_chain_policy_from_exploration():
 def test_an_episode_split_over_batches_is_reassembled_in_step_order():
     learner = make_learner()
     whole = chain_episode([1, 1, 0, 1, 1, 1, 1])
-    first = Batch(*(getattr(whole, f.name)[4:] if isinstance(getattr(whole, f.name), np.ndarray)
-                    else getattr(whole, f.name) for f in dataclasses.fields(Batch)))  # fmt: skip
-    second = Batch(*(getattr(whole, f.name)[:4] if isinstance(getattr(whole, f.name), np.ndarray)
-                     else getattr(whole, f.name) for f in dataclasses.fields(Batch)))  # fmt: skip
+    arrays = [f.name for f in dataclasses.fields(whole) if f.name != "run_id"]
+    first = dataclasses.replace(whole, **{k: getattr(whole, k)[4:] for k in arrays})
+    second = dataclasses.replace(whole, **{k: getattr(whole, k)[:4] for k in arrays})
     learner.observe(first)  # the end arrives first: the episode is complete only with both
     assert learner.ready()  # ... but the ending row closes what it has
     learner2 = make_learner()

@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import math
-import warnings
 
 import gymnasium as gym
 import numpy as np
 import pybullet
 import pytest
-from gymnasium.utils.env_checker import check_env
 
 from shared.tasks.sonar_nav import (
     ENV_ID,
@@ -36,6 +34,7 @@ from shared.tasks.sonar_nav.world import (
     crossing_segment,
     random_layout,
 )
+from tests.fakes import check_env_without_warnings
 
 LEFT, STRAIGHT, RIGHT = 0, 1, 2
 WALL_GAP = 0.6 - ROBOT_RADIUS  # the start is 0.6 m from the west and north walls
@@ -44,12 +43,7 @@ FAR_GAP = 1.8 - ROBOT_RADIUS  # and 1.8 m from the east and south walls
 
 @pytest.mark.parametrize("kwargs", [{}, {"randomize": True}, {"moving_obstacle": True}])
 def test_check_env(kwargs):
-    env = gym.make(ENV_ID, **kwargs)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env.unwrapped)
-    assert not caught, [str(w.message) for w in caught]
-    env.close()
+    check_env_without_warnings(ENV_ID, **kwargs)
 
 
 def test_registration_task_spec_and_judge():
