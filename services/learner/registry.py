@@ -52,6 +52,12 @@ def _neural_q() -> AlgorithmEntry:
     return AlgorithmEntry(NeuralQConfig, build_neural_q)
 
 
+def _lspi() -> AlgorithmEntry:
+    from services.learner.algorithms.lspi import LSPIConfig, build_lspi
+
+    return AlgorithmEntry(LSPIConfig, build_lspi)
+
+
 def _module_rl(config_name: str) -> Callable[[], AlgorithmEntry]:
     def entry() -> AlgorithmEntry:
         from services.learner.algorithms import module_rl
@@ -69,6 +75,8 @@ ALGORITHMS: dict[str, Callable[[], AlgorithmEntry]] = {
     "adp": _module_rl("ADPConfig"),
     "artdp": _module_rl("ARTDPConfig"),
     "rtql": _module_rl("RTQLConfig"),
+    # Least-squares policy iteration over a task's linear features (Lagoudakis & Parr 2003).
+    "lspi": _lspi,
 }
 
 

@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 
 from shared.bus.messages import Weights, decode_message
+from shared.policies.linear_q import LinearQPolicy
 from shared.policies.mlp import MlpPolicy
 from shared.policies.mlp_q import MlpQPolicy
 from shared.policies.q_table import QTablePolicy, apply_delta
@@ -33,6 +34,7 @@ POLICY_FAMILIES: dict[str, PolicyBuilder] = {
     "mlp": MlpPolicy.from_weights,
     "mlp_q": MlpQPolicy.from_weights,
     "q_table": QTablePolicy.from_weights,
+    "linear_q": LinearQPolicy.from_weights,
 }
 
 DeltaApplier = Callable[

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+from shared.tasks.active_sensing import ACTIVE_SENSING
 from shared.tasks.base import Controller, Outcome, TaskSpec
 from shared.tasks.cartpole import CARTPOLE
 from shared.tasks.emitter import EMITTER
 from shared.tasks.khepera import KHEPERA
 from shared.tasks.sonar_nav import SONAR_NAV
 
-TASKS: dict[str, TaskSpec] = {task.name: task for task in (CARTPOLE, EMITTER, SONAR_NAV, KHEPERA)}
+TASKS: dict[str, TaskSpec] = {task.name: task for task in (CARTPOLE, EMITTER, SONAR_NAV, KHEPERA, ACTIVE_SENSING)}
 
 
 def get_task(name: str) -> TaskSpec:

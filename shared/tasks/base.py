@@ -57,6 +57,25 @@ class DiscreteState:
 
 
 @dataclass(frozen=True)
+class LinearFeatures:
+    """How a linear-Q learner (LSPI) sees a task: ``phi`` maps a batch of observations [n, ...]
+    to features float64 [n, n_actions, n_blocks * block_size], so that Q(s, a) = phi[s, a] . w.
+
+    The features come in ``n_blocks`` blocks of ``block_size``; a richer feature set of the same
+    task that only appends entries to each block (the opponent features, say) can start from a
+    smaller one's statistics (:func:`services.learner.algorithms.lspi.embed_lstd`)."""
+
+    n_actions: int
+    n_blocks: int
+    block_size: int
+    phi: Callable[[np.ndarray], np.ndarray]
+
+    @property
+    def n_features(self) -> int:
+        return self.n_blocks * self.block_size
+
+
+@dataclass(frozen=True)
 class TaskSpec:
     """A task zenrl can train and evaluate on."""
 
@@ -72,6 +91,8 @@ class TaskSpec:
     teacher: str | None = None
     # Which actions one observation admits (bool [n_actions]); None: every action, always.
     action_mask: Callable[[np.ndarray], np.ndarray] | None = None
+    # For linear-Q learners (LSPI): the task's feature sets by name (e.g. "eq6").
+    linear_features: Mapping[str, LinearFeatures] = field(default_factory=dict)
 
     def outcome(
         self, terminated: bool, truncated: bool, info: Mapping[str, Any], episode_return: float

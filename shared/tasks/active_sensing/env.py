@@ -1,0 +1,335 @@
+"""``zenrl/ActiveSensing-v0``: where a soccer robot should look while it walks to the ball and
+kicks it at the goal (Kwok and Fox, "Reinforcement Learning for Sensing Strategies", IROS 2004).
+
+The env is a thin shell over :mod:`.world` (the truth), :mod:`.estimators` (the robot's
+particle and IMM filters) and :mod:`.motion` (the fixed motion controller, Fig. 2(b)); only the
+head's target is the agent's to choose.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from shared.tasks.active_sensing import estimators as est
+from shared.tasks.active_sensing.motion import (
+    KICK_OFFSETS,
+    choose_dock,
+    docking_options,
+    head_target,
+    relative_bearings,
+    walk_command,
+)
+from shared.tasks.active_sensing.params import (
+    BALL,
+    HARD_WORLD,
+    N_TARGETS,
+    TARGET_NAMES,
+    WorldParams,
+    world_params,
+)
+from shared.tasks.active_sensing.world import (
+    WalkBias,
+    clip_command,
+    detect,
+    elevations,
+    move_pan,
+    roll_kick,
+    walk,
+)
+
+ENV_ID = "zenrl/ActiveSensing-v0"
+HARD_ENV_ID = "zenrl/ActiveSensingHard-v0"
+MAX_EPISODE_STEPS = 120  # decisions of 0.5 s: one minute
+
+# Observation layout (the augmented state of Section IV-B, then what the features and the
+# hand-tuned policies need to know about each sensing action).
+OBS_BALL_DISTANCE, OBS_BALL_ANGLE, OBS_GOAL_ANGLE = 0, 1, 2
+OBS_H_ROBOT, OBS_H_BALL, OBS_H_GOAL_ANGLE, OBS_PAN = 3, 4, 5, 6
+OBS_BEARINGS = slice(7, 7 + N_TARGETS)
+OBS_DIM = 7 + N_TARGETS
+OBS_NAMES = ("d_b", "theta_b", "theta_p", "H_r", "H_b", "H_bp", "pan",
+             *(f"bearing_{name}" for name in TARGET_NAMES))  # fmt: skip
+
+
+class ActiveSensingEnv(gym.Env):
+    """Where a legged soccer robot points its camera on its way to kick the ball into the goal.
+
+    ## Description
+    A robot and a ball are placed at random on the 440 x 290 cm field; a fixed motion
+    controller walks the robot to one of three docking positions using the *mean estimates* of
+    its particle filter (pose) and IMM Kalman filter (ball), grabs the ball and kicks it
+    straight or with a head kick to the left or right toward the opponent goal at x = +220 cm.
+    Every 0.5 s the agent chooses what the head looks at; a head controller turns the pan
+    (finite speed, +-88 degrees) toward that object's most likely position. The world runs
+    ``frames_per_decision`` camera frames per decision; each frame the robot walks (biased,
+    noisy), the filters predict from odometry and update on whatever the camera detects (any
+    objects inside the 56.9 degree view cone and range, each with a detection probability and
+    range/bearing noise growing with distance).
+
+    ## Action Space
+    ``Discrete(9)``: look at the ball, one of the six markers (centre line left/right,
+    opponent corners left/right, own corners left/right) or one of the two goals
+    (:data:`~shared.tasks.active_sensing.params.TARGET_NAMES`).
+
+    ## Observation Space
+    ``Box(16)`` float32, all from the robot's estimates (never the truth): ``d_b`` (cm) and
+    ``theta_b`` (rad) of the ball, ``theta_p`` the goal's relative angle, the entropies ``H_r``
+    (particles in a 3-D grid of ``entropy_cell_cm`` x ``entropy_cell_cm`` x
+    ``entropy_cell_deg``), ``H_b`` (the ball estimate's Gaussian entropy, closed form) and
+    ``H_bp`` (the particles' orientation to the goal, in ``entropy_cell_deg`` bins), the head's
+    ``pan``, and the estimated bearing of each of the nine targets from the body heading.
+
+    ## Rewards
+    -0.05 per decision; +4 for a goal; a miss earns 1.5 next to a post falling linearly to 0.1
+    at 50 cm and beyond (measured where the ball crosses the end line's extension, or where it
+    stops or leaves the field first); -5 for a failed grab (the chin missed the ball, or a leg
+    touched it); -5 when the ball is lost.
+
+    ## Starting State
+    Robot uniformly on the field (heading uniform), ball uniformly at least 50 cm away. The
+    robot is put down by hand: its particle filter starts as a Gaussian belief of sd
+    ``world.init_pose_sd`` / ``world.init_heading_sd_deg`` that the truth is drawn from; the
+    ball filter at one detection's noise around the ball, and the
+    head on the ball's estimate. The walk's bias is drawn per episode (a worn robot).
+
+    ## Episode End
+    Terminated on a kick (goal or miss), a failed grab, or a lost ball: not detected for
+    ``lost_timeout_s`` or the ball estimate's larger position sd above ``lost_sd_cm``.
+    Truncated after 120 decisions (one minute) by the registration's time limit.
+
+    ## Arguments
+    ``world`` (:class:`~shared.tasks.active_sensing.params.WorldParams` or a dict of its
+    fields: field, robot, camera, ball and kick numbers); ``n_particles`` (100);
+    ``frames_per_decision`` (4: 8 processed frames per second); ``decision_s`` (0.5);
+    ``lost_timeout_s`` (4.0); ``lost_sd_cm`` (60.0); ``entropy_cell_cm`` (10.0);
+    ``entropy_cell_deg`` (10.0); ``hard`` (False: True applies
+    :data:`~shared.tasks.active_sensing.params.HARD_WORLD` under ``world``).
+
+    ## Version History
+    * v0: initial version, after Sections IV-V of the paper.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(
+        self,
+        world: WorldParams | Mapping[str, Any] | None = None,
+        n_particles: int = 100,
+        frames_per_decision: int = 4,
+        decision_s: float = 0.5,
+        lost_timeout_s: float = 4.0,
+        lost_sd_cm: float = 60.0,
+        entropy_cell_cm: float = 10.0,
+        entropy_cell_deg: float = 10.0,
+        hard: bool = False,
+        pf_motion_noise: float = 0.2,
+        pf_drift: float = 0.1,
+        render_mode: str | None = None,
+    ) -> None:
+        if n_particles < 2 or frames_per_decision < 1 or not decision_s > 0:
+            raise ValueError("n_particles >= 2, frames_per_decision >= 1, decision_s > 0")
+        if not (lost_timeout_s > 0 and lost_sd_cm > 0 and entropy_cell_cm > 0
+                and entropy_cell_deg > 0):  # fmt: skip
+            raise ValueError("lost_timeout_s, lost_sd_cm and the entropy cells must be > 0")
+        self.world = world_params(world, HARD_WORLD if hard else None)
+        self.n_particles, self.frames = int(n_particles), int(frames_per_decision)
+        self.dt = float(decision_s) / self.frames
+        self.lost_timeout_s, self.lost_sd_cm = float(lost_timeout_s), float(lost_sd_cm)
+        self.cell_xy, self.cell_theta = float(entropy_cell_cm), math.radians(entropy_cell_deg)
+        self.pf_motion_noise, self.pf_drift = float(pf_motion_noise), float(pf_drift)
+        self.render_mode = render_mode
+        self.action_space = spaces.Discrete(N_TARGETS)
+        high = np.array([1000.0, math.pi, math.pi, 30.0, 30.0, 30.0, math.pi]
+                        + [math.pi] * N_TARGETS, np.float32)  # fmt: skip
+        low = -high
+        low[OBS_BALL_DISTANCE] = 0.0
+        low[OBS_H_ROBOT] = low[OBS_H_GOAL_ANGLE] = 0.0
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
+        self._obs_low, self._obs_high = low, high
+        self._landmarks = self.world.landmarks()
+        self._ball_models = est.ball_models(self.dt, self.world.ball_friction, 60.0, 0.3,
+                                            p_stop=0.1, p_start=0.01)  # fmt: skip
+
+    # -- the gymnasium contract ------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        rng, w = self.np_random, self.world
+        self._pose = np.array([rng.uniform(-w.half_length + 30, w.half_length - 30),
+                               rng.uniform(-w.half_width + 30, w.half_width - 30),
+                               rng.uniform(-math.pi, math.pi)])  # fmt: skip
+        while True:
+            ball = np.array([rng.uniform(-w.half_length + 20, w.half_length - 20),
+                             rng.uniform(-w.half_width + 20, w.half_width - 20)])  # fmt: skip
+            if np.hypot(*(ball - self._pose[:2])) >= 50.0:
+                break
+        if options is not None and "robot" in options:  # a placed scene, for tests and figures
+            self._pose = np.asarray(options["robot"], float).copy()
+        if options is not None and "ball" in options:
+            ball = np.asarray(options["ball"], float).copy()
+        self._ball = ball
+        self._bias = WalkBias.draw(w, rng)
+        belief_sd = np.array([w.init_pose_sd, w.init_pose_sd, math.radians(w.init_heading_sd_deg)])
+        believed = self._pose + belief_sd * rng.normal(size=3)
+        self._particles = est.pf_init(believed, belief_sd, self.n_particles, rng)
+        distance = float(np.hypot(*(ball - self._pose[:2])))
+        sd = w.range_noise * distance + w.range_noise_floor
+        start = ball + sd * rng.normal(size=2)
+        self._belief = est.imm_init(start, np.eye(2) * sd * sd, 5.0, np.array([0.05, 0.95]))
+        self._pan = head_target(w, est.pf_mean(self._particles), self._positions(), BALL)
+        self._dock: int | None = None
+        self._unseen_s = 0.0
+        self._decisions = 0
+        self._detections = np.zeros(N_TARGETS, np.int64)
+        return self._obs(), self._info("running")
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        target = int(action)
+        if not 0 <= target < N_TARGETS:
+            raise ValueError(f"action {action!r} outside Discrete({N_TARGETS})")
+        self._decisions += 1
+        outcome, extra = "running", dict[str, Any]()
+        for _ in range(self.frames):
+            outcome, extra = self._frame(target)
+            if outcome != "running":
+                break
+        if outcome == "running" and self._lost():
+            outcome = "lost"
+        reward = -0.05 + _terminal_reward(outcome, extra.get("miss_distance", 0.0))
+        return self._obs(), reward, outcome != "running", False, self._info(outcome, **extra)
+
+    # -- one camera frame ------------------------------------------------------------------------
+    def _frame(self, target: int) -> tuple[str, dict[str, Any]]:
+        w, rng = self.world, self.np_random
+        pose_est = est.pf_mean(self._particles)
+        ball_est = est.imm_estimate(self._belief)[0][:2]
+        options = docking_options(w, ball_est)
+        self._dock = choose_dock(pose_est, options, self._dock)
+        command, grab = walk_command(w, pose_est, ball_est, options[self._dock])
+        if grab:
+            return self._grab(self._dock)
+        self._pose, odometry = walk(w, self._pose, clip_command(w, *command), self.dt,
+                                    self._bias, rng)  # fmt: skip
+        if self._touching():
+            return "failed_grab", {"cause": "touched"}
+        particles = est.pf_predict(
+            self._particles, odometry, rng, self.pf_motion_noise, self.pf_drift
+        )
+        pose_est, positions = est.pf_mean(particles), self._positions()
+        self._pan = move_pan(w, self._pan, head_target(w, pose_est, positions, target), self.dt)
+        distance = float(np.hypot(*(positions[target] - pose_est[:2])))
+        tilt = float(elevations(w, np.full(N_TARGETS, distance))[target])
+        truth = np.vstack([self._ball[None], self._landmarks])
+        visible = np.ones(N_TARGETS, bool)
+        self._belief = est.imm_predict(self._belief, self._ball_models)
+        ball_seen = False
+        for d in detect(w, self._pose, self._pan, tilt, truth, visible, rng):
+            self._detections[d.target] += 1
+            if d.target == BALL:
+                ball_seen = True
+                self._ball_update(est.pf_mean(particles), d)
+            else:
+                landmark = self._landmarks[d.target - 1]
+                # The filter trusts a detection a little less than the camera is worth.
+                particles = est.pf_update(particles, landmark, d.range, d.bearing,
+                                          d.range_sd * 1.5, d.bearing_sd * 1.5)  # fmt: skip
+        if est.effective_size(particles) < 0.5 * self.n_particles:
+            particles = est.pf_roughen(est.pf_resample(particles, rng), rng)
+        self._particles = particles
+        self._unseen_s = 0.0 if ball_seen else self._unseen_s + self.dt
+        return "running", {}
+
+    def _ball_update(self, pose_est: np.ndarray, d: Any) -> None:
+        """A ball detection, put into field coordinates through the pose estimate."""
+        angle = pose_est[2] + d.bearing
+        c, s = math.cos(angle), math.sin(angle)
+        z = pose_est[:2] + d.range * np.array([c, s])
+        J = np.array([[c, -d.range * s], [s, d.range * c]])
+        R = J @ np.diag([d.range_sd**2, d.bearing_sd**2]) @ J.T
+        self._belief, _ = est.imm_update(self._belief, z, R)
+
+    def _grab(self, dock: int) -> tuple[str, dict[str, Any]]:
+        """Lower the chin: the true ball must sit in the mouth; then kick."""
+        w, rng = self.world, self.np_random
+        rel = self._ball - self._pose[:2]
+        c, s = math.cos(self._pose[2]), math.sin(self._pose[2])
+        ahead, aside = c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]
+        if abs(ahead - w.mouth_distance) > w.mouth_depth or abs(aside) > w.mouth_half_width:
+            return "failed_grab", {"cause": "missed"}
+        direction = (self._pose[2] + KICK_OFFSETS[dock]
+                     + math.radians(w.kick_direction_noise_deg) * rng.normal())  # fmt: skip
+        speed = max(20.0, w.kick_speed + w.kick_speed_noise * rng.normal())
+        curve = w.ball_curve * rng.normal()
+        kick = roll_kick(w, self._ball, direction, speed, curve)
+        self._ball = np.array(kick.end)
+        return kick.outcome, {"miss_distance": kick.miss_distance, "kick": int(dock)}
+
+    def _touching(self) -> bool:
+        """A leg or the chest touches the true ball (anywhere but under the chin)."""
+        w = self.world
+        rel = self._ball - self._pose[:2]
+        if float(np.hypot(*rel)) >= w.body_radius + w.ball_radius:
+            return False
+        c, s = math.cos(self._pose[2]), math.sin(self._pose[2])
+        ahead, aside = c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]
+        in_mouth = (
+            abs(ahead - w.mouth_distance) <= w.mouth_depth and abs(aside) <= w.mouth_half_width
+        )
+        return not in_mouth
+
+    def _lost(self) -> bool:
+        _, P = est.imm_estimate(self._belief)
+        largest_sd = math.sqrt(max(float(np.linalg.eigvalsh(P[:2, :2])[-1]), 0.0))
+        return self._unseen_s >= self.lost_timeout_s or largest_sd > self.lost_sd_cm
+
+    # -- what the robot knows --------------------------------------------------------------------
+    def _positions(self) -> np.ndarray:
+        """Estimated positions [9, 2] of the targets: the ball's estimate, the known landmarks."""
+        ball = est.imm_estimate(self._belief)[0][:2]
+        return np.vstack([ball[None], self._landmarks])
+
+    def _obs(self) -> np.ndarray:
+        pose = est.pf_mean(self._particles)
+        ball, P = est.imm_estimate(self._belief)
+        rel = ball[:2] - pose[:2]
+        bearings = relative_bearings(pose, self._positions())
+        goal = self.world.goal_centre - pose[:2]
+        obs = np.empty(OBS_DIM, np.float32)
+        obs[OBS_BALL_DISTANCE] = min(float(np.hypot(*rel)), 1000.0)
+        obs[OBS_BALL_ANGLE] = bearings[BALL]
+        obs[OBS_GOAL_ANGLE] = est.wrap(math.atan2(goal[1], goal[0]) - pose[2])
+        obs[OBS_H_ROBOT] = est.pose_entropy(self._particles, self.cell_xy, self.cell_theta)
+        obs[OBS_H_BALL] = np.clip(est.gaussian_entropy(P[:2, :2]), -30.0, 30.0)
+        obs[OBS_H_GOAL_ANGLE] = est.goal_bearing_entropy(self._particles, self.world.goal_centre,
+                                                         self.cell_theta)  # fmt: skip
+        obs[OBS_PAN] = self._pan
+        obs[OBS_BEARINGS] = bearings
+        return np.clip(obs, self._obs_low, self._obs_high)
+
+    def _info(self, outcome: str, **extra: Any) -> dict[str, Any]:
+        return {
+            "outcome": outcome,
+            "decisions": self._decisions,
+            "robot_pose": self._pose.copy(),
+            "ball": self._ball.copy(),
+            "pose_estimate": est.pf_mean(self._particles),
+            "detections": self._detections.copy(),
+            **extra,
+        }
+
+
+def _terminal_reward(outcome: str, miss_distance: float) -> float:
+    if outcome == "goal":
+        return 4.0
+    if outcome == "miss":
+        return 1.5 - 1.4 * min(miss_distance, 50.0) / 50.0
+    if outcome in ("failed_grab", "lost"):
+        return -5.0
+    return 0.0
