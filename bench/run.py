@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-BENCHMARKS = ("ingest", "weights", "ppo", "emitter_env", "sonar_env", "q_table_deltas")
+BENCHMARKS = ("ingest", "weights", "ppo", "emitter_env", "sonar_env", "active_sensing_env",
+              "q_table_deltas")  # fmt: skip
 DEFAULT_OUT = Path(__file__).resolve().parent / "results.json"
 
 
@@ -124,6 +125,12 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
         rows.append(
             ("zenrl/SonarNav-v0, one core", "steps/s, random actions (pybullet rays)",
              _fmt(sonar["steps_per_s"], "steps/s"))
+        )  # fmt: skip
+    sensing = results["benchmarks"].get("active_sensing_env")
+    if sensing:
+        rows.append(
+            ("zenrl/ActiveSensing-v0, one core", "decisions/s, random (target >= 500)",
+             _fmt(sensing["steps_per_s"], "decisions/s"))
         )  # fmt: skip
     deltas = results["benchmarks"].get("q_table_deltas")
     if deltas:
@@ -231,6 +238,9 @@ def main(argv: list[str] | None = None) -> int:
     if "sonar_env" in args.only:
         timed("sonar_env", env_one_core, seconds=3.0 if args.quick else 10.0,
               env_id="zenrl/SonarNav-v0", target=None)  # fmt: skip
+    if "active_sensing_env" in args.only:  # 100 particles, 4 camera frames per decision
+        timed("active_sensing_env", env_one_core, seconds=3.0 if args.quick else 10.0,
+              env_id="zenrl/ActiveSensing-v0", target=500)  # fmt: skip
     if "q_table_deltas" in args.only:
         timed("q_table_deltas", q_table_deltas.run, episodes=50 if args.quick else 300)
     results["duration_s"] = time.monotonic() - started

@@ -298,6 +298,37 @@ def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
     return 0
 
 
+def cmd_tune(args: argparse.Namespace, settings: Settings) -> int:
+    from services.evaluator.tune import parse_grid, tune, tuned_weights
+    from shared.bus.messages import encode_message
+    from shared.tasks import get_task
+
+    try:
+        task = get_task(args.task)
+        grid = parse_grid(args.grid)
+        task_args = _parse_set(args.task_arg)
+        best, rows = tune(task, args.policy, grid, args.episodes, args.seed, task_args,
+                          args.objective)  # fmt: skip
+    except (KeyError, ValueError) as exc:
+        raise SystemExit(f"zenrl tune: {exc.args[0]}") from None
+    out = sys.stderr if args.json else sys.stdout
+    for row in rows:
+        print(f"{row['params']}  return {row['mean_return']:+.3f} +- {row['ci95_return']:.3f}  "
+              f"success {row['success_rate']:.0%}  {row['outcomes']}", file=out)  # fmt: skip
+    print(f"best ({args.objective}): {best}", file=out)
+    tuning = {"episodes": args.episodes, "seed": args.seed, "objective": args.objective,
+              "task_args": task_args}  # fmt: skip
+    if args.out:
+        path = Path(args.out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(encode_message(tuned_weights(task, args.policy, best, rows, tuning)))
+        print(f"wrote {path} (use checkpoint:{path})", file=out)
+    if args.json:
+        print(json.dumps({"task": args.task, "controller": args.policy, "best": best,
+                          "rows": rows, **tuning}, sort_keys=True))  # fmt: skip
+    return 0
+
+
 def cmd_figures(args: argparse.Namespace, settings: Settings) -> int:
     if args.task == "emitter":
         from services.evaluator.emitter_figures import main as figures
@@ -305,9 +336,12 @@ def cmd_figures(args: argparse.Namespace, settings: Settings) -> int:
         from services.evaluator.sonar_figures import main as figures
     elif args.task == "khepera":
         from services.evaluator.khepera_figures import main as figures
+    elif args.task == "active_sensing":
+        from services.evaluator.active_sensing_figures import main as figures
     else:
         raise SystemExit(
-            f"zenrl: no figures for task {args.task!r} (known: emitter, sonar_nav, khepera)"
+            f"zenrl: no figures for task {args.task!r} "
+            "(known: emitter, sonar_nav, khepera, active_sensing)"
         )
     return int(figures(args.rest) or 0)
 
@@ -349,6 +383,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("task")
     p.add_argument("rest", nargs=argparse.REMAINDER, help="the figure command and its options")
     p.set_defaults(func=cmd_figures)
+    p = sub.add_parser("tune", help="grid-search a hand-crafted controller's parameters")
+    p.add_argument("--task", required=True)
+    p.add_argument("--policy", required=True, help="the task's controller, e.g. pointing")
+    p.add_argument("--grid", action="append", default=[], help="NAME=V1,V2,... (repeatable)")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--objective", choices=("return", "success"), default="return")
+    p.add_argument("--task-arg", action="append", default=[], help="KEY=VALUE env argument")
+    p.add_argument("--out", help="write the tuned controller as a policy file here")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_tune)
     p = sub.add_parser("eval", help="evaluate one policy")
     p.add_argument("--task", required=True)
     p.add_argument("--policy", required=True, help="controller name or checkpoint:PATH")

@@ -30,6 +30,7 @@ class Trial:
     decisions: int
     states: tuple[int, ...]  # the discrete states visited, in order (for "configurations seen")
     info: dict[str, Any] = dataclasses.field(default_factory=dict)  # the last step's info
+    episode_return: float = 0.0
 
 
 def _row(obs: Any, action: int, reward: float, next_obs: Any, terminated: bool,
@@ -84,7 +85,7 @@ def learning_trials(
                     break
             outcome = task.outcome(bool(terminated), bool(truncated), info, total)
             results.append(Trial(trial, outcome.label, outcome.success, step, tuple(states),
-                                 dict(info)))  # fmt: skip
+                                 dict(info), total))  # fmt: skip
         return results, learner
     finally:
         env.close()
@@ -101,7 +102,8 @@ def controller_trials(
         out = []
         for trial in range(trials):
             result = run_episode(task, env, controller, int(seeds[trial]))
-            out.append(Trial(trial, result.outcome, result.success, result.length, ()))
+            out.append(Trial(trial, result.outcome, result.success, result.length, (),
+                             episode_return=result.episode_return))  # fmt: skip
         return out
     finally:
         env.close()

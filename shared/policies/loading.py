@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 
 from shared.bus.messages import Weights, decode_message
+from shared.policies.controller import ControllerPolicy
 from shared.policies.linear_q import LinearQPolicy
 from shared.policies.mlp import MlpPolicy
 from shared.policies.mlp_q import MlpQPolicy
@@ -31,6 +32,7 @@ class Policy(Protocol):
 PolicyBuilder = Callable[[Mapping[str, np.ndarray], Mapping[str, Any]], Policy]
 
 POLICY_FAMILIES: dict[str, PolicyBuilder] = {
+    "controller": ControllerPolicy.from_weights,
     "mlp": MlpPolicy.from_weights,
     "mlp_q": MlpQPolicy.from_weights,
     "q_table": QTablePolicy.from_weights,
@@ -69,7 +71,9 @@ class LearnedController:
         self.deterministic = deterministic
 
     def reset(self) -> None:
-        pass
+        reset = getattr(self.policy, "reset", None)  # a tuned controller keeps per-episode state
+        if reset is not None:
+            reset()
 
     def act(self, obs: Any, rng: np.random.Generator) -> Any:
         action, _ = self.policy.select_action(

@@ -9,7 +9,9 @@ from shared.tasks.emitter import EMITTER
 from shared.tasks.khepera import KHEPERA
 from shared.tasks.sonar_nav import SONAR_NAV
 
-TASKS: dict[str, TaskSpec] = {task.name: task for task in (CARTPOLE, EMITTER, SONAR_NAV, KHEPERA, ACTIVE_SENSING)}
+TASKS: dict[str, TaskSpec] = {
+    task.name: task for task in (CARTPOLE, EMITTER, SONAR_NAV, KHEPERA, ACTIVE_SENSING)
+}
 
 
 def get_task(name: str) -> TaskSpec:
