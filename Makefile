@@ -68,7 +68,7 @@ reproduce-sonar: $(STAMP)
 KHEPERA_OUT = docs/results/khepera
 reproduce-khepera: $(STAMP)
 	$(VENV)/bin/zenrl figures khepera fig2 --runs 3 --tag fig2 --out $(KHEPERA_OUT)
-	$(VENV)/bin/zenrl figures khepera regret --runs 1 --tag table3 --out $(KHEPERA_OUT)
+	$(VENV)/bin/zenrl figures khepera regret --runs 3 --tag table3 --out $(KHEPERA_OUT)
 	$(VENV)/bin/zenrl figures khepera regret --runs 5 --seed 100 --algorithms ADP,RTQL-3 \
 		--t0-list 100 --tag table3_adp_rtql3 --out $(KHEPERA_OUT)
 	$(VENV)/bin/zenrl figures khepera compare --tag level --out $(KHEPERA_OUT)
