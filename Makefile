@@ -8,7 +8,7 @@ UPLOT_VERSION := 1.6.32
 VENDOR := services/api/static/vendor
 SEEDS ?= 0 1 2
 
-.PHONY: demo test lint bench reproduce-cartpole reproduce-sonar reproduce-khepera up clean vendor tools
+.PHONY: demo test lint bench reproduce-cartpole reproduce-sonar reproduce-khepera reproduce-active-sensing up clean vendor tools
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -62,8 +62,8 @@ reproduce-sonar: $(STAMP)
 	$(VENV)/bin/zenrl figures sonar_nav protocol $(SONAR_EXPERIMENTS) --tag person \
 		--set task_args.moving_obstacle=true --out $(SONAR_OUT)
 
-# The modular-RL paper on the foraging robot: Fig. 2, Table 3 (one run per cell, as most of the
-# paper's, plus more runs of ADP and RTQL-3 for the t-test), the 300-trial comparison, and the
+# The modular-RL paper on the foraging robot: Fig. 2, Table 3 (three runs per cell, plus more
+# runs of ADP and RTQL-3 at T0 = 100 for the t-test), the 300-trial comparison, and the
 # tilted arena; docs/results/khepera.md reads it. Figures: zenrl figures khepera --help.
 KHEPERA_OUT = docs/results/khepera
 reproduce-khepera: $(STAMP)
@@ -73,6 +73,27 @@ reproduce-khepera: $(STAMP)
 		--t0-list 100 --tag table3_adp_rtql3 --out $(KHEPERA_OUT)
 	$(VENV)/bin/zenrl figures khepera compare --tag level --out $(KHEPERA_OUT)
 	$(VENV)/bin/zenrl figures khepera compare --set task_args.tilt_deg=1 --tag tilt --out $(KHEPERA_OUT)
+
+# The active-sensing paper: the hand-tuned baselines' grid search, Fig. 3(a)(b) (LSPI learning),
+# Table 1's columns in the easy and the hard world, Fig. 3(c) (the opponent) and what the
+# learned policy looks at; docs/results/active_sensing.md reads it.
+ACTIVE_OUT = docs/results/active_sensing
+ACTIVE_POLICIES = policies/active_sensing
+THRESHOLDS = threshold=0.3,0.6,0.9,1.2,1.6,2.0
+reproduce-active-sensing: $(STAMP)
+	$(VENV)/bin/zenrl tune --task active_sensing --policy pointing --grid $(THRESHOLDS) \
+		--episodes 200 --seed 0 --out $(ACTIVE_POLICIES)/pointing_tuned.msgpack
+	$(VENV)/bin/zenrl tune --task active_sensing --policy panning --grid $(THRESHOLDS) \
+		--episodes 200 --seed 0 --out $(ACTIVE_POLICIES)/panning_tuned.msgpack
+	$(VENV)/bin/zenrl figures active_sensing fig3 --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing table1 --tag easy \
+		--policies checkpoint:$(ACTIVE_OUT)/fig3_policy.msgpack,checkpoint:$(ACTIVE_POLICIES)/pointing_tuned.msgpack,checkpoint:$(ACTIVE_POLICIES)/panning_tuned.msgpack --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing table1 --hard --tag hard \
+		--policies checkpoint:$(ACTIVE_OUT)/fig3_policy.msgpack,checkpoint:$(ACTIVE_POLICIES)/pointing_tuned.msgpack,checkpoint:$(ACTIVE_POLICIES)/panning_tuned.msgpack --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing opponent \
+		--policy $(ACTIVE_OUT)/fig3_policy.msgpack --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing looks \
+		--policy checkpoint:$(ACTIVE_OUT)/fig3_policy.msgpack --out $(ACTIVE_OUT)
 
 bench: $(STAMP) vendor
 	$(PY) -m pip install --quiet -e '.[dev,bench]'

@@ -17,6 +17,7 @@ if __name__ == "__main__":
 import argparse
 import json
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -74,16 +75,40 @@ def measure_env_steps_per_second(
     }
 
 
+def time_shares(seconds: float, seed: int, env_id: str, top: int = 10) -> dict[str, Any]:
+    """Where one core's time goes when stepping the env: the ``top`` functions by own time
+    (cProfile, so the total is slower than an unprofiled run), as [name, share] pairs, largest
+    first."""
+    import cProfile
+    import pstats
+
+    profile = cProfile.Profile()
+    profile.enable()
+    measured = measure_env_steps_per_second(seconds, seed, warmup_steps=50, env_id=env_id)
+    profile.disable()
+    stats = pstats.Stats(profile)
+    rows = stats.stats  # type: ignore[attr-defined]
+    total = sum(row[2] for row in rows.values())
+    ranked = sorted(rows.items(), key=lambda item: item[1][2], reverse=True)[:top]
+    shares = [[f"{Path(file).name}:{line}({name})", round(row[2] / total, 3)]
+              for (file, line, name), row in ranked]  # fmt: skip
+    return {"env": env_id, "profiled_steps_per_s": measured["steps_per_s"], "shares": shares}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--env", default="zenrl/Emitter-v0")
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cpu", type=int, default=None, help="pin to this CPU (default: one)")
+    parser.add_argument("--profile", action="store_true", help="where the time goes, instead")
     args = parser.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
         cpu = args.cpu if args.cpu is not None else min(os.sched_getaffinity(0))
         os.sched_setaffinity(0, {cpu})
+    if args.profile:
+        print(json.dumps(time_shares(args.seconds, args.seed, args.env), sort_keys=True))
+        return 0
     print(
         json.dumps(
             measure_env_steps_per_second(args.seconds, args.seed, env_id=args.env), sort_keys=True

@@ -85,15 +85,24 @@ def _fmt(value: Any, unit: str = "") -> str:
     return f"{text} {unit}".rstrip()
 
 
-def env_one_core(seconds: float, env_id: str, target: int | None) -> dict[str, Any]:
+def env_one_core(seconds: float, env_id: str, target: int | None, profile: bool = False
+                 ) -> dict[str, Any]:  # fmt: skip
     """An env's steps/s with random actions in a fresh process pinned to one core (BLAS
-    threads 1), so that the figure is per core whatever else this process holds."""
+    threads 1), so that the figure is per core whatever else this process holds; with
+    ``profile``, also where that core's time goes (a second, profiled run)."""
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     command = [sys.executable, "-m", "bench.env_speed", "--env", env_id,
                "--seconds", str(seconds), "--cpu", "0"]  # fmt: skip
-    out = subprocess.run(command, env=env, capture_output=True, text=True, check=True).stdout
-    result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+
+    def run(extra: list[str]) -> dict[str, Any]:
+        out = subprocess.run(command + extra, env=env, capture_output=True, text=True,
+                             check=True).stdout  # fmt: skip
+        return dict(json.loads(out.strip().splitlines()[-1]))
+
+    result = run([])
     result["target_steps_per_s"] = target
+    if profile:
+        result["time_shares"] = run(["--profile"])["shares"]
     return result
 
 
@@ -132,6 +141,8 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
             ("zenrl/ActiveSensing-v0, one core", "decisions/s, random (target >= 500)",
              _fmt(sensing["steps_per_s"], "decisions/s"))
         )  # fmt: skip
+        for where, share in sensing.get("time_shares", [])[:5]:
+            rows.append(("zenrl/ActiveSensing-v0, profiled", where, f"{100 * share:.0f}%"))
     deltas = results["benchmarks"].get("q_table_deltas")
     if deltas:
         name = f"replay-Q table over {deltas['episodes']} episodes"
@@ -240,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
               env_id="zenrl/SonarNav-v0", target=None)  # fmt: skip
     if "active_sensing_env" in args.only:  # 100 particles, 4 camera frames per decision
         timed("active_sensing_env", env_one_core, seconds=3.0 if args.quick else 10.0,
-              env_id="zenrl/ActiveSensing-v0", target=500)  # fmt: skip
+              env_id="zenrl/ActiveSensing-v0", target=500, profile=True)  # fmt: skip
     if "q_table_deltas" in args.only:
         timed("q_table_deltas", q_table_deltas.run, episodes=50 if args.quick else 300)
     results["duration_s"] = time.monotonic() - started

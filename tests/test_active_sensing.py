@@ -13,8 +13,22 @@ from filterpy.kalman import IMMEstimator, KalmanFilter
 from shared.tasks.active_sensing import ACTIVE_SENSING, ENV_ID, HARD_ENV_ID
 from shared.tasks.active_sensing import estimators as est
 from shared.tasks.active_sensing.env import OBS_BEARINGS, OBS_DIM, _terminal_reward
-from shared.tasks.active_sensing.features import EQ6, distance_intervals, eq6_features
+from shared.tasks.active_sensing.features import (
+    EQ6,
+    EQ6_OPPONENT,
+    distance_intervals,
+    eq6_features,
+    eq6_opponent_features,
+)
 from shared.tasks.active_sensing.handcrafted import PanningPolicy, PointingPolicy
+from shared.tasks.active_sensing.opponent import (
+    FAR,
+    Opponent,
+    OpponentInfo,
+    opponent_walk,
+    roll_free,
+    view_clearance,
+)
 from shared.tasks.active_sensing.params import WorldParams, world_params
 from shared.tasks.active_sensing.world import detect, roll_kick
 from tests.fakes import check_env_without_warnings
@@ -282,3 +296,51 @@ def test_panning_sweeps_every_landmark_in_reach_then_returns_to_the_ball():
     sweep = [policy.act(_obs(100, 1.5 if i == 0 else 0.0, BEARINGS), rng) for i in range(6)]
     # Every landmark within pan reach (88 + 28.45 degrees), in bearing order, then the ball.
     assert sweep == [4, 2, 1, 7, 3, 0]
+
+
+# -- the opponent experiment -----------------------------------------------------------------
+
+
+def test_opponent_walks_to_the_ball_kicks_it_once_and_the_ball_bounces_off_the_wall():
+    rng = np.random.default_rng(0)
+    opponent = Opponent(np.array([0.0, 0.0]), False)
+    ball = np.array([40.0, 0.0])
+    kicked = None
+    for _ in range(20):
+        opponent, kicked = opponent_walk(WORLD, opponent, ball, 25.0, 0.125, rng)
+        if kicked is not None:
+            break
+    assert opponent.kicked and kicked is not None and kicked[0] > 0
+    assert opponent_walk(WORLD, opponent, ball, 25.0, 0.125, rng)[1] is None  # once only
+    position, velocity = roll_free(WORLD, np.array([219.0, 0.0]), np.array([200.0, 0.0]), 0.1)
+    assert position[0] < WORLD.half_length and velocity[0] < 0  # bounced back, slower
+    assert abs(velocity[0]) < 200.0 * 0.7
+
+
+def test_negative_information_from_the_view():
+    # A ball seen dead centre at 100 cm: no opponent within 100 sin(28.45 deg) of it.
+    assert view_clearance(WORLD, 100.0, 0.0) == pytest.approx(100 * math.sin(WORLD.fov / 2))
+    assert view_clearance(WORLD, 100.0, WORLD.fov / 2) == 0.0  # at the edge: nothing known
+    info = OpponentInfo().saw_ball_alone(40.0).decay(25.0, 0.5)
+    assert info.unseen_clearance == pytest.approx(27.5) and info.seen_distance < FAR
+    assert info.saw_opponent(12.0).seen_distance == 12.0
+
+
+def test_opponent_env_contract_and_features():
+    check_env_without_warnings(ENV_ID, opponent=True)
+    env = gym.make(ENV_ID, opponent=True)
+    kicked = False
+    for seed in range(6):
+        obs, _ = env.reset(seed=seed)
+        assert obs.shape == (OBS_DIM + 3,)
+        for _ in range(60):
+            obs, _, terminated, truncated, info = env.step(0)
+            kicked |= info["opponent_kicked"]
+            if terminated or truncated:
+                break
+    assert kicked
+    phi = eq6_opponent_features(obs[None]).reshape(9, 54, 9)
+    np.testing.assert_allclose(phi[..., :6], eq6_features(obs[None]).reshape(9, 54, 6))
+    assert EQ6_OPPONENT.n_blocks == EQ6.n_blocks and EQ6_OPPONENT.block_size == 9
+    with pytest.raises(ValueError):
+        eq6_opponent_features(obs[None, :16])

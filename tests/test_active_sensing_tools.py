@@ -71,3 +71,17 @@ def test_fig3_tiny_budget(tmp_path: Path):
     policy = decode_policy_file((out / "fig3_policy.msgpack").read_bytes())
     assert policy.meta["family"] == "linear_q" and policy.meta["experiment"] == "lspi.toml"
     assert np.isfinite(policy.params["w"]).all() and np.any(policy.params["w"] != 0)
+    # The same policy through the other figures, tiny: Fig. 3(c), Table 1 and the looks plot.
+    file = f"checkpoint:{out / 'fig3_policy.msgpack'}"
+    opponent = ["opponent", "--experiment", str(experiment), "--policy", file,
+                "--episodes", "6", "--level-episodes", "2", "--out", str(out)]  # fmt: skip
+    assert figures_main(opponent) == 0
+    fig3c = json.loads((out / "fig3c_opponent.json").read_text())
+    assert len(fig3c["curves"]["warm start"]) == len(fig3c["curves"]["from scratch"]) == 2
+    assert figures_main(["table1", "--policies", f"{file},ball", "--episodes", "2", "--hard",
+                         "--out", str(out)]) == 0  # fmt: skip
+    table = json.loads((out / "table1_table1.json").read_text())
+    assert [r["policy"] for r in table["rows"]] == ["fig3_policy", "ball"] and table["hard"]
+    assert sum(table["rows"][0][k] for k in ("goal", "miss", "failed_grab", "lost", "timeout")) == 2
+    assert figures_main(["looks", "--policy", file, "--episodes", "2", "--out", str(out)]) == 0
+    assert (out / "learned_looks.png").stat().st_size > 0

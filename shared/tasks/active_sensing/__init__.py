@@ -21,7 +21,7 @@ from shared.tasks.active_sensing.env import (
     OBS_NAMES,
     ActiveSensingEnv,
 )
-from shared.tasks.active_sensing.features import EQ6, eq6_features
+from shared.tasks.active_sensing.features import EQ6, EQ6_OPPONENT, eq6_features
 from shared.tasks.active_sensing.handcrafted import FixedTarget, PanningPolicy, PointingPolicy
 from shared.tasks.active_sensing.params import HARD_WORLD, TARGET_NAMES, WorldParams
 from shared.tasks.base import Outcome, RandomController, TaskSpec, register_once
@@ -66,7 +66,7 @@ ACTIVE_SENSING = TaskSpec(
         "active sensing: where a soccer robot looks on its way to kick the ball "
         "(zenrl/ActiveSensing-v0, 120 decisions of 0.5 s)"
     ),
-    linear_features={"eq6": EQ6},
+    linear_features={"eq6": EQ6, "eq6_opponent": EQ6_OPPONENT},
 )
 
 __all__ = [

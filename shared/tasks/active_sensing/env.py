@@ -25,6 +25,13 @@ from shared.tasks.active_sensing.motion import (
     relative_bearings,
     walk_command,
 )
+from shared.tasks.active_sensing.opponent import (
+    Opponent,
+    OpponentInfo,
+    opponent_walk,
+    roll_free,
+    view_clearance,
+)
 from shared.tasks.active_sensing.params import (
     BALL,
     HARD_WORLD,
@@ -55,6 +62,10 @@ OBS_BEARINGS = slice(7, 7 + N_TARGETS)
 OBS_DIM = 7 + N_TARGETS
 OBS_NAMES = ("d_b", "theta_b", "theta_p", "H_r", "H_b", "H_bp", "pan",
              *(f"bearing_{name}" for name in TARGET_NAMES))  # fmt: skip
+# With ``opponent=True`` three more: the ball's estimated speed and the opponent features.
+OBS_BALL_SPEED, OBS_OPPONENT_SEEN, OBS_OPPONENT_UNSEEN = OBS_DIM, OBS_DIM + 1, OBS_DIM + 2
+OPPONENT_OBS_NAMES = ("v_b", "o_d", "o_u")
+OPPONENT = N_TARGETS  # the opponent's index among the camera's objects (not a sensing action)
 
 
 class ActiveSensingEnv(gym.Env):
@@ -83,7 +94,11 @@ class ActiveSensingEnv(gym.Env):
     (particles in a 3-D grid of ``entropy_cell_cm`` x ``entropy_cell_cm`` x
     ``entropy_cell_deg``), ``H_b`` (the ball estimate's Gaussian entropy, closed form) and
     ``H_bp`` (the particles' orientation to the goal, in ``entropy_cell_deg`` bins), the head's
-    ``pan``, and the estimated bearing of each of the nine targets from the body heading.
+    ``pan``, and the estimated bearing of each of the nine targets from the body heading. With
+    ``opponent=True``, ``Box(19)``: also the ball's estimated speed ``v_b`` (cm/s), ``o_d``
+    (cm from the ball of the opponent last seen, shrinking at its top speed while unseen) and
+    ``o_u`` (cm around the ball known free of opponents: the ball was in view, no opponent
+    was), as in the paper's opponent experiment.
 
     ## Rewards
     -0.05 per decision; +4 for a goal; a miss earns 1.5 next to a post falling linearly to 0.1
@@ -99,7 +114,9 @@ class ActiveSensingEnv(gym.Env):
     head on the ball's estimate. The walk's bias is drawn per episode (a worn robot).
 
     ## Episode End
-    Terminated on a kick (goal or miss), a failed grab, or a lost ball: not detected for
+    Terminated on a kick (goal or miss; ``info`` has ``miss_distance``, ``kick`` 0/1/2 for
+    straight/left/right, ``aim_error_deg`` and ``kick_distance``), a failed grab
+    (``info["cause"]``: ``missed`` or ``touched``), or a lost ball: not detected for
     ``lost_timeout_s`` or the ball estimate's larger position sd above ``lost_sd_cm``.
     Truncated after 120 decisions (one minute) by the registration's time limit.
 
@@ -109,7 +126,13 @@ class ActiveSensingEnv(gym.Env):
     ``frames_per_decision`` (4: 8 processed frames per second); ``decision_s`` (0.5);
     ``lost_timeout_s`` (4.0); ``lost_sd_cm`` (60.0); ``entropy_cell_cm`` (10.0);
     ``entropy_cell_deg`` (10.0); ``hard`` (False: True applies
-    :data:`~shared.tasks.active_sensing.params.HARD_WORLD` under ``world``).
+    :data:`~shared.tasks.active_sensing.params.HARD_WORLD` under ``world``); ``opponent``
+    (False: True adds the opponent of :mod:`.opponent` and three observations) and
+    ``opponent_speed`` (25 cm/s); ``pf_motion_noise`` (0.35) and ``pf_drift`` (0.2 rad per
+    metre): the particle filter's allowance for odometry error, relative per component and as
+    heading drift per distance walked - wider than the per-frame noise, because the walk's
+    bias is the same all episode and a filter that assumed independent errors would grow
+    overconfident.
 
     ## Version History
     * v0: initial version, after Sections IV-V of the paper.
@@ -128,8 +151,10 @@ class ActiveSensingEnv(gym.Env):
         entropy_cell_cm: float = 10.0,
         entropy_cell_deg: float = 10.0,
         hard: bool = False,
-        pf_motion_noise: float = 0.2,
-        pf_drift: float = 0.1,
+        opponent: bool = False,
+        opponent_speed: float = 25.0,
+        pf_motion_noise: float = 0.35,
+        pf_drift: float = 0.2,
         render_mode: str | None = None,
     ) -> None:
         if n_particles < 2 or frames_per_decision < 1 or not decision_s > 0:
@@ -143,13 +168,18 @@ class ActiveSensingEnv(gym.Env):
         self.lost_timeout_s, self.lost_sd_cm = float(lost_timeout_s), float(lost_sd_cm)
         self.cell_xy, self.cell_theta = float(entropy_cell_cm), math.radians(entropy_cell_deg)
         self.pf_motion_noise, self.pf_drift = float(pf_motion_noise), float(pf_drift)
+        if not opponent_speed > 0:
+            raise ValueError(f"opponent_speed must be > 0, got {opponent_speed}")
+        self.opponent, self.opponent_speed = bool(opponent), float(opponent_speed)
         self.render_mode = render_mode
         self.action_space = spaces.Discrete(N_TARGETS)
         high = np.array([1000.0, math.pi, math.pi, 30.0, 30.0, 30.0, math.pi]
-                        + [math.pi] * N_TARGETS, np.float32)  # fmt: skip
+                        + [math.pi] * N_TARGETS + [1000.0, 500.0, 500.0] * self.opponent,
+                        np.float32)  # fmt: skip
         low = -high
         low[OBS_BALL_DISTANCE] = 0.0
         low[OBS_H_ROBOT] = low[OBS_H_GOAL_ANGLE] = 0.0
+        low[OBS_DIM:] = 0.0
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self._obs_low, self._obs_high = low, high
         self._landmarks = self.world.landmarks()
@@ -174,7 +204,16 @@ class ActiveSensingEnv(gym.Env):
             self._pose = np.asarray(options["robot"], float).copy()
         if options is not None and "ball" in options:
             ball = np.asarray(options["ball"], float).copy()
-        self._ball = ball
+        self._ball, self._ball_velocity = ball, np.zeros(2)
+        self._opponent: Opponent | None = None
+        self._opponent_info = OpponentInfo()
+        if self.opponent:
+            while True:
+                spot = np.array([rng.uniform(-w.half_length + 20, w.half_length - 20),
+                                 rng.uniform(-w.half_width + 20, w.half_width - 20)])  # fmt: skip
+                if np.hypot(*(spot - ball)) >= 60.0:
+                    break
+            self._opponent = Opponent(spot, False)
         self._bias = WalkBias.draw(w, rng)
         belief_sd = np.array([w.init_pose_sd, w.init_pose_sd, math.radians(w.init_heading_sd_deg)])
         believed = self._pose + belief_sd * rng.normal(size=3)
@@ -187,7 +226,7 @@ class ActiveSensingEnv(gym.Env):
         self._dock: int | None = None
         self._unseen_s = 0.0
         self._decisions = 0
-        self._detections = np.zeros(N_TARGETS, np.int64)
+        self._detections = np.zeros(N_TARGETS + self.opponent, np.int64)
         return self._obs(), self._info("running")
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -217,6 +256,8 @@ class ActiveSensingEnv(gym.Env):
             return self._grab(self._dock)
         self._pose, odometry = walk(w, self._pose, clip_command(w, *command), self.dt,
                                     self._bias, rng)  # fmt: skip
+        if self._opponent is not None:
+            self._move_opponent_and_ball()
         if self._touching():
             return "failed_grab", {"cause": "touched"}
         particles = est.pf_predict(
@@ -226,15 +267,22 @@ class ActiveSensingEnv(gym.Env):
         self._pan = move_pan(w, self._pan, head_target(w, pose_est, positions, target), self.dt)
         distance = float(np.hypot(*(positions[target] - pose_est[:2])))
         tilt = float(elevations(w, np.full(N_TARGETS, distance))[target])
-        truth = np.vstack([self._ball[None], self._landmarks])
-        visible = np.ones(N_TARGETS, bool)
+        truth = [self._ball[None], self._landmarks]
+        if self._opponent is not None:
+            truth.append(self._opponent.position[None])
+        positions = np.vstack(truth)
+        visible = np.ones(positions.shape[0], bool)
         self._belief = est.imm_predict(self._belief, self._ball_models)
-        ball_seen = False
-        for d in detect(w, self._pose, self._pan, tilt, truth, visible, rng):
+        self._opponent_info = self._opponent_info.decay(self.opponent_speed, self.dt)
+        ball_seen: Any = None
+        opponent_seen: Any = None
+        for d in detect(w, self._pose, self._pan, tilt, positions, visible, rng):
             self._detections[d.target] += 1
             if d.target == BALL:
-                ball_seen = True
+                ball_seen = d
                 self._ball_update(est.pf_mean(particles), d)
+            elif d.target == OPPONENT:
+                opponent_seen = d
             else:
                 landmark = self._landmarks[d.target - 1]
                 # The filter trusts a detection a little less than the camera is worth.
@@ -243,8 +291,33 @@ class ActiveSensingEnv(gym.Env):
         if est.effective_size(particles) < 0.5 * self.n_particles:
             particles = est.pf_roughen(est.pf_resample(particles, rng), rng)
         self._particles = particles
-        self._unseen_s = 0.0 if ball_seen else self._unseen_s + self.dt
+        self._unseen_s = 0.0 if ball_seen is not None else self._unseen_s + self.dt
+        if self._opponent is not None:
+            self._opponent_features(ball_seen, opponent_seen)
         return "running", {}
+
+    def _move_opponent_and_ball(self) -> None:
+        assert self._opponent is not None
+        self._opponent, kicked = opponent_walk(
+            self.world, self._opponent, self._ball, self.opponent_speed, self.dt, self.np_random
+        )
+        if kicked is not None:
+            self._ball_velocity = kicked
+        self._ball, self._ball_velocity = roll_free(self.world, self._ball, self._ball_velocity,
+                                                    self.dt)  # fmt: skip
+
+    def _opponent_features(self, ball_seen: Any, opponent_seen: Any) -> None:
+        """o_d from a seen opponent; o_u from a seen ball with no opponent beside it."""
+        pose = est.pf_mean(self._particles)
+        if opponent_seen is not None:
+            angle = pose[2] + opponent_seen.bearing
+            spot = pose[:2] + opponent_seen.range * np.array([math.cos(angle), math.sin(angle)])
+            ball = est.imm_estimate(self._belief)[0][:2]
+            self._opponent_info = self._opponent_info.saw_opponent(float(np.hypot(*(spot - ball))))
+        elif ball_seen is not None:
+            offset = float(est.wrap(ball_seen.bearing - self._pan))
+            clearance = view_clearance(self.world, ball_seen.range, offset)
+            self._opponent_info = self._opponent_info.saw_ball_alone(clearance)
 
     def _ball_update(self, pose_est: np.ndarray, d: Any) -> None:
         """A ball detection, put into field coordinates through the pose estimate."""
@@ -263,13 +336,17 @@ class ActiveSensingEnv(gym.Env):
         ahead, aside = c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]
         if abs(ahead - w.mouth_distance) > w.mouth_depth or abs(aside) > w.mouth_half_width:
             return "failed_grab", {"cause": "missed"}
+        to_goal = self.world.goal_centre - self._ball
+        aim = self._pose[2] + KICK_OFFSETS[dock] - math.atan2(to_goal[1], to_goal[0])
         direction = (self._pose[2] + KICK_OFFSETS[dock]
                      + math.radians(w.kick_direction_noise_deg) * rng.normal())  # fmt: skip
         speed = max(20.0, w.kick_speed + w.kick_speed_noise * rng.normal())
         curve = w.ball_curve * rng.normal()
         kick = roll_kick(w, self._ball, direction, speed, curve)
         self._ball = np.array(kick.end)
-        return kick.outcome, {"miss_distance": kick.miss_distance, "kick": int(dock)}
+        return kick.outcome, {"miss_distance": kick.miss_distance, "kick": int(dock),
+                              "aim_error_deg": math.degrees(float(est.wrap(aim))),
+                              "kick_distance": float(np.hypot(*to_goal))}  # fmt: skip
 
     def _touching(self) -> bool:
         """A leg or the chest touches the true ball (anywhere but under the chin)."""
@@ -277,6 +354,8 @@ class ActiveSensingEnv(gym.Env):
         rel = self._ball - self._pose[:2]
         if float(np.hypot(*rel)) >= w.body_radius + w.ball_radius:
             return False
+        if float(np.hypot(*self._ball_velocity)) > 20.0:  # a ball kicked by the opponent
+            return False  # rolls past: only the robot's own approach can fumble it
         c, s = math.cos(self._pose[2]), math.sin(self._pose[2])
         ahead, aside = c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]
         in_mouth = (
@@ -301,7 +380,7 @@ class ActiveSensingEnv(gym.Env):
         rel = ball[:2] - pose[:2]
         bearings = relative_bearings(pose, self._positions())
         goal = self.world.goal_centre - pose[:2]
-        obs = np.empty(OBS_DIM, np.float32)
+        obs = np.empty(OBS_DIM + 3 * self.opponent, np.float32)
         obs[OBS_BALL_DISTANCE] = min(float(np.hypot(*rel)), 1000.0)
         obs[OBS_BALL_ANGLE] = bearings[BALL]
         obs[OBS_GOAL_ANGLE] = est.wrap(math.atan2(goal[1], goal[0]) - pose[2])
@@ -311,6 +390,10 @@ class ActiveSensingEnv(gym.Env):
                                                          self.cell_theta)  # fmt: skip
         obs[OBS_PAN] = self._pan
         obs[OBS_BEARINGS] = bearings
+        if self.opponent:
+            obs[OBS_BALL_SPEED] = float(np.hypot(*ball[2:]))
+            obs[OBS_OPPONENT_SEEN] = self._opponent_info.seen_distance
+            obs[OBS_OPPONENT_UNSEEN] = self._opponent_info.unseen_clearance
         return np.clip(obs, self._obs_low, self._obs_high)
 
     def _info(self, outcome: str, **extra: Any) -> dict[str, Any]:
@@ -321,6 +404,7 @@ class ActiveSensingEnv(gym.Env):
             "ball": self._ball.copy(),
             "pose_estimate": est.pf_mean(self._particles),
             "detections": self._detections.copy(),
+            "opponent_kicked": bool(self._opponent is not None and self._opponent.kicked),
             **extra,
         }
 

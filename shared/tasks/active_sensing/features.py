@@ -17,10 +17,12 @@ import numpy as np
 from shared.tasks.active_sensing.env import (
     OBS_BALL_ANGLE,
     OBS_BALL_DISTANCE,
+    OBS_BALL_SPEED,
     OBS_BEARINGS,
     OBS_H_BALL,
     OBS_H_GOAL_ANGLE,
     OBS_H_ROBOT,
+    OBS_OPPONENT_UNSEEN,
     OBS_PAN,
 )
 from shared.tasks.active_sensing.params import N_TARGETS
@@ -39,21 +41,35 @@ def distance_intervals(distance: np.ndarray) -> np.ndarray:
 
 
 def eq6_features(obs: np.ndarray) -> np.ndarray:
-    """phi [n, 9, 324] for observations [n, 16]."""
+    """phi [n, 9, 324] for observations [n, >= 16]."""
+    return _features(obs, opponent=False)
+
+
+def eq6_opponent_features(obs: np.ndarray) -> np.ndarray:
+    """phi [n, 9, 486] for observations [n, 19] of ``opponent=True``: each block appends
+    (v_b, o_d, o_u) in m/s and m (the paper's opponent features) to the eq. 6 six."""
+    return _features(obs, opponent=True)
+
+
+def _features(obs: np.ndarray, opponent: bool) -> np.ndarray:
     obs = np.asarray(obs, np.float64)
-    if obs.ndim != 2 or obs.shape[1] < OBS_BEARINGS.stop:
-        raise ValueError(f"eq6 features need observations [n, >= {OBS_BEARINGS.stop}], "
-                         f"got {obs.shape}")  # fmt: skip
+    need = OBS_OPPONENT_UNSEEN + 1 if opponent else OBS_BEARINGS.stop
+    if obs.ndim != 2 or obs.shape[1] < need:
+        raise ValueError(f"{'eq6_opponent' if opponent else 'eq6'} features need observations "
+                         f"[n, >= {need}], got {obs.shape}")  # fmt: skip
     n = obs.shape[0]
+    size = BLOCK + 3 * opponent
     targets = np.clip(obs[:, OBS_BEARINGS], -PAN_LIMIT, PAN_LIMIT)
     neck = np.abs(targets - obs[:, OBS_PAN][:, None])  # [n, 9]
     common = np.stack([np.abs(obs[:, OBS_BALL_ANGLE]), obs[:, OBS_H_BALL],
                        obs[:, OBS_H_GOAL_ANGLE], obs[:, OBS_H_ROBOT]], axis=1)  # fmt: skip
-    block = np.empty((n, N_TARGETS, BLOCK))
+    block = np.empty((n, N_TARGETS, size))
     block[:, :, :4] = common[:, None, :]
     block[:, :, 4] = neck
     block[:, :, 5] = 1.0
-    phi = np.zeros((n, N_TARGETS, N_INTERVALS, BLOCK))
+    if opponent:
+        block[:, :, 6:] = obs[:, None, OBS_BALL_SPEED : OBS_OPPONENT_UNSEEN + 1] / 100.0
+    phi = np.zeros((n, N_TARGETS, N_INTERVALS, size))
     rows, actions = np.arange(n)[:, None], np.arange(N_TARGETS)[None, :]
     for tiling in distance_intervals(obs[:, OBS_BALL_DISTANCE]).T:
         phi[rows, actions, tiling[:, None]] += 0.5 * block
@@ -61,14 +77,16 @@ def eq6_features(obs: np.ndarray) -> np.ndarray:
 
 
 def _place(phi: np.ndarray) -> np.ndarray:
-    """[n, 9, 6, 6] per-action blocks into [n, 9, 9 * 6 * 6]: action a's entries live only in
-    its own 36 columns (Q is learnt for each action independently)."""
-    n = phi.shape[0]
-    out = np.zeros((n, N_TARGETS, N_TARGETS, N_INTERVALS * BLOCK))
+    """[n, 9, 6, B] per-action blocks into [n, 9, 9 * 6 * B]: action a's entries live only in
+    its own 6 * B columns (Q is learnt for each action independently)."""
+    n, size = phi.shape[0], phi.shape[-1]
+    out = np.zeros((n, N_TARGETS, N_TARGETS, N_INTERVALS * size))
     index = np.arange(N_TARGETS)
-    out[:, index, index] = phi.reshape(n, N_TARGETS, N_INTERVALS * BLOCK)
-    return out.reshape(n, N_TARGETS, N_TARGETS * N_INTERVALS * BLOCK)
+    out[:, index, index] = phi.reshape(n, N_TARGETS, N_INTERVALS * size)
+    return out.reshape(n, N_TARGETS, N_TARGETS * N_INTERVALS * size)
 
 
 EQ6 = LinearFeatures(n_actions=N_TARGETS, n_blocks=N_TARGETS * N_INTERVALS, block_size=BLOCK,
                      phi=eq6_features)  # fmt: skip
+EQ6_OPPONENT = LinearFeatures(n_actions=N_TARGETS, n_blocks=N_TARGETS * N_INTERVALS,
+                              block_size=BLOCK + 3, phi=eq6_opponent_features)  # fmt: skip
