@@ -263,7 +263,7 @@ class ActiveSensingEnv(gym.Env):
         particles = est.pf_predict(
             self._particles, odometry, rng, self.pf_motion_noise, self.pf_drift
         )
-        pose_est, positions = est.pf_mean(particles), self._positions()
+        pose_est, positions = est.pf_mean(particles), self._positions(ball_est)
         self._pan = move_pan(w, self._pan, head_target(w, pose_est, positions, target), self.dt)
         distance = float(np.hypot(*(positions[target] - pose_est[:2])))
         tilt = float(elevations(w, np.full(N_TARGETS, distance))[target])
@@ -280,7 +280,7 @@ class ActiveSensingEnv(gym.Env):
             self._detections[d.target] += 1
             if d.target == BALL:
                 ball_seen = d
-                self._ball_update(est.pf_mean(particles), d)
+                self._ball_update(pose_est, d)  # the pose this frame's view was aimed from
             elif d.target == OPPONENT:
                 opponent_seen = d
             else:
@@ -369,16 +369,17 @@ class ActiveSensingEnv(gym.Env):
         return self._unseen_s >= self.lost_timeout_s or largest_sd > self.lost_sd_cm
 
     # -- what the robot knows --------------------------------------------------------------------
-    def _positions(self) -> np.ndarray:
+    def _positions(self, ball: np.ndarray | None = None) -> np.ndarray:
         """Estimated positions [9, 2] of the targets: the ball's estimate, the known landmarks."""
-        ball = est.imm_estimate(self._belief)[0][:2]
+        if ball is None:
+            ball = est.imm_estimate(self._belief)[0][:2]
         return np.vstack([ball[None], self._landmarks])
 
     def _obs(self) -> np.ndarray:
         pose = est.pf_mean(self._particles)
         ball, P = est.imm_estimate(self._belief)
         rel = ball[:2] - pose[:2]
-        bearings = relative_bearings(pose, self._positions())
+        bearings = relative_bearings(pose, self._positions(ball[:2]))
         goal = self.world.goal_centre - pose[:2]
         obs = np.empty(OBS_DIM + 3 * self.opponent, np.float32)
         obs[OBS_BALL_DISTANCE] = min(float(np.hypot(*rel)), 1000.0)

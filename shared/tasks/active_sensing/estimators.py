@@ -20,6 +20,12 @@ import numpy as np
 TWO_PI = 2.0 * math.pi
 
 
+def wrap_angle(angle: float) -> float:
+    """One angle into [-pi, pi), without numpy's per-call overhead (the env wraps thousands of
+    scalars per second)."""
+    return (angle + math.pi) % TWO_PI - math.pi
+
+
 def wrap(angle: np.ndarray | float) -> np.ndarray:
     """Angles into [-pi, pi) (a 0-d array for a scalar: ``float()`` it)."""
     return np.asarray((np.asarray(angle) + math.pi) % TWO_PI - math.pi)

@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from shared.tasks.active_sensing.estimators import wrap
+from shared.tasks.active_sensing.estimators import wrap, wrap_angle
 from shared.tasks.active_sensing.params import BALL, WorldParams
 
 KICK_OFFSETS = (0.0, math.pi / 2, -math.pi / 2)  # straight, left head kick, right head kick
@@ -38,7 +38,7 @@ def docking_options(world: WorldParams, ball: np.ndarray) -> list[Dock]:
     to_goal = math.atan2(world.goal_centre[1] - ball[1], world.goal_centre[0] - ball[0])
     out = []
     for kind, offset in enumerate(KICK_OFFSETS):
-        heading = float(wrap(to_goal - offset))
+        heading = wrap_angle(to_goal - offset)
         unit = np.array([math.cos(heading), math.sin(heading)])
         out.append(Dock(kind, ball - world.mouth_distance * unit, heading))
     return out
@@ -46,7 +46,7 @@ def docking_options(world: WorldParams, ball: np.ndarray) -> list[Dock]:
 
 def dock_cost(pose: np.ndarray, dock: Dock) -> float:
     return float(np.hypot(*(dock.point - pose[:2]))) + TURN_COST * abs(
-        float(wrap(dock.heading - pose[2]))
+        wrap_angle(dock.heading - float(pose[2]))
     )
 
 
@@ -65,7 +65,7 @@ def walk_command(world: WorldParams, pose: np.ndarray, ball: np.ndarray, dock: D
     normal = np.array([-unit[1], unit[0]])
     rel = pose[:2] - ball
     along, across = float(rel @ unit), float(rel @ normal)  # along < 0: behind the ball
-    heading_error = float(wrap(dock.heading - pose[2]))
+    heading_error = wrap_angle(dock.heading - float(pose[2]))
     on_line = along < 0.0 and abs(across) < 4.0 and abs(heading_error) < math.radians(15)
     gap = -along - world.mouth_distance  # how far the chin still is from the ball
     if on_line and -along < world.mouth_distance + STAGING + 6.0:
@@ -85,7 +85,7 @@ def walk_command(world: WorldParams, pose: np.ndarray, ball: np.ndarray, dock: D
     face = dock.heading if distance < 40.0 else math.atan2(goal[1], goal[0])
     c, s = math.cos(pose[2]), math.sin(pose[2])
     forward, side = c * velocity[0] + s * velocity[1], -s * velocity[0] + c * velocity[1]
-    return (float(forward), float(side), 3.0 * float(wrap(face - pose[2]))), False
+    return (float(forward), float(side), 3.0 * wrap_angle(face - float(pose[2]))), False
 
 
 def head_target(world: WorldParams, pose: np.ndarray, positions: np.ndarray, target: int
@@ -93,7 +93,7 @@ def head_target(world: WorldParams, pose: np.ndarray, positions: np.ndarray, tar
     """The pan that points the camera at the estimated position of ``target`` (0 the ball,
     1..8 the landmarks) seen from the estimated pose, within the pan range."""
     rel = positions[target] - pose[:2]
-    bearing = float(wrap(math.atan2(rel[1], rel[0]) - pose[2]))
+    bearing = wrap_angle(math.atan2(rel[1], rel[0]) - float(pose[2]))
     return float(np.clip(bearing, -world.pan_limit, world.pan_limit))
 
 

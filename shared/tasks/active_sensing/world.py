@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from shared.tasks.active_sensing.estimators import wrap
+from shared.tasks.active_sensing.estimators import wrap, wrap_angle
 from shared.tasks.active_sensing.params import BALL, WorldParams
 
 
@@ -56,7 +56,7 @@ def walk(world: WorldParams, pose: np.ndarray, command: tuple[float, float, floa
     dth = odometry[2] * bias.turn_gain * (1.0 + noise[2]) + bias.drift_per_cm * math.hypot(dx, dy)
     c, s = math.cos(pose[2]), math.sin(pose[2])
     new = np.array(
-        [pose[0] + c * dx - s * dy, pose[1] + s * dx + c * dy, float(wrap(pose[2] + dth))]
+        [pose[0] + c * dx - s * dy, pose[1] + s * dx + c * dy, wrap_angle(float(pose[2]) + dth)]
     )
     new[0] = float(np.clip(new[0], -world.half_length - 30, world.half_length + 30))
     new[1] = float(np.clip(new[1], -world.half_width - 30, world.half_width + 30))
@@ -106,7 +106,7 @@ def detect(world: WorldParams, pose: np.ndarray, pan: float, tilt: float, positi
         r_sd = world.range_noise * ranges[i] + world.range_noise_floor
         b_sd = math.radians(world.bearing_noise_deg + world.bearing_noise_growth * ranges[i] / 100)
         measured_range = max(1.0, float(ranges[i] + r_sd * rng.normal()))
-        measured_bearing = float(wrap(bearings[i] + b_sd * rng.normal()))
+        measured_bearing = wrap_angle(float(bearings[i]) + b_sd * float(rng.normal()))
         out.append(Detection(int(i), measured_range, measured_bearing, r_sd, b_sd))
     return out
 
