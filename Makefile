@@ -80,6 +80,9 @@ reproduce-khepera: $(STAMP)
 ACTIVE_OUT = docs/results/active_sensing
 ACTIVE_POLICIES = policies/active_sensing
 THRESHOLDS = threshold=0.3,0.6,0.9,1.2,1.6,2.0
+ACTIVE_TABLE1 = checkpoint:$(ACTIVE_OUT)/fig3_policy.msgpack,$\
+checkpoint:$(ACTIVE_POLICIES)/pointing_tuned.msgpack,$\
+checkpoint:$(ACTIVE_POLICIES)/panning_tuned.msgpack,ball
 reproduce-active-sensing: $(STAMP)
 	$(VENV)/bin/zenrl tune --task active_sensing --policy pointing --grid $(THRESHOLDS) \
 		--episodes 200 --seed 0 --out $(ACTIVE_POLICIES)/pointing_tuned.msgpack
@@ -87,13 +90,19 @@ reproduce-active-sensing: $(STAMP)
 		--episodes 200 --seed 0 --out $(ACTIVE_POLICIES)/panning_tuned.msgpack
 	$(VENV)/bin/zenrl figures active_sensing fig3 --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing table1 --tag easy \
-		--policies checkpoint:$(ACTIVE_OUT)/fig3_policy.msgpack,checkpoint:$(ACTIVE_POLICIES)/pointing_tuned.msgpack,checkpoint:$(ACTIVE_POLICIES)/panning_tuned.msgpack --out $(ACTIVE_OUT)
+		--policies $(ACTIVE_TABLE1) --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing table1 --hard --tag hard \
-		--policies checkpoint:$(ACTIVE_OUT)/fig3_policy.msgpack,checkpoint:$(ACTIVE_POLICIES)/pointing_tuned.msgpack,checkpoint:$(ACTIVE_POLICIES)/panning_tuned.msgpack --out $(ACTIVE_OUT)
+		--policies $(ACTIVE_TABLE1) --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing table1 --episodes 300 --tag easy300 \
+		--policies $(ACTIVE_TABLE1) --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing table1 --hard --episodes 300 --tag hard300 \
+		--policies $(ACTIVE_TABLE1) --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing opponent \
 		--policy $(ACTIVE_OUT)/fig3_policy.msgpack --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing looks \
 		--policy checkpoint:$(ACTIVE_OUT)/fig3_policy.msgpack --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing looks --tag pointing \
+		--policy checkpoint:$(ACTIVE_POLICIES)/pointing_tuned.msgpack --out $(ACTIVE_OUT)
 
 bench: $(STAMP) vendor
 	$(PY) -m pip install --quiet -e '.[dev,bench]'

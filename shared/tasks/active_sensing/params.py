@@ -148,9 +148,9 @@ class WorldParams:
 
 
 HARD_WORLD = dict(
-    motion_noise=0.25, motion_bias=0.25, range_noise=0.12, bearing_noise_deg=5.0,
-    bearing_noise_growth=1.5, detect_prob=0.8, ball_curve=40.0, kick_direction_noise_deg=6.0,
-    kick_speed_noise=40.0,
+    motion_noise=0.2, motion_bias=0.2, turn_bias=0.1, range_noise=0.08, bearing_noise_deg=3.0,
+    bearing_noise_growth=1.0, detect_prob=0.85, ball_curve=30.0, kick_direction_noise_deg=4.0,
+    kick_speed_noise=35.0,
 )  # fmt: skip
 """The harder world standing in for the real robots: uneven ground curves the ball, the walk is
 noisier and more biased, vision noisier and less reliable."""
