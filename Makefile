@@ -101,6 +101,8 @@ reproduce-active-sensing: $(STAMP)
 		--policy $(ACTIVE_OUT)/fig3_policy.msgpack --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing looks \
 		--policy checkpoint:$(ACTIVE_OUT)/fig3_policy.msgpack --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing ceiling --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing ceiling --error-deg 1.5 --tag oracle15 --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing looks --tag pointing \
 		--policy checkpoint:$(ACTIVE_POLICIES)/pointing_tuned.msgpack --out $(ACTIVE_OUT)
 

@@ -85,3 +85,6 @@ def test_fig3_tiny_budget(tmp_path: Path):
     assert sum(table["rows"][0][k] for k in ("goal", "miss", "failed_grab", "lost", "timeout")) == 2
     assert figures_main(["looks", "--policy", file, "--episodes", "2", "--out", str(out)]) == 0
     assert (out / "learned_looks.png").stat().st_size > 0
+    assert figures_main(["ceiling", "--episodes", "2", "--out", str(out)]) == 0
+    oracle = json.loads((out / "oracle_ceiling.json").read_text())
+    assert sum(oracle["outcomes"].values()) == 2

@@ -18,6 +18,11 @@
     of episodes with the ball lost per batch: the no-opponent policy ``--policy`` (a level),
     LSPI warm-started from its A and b (embedded into the ``eq6_opponent`` features) and LSPI
     from scratch. ``<tag>_opponent.csv`` / ``.png`` / ``.json``.
+``zenrl figures active_sensing ceiling [--episodes 300] [--error-deg 2.5]``
+    how well *any* sensing strategy could do: an oracle that knows its true pose error looks at
+    the landmark nearest ahead (alternating with the second) whenever the heading error exceeds
+    ``--error-deg`` or the position error 15 cm, and at the ball otherwise and below 30 cm - the
+    pointing rule with a perfect trigger. ``<tag>_ceiling.json``.
 ``zenrl figures active_sensing looks [--policy P] [--episodes 200]``
     what a policy looks at as a function of the ball's estimated distance (the paper's analysis:
     landmarks at 25-30 cm before docking): ``<tag>_looks.csv`` / ``.png``.
@@ -30,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -45,6 +51,7 @@ from shared.bus.messages import Weights, encode_message
 from shared.evaluation import evaluate
 from shared.experiment import load_experiment
 from shared.tasks import get_task
+from shared.tasks.active_sensing.env import OBS_BEARINGS
 
 TASK = "active_sensing"
 DEFAULT_BASELINES = (
@@ -223,6 +230,42 @@ def opponent(args: argparse.Namespace) -> dict[str, Any]:
     return summary
 
 
+def ceiling(args: argparse.Namespace) -> dict[str, Any]:
+    task = get_task(TASK)
+    env = task.make_env()
+    counts: dict[str, int] = {}
+    total = 0.0
+    try:
+        for i in range(args.episodes):
+            obs, info = env.reset(seed=args.seed + i)
+            turn, done = 0, False
+            while not done:
+                estimate, truth = info["pose_estimate"], info["robot_pose"]
+                heading_error = abs(math.degrees(math.remainder(estimate[2] - truth[2], math.tau)))
+                position_error = float(np.hypot(*(estimate[:2] - truth[:2])))
+                action = 0
+                if obs[0] > 30.0 and (heading_error > args.error_deg or position_error > 15.0):
+                    nearest = np.argsort(np.abs(obs[OBS_BEARINGS][1:]), kind="stable") + 1
+                    action, turn = int(nearest[turn % 2]), turn + 1
+                obs, reward, terminated, truncated, info = env.step(action)
+                total += float(reward)
+                done = bool(terminated or truncated)
+            label = task.outcome(bool(terminated), bool(truncated), info, 0.0).label
+            counts[label] = counts.get(label, 0) + 1
+    finally:
+        env.close()
+    summary = {"episodes": args.episodes, "seed": args.seed, "error_deg": args.error_deg,
+               "outcomes": dict(sorted(counts.items())),
+               "success_ratio": counts.get("goal", 0) / args.episodes,
+               "average_reward": total / args.episodes}  # fmt: skip
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{args.tag}_ceiling.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
+    print(f"oracle-triggered pointing: {summary['success_ratio']:.0%} goals, reward "
+          f"{summary['average_reward']:+.2f}, {summary['outcomes']}", file=sys.stderr)  # fmt: skip
+    return summary
+
+
 LOOK_GROUPS = (("ball", (0,)), ("markers", (1, 2, 3, 4, 5, 6)), ("goals", (7, 8)))
 DISTANCE_BINS = np.array([0, 20, 25, 30, 35, 40, 50, 60, 80, 100, 150, 1000.0])
 
@@ -319,6 +362,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tag", default="fig3c")
     p.add_argument("--out", default="docs/results/active_sensing")
+    p = sub.add_parser("ceiling", help="an oracle-triggered pointing rule: the attainable rate")
+    p.add_argument("--episodes", type=int, default=300)
+    p.add_argument("--seed", type=int, default=10_000)
+    p.add_argument("--error-deg", type=float, default=2.5)
+    p.add_argument("--tag", default="oracle")
+    p.add_argument("--out", default="docs/results/active_sensing")
     p = sub.add_parser("looks", help="what a policy looks at against the ball distance")
     p.add_argument("--policy", default=DEFAULT_POLICIES.split(",")[0])
     p.add_argument("--episodes", type=int, default=200)
@@ -331,6 +380,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     if args.figure == "opponent":
         opponent(args)
+        return 0
+    if args.figure == "ceiling":
+        ceiling(args)
         return 0
     if args.figure == "looks":
         looks(args)
