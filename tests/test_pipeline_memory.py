@@ -19,7 +19,7 @@ from tests.fakes import FakeJobSource, tiny_cartpole_experiment
 from tests.test_messages import transition_batch
 
 
-def run_job(tmp_path, experiment, job_id="job-1", inject=None):
+def run_job(tmp_path, experiment, job_id="job-1", inject=None, sync_wait_s=0.5):
     bus = InMemoryBus()
     source = FakeJobSource(bus)
     statuses: list[LearnerStatus] = []
@@ -34,8 +34,8 @@ def run_job(tmp_path, experiment, job_id="job-1", inject=None):
     services = [
         learner,
         EvaluatorService(bus, EvaluatorOptions(evaluator_id="evaluator-t")),
-        SimActor(bus, ActorOptions(actor_id="actor-a", sync_wait_s=0.5)),
-        SimActor(bus, ActorOptions(actor_id="actor-b", sync_wait_s=0.5)),
+        SimActor(bus, ActorOptions(actor_id="actor-a", sync_wait_s=sync_wait_s)),
+        SimActor(bus, ActorOptions(actor_id="actor-b", sync_wait_s=sync_wait_s)),
     ]
     threads = [
         threading.Thread(target=s.run, args=(stop,), kwargs={"max_jobs": 1}, daemon=True)
@@ -90,3 +90,30 @@ def test_bad_messages_are_counted_and_the_job_goes_on(tmp_path):
     assert dropped["foreign"] == 1
     assert dropped["version"] == 1
     assert any(e.phase == "final" for e in evaluations)
+
+
+def test_lspi_batches_are_played_by_the_policy_they_evaluate(tmp_path):
+    """LSPI carries episodes_per_version: each actor plays its share of a batch with one
+    version and then waits, so every version is played for about one batch of episodes."""
+    batch = 4
+    experiment = {
+        "name": "tiny-lspi", "task": "active_sensing", "seed": 1,
+        "algorithm": {"name": "lspi", "config": {"batch_episodes": batch}},
+        "budget": {"env_steps": 500},
+        "actors": {"count": 2, "batch_size": 8},
+        "evaluation": {"every_updates": 100, "episodes": 1, "final_episodes": 2,
+                       "baselines": ["ball"]},
+        "checkpoint": {"every_updates": 100},
+    }  # fmt: skip
+    episodes: list = []
+
+    def watch(bus, statuses):
+        bus.subscribe(keys.episodes("job-1"), lambda k, p: episodes.append(decode_message(p)))
+
+    statuses, _ = run_job(tmp_path, experiment, inject=watch, sync_wait_s=5.0)
+    assert statuses[-1].state == "done" and statuses[-1].weights_version >= 3
+    per_version: dict[int, int] = {}
+    for summary in episodes:
+        per_version[summary.policy_version] = per_version.get(summary.policy_version, 0) + 1
+    played = [per_version[v] for v in sorted(per_version)[:-1]]  # the last may be cut short
+    assert played and all(batch <= n <= 2 * batch for n in played), per_version

@@ -3,7 +3,10 @@
 Weights are taken at step boundaries, which are safe points for every learner here because each
 row records the policy version (and the behaviour log-probability) that produced it. For
 on-policy learners the weights carry ``meta["rows_per_version"]``: after its share of that many
-rows the actor waits briefly for the next version, so that little data goes stale.
+rows the actor waits briefly for the next version, so that little data goes stale. Batch
+learners that evaluate one policy per batch of episodes (LSPI) carry
+``meta["episodes_per_version"]`` instead: the actor finishes its share of episodes with one
+version and then waits, so each batch is played by the policy it evaluates.
 """
 
 from __future__ import annotations
@@ -128,12 +131,21 @@ class _JobRun:
         set_progress = getattr(self.env.unwrapped, "set_training_progress", None)
         if set_progress is not None:
             set_progress(int(weights.meta.get("env_steps", 0)), self.budget_steps)
-        self.rows_at_version = 0
-        rows = weights.meta.get("rows_per_version")
+        self.rows_at_version = self.episodes_at_version = 0
         self.quota: int | None = None
-        if isinstance(rows, int) and rows > 0:
-            peers = self.actor.bus.alive(keys.job_member(self.job_id, "actor", "*"), 0.5)
-            self.quota = math.ceil(rows / max(1, len(peers)))
+        self.quota_in_episodes = False
+        for key, in_episodes in (("rows_per_version", False), ("episodes_per_version", True)):
+            amount = weights.meta.get(key)
+            if isinstance(amount, int) and amount > 0:
+                peers = self.actor.bus.alive(keys.job_member(self.job_id, "actor", "*"), 0.5)
+                self.quota = math.ceil(amount / max(1, len(peers)))
+                self.quota_in_episodes = in_episodes
+
+    def _quota_reached(self) -> bool:
+        if self.quota is None:
+            return False
+        done = self.episodes_at_version if self.quota_in_episodes else self.rows_at_version
+        return done >= self.quota
 
     def _ship(self) -> None:
         if len(self.writer):
@@ -146,15 +158,15 @@ class _JobRun:
     def _refresh_weights(self) -> None:
         """At a safe point: take newer weights; at an on-policy quota, wait a little for them."""
         newer = self.follower.poll()
-        if not newer and self.quota is not None and self.rows_at_version >= self.quota:
+        if not newer and self._quota_reached():
             self._ship()
             newer = self._wait_for_next_version()
             if self.events.finished:
                 return  # the job ended while waiting: the loop leaves at its next check
             if not newer:
                 newer = self.follower.fetch(0.5)
-            if not newer:
-                self.rows_at_version = 0  # no update came: the learner still wants this version
+            if not newer:  # no update came: the learner still wants this version
+                self.rows_at_version = self.episodes_at_version = 0
         if newer:
             self._ship()  # a batch never mixes versions across a switch it cannot see
             self._install_weights()
@@ -200,6 +212,7 @@ class _JobRun:
                     episode_id, episode_return, step_index, terminated, truncated, info
                 )
                 episode_id += 1
+                self.episodes_at_version += 1
                 step_index, episode_return = 0, 0.0
                 obs, _ = self.env.reset()
             else:

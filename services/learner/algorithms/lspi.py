@@ -388,6 +388,9 @@ class LSPILearner:
             "features": self.config.features, "n_actions": self.features.n_actions,
             "n_features": self.features.n_features, "epsilon": self.config.epsilon,
             "updates": self.updates, "episodes": self.episodes, "converged": self.converged,
+            # Actors play their share of each batch with this version, then wait for the next
+            # (services/sim_actor/actor.py): one policy evaluation per batch, as in the paper.
+            "episodes_per_version": self.config.batch_episodes,
         }  # fmt: skip
         return params, meta
 
