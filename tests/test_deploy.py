@@ -29,6 +29,7 @@ from services.launcher_commands import SERVICE_COMMANDS
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE_FILE = ROOT / "deploy" / "docker-compose.yml"
+ACTORS_COMPOSE_FILE = ROOT / "deploy" / "docker-compose.actors.yml"  # for actor machines
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
 DOCKERFILE = ROOT / "Dockerfile"
 API_TOKEN = "test-deploy-token"
@@ -39,14 +40,18 @@ ROUTER_PORT = 7447
 # --- compose -----------------------------------------------------------------------------------
 
 
-def _compose(*args: str, token: str | None = API_TOKEN) -> subprocess.CompletedProcess[str]:
+def _compose(
+    *args: str, token: str | None = API_TOKEN, file: Path = COMPOSE_FILE, head: str | None = None
+) -> subprocess.CompletedProcess[str]:
     if shutil.which("docker-compose") is None:
         pytest.skip("docker-compose is not installed (Debian package docker-compose)")
-    env = {k: v for k, v in os.environ.items() if not k.startswith("ZENRL_")}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ZENRL_") and k != "HEAD"}
     if token is not None:
         env["ZENRL_API_TOKEN"] = token
+    if head is not None:
+        env["HEAD"] = head
     return subprocess.run(
-        ["docker-compose", "-f", str(COMPOSE_FILE), *args],
+        ["docker-compose", "-f", str(file), *args],
         env=env,
         capture_output=True,
         text=True,
@@ -85,6 +90,24 @@ def test_each_service_runs_its_launcher_command(
     service = services[name]
     entrypoint = _as_argv(service["entrypoint"]) if "entrypoint" in service else _entrypoint()
     assert entrypoint + _as_argv(service.get("command", [])) == SERVICE_COMMANDS[name]
+
+
+def test_actor_machine_compose_runs_only_actors_that_dial_the_head() -> None:
+    result = _compose("config", "--quiet", file=ACTORS_COMPOSE_FILE, token=None)
+    assert result.returncode != 0
+    assert "HEAD" in result.stderr  # refuses to start without the head's address
+    result = _compose("config", file=ACTORS_COMPOSE_FILE, token=None, head="10.0.0.2")
+    assert result.returncode == 0, result.stderr
+    yaml = pytest.importorskip("yaml", reason="PyYAML reads `docker-compose config` output")
+    [(name, actor)] = yaml.safe_load(result.stdout)["services"].items()
+    assert name == "sim_actor"
+    assert _entrypoint() + _as_argv(actor["command"]) == SERVICE_COMMANDS["sim_actor"]
+    env = actor["environment"]
+    assert env["ZENRL_MODE"] == "client"
+    assert _endpoints(env["ZENRL_CONNECT"]) == [f"tcp/10.0.0.2:{ROUTER_PORT}"]
+    assert env["ZENRL_SHM"] == "false"
+    assert _mounted(actor, env["ZENRL_ZENOH_CONFIG"]) == ZENOH_DIR / "client.json5"
+    assert "container_name" not in actor and not actor.get("ports")  # `--scale sim_actor=N`
 
 
 def test_router_listens_for_the_clients(services: dict[str, dict[str, Any]]) -> None:

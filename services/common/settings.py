@@ -16,7 +16,7 @@ from typing import Any
 
 _LIST_FIELDS = {"connect", "listen"}
 _BOOL_FIELDS = {"shm", "multicast_scouting"}
-_INT_FIELDS = {"lease_ms", "api_port"}
+_INT_FIELDS = {"lease_ms", "api_port", "torch_threads"}
 
 
 @dataclass(frozen=True)
