@@ -76,11 +76,14 @@ reproduce-khepera: $(STAMP)
 
 # The active-sensing paper: the hand-tuned baselines' grid search, Fig. 3(a)(b) (LSPI learning),
 # Table 1's columns in the easy and the hard world, Fig. 3(c) (the opponent) and what the
-# learned policy looks at; docs/results/active_sensing.md reads it.
+# learned policy looks at; docs/results/active_sensing.md reads it. The tables use the shipped
+# policy, which `zenrl train experiments/active_sensing_lspi.toml` made (not rerun here: a bus
+# run is not bit-reproducible).
 ACTIVE_OUT = docs/results/active_sensing
 ACTIVE_POLICIES = policies/active_sensing
 THRESHOLDS = threshold=0.3,0.6,0.9,1.2,1.6,2.0
-ACTIVE_TABLE1 = checkpoint:$(ACTIVE_OUT)/fig3_policy.msgpack,$\
+ACTIVE_LEARNED = $(ACTIVE_POLICIES)/active_sensing_lspi_seed0.msgpack
+ACTIVE_TABLE1 = checkpoint:$(ACTIVE_LEARNED),$\
 checkpoint:$(ACTIVE_POLICIES)/pointing_tuned.msgpack,$\
 checkpoint:$(ACTIVE_POLICIES)/panning_tuned.msgpack,ball
 reproduce-active-sensing: $(STAMP)
@@ -97,10 +100,9 @@ reproduce-active-sensing: $(STAMP)
 		--policies $(ACTIVE_TABLE1) --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing table1 --hard --episodes 300 --tag hard300 \
 		--policies $(ACTIVE_TABLE1) --out $(ACTIVE_OUT)
-	$(VENV)/bin/zenrl figures active_sensing opponent \
-		--policy $(ACTIVE_OUT)/fig3_policy.msgpack --out $(ACTIVE_OUT)
-	$(VENV)/bin/zenrl figures active_sensing looks \
-		--policy checkpoint:$(ACTIVE_OUT)/fig3_policy.msgpack --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing opponent --policy $(ACTIVE_LEARNED) --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing looks --policy checkpoint:$(ACTIVE_LEARNED) \
+		--out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing ceiling --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing ceiling --error-deg 1.5 --tag oracle15 --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing looks --tag pointing \
