@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 BENCHMARKS = ("ingest", "weights", "ppo", "emitter_env", "sonar_env", "active_sensing_env",
-              "q_table_deltas")  # fmt: skip
+              "khepera_env", "q_table_deltas")  # fmt: skip
 DEFAULT_OUT = Path(__file__).resolve().parent / "results.json"
 
 
@@ -143,6 +143,12 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
         )  # fmt: skip
         for where, share in sensing.get("time_shares", [])[:5]:
             rows.append(("zenrl/ActiveSensing-v0, profiled", where, f"{100 * share:.0f}%"))
+    khepera = results["benchmarks"].get("khepera_env")
+    if khepera:
+        rows.append(
+            ("zenrl/KheperaForaging-v0, one core", "decisions/s, random modules (pybullet)",
+             _fmt(khepera["steps_per_s"], "decisions/s"))
+        )  # fmt: skip
     deltas = results["benchmarks"].get("q_table_deltas")
     if deltas:
         name = f"replay-Q table over {deltas['episodes']} episodes"
@@ -252,6 +258,9 @@ def main(argv: list[str] | None = None) -> int:
     if "active_sensing_env" in args.only:  # 100 particles, 4 camera frames per decision
         timed("active_sensing_env", env_one_core, seconds=3.0 if args.quick else 10.0,
               env_id="zenrl/ActiveSensing-v0", target=500, profile=True)  # fmt: skip
+    if "khepera_env" in args.only:  # a decision runs a module until a feature changes
+        timed("khepera_env", env_one_core, seconds=5.0 if args.quick else 15.0,
+              env_id="zenrl/KheperaForaging-v0", target=None)  # fmt: skip
     if "q_table_deltas" in args.only:
         timed("q_table_deltas", q_table_deltas.run, episodes=50 if args.quick else 300)
     results["duration_s"] = time.monotonic() - started
