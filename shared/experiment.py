@@ -12,7 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 
 class _Strict(BaseModel):
@@ -36,8 +36,24 @@ class StopSection(_Strict):
 
 
 class ActorsSection(_Strict):
-    count: int = Field(default=2, ge=1, le=256, description="actors the launcher starts")
+    """How many actors of the shared pool serve the job (``services/sim_actor/pool.py``)."""
+
+    min: int = Field(
+        default=1, ge=1, le=256,
+        description="actors the job should keep: the pool moves actors from jobs above their "
+        "minimum to a job below it",
+    )  # fmt: skip
+    count: int = Field(
+        default=2, ge=1, le=256,
+        description="most actors the job takes from the pool (and the launcher starts)",
+    )  # fmt: skip
     batch_size: int = Field(default=256, ge=1, le=65536, description="transitions per message")
+
+    @model_validator(mode="after")
+    def _min_within_count(self) -> ActorsSection:
+        if self.min > self.count:
+            raise ValueError(f"actors.min ({self.min}) must not exceed actors.count ({self.count})")
+        return self
 
 
 class EvaluationSection(_Strict):

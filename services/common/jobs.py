@@ -119,14 +119,18 @@ def serve_jobs(
     role: str,
     instance_id: str,
     stop: threading.Event,
-    run_job: Callable[[JobSpec], None],
+    run_job: Callable[[JobSpec], bool | None],
     max_jobs: int | None = None,
     idle_poll_s: float = 1.0,
     accept: Callable[[JobSpec], bool] = lambda spec: True,
+    choose: Callable[[list[JobSpec]], JobSpec | None] | None = None,
 ) -> None:
     """The loop every worker service runs: hold a liveliness token, take the oldest active job
     it has not done (and ``accept``s), run it, repeat until ``stop`` (or ``max_jobs`` jobs).
 
+    ``choose`` replaces "the oldest": it gets the candidates oldest first and returns the one to
+    run, or None to wait (the actor pool, ``services/sim_actor/pool.py``). A ``run_job`` that
+    returns True left the job before its end and may take it again; it is not counted as done.
     A job that fails is logged and counted as done here; one failing job never stops the service.
     """
     token = bus.declare_alive(keys.alive(role, instance_id))
@@ -134,20 +138,23 @@ def serve_jobs(
     finished: set[str] = set()
     try:
         while not stop.is_set() and (max_jobs is None or len(finished) < max_jobs):
-            spec = next(
-                (s for s in fetch_active_jobs(bus) if s.job_id not in finished and accept(s)),
-                None,
-            )
+            candidates = (s for s in fetch_active_jobs(bus) if s.job_id not in finished)
+            if choose is None:
+                spec = next((s for s in candidates if accept(s)), None)
+            else:
+                spec = choose([s for s in candidates if accept(s)])
             if spec is None:
                 waker.wait(idle_poll_s)
                 continue
+            left_early = False
             try:
-                run_job(spec)
+                left_early = run_job(spec) is True
             except BusTimeout as exc:
                 log.warning("%s %s left job %s: %s", role, instance_id, spec.job_id, exc)
             except Exception:
                 log.exception("%s %s failed on job %s", role, instance_id, spec.job_id)
-            finished.add(spec.job_id)
+            if not left_early:
+                finished.add(spec.job_id)
     finally:
         waker.close()
         token.close()

@@ -51,8 +51,13 @@ class EvaluatorService:
         serve_jobs(
             self.bus, "evaluator", self.options.evaluator_id, stop,
             lambda spec: JobEvaluator(self.bus, self.options, spec).run(stop),
-            max_jobs=max_jobs, idle_poll_s=self.options.idle_poll_s,
+            max_jobs=max_jobs, idle_poll_s=self.options.idle_poll_s, accept=self._unclaimed,
         )  # fmt: skip
+
+    def _unclaimed(self, spec: JobSpec) -> bool:
+        """One evaluator per job, as one learner: with several jobs at once, a second
+        evaluator takes the next job instead of playing the same matches twice."""
+        return not self.bus.alive(keys.job_member(spec.job_id, "evaluator", "*"), 0.5)
 
 
 class JobEvaluator:

@@ -7,12 +7,19 @@ rows the actor waits briefly for the next version, so that little data goes stal
 learners that evaluate one policy per batch of episodes (LSPI) carry
 ``meta["episodes_per_version"]`` instead: the actor finishes its share of episodes with one
 version and then waits, so each batch is played by the policy it evaluates.
+
+Actors are a pool shared by every active job (``pool.py``): an idle actor joins the job that
+most needs actors, and every ``pool_check_s`` an actor whose job has actors to spare checks
+whether another job is below its minimum; if so it leaves at a safe point (its pending batch
+shipped, its membership token released) and joins that job. A job it left it may rejoin later:
+its sequence numbers and episode ids on that job go on from where they stopped.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import random
 import threading
 import time
 import uuid
@@ -21,8 +28,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.common.jobs import DropCounter, JobEvents, serve_jobs
+from services.common.jobs import DropCounter, JobEvents, fetch_active_jobs, serve_jobs
 from services.common.weights import WeightsFollower
+from services.sim_actor.pool import (
+    JobStates,
+    actor_members,
+    neediest_job,
+    should_leave_for_cap,
+    should_make_room,
+    spare_actors,
+)
 from shared.bus import keys, qos
 from shared.bus.interface import Bus, BusTimeout, Publisher
 from shared.bus.messages import EpisodeSummary, JobSpec, encode_message
@@ -41,6 +56,17 @@ class ActorOptions:
     sync_wait_s: float = 5.0  # on-policy: longest wait for the next version after a quota
     subscriber_wait_s: float = 5.0  # wait for a learner to subscribe before streaming
     idle_poll_s: float = 1.0  # how often to ask for jobs while idle
+    pool_check_s: float = 3.0  # how often an actor with spare peers looks for a needier job
+
+
+@dataclass
+class _Resume:
+    """Where an actor stopped on a job it left, so that a rejoin continues its streams."""
+
+    seq: int = 0
+    episode_seq: int = 0
+    episode_id: int = 0
+    joins: int = 0
 
 
 class SimActor:
@@ -52,31 +78,71 @@ class SimActor:
         self.drops = DropCounter()
         self.env_steps = 0
         self.episodes = 0
+        self.jobs = JobStates(bus)
+        self.done_jobs: set[str] = set()  # finished here (or failed): never joined again
+        self._resume: dict[str, _Resume] = {}
+        self._jitter = random.Random(self.run_id)
 
     def run(self, stop: threading.Event, max_jobs: int | None = None) -> None:
         """Serve jobs until ``stop`` is set (or ``max_jobs`` jobs are finished)."""
-        serve_jobs(
-            self.bus, "actor", self.options.actor_id, stop,
-            lambda spec: self.run_job(spec, stop),
-            max_jobs=max_jobs, idle_poll_s=self.options.idle_poll_s,
-        )  # fmt: skip
+        try:
+            serve_jobs(
+                self.bus, "actor", self.options.actor_id, stop,
+                lambda spec: self.run_job(spec, stop),
+                max_jobs=max_jobs, idle_poll_s=self.options.idle_poll_s, choose=self.choose,
+            )  # fmt: skip
+        finally:
+            self.jobs.close()
 
-    def run_job(self, spec: JobSpec, stop: threading.Event) -> None:
+    def joinable(self, specs: list[JobSpec]) -> list[JobSpec]:
+        """The active jobs this actor may serve: a learner reports on them, none has ended,
+        and this actor has not finished them."""
+        return [s for s in specs if s.job_id not in self.done_jobs and self.jobs.serving(s.job_id)]
+
+    def choose(self, specs: list[JobSpec]) -> JobSpec | None:
+        """The pool rule for an idle actor (``pool.neediest_job``), over one liveliness query."""
+        candidates = self.joinable(specs)
+        if not candidates:
+            return None
+        return neediest_job(candidates, actor_members(self.bus))
+
+    def run_job(self, spec: JobSpec, stop: threading.Event) -> bool:
+        """Serve one job until it ends (False) or until this actor leaves it for the pool
+        (True: it may take the job again later)."""
+        left = False
+        try:
+            left = self._serve(spec, stop)
+        finally:
+            if not left:
+                self.done_jobs.add(spec.job_id)
+        return left
+
+    def _serve(self, spec: JobSpec, stop: threading.Event) -> bool:
         experiment = parse_experiment(spec.experiment)
         job_id = spec.job_id
+        member = self.bus.declare_alive(job_member_key(job_id, self.options.actor_id))
+        peers = self.bus.alive(keys.job_member(job_id, "actor", "*"), 0.5)
+        if len(peers) > experiment.actors.count:
+            # Another actor joined at the same moment: the later one backs off, and a short
+            # random wait keeps two that keep meeting from backing off in step.
+            member.close()
+            log.info("actor %s: job %s is full, backing off", self.options.actor_id, job_id)
+            stop.wait(self._jitter.uniform(0.1, 1.0))
+            return True
         events = JobEvents(self.bus, job_id, self.drops)
         follower = WeightsFollower(self.bus, job_id, self.drops)
-        member = self.bus.declare_alive(job_member_key(job_id, self.options.actor_id))
         transitions = self.bus.publisher(
             keys.transitions(job_id, self.options.actor_id), qos.EXPERIENCE
         )
         episodes = self.bus.publisher(keys.episodes(job_id, self.options.actor_id), qos.REPORTS)
+        resume = self._resume.setdefault(job_id, _Resume())
         try:
             log.info("actor %s joins job %s", self.options.actor_id, job_id)
             follower.require(self.options.weights_timeout_s)
             if not transitions.wait_for_subscribers(self.options.subscriber_wait_s):
                 raise BusTimeout(f"no learner subscribed to job {job_id}")
-            _JobRun(self, experiment, job_id, events, follower, transitions, episodes).loop(stop)
+            run = _JobRun(self, experiment, job_id, events, follower, transitions, episodes, resume)
+            return run.loop(stop)
         finally:
             for handle in (transitions, episodes, member, follower, events):
                 handle.close()
@@ -98,13 +164,19 @@ class _JobRun:
         follower: WeightsFollower,
         transitions: Publisher,
         episodes: Publisher,
+        resume: _Resume,
     ) -> None:
         self.actor, self.job_id, self.events, self.follower = actor, job_id, events, follower
         self.transitions, self.episodes = transitions, episodes
+        self.limits = experiment.actors
         self.task = get_task(experiment.task)
         self.env = self.task.make_env(**experiment.task_args)
         self.budget_steps = experiment.budget.env_steps
-        seed_seq = np.random.SeedSequence([experiment.seed, zlib.crc32(actor.run_id.encode())])
+        entropy = [experiment.seed, zlib.crc32(actor.run_id.encode())]
+        if resume.joins:  # a rejoin plays new episodes, not the first join's again
+            entropy.append(resume.joins)
+        resume.joins += 1
+        seed_seq = np.random.SeedSequence(entropy)
         self.rng = np.random.default_rng(seed_seq)
         self.env_seed = int(seed_seq.generate_state(1)[0])
         obs_shape = self.env.observation_space.shape or ()
@@ -117,8 +189,10 @@ class _JobRun:
             capacity=experiment.actors.batch_size,
             extras={"logp": ((), np.float32)},
         )
-        self.seq = 0
-        self.episode_seq = 0
+        self.resume = resume
+        self.seq = resume.seq
+        self.episode_seq = resume.episode_seq
+        self.next_pool_check = time.monotonic() + actor.options.pool_check_s
         self._install_weights()
 
     def _install_weights(self) -> None:
@@ -132,6 +206,12 @@ class _JobRun:
         if set_progress is not None:
             set_progress(int(weights.meta.get("env_steps", 0)), self.budget_steps)
         self.rows_at_version = self.episodes_at_version = 0
+        self._set_quota()
+
+    def _set_quota(self) -> None:
+        """This actor's share of a version's rows or episodes, over the actors serving now."""
+        weights = self.follower.current
+        assert weights is not None
         self.quota: int | None = None
         self.quota_in_episodes = False
         for key, in_episodes in (("rows_per_version", False), ("episodes_per_version", True)):
@@ -167,6 +247,7 @@ class _JobRun:
                 newer = self.follower.fetch(0.5)
             if not newer:  # no update came: the learner still wants this version
                 self.rows_at_version = self.episodes_at_version = 0
+                self._set_quota()  # peers may have left or joined since the share was set
         if newer:
             self._ship()  # a batch never mixes versions across a switch it cannot see
             self._install_weights()
@@ -183,12 +264,42 @@ class _JobRun:
                 return False
         return False
 
-    def loop(self, stop: threading.Event) -> None:
+    def _time_to_move(self) -> bool:
+        """Every ``pool_check_s``: should this actor leave its job for the pool? One liveliness
+        query; the active jobs are asked for only when this job has actors to spare."""
+        now = time.monotonic()
+        if now < self.next_pool_check:
+            return False
+        self.next_pool_check = now + self.actor.options.pool_check_s
+        actor_id = self.actor.options.actor_id
+        members = actor_members(self.actor.bus)
+        if should_leave_for_cap(actor_id, self.job_id, self.limits, members):
+            log.info("actor %s: job %s is over its %d actors, leaving",
+                     actor_id, self.job_id, self.limits.count)  # fmt: skip
+            return True
+        if spare_actors(self.job_id, self.limits, members) == 0:
+            return False
+        others = [
+            s for s in self.actor.joinable(fetch_active_jobs(self.actor.bus))
+            if s.job_id != self.job_id
+        ]  # fmt: skip
+        if should_make_room(actor_id, self.job_id, self.limits, members, others):
+            log.info("actor %s leaves job %s for a job below its minimum", actor_id, self.job_id)
+            return True
+        return False
+
+    def loop(self, stop: threading.Event) -> bool:
+        """Act until the job ends or ``stop`` (False), or until the pool moves this actor to
+        another job (True)."""
         obs, _ = self.env.reset(seed=self.env_seed)
-        episode_id, step_index, episode_return = 0, 0, 0.0
+        episode_id, step_index, episode_return = self.resume.episode_id, 0, 0.0
+        left = False
         while not stop.is_set():
             self.events.poll()
             if self.events.finished:
+                break
+            if self._time_to_move():
+                left = True
                 break
             self._refresh_weights()
             action, logp = self.policy.select_action(np.asarray(obs, np.float32), self.rng)
@@ -219,6 +330,10 @@ class _JobRun:
                 obs = next_obs
         self._ship()
         self.env.close()
+        # A cut episode's id is not reused: a rejoin starts a new episode.
+        self.resume.seq, self.resume.episode_seq = self.seq, self.episode_seq
+        self.resume.episode_id = episode_id + 1 if step_index else episode_id
+        return left
 
     def _report_episode(
         self, episode_id: int, episode_return: float, length: int,

@@ -1,0 +1,117 @@
+"""The actor pool: which active job an actor serves, and when it makes room for a needier one.
+
+Every job asks for ``actors.min`` to ``actors.count`` actors. A job's actors are the holders of
+its ``jobs/<job>/members/actor/*`` liveliness tokens, so one liveliness query over every job
+counts them all. The rule, applied by each actor on its own (there is no coordinator):
+
+- an idle actor joins the job furthest below its minimum, else the one furthest below its
+  maximum, ties to the oldest; a job at its maximum takes no more actors;
+- an actor whose job has more than its minimum leaves it for a job below its minimum. Only the
+  last actors of the job in id order leave, as many as are spare and needed, so that actors
+  checking at the same moment do not all leave at once;
+- a job holding more than its maximum (two actors joined at once) sheds its last actors in id
+  order.
+
+The pool only counts jobs a learner works on (:class:`JobStates`): a queued job with no learner
+yet would hold actors idle until their weights wait runs out, and a job whose learner reported
+the end (``done``, ``failed``, ``stopped``) stays active at the API until its final match.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterable, Sequence
+
+from shared.bus import keys
+from shared.bus.codec import DecodeError
+from shared.bus.inbox import Inbox
+from shared.bus.interface import Bus
+from shared.bus.messages import JobSpec, LearnerStatus, decode_message
+from shared.experiment import ActorsSection
+
+ENDED_STATES = ("done", "failed", "stopped")
+
+
+def actor_limits(spec: JobSpec) -> ActorsSection:
+    """The job's ``[actors]`` section (min, count) with the experiment defaults."""
+    return ActorsSection.model_validate(spec.experiment.get("actors", {}))
+
+
+def actor_members(bus: Bus, timeout: float = 0.5) -> dict[str, list[str]]:
+    """Actor ids per job, sorted, from one liveliness query over every job's membership."""
+    members: dict[str, list[str]] = {}
+    for key in bus.alive(keys.job_member("*", "actor", "*"), timeout):
+        try:
+            job_id, _, actor_id = keys.parse_member(key)
+        except ValueError:
+            continue
+        members.setdefault(job_id, []).append(actor_id)
+    return {job_id: sorted(ids) for job_id, ids in members.items()}
+
+
+def neediest_job(specs: Sequence[JobSpec], members: dict[str, list[str]]) -> JobSpec | None:
+    """The job an idle actor joins: furthest below its minimum, else furthest below its
+    maximum, ties to the oldest (``specs`` come oldest first); None if every job is full."""
+    best: JobSpec | None = None
+    best_need = (0, 0)
+    for spec in specs:
+        limits = actor_limits(spec)
+        n = len(members.get(spec.job_id, ()))
+        need = (max(0, limits.min - n), limits.count - n)
+        if need[1] > 0 and need > best_need:  # strictly greater: the oldest wins a tie
+            best, best_need = spec, need
+    return best
+
+
+def should_leave_for_cap(actor_id: str, job_id: str, limits: ActorsSection,
+                         members: dict[str, list[str]]) -> bool:  # fmt: skip
+    """True if the job holds more than its maximum and this actor is one of the extra ones."""
+    own = members.get(job_id, [])
+    return actor_id in own and own.index(actor_id) >= limits.count
+
+
+def spare_actors(job_id: str, limits: ActorsSection, members: dict[str, list[str]]) -> int:
+    """How many of the job's actors it could give up and stay at its minimum."""
+    return max(0, len(members.get(job_id, ())) - limits.min)
+
+
+def should_make_room(actor_id: str, job_id: str, limits: ActorsSection,
+                     members: dict[str, list[str]], others: Iterable[JobSpec]) -> bool:  # fmt: skip
+    """True if this actor should leave ``job_id`` for another job that is below its minimum."""
+    own = members.get(job_id, [])
+    spare = spare_actors(job_id, limits, members)
+    if actor_id not in own or spare == 0:
+        return False
+    wanted = sum(
+        max(0, actor_limits(spec).min - len(members.get(spec.job_id, ())))
+        for spec in others
+        if spec.job_id != job_id
+    )
+    leaving = min(spare, wanted)
+    return leaving > 0 and own.index(actor_id) >= len(own) - leaving
+
+
+class JobStates:
+    """Each job's learner state as its status stream last said (at least once a second)."""
+
+    def __init__(self, bus: Bus, fresh_s: float = 5.0) -> None:
+        self.fresh_s = fresh_s
+        self._state: dict[str, tuple[str, float]] = {}  # job id -> (state, when heard)
+        self._inbox = Inbox(256)
+        self._handle = bus.subscribe(keys.status("*"), self._inbox.offer)
+
+    def serving(self, job_id: str) -> bool:
+        """True if a learner works on the job: it spoke within ``fresh_s`` and has not ended."""
+        now = time.monotonic()
+        for _, payload in self._inbox.drain():
+            try:
+                status = decode_message(payload, expected=LearnerStatus)
+            except DecodeError:
+                continue  # the job's own followers count drops; this view only filters
+            self._state[status.job_id] = (status.state, now)
+        state, heard = self._state.get(job_id, ("", -math.inf))
+        return state not in ENDED_STATES and now - heard <= self.fresh_s
+
+    def close(self) -> None:
+        self._handle.close()
