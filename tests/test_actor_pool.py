@@ -134,9 +134,11 @@ def test_two_jobs_share_one_pool_of_three_actors(tmp_path):
 def test_an_actor_moves_to_a_job_below_its_minimum(tmp_path):
     pool = Pool(tmp_path)
     try:
-        # The first job runs on the clock, long enough to still run when the second has ended.
+        # Both jobs run on the clock: the first long enough to still run when the second has
+        # ended, the second long enough for two actors to reach it (a 2,000-step budget ends in
+        # half a second with one actor, before a second one's next pool check).
         first = tiny_cartpole_experiment(
-            budget={"env_steps": 10**7, "wall_seconds": 25.0},
+            budget={"env_steps": 10**7, "wall_seconds": 40.0},
             actors={"min": 1, "count": 3, "batch_size": 64},
         )
         pool.source.add("job-1", first)
@@ -145,19 +147,19 @@ def test_an_actor_moves_to_a_job_below_its_minimum(tmp_path):
         _wait(lambda: len(pool.members("job-1")) == 3, 15, "three actors on job-1")
 
         second = tiny_cartpole_experiment(
-            name="tiny-2", budget={"env_steps": 2000},
+            name="tiny-2", budget={"env_steps": 10**7, "wall_seconds": 8.0},
             actors={"min": 2, "count": 2, "batch_size": 64},
         )  # fmt: skip
         pool.source.add("job-2", second)
         added = len(pool.samples)
         pool.learner_and_evaluator("two", "job-2")
-        _wait(lambda: len(pool.members("job-2")) == 2, 15, "two actors on job-2")
+        _wait(lambda: len(pool.members("job-2")) == 2, 8, "two actors on job-2")
         assert len(pool.members("job-1")) == 1
-        _wait(lambda: "job-2" in pool.finals, 40, "job-2's final match")
+        _wait(lambda: "job-2" in pool.finals, 60, "job-2's final match")
         # Job-2's actors come back to job-1, which takes up to its maximum again.
         _wait(lambda: len(pool.members("job-1")) == 3, 15, "job-1 back at three actors")
         back = len(pool.samples)
-        _wait(lambda: "job-1" in pool.finals, 40, "job-1's final match")
+        _wait(lambda: "job-1" in pool.finals, 90, "job-1's final match")
     finally:
         pool.close()
     assert pool.statuses["job-1"][-1].state == "done"
