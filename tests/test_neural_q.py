@@ -28,6 +28,7 @@ from shared.lessons import Episode
 from shared.policies.loading import policy_from_weights
 from shared.policies.mlp_q import MlpQPolicy
 from shared.tasks import get_task
+from tests.fakes import TransitionRows
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -62,22 +63,7 @@ def exact_q() -> np.ndarray:
     return q
 
 
-@dataclasses.dataclass
-class Batch:
-    """The fields of a TransitionBatch that NeuralQ reads."""
-
-    run_id: str
-    obs: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    next_obs: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    episode_id: np.ndarray
-    step_index: np.ndarray
-
-
-def chain_episode(rng: np.random.Generator, episode_id: int, max_steps: int = 8) -> Batch:
+def chain_episode(rng: np.random.Generator, episode_id: int, max_steps: int = 8) -> TransitionRows:
     """A uniformly random walk from a random start, truncated after ``max_steps``."""
     s = int(rng.integers(GOAL))
     rows: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs", "term")}
@@ -92,10 +78,10 @@ def chain_episode(rng: np.random.Generator, episode_id: int, max_steps: int = 8)
     n = len(rows["reward"])
     truncated = np.zeros(n, bool)
     truncated[-1] = not rows["term"][-1]
-    return Batch("run", np.stack(rows["obs"]), np.array(rows["action"], np.int64),
-                 np.array(rows["reward"], np.float32), np.stack(rows["next_obs"]),
-                 np.array(rows["term"], bool), truncated, np.full(n, episode_id, np.int64),
-                 np.arange(n, dtype=np.int64))  # fmt: skip
+    episode, steps = np.full(n, episode_id, np.int64), np.arange(n, dtype=np.int64)
+    return TransitionRows(np.stack(rows["obs"]), np.array(rows["action"], np.int64),
+                          np.array(rows["reward"], np.float32), np.stack(rows["next_obs"]),
+                          np.array(rows["term"], bool), truncated, episode, steps)  # fmt: skip
 
 
 def chain_config(**overrides: object) -> NeuralQConfig:
@@ -172,10 +158,11 @@ def test_observe_rejects_malformed_batches_and_keeps_nothing() -> None:
 
 def test_truncated_rows_are_stored_as_bootstrapping() -> None:
     learner = chain_learner()
-    batch = Batch("r", np.stack([one_hot(0), one_hot(3)]), np.array([0, 1]),
-                  np.array([STEP_COST, 1.0], np.float32), np.stack([one_hot(0), one_hot(4)]),
-                  np.array([False, True]), np.array([True, False]), np.array([0, 1]),
-                  np.array([7, 2]))  # fmt: skip
+    batch = TransitionRows(np.stack([one_hot(0), one_hot(3)]), np.array([0, 1]),
+                           np.array([STEP_COST, 1.0], np.float32),
+                           np.stack([one_hot(0), one_hot(4)]), np.array([False, True]),
+                           np.array([True, False]), np.array([0, 1]), np.array([7, 2]),
+                           run_id="r")  # fmt: skip
     learner.observe(batch)
     np.testing.assert_array_equal(learner.buffer.data.terminated[:2], [False, True])
     assert learner.pending_episodes == 2
