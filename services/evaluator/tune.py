@@ -14,6 +14,7 @@ from typing import Any
 
 from shared.bus.messages import Weights
 from shared.evaluation import EvaluationRow, evaluate
+from shared.policies.controller import build_controller
 from shared.tasks import TaskSpec
 
 OBJECTIVES = ("return", "success")
@@ -42,22 +43,17 @@ def tune(
     seed: int, task_args: Mapping[str, Any] | None = None, objective: str = "return",
 ) -> tuple[dict[str, float], list[dict[str, Any]]]:  # fmt: skip
     """The best parameters and one row per combination (params, return, success, outcomes)."""
-    if controller not in task.controllers:
-        raise ValueError(f"task {task.name!r} has no controller {controller!r}; "
-                         f"known: {sorted(task.controllers)}")  # fmt: skip
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
-    factory = task.controllers[controller]
     names = list(grid)
     rows = []
     for values in itertools.product(*(grid[n] for n in names)):
         params = dict(zip(names, values, strict=True))
-        try:
-            factory(None, **params)  # type: ignore[call-arg]
-        except TypeError as exc:
-            raise ValueError(f"controller {controller!r} does not take {names}: {exc}") from None
-        row: EvaluationRow = evaluate(task, controller, lambda env, p=params: factory(env, **p),
-                                      episodes, seed, dict(task_args or {}))  # fmt: skip
+        build_controller(task, controller, params)  # a bad name or parameter fails before play
+        row: EvaluationRow = evaluate(
+            task, controller, lambda env, p=params: build_controller(task, controller, p, env),
+            episodes, seed, dict(task_args or {}),
+        )  # fmt: skip
         rows.append({"params": params, "mean_return": row.mean_return,
                      "ci95_return": row.ci95_return, "success_rate": row.success_rate,
                      "mean_length": row.mean_length, "outcomes": row.outcomes})  # fmt: skip

@@ -15,6 +15,19 @@ from typing import Any
 import numpy as np
 
 
+def build_controller(task: Any, name: str, params: Mapping[str, Any], env: Any = None) -> Any:
+    """The task's controller ``name`` built with ``params``; ``ValueError`` naming what is wrong
+    if the task has no such controller or the controller does not take those parameters."""
+    if name not in task.controllers:
+        raise ValueError(f"task {task.name!r} has no controller {name!r}; "
+                         f"known: {sorted(task.controllers)}")  # fmt: skip
+    settings = dict(params)
+    try:
+        return task.controllers[name](env, **settings)
+    except TypeError as exc:
+        raise ValueError(f"controller {name!r} does not take {sorted(settings)}: {exc}") from None
+
+
 class ControllerPolicy:
     """A task's named controller built with stored parameters, behind the Policy interface."""
 
@@ -28,15 +41,7 @@ class ControllerPolicy:
         from shared.tasks import get_task  # the task owns its controllers
 
         task = get_task(str(meta.get("task")))
-        name = str(meta.get("controller"))
-        if name not in task.controllers:
-            raise ValueError(f"task {task.name!r} has no controller {name!r}")
-        settings = dict(meta.get("params") or {})
-        try:
-            controller = task.controllers[name](None, **settings)  # type: ignore[call-arg, arg-type]
-        except TypeError as exc:
-            raise ValueError(f"controller {name!r} rejects {sorted(settings)}: {exc}") from None
-        return cls(controller)
+        return cls(build_controller(task, str(meta.get("controller")), meta.get("params") or {}))
 
     def reset(self) -> None:
         self.controller.reset()
