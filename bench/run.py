@@ -8,6 +8,7 @@ every one (PPO to 30k steps); ``--only`` picks some.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import importlib.metadata
 import json
@@ -21,9 +22,46 @@ import time
 from pathlib import Path
 from typing import Any
 
-BENCHMARKS = ("ingest", "weights", "ppo", "emitter_env", "sonar_env", "active_sensing_env",
-              "khepera_env", "q_table_deltas")  # fmt: skip
+BENCHMARKS = (
+    "ingest",
+    "weights",
+    "ppo",
+    "emitter_env",
+    "sonar_env",
+    "active_sensing_env",
+    "khepera_env",
+    "q_table_deltas",
+)  # fmt: skip  (the *_env ones: ENV_BENCHMARKS)
 DEFAULT_OUT = Path(__file__).resolve().parent / "results.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvBenchmark:
+    """One env's speed on one core (:func:`env_one_core`) and its row in the printed table."""
+
+    env_id: str
+    measure: str  # what the printed row says it measures
+    unit: str
+    seconds: float  # the full run's length
+    quick_seconds: float = 3.0  # the run's length with --quick
+    target: int | None = None
+    profile: bool = False  # also where the core's time goes (a second, profiled run)
+
+
+ENV_BENCHMARKS = {
+    "emitter_env": EnvBenchmark("zenrl/Emitter-v0", "steps/s, random actions (target >= 3000)",
+                                "steps/s", 10.0, target=3000),
+    "sonar_env": EnvBenchmark("zenrl/SonarNav-v0", "steps/s, random actions (pybullet rays)",
+                              "steps/s", 10.0),
+    # 100 particles, 4 camera frames per decision.
+    "active_sensing_env": EnvBenchmark("zenrl/ActiveSensing-v0",
+                                       "decisions/s, random (target >= 500)", "decisions/s",
+                                       10.0, target=500, profile=True),
+    # A decision runs a module until a feature changes.
+    "khepera_env": EnvBenchmark("zenrl/KheperaForaging-v0",
+                                "decisions/s, random modules (pybullet)", "decisions/s",
+                                15.0, quick_seconds=5.0),
+}  # fmt: skip
 
 
 def _version(package: str) -> str | None:
@@ -123,32 +161,14 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
                 _fmt(ingest["single_thread_cost"]["ingest_rows_per_s_ceiling"], "rows/s"),
             ),
         ]
-    emitter = results["benchmarks"].get("emitter_env")
-    if emitter:
-        rows.append(
-            ("zenrl/Emitter-v0, one core", "steps/s, random actions (target >= 3000)",
-             _fmt(emitter["steps_per_s"], "steps/s"))
-        )  # fmt: skip
-    sonar = results["benchmarks"].get("sonar_env")
-    if sonar:
-        rows.append(
-            ("zenrl/SonarNav-v0, one core", "steps/s, random actions (pybullet rays)",
-             _fmt(sonar["steps_per_s"], "steps/s"))
-        )  # fmt: skip
-    sensing = results["benchmarks"].get("active_sensing_env")
-    if sensing:
-        rows.append(
-            ("zenrl/ActiveSensing-v0, one core", "decisions/s, random (target >= 500)",
-             _fmt(sensing["steps_per_s"], "decisions/s"))
-        )  # fmt: skip
-        for where, share in sensing.get("time_shares", [])[:5]:
-            rows.append(("zenrl/ActiveSensing-v0, profiled", where, f"{100 * share:.0f}%"))
-    khepera = results["benchmarks"].get("khepera_env")
-    if khepera:
-        rows.append(
-            ("zenrl/KheperaForaging-v0, one core", "decisions/s, random modules (pybullet)",
-             _fmt(khepera["steps_per_s"], "decisions/s"))
-        )  # fmt: skip
+    for key, bench in ENV_BENCHMARKS.items():
+        measured = results["benchmarks"].get(key)
+        if not measured:
+            continue
+        rows.append((f"{bench.env_id}, one core", bench.measure,
+                     _fmt(measured["steps_per_s"], bench.unit)))  # fmt: skip
+        for where, share in measured.get("time_shares", [])[:5]:
+            rows.append((f"{bench.env_id}, profiled", where, f"{100 * share:.0f}%"))
     deltas = results["benchmarks"].get("q_table_deltas")
     if deltas:
         name = f"replay-Q table over {deltas['episodes']} episodes"
@@ -249,18 +269,10 @@ def main(argv: list[str] | None = None) -> int:
             timed("weights_4_actors", weights_broadcast.run, actors=4, shm=shm)
     if "ppo" in args.only:
         timed("ppo", ppo_wallclock.run, quick=args.quick, torch_threads=args.torch_threads)
-    if "emitter_env" in args.only:
-        timed("emitter_env", env_one_core, seconds=3.0 if args.quick else 10.0,
-              env_id="zenrl/Emitter-v0", target=3000)  # fmt: skip
-    if "sonar_env" in args.only:
-        timed("sonar_env", env_one_core, seconds=3.0 if args.quick else 10.0,
-              env_id="zenrl/SonarNav-v0", target=None)  # fmt: skip
-    if "active_sensing_env" in args.only:  # 100 particles, 4 camera frames per decision
-        timed("active_sensing_env", env_one_core, seconds=3.0 if args.quick else 10.0,
-              env_id="zenrl/ActiveSensing-v0", target=500, profile=True)  # fmt: skip
-    if "khepera_env" in args.only:  # a decision runs a module until a feature changes
-        timed("khepera_env", env_one_core, seconds=5.0 if args.quick else 15.0,
-              env_id="zenrl/KheperaForaging-v0", target=None)  # fmt: skip
+    for key, bench in ENV_BENCHMARKS.items():
+        if key in args.only:
+            timed(key, env_one_core, seconds=bench.quick_seconds if args.quick else bench.seconds,
+                  env_id=bench.env_id, target=bench.target, profile=bench.profile)  # fmt: skip
     if "q_table_deltas" in args.only:
         timed("q_table_deltas", q_table_deltas.run, episodes=50 if args.quick else 300)
     results["duration_s"] = time.monotonic() - started
