@@ -54,6 +54,7 @@ from shared.tasks import get_task
 from shared.tasks.active_sensing.env import OBS_BEARINGS
 
 TASK = "active_sensing"
+OUT = "docs/results/active_sensing"
 DEFAULT_BASELINES = (
     "checkpoint:policies/active_sensing/pointing_tuned.msgpack,"
     "checkpoint:policies/active_sensing/panning_tuned.msgpack,ball"
@@ -331,6 +332,12 @@ def _plot(rows: list[dict[str, float]], baselines: dict[str, dict], path: Path) 
     plt.close(fig)
 
 
+def _output_arguments(parser: argparse.ArgumentParser, tag: str) -> None:
+    """Every figure's ``--tag`` (file name prefix) and ``--out`` (folder)."""
+    parser.add_argument("--tag", default=tag)
+    parser.add_argument("--out", default=OUT)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="zenrl figures active_sensing",
@@ -345,35 +352,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--baselines", default=DEFAULT_BASELINES)
     p.add_argument("--baseline-episodes", type=int, default=300)
     p.add_argument("--eval-episodes", type=int, default=300)
-    p.add_argument("--tag", default="fig3")
-    p.add_argument("--out", default="docs/results/active_sensing")
+    _output_arguments(p, "fig3")
     p = sub.add_parser("table1", help="Table 1's columns (goals, misses, ...) per policy")
     p.add_argument("--policies", default=DEFAULT_POLICIES)
     p.add_argument("--episodes", type=int, default=45)
     p.add_argument("--seed", type=int, default=20_000)
     p.add_argument("--hard", action="store_true", help="zenrl/ActiveSensingHard-v0")
-    p.add_argument("--tag", default="table1")
-    p.add_argument("--out", default="docs/results/active_sensing")
+    _output_arguments(p, "table1")
     p = sub.add_parser("opponent", help="Fig. 3(c): ball lost with an opponent")
     p.add_argument("--experiment", default="experiments/active_sensing_lspi.toml")
     p.add_argument("--policy", default=DEFAULT_POLICIES.split(",")[0])
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--level-episodes", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--tag", default="fig3c")
-    p.add_argument("--out", default="docs/results/active_sensing")
+    _output_arguments(p, "fig3c")
     p = sub.add_parser("ceiling", help="an oracle-triggered pointing rule: the attainable rate")
     p.add_argument("--episodes", type=int, default=300)
     p.add_argument("--seed", type=int, default=10_000)
     p.add_argument("--error-deg", type=float, default=2.5)
-    p.add_argument("--tag", default="oracle")
-    p.add_argument("--out", default="docs/results/active_sensing")
+    _output_arguments(p, "oracle")
     p = sub.add_parser("looks", help="what a policy looks at against the ball distance")
     p.add_argument("--policy", default=DEFAULT_POLICIES.split(",")[0])
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--seed", type=int, default=30_000)
-    p.add_argument("--tag", default="learned")
-    p.add_argument("--out", default="docs/results/active_sensing")
+    _output_arguments(p, "learned")
     args = parser.parse_args(argv)
     if args.figure == "table1":
         table1(args)
