@@ -58,6 +58,12 @@ def _lspi() -> AlgorithmEntry:
     return AlgorithmEntry(LSPIConfig, build_lspi)
 
 
+def _reps() -> AlgorithmEntry:
+    from services.learner.algorithms.reps import REPSConfig, build_reps
+
+    return AlgorithmEntry(REPSConfig, build_reps)
+
+
 def _module_rl(config_name: str) -> Callable[[], AlgorithmEntry]:
     def entry() -> AlgorithmEntry:
         from services.learner.algorithms import module_rl
@@ -77,6 +83,8 @@ ALGORITHMS: dict[str, Callable[[], AlgorithmEntry]] = {
     "rtql": _module_rl("RTQLConfig"),
     # Least-squares policy iteration over a task's linear features (Lagoudakis & Parr 2003).
     "lspi": _lspi,
+    # Contextual REPS over a linear-Gaussian policy of episode parameters (tetherball paper).
+    "reps": _reps,
 }
 
 

@@ -136,8 +136,11 @@ class JobLearner:
     def _make_weights(self) -> Weights:
         params, meta = self.algorithm.get_variables()
         meta = dict(meta, updates=self.updates, env_steps=self.env_steps)
-        if getattr(self.algorithm, "on_policy", False):
-            meta["rows_per_version"] = int(self.algorithm.config.n_steps)
+        rows = getattr(self.algorithm.config, "n_steps", None)
+        if getattr(self.algorithm, "on_policy", False) and rows is not None:
+            # Step-based on-policy learners (PPO) count rows; episodic ones (REPS) publish
+            # episodes_per_version in their own meta instead.
+            meta["rows_per_version"] = int(rows)
         weights = Weights(
             job_id=self.job_id,
             learner_id=self.options.learner_id,

@@ -15,6 +15,7 @@ import numpy as np
 
 from shared.bus.messages import Weights, decode_message
 from shared.policies.controller import ControllerPolicy
+from shared.policies.linear_gaussian import LinearGaussianPolicy
 from shared.policies.linear_q import LinearQPolicy
 from shared.policies.mlp import MlpPolicy
 from shared.policies.mlp_q import MlpQPolicy
@@ -37,6 +38,7 @@ POLICY_FAMILIES: dict[str, PolicyBuilder] = {
     "mlp_q": MlpQPolicy.from_weights,
     "q_table": QTablePolicy.from_weights,
     "linear_q": LinearQPolicy.from_weights,
+    "linear_gaussian": LinearGaussianPolicy.from_weights,
 }
 
 DeltaApplier = Callable[

@@ -93,6 +93,11 @@ class TaskSpec:
     action_mask: Callable[[np.ndarray], np.ndarray] | None = None
     # For linear-Q learners (LSPI): the task's feature sets by name (e.g. "eq6").
     linear_features: Mapping[str, LinearFeatures] = field(default_factory=dict)
+    # For contextual policy search (REPS): (M, seed, task_args) -> M (context, theta) pairs,
+    # float [M, d_s] and [M, d_theta], recorded from the task's hand-crafted player.
+    demonstrations: (
+        Callable[[int, int, Mapping[str, Any]], tuple[np.ndarray, np.ndarray]] | None
+    ) = None
 
     def outcome(
         self, terminated: bool, truncated: bool, info: Mapping[str, Any], episode_return: float

@@ -1,0 +1,1 @@
+"""Two-arm robot tetherball (reps-tetherball paper): world, DMPs, REPS players."""

@@ -1,0 +1,224 @@
+"""A tetherball court: the physics, the camera and its UKF, and the rules of a turn.
+
+Both the single-player env (one turn per episode) and a full match run their turns here, so a
+turn is judged the same way in learning, in evaluation and in matches:
+
+- a turn starts when the previous player hit or missed (or the referee threw the ball);
+- it ends when the active player's contact with the ball is over (``hit`` if the ball then
+  winds in its direction, ``wrong_direction`` if not), or when the ball has gone
+  ``miss_angle`` past the player's half-plane untouched, or after ``turn_limit_s`` (``miss``);
+- it records the closest the paddle came to the ball (p1), the squared jerk of the player's
+  desired trajectory (p2) and whether the arm struck its own pedestal (p4).
+
+Randomness (the referee's throw, the camera's noise) comes from the generator passed in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from shared.tasks.tetherball.estimator import PivotUKF
+from shared.tasks.tetherball.params import TetherballParams
+from shared.tasks.tetherball.players import BallEstimate, TurnPlayer
+from shared.tasks.tetherball.rope import RopeState, free_length, unwound_rope
+from shared.tasks.tetherball.world import (
+    HIT_DIRECTION,
+    TetherballWorld,
+    angular_momentum_sign,
+    base_position,
+)
+
+CONTEXT_DIM = 8  # ball position [3], velocity [3], estimated pivot height, estimated windings
+
+
+@dataclasses.dataclass(frozen=True)
+class TurnRules:
+    turn_limit_s: float = 2.0
+    miss_angle: float = math.radians(50.0)
+    """How far past its half-plane the ball may go before an untouched turn is a miss."""
+    release_steps: int = 3
+    """Physics steps without contact after which a contact is over."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TurnResult:
+    outcome: str  # "hit", "wrong_direction" or "miss"
+    min_distance: float  # paddle centre to ball centre, minus the ball's radius (m)
+    jerk: float  # sum over joints of the integral of the desired jerk squared
+    hit_own_base: bool
+    duration_s: float
+
+
+def wound_rope(world: TetherballParams, windings: float, theta: float) -> RopeState:
+    """A rope wound ``windings`` turns (> 0 counter-clockwise) at a swing of ``theta`` from the
+    vertical: a helix of one slope, as a steady orbit lays it."""
+    if windings == 0.0:
+        return unwound_rope(world)
+    depth = abs(windings) * math.tau
+    arc = world.pole_radius * depth
+    height = max(0.0, world.pole_height - arc / math.tan(theta))
+    length = min(arc / math.sin(theta), world.rope_length - 2 * world.ball_radius)
+    return RopeState(math.copysign(depth, windings),
+                     ((0.0, world.pole_height, 0.0), (depth, height, length)))  # fmt: skip
+
+
+class Court:
+    """One court with its camera. ``players[i]`` is arm i's current stroke (None: rest)."""
+
+    def __init__(self, world: TetherballParams, rules: TurnRules | None = None) -> None:
+        self.world = world
+        self.rules = rules or TurnRules()
+        self.sim = TetherballWorld(world)
+        self.camera_every = max(1, int(round(1.0 / (world.camera_rate * world.time_step))))
+        self.players: list[TurnPlayer | None] = [None, None]
+        self.started = [0.0, 0.0]
+        self.ukf: PivotUKF | None = None
+        self._steps = 0
+        self._rng = np.random.default_rng(0)  # replaced by each throw's generator
+
+    def close(self) -> None:
+        self.sim.close()
+
+    # -- setting a scene -----------------------------------------------------------------------
+    def throw(self, rng: np.random.Generator, toward: int, windings: float | None = None,
+              settle_s: float = 0.2) -> None:  # fmt: skip
+        """The referee's throw: the ball leaves the other player's side moving round the pole
+        (counter-clockwise with probability 0.7 for player 0: as player 1 would hit it; the
+        mirror for player 1), on a rope wound ``windings`` turns (random if None). Both arms
+        rest; the camera watches for ``settle_s`` before the turn can start."""
+        w = self.world
+        self._rng = rng
+        if windings is None:
+            windings = float(rng.uniform(-1.2, 1.2))
+        theta = math.radians(float(rng.uniform(45.0, 65.0)))
+        rope = wound_rope(w, windings, theta)
+        length = w.rope_length - rope.wound_length
+        away = 0.0 if toward == 0 else math.pi  # the other player's half-plane
+        sense = 1.0 if rng.random() < 0.7 else -1.0
+        if toward == 1:
+            sense = -sense
+        # From just before the other player's half-plane, as if it had just hit the ball.
+        phi = away - sense * 0.5 + float(rng.uniform(-0.3, 0.3))
+        pivot = np.array([0.0, 0.0, rope.pivot_height])
+        position = pivot + length * np.array([math.sin(theta) * math.cos(phi),
+                                              math.sin(theta) * math.sin(phi),
+                                              -math.cos(theta)])  # fmt: skip
+        speed = math.sqrt(9.81 * length * math.sin(theta) * math.tan(theta))
+        speed *= float(rng.uniform(0.85, 1.1))
+        velocity = sense * speed * np.array([-math.sin(phi), math.cos(phi), 0.0])
+        self.sim.set_ball(position, velocity, rope)
+        for player in (0, 1):
+            self.sim.set_arm(player, np.asarray(w.rest_posture))
+            self.players[player] = None
+        self.ukf = None
+        self._steps = 0  # the camera's frames fall on the same steps after every throw
+        for _ in range(int(round(settle_s / w.time_step))):
+            self.step()
+
+    # -- stepping ------------------------------------------------------------------------------
+    def step(self) -> tuple[list, BallEstimate | None]:
+        """One physics step with both arms; a camera frame every ``camera_every`` steps."""
+        desired: list[tuple[np.ndarray, np.ndarray] | None] = [None, None]
+        estimate = None
+        if self._steps % self.camera_every == 0:
+            estimate = self._camera_frame()
+        for player in (0, 1):
+            current = self.players[player]
+            if current is not None:
+                desired[player] = current.desired(self.sim.time - self.started[player], estimate)
+        contacts = self.sim.step(desired)
+        self._steps += 1
+        return contacts, estimate
+
+    def _camera_frame(self) -> BallEstimate:
+        w = self.world
+        position, _ = self.sim.ball_state()
+        measured = position + w.camera_noise * self._rng.normal(size=3)
+        if self.ukf is None:
+            guess = w.pole_height - 0.1
+            length = float(np.linalg.norm(measured - np.array([0.0, 0.0, guess])))
+            self.ukf = PivotUKF(w, measured, guess, length)
+        else:
+            self.ukf.update(measured)
+        return self.estimate()
+
+    def estimate(self) -> BallEstimate:
+        assert self.ukf is not None, "the camera has not seen the ball yet"
+        return BallEstimate(self.ukf.position, self.ukf.velocity, self.ukf.pivot_height,
+                            self.ukf.winding.sigma)  # fmt: skip
+
+    def context(self) -> np.ndarray:
+        """The turn's context s: the ball's estimated position and velocity, the estimated
+        pivot height (the paper's three) and the estimated windings (ours)."""
+        assert self.ukf is not None, "the camera has not seen the ball yet"
+        return np.concatenate([self.ukf.position, self.ukf.velocity,
+                               [self.ukf.pivot_height, self.ukf.winding.windings]])  # fmt: skip
+
+    # -- a turn --------------------------------------------------------------------------------
+    def play_turn(self, player: int, stroke: TurnPlayer) -> TurnResult:
+        """Run ``player``'s turn with ``stroke`` until it is judged."""
+        w, rules = self.world, self.rules
+        self.players[player] = stroke
+        self.started[player] = self.sim.time
+        side = -1.0 if player == 0 else 1.0
+        plane_azimuth = 0.0 if player == 1 else math.pi
+        min_distance = math.inf
+        touched, released, hit_base = False, 0, False
+        previous_qd: np.ndarray | None = None
+        previous_qdd: np.ndarray | None = None
+        jerk = 0.0
+        start = self.sim.time
+        dt = w.time_step
+        crossed_at: float | None = None
+        outcome = "miss"
+        while self.sim.time - start < rules.turn_limit_s:
+            contacts, _ = self.step()
+            t = self.sim.time - start
+            _, qd_des = stroke.desired(t, None)
+            if previous_qd is not None:
+                qdd = (qd_des - previous_qd) / dt
+                if previous_qdd is not None:
+                    jerk += float(np.sum(((qdd - previous_qdd) / dt) ** 2)) * dt
+                previous_qdd = qdd
+            previous_qd = qd_des
+            position, velocity = self.sim.ball_state()
+            paddle = self.sim.paddle_centre(player)
+            gap = float(np.linalg.norm(paddle - position)) - w.ball_radius
+            min_distance = min(min_distance, gap)
+            hit_base = hit_base or self.sim.arm_hits_pedestal(player)
+            mine = any(c.player == player and c.part != "pedestal" for c in contacts)
+            if mine:
+                touched, released = True, 0
+                continue
+            if touched:
+                released += 1
+                if released >= rules.release_steps:
+                    sense = angular_momentum_sign(position, velocity)
+                    outcome = "hit" if sense * HIT_DIRECTION[player] > 0 else "wrong_direction"
+                    break
+                continue
+            # Untouched: has the ball gone past the player's half-plane by miss_angle?
+            azimuth = math.atan2(position[1], position[0])
+            offset = math.remainder(azimuth - plane_azimuth, math.tau)
+            if position[0] * side > 0 and abs(offset) < 0.2:
+                crossed_at = crossed_at if crossed_at is not None else t
+            if crossed_at is not None and abs(offset) > rules.miss_angle:
+                break
+            if free_length(w, self.sim.rope) < 0.2 * w.rope_length:
+                break  # wound up: nobody can reach it any more
+        return TurnResult(outcome, max(0.0, min_distance), jerk, hit_base,
+                          self.sim.time - start)  # fmt: skip
+
+    def reachable(self, player: int) -> bool:
+        """Whether the ball's orbit still comes within the arm's reach (a match ends when it
+        does not for either player)."""
+        w = self.world
+        position, _ = self.sim.ball_state()
+        pivot_to_ball = free_length(w, self.sim.rope)
+        orbit = min(pivot_to_ball, math.hypot(position[0], position[1]) + 0.2)
+        shoulder = base_position(w, player)
+        nearest = float(np.linalg.norm(shoulder[:2])) - orbit
+        return nearest < w.upper_arm + w.forearm + w.paddle_length

@@ -1,0 +1,203 @@
+"""The two players: what each one wants its arm to do during its turn.
+
+A player is asked for its arm's desired joint state at every physics step of its turn
+(:meth:`TurnPlayer.desired`); the world's PD controller with gravity compensation and the
+series-elastic drive then try to follow it.
+
+- :class:`AnalyticalPlayer` (Section III): predicts the ball with the mechanical model
+  (:mod:`.model`, eqs. 1-5) from the camera's estimates, takes the first point where the
+  predicted ball crosses the vertical half-plane through the pole and its own base, solves the
+  arm's inverse kinematics there within the joint limits (eq. 6), and strokes to that posture
+  with a minimum-jerk quintic that arrives at the predicted time with the paddle swinging in
+  its hitting direction, then returns to rest with another quintic. It replans from fresh
+  estimates every ``replan_s`` until the stroke is committed.
+- :class:`DMPPlayer` (Section IV): one DMP per joint (eq. 7) from the rest posture back to it,
+  shaped by the action theta that the learned policy drew for this turn's context.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Protocol
+
+import numpy as np
+
+from shared.tasks.tetherball import dmp
+from shared.tasks.tetherball.model import predict, state_from_ball
+from shared.tasks.tetherball.params import N_JOINTS, TetherballParams
+from shared.tasks.tetherball.world import base_position, base_yaw
+
+
+@dataclasses.dataclass(frozen=True)
+class BallEstimate:
+    """What the camera and the UKF say at one instant."""
+
+    position: np.ndarray  # [3]
+    velocity: np.ndarray  # [3]
+    pivot_height: float
+    sigma: float  # the winding sense: +1, -1 or 0
+
+
+class TurnPlayer(Protocol):
+    def desired(self, t: float, estimate: BallEstimate | None) -> tuple[np.ndarray, np.ndarray]:
+        """(q_des, qd_des) at ``t`` seconds into the turn; ``estimate`` is the newest camera
+        estimate when one arrived this step, else None."""
+        ...
+
+
+# -- kinematics --------------------------------------------------------------------------------
+
+
+def inverse_kinematics(world: TetherballParams, player: int, target: np.ndarray) -> np.ndarray:
+    """Joint angles [4] that put the paddle's centre at ``target`` [3] with the paddle level
+    and pointing away from the base, elbow down; clipped to the joint limits (eq. 6), and a
+    target out of reach is replaced by the nearest reachable point along the same line."""
+    shoulder = base_position(world, player) + np.array([0.0, 0.0, world.shoulder_offset])
+    rel = target - shoulder
+    heading = math.atan2(rel[1], rel[0])
+    yaw = math.remainder(heading - base_yaw(player), math.tau)
+    reach = math.hypot(rel[0], rel[1]) - 0.5 * world.paddle_length
+    drop = -rel[2]
+    l1, l2 = world.upper_arm, world.forearm
+    distance = math.hypot(reach, drop)
+    distance = min(max(distance, abs(l1 - l2) + 1e-3), l1 + l2 - 1e-3)
+    cos_elbow = (distance**2 - l1 * l1 - l2 * l2) / (2 * l1 * l2)
+    elbow = math.acos(max(-1.0, min(1.0, cos_elbow)))
+    shoulder_pitch = math.atan2(drop, reach) - math.atan2(l2 * math.sin(elbow),
+                                                          l1 + l2 * math.cos(elbow))  # fmt: skip
+    wrist = -(shoulder_pitch + elbow)
+    q = np.array([yaw, shoulder_pitch, elbow, wrist])
+    return np.clip(q, world.joint_lower, world.joint_upper)
+
+
+def hitting_plane_crossing(world: TetherballParams, player: int, positions: np.ndarray
+                           ) -> int | None:  # fmt: skip
+    """The index of the first predicted position on the player's half-plane (y = 0 on its
+    side of the pole), or None."""
+    side = -1.0 if player == 0 else 1.0
+    y = positions[:, 1]
+    crossing = np.nonzero((np.sign(y[1:]) != np.sign(y[:-1])) & (positions[1:, 0] * side > 0))[0]
+    return int(crossing[0]) + 1 if crossing.size else None
+
+
+# -- the analytical player ---------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class AnalyticalSettings:
+    """The hand-tuned numbers of the analytical player."""
+
+    swing_speed: float = 2.0
+    """Paddle speed at the interception (m/s), in the player's hitting direction."""
+    horizon_s: float = 1.6
+    """How far ahead the model is integrated when searching for the interception."""
+    prediction_dt: float = 1.0 / 60.0
+    replan_s: float = 0.1
+    """Replan from fresh estimates this often ..."""
+    commit_s: float = 0.25
+    """... until the interception is this close; then the stroke is committed."""
+    return_s: float = 0.6
+    """Duration of the quintic from the hit back to rest."""
+    min_stroke_s: float = 0.2
+    """A stroke is never planned shorter than this (the arm cannot get there faster)."""
+
+
+class AnalyticalPlayer:
+    """Model-based prediction, interception in the fixed plane, IK and minimum-jerk strokes."""
+
+    def __init__(self, world: TetherballParams, player: int,
+                 settings: AnalyticalSettings | None = None) -> None:  # fmt: skip
+        self.world, self.player = world, player
+        self.settings = settings or AnalyticalSettings()
+        self.rest = np.asarray(world.rest_posture, float)
+        self._segments: list[tuple[float, float, np.ndarray]] = []  # (start, end, coefficients)
+        self._last_plan = -math.inf
+        self._committed = False
+        self.hit_time: float | None = None
+        self.hit_point: np.ndarray | None = None
+
+    def desired(self, t: float, estimate: BallEstimate | None) -> tuple[np.ndarray, np.ndarray]:
+        s = self.settings
+        if estimate is not None and not self._committed and t - self._last_plan >= s.replan_s:
+            self._plan(t, estimate)
+        return self._evaluate(t)
+
+    def _evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        for start, end, c in self._segments:
+            if t <= end:
+                q, qd, _ = dmp.evaluate_polynomial(c, [min(max(t, start), end) - start])
+                return q[0], qd[0]
+        return self.rest.copy(), np.zeros(N_JOINTS)
+
+    def _state_at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        for start, end, c in self._segments:
+            if t <= end:
+                q, qd, qdd = dmp.evaluate_polynomial(c, [min(max(t, start), end) - start])
+                return q[0], qd[0], qdd[0]
+        return self.rest.copy(), np.zeros(N_JOINTS), np.zeros(N_JOINTS)
+
+    def _plan(self, t: float, estimate: BallEstimate) -> None:
+        s, w = self.settings, self.world
+        self._last_plan = t
+        sigma = estimate.sigma
+        state = state_from_ball(estimate.position, estimate.velocity, estimate.pivot_height,
+                                sigma, w.pole_radius)  # fmt: skip
+        side = -1.0 if self.player == 0 else 1.0
+
+        def crossing(previous: np.ndarray, position: np.ndarray) -> bool:
+            return position[0] * side > 0 and (previous[1] > 0) != (position[1] > 0)
+
+        with np.errstate(all="ignore"):  # a bad estimate may send the model off its domain
+            positions, _ = predict(state, w.pole_radius, s.horizon_s, s.prediction_dt, crossing)
+        index = hitting_plane_crossing(w, self.player, positions)
+        if index is None:
+            return  # nothing to intercept within the horizon: keep the current plan
+        arrival = t + (index + 1) * s.prediction_dt
+        lead = arrival - t
+        if lead < s.min_stroke_s and self._segments:
+            self._committed = True
+            return
+        target = positions[index]
+        q_hit = inverse_kinematics(w, self.player, target)
+        yaw_rate = self._yaw_rate(q_hit)
+        qd_hit = np.array([yaw_rate, 0.0, 0.0, 0.0])
+        q0, qd0, qdd0 = self._state_at(t)
+        duration = max(lead, s.min_stroke_s)
+        out = dmp.minimum_jerk_coefficients(q0, q_hit, duration, qd0, qd_hit, qdd0, 0.0)
+        back = dmp.minimum_jerk_coefficients(q_hit, self.rest, s.return_s, qd_hit, 0.0, 0.0, 0.0)
+        self._segments = [(t, t + duration, out), (t + duration, t + duration + s.return_s, back)]
+        self.hit_time, self.hit_point = t + duration, target
+        if lead <= s.commit_s:
+            self._committed = True
+
+    def _yaw_rate(self, q_hit: np.ndarray) -> float:
+        """The base yaw rate that moves the paddle at ``swing_speed`` in the hitting direction:
+        the ball must wind clockwise for player 0 and counter-clockwise for player 1, and on
+        its half-plane that means +y for both; yaw turns player 0's arm toward +y, player 1's
+        toward -y."""
+        w = self.world
+        l1, l2 = w.upper_arm, w.forearm
+        reach = (l1 * math.cos(q_hit[1]) + l2 * math.cos(q_hit[1] + q_hit[2])
+                 + 0.5 * w.paddle_length)  # fmt: skip
+        toward_plus_y = 1.0 if self.player == 0 else -1.0
+        return toward_plus_y * self.settings.swing_speed / max(reach, 0.2)
+
+
+# -- the learned player ------------------------------------------------------------------------
+
+
+class DMPPlayer:
+    """Follows the DMP rollout of ``theta`` from rest to rest; rests after its stroke."""
+
+    def __init__(self, world: TetherballParams, params: dmp.DMPParams, theta: np.ndarray) -> None:
+        self.rest = np.asarray(world.rest_posture, float)
+        self.dt = world.time_step
+        q, qd, _ = dmp.rollout(params, np.asarray(theta, float), self.rest, self.rest, self.dt)
+        self.q, self.qd = q, qd
+
+    def desired(self, t: float, estimate: BallEstimate | None) -> tuple[np.ndarray, np.ndarray]:
+        k = int(round(t / self.dt))
+        if k >= len(self.q):
+            return self.q[-1].copy(), np.zeros(N_JOINTS)  # the DMP's module note: hold the end
+        return self.q[k], self.qd[k]
