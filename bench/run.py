@@ -31,6 +31,7 @@ BENCHMARKS = (
     "active_sensing_env",
     "khepera_env",
     "q_table_deltas",
+    "tetherball_sim",
 )  # fmt: skip  (the *_env ones: ENV_BENCHMARKS)
 DEFAULT_OUT = Path(__file__).resolve().parent / "results.json"
 
@@ -144,6 +145,17 @@ def env_one_core(seconds: float, env_id: str, target: int | None, profile: bool 
     return result
 
 
+def tetherball_one_core(seconds: float) -> dict[str, Any]:
+    """:mod:`bench.tetherball_sim` in a fresh process pinned to one core (BLAS threads 1)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    code = ("import json, os, sys; os.sched_setaffinity(0, {0}); "
+            "from bench import tetherball_sim; "
+            f"print(json.dumps(tetherball_sim.run(seconds={seconds!r})))")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True).stdout  # fmt: skip
+    return dict(json.loads(out.strip().splitlines()[-1]))
+
+
 def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
     """``(benchmark, measure, value)`` rows for the printed table."""
     rows: list[tuple[str, str, str]] = []
@@ -178,6 +190,16 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
             (name, "full snapshot at the end", _fmt(float(deltas["final_snapshot_bytes"]), "B")),
             (name, "dense float32 table", _fmt(float(deltas["dense_table_bytes"]), "B")),
             (name, "mean delta / dense", _fmt(deltas["delta_over_dense"])),
+        ]  # fmt: skip
+    tether = results["benchmarks"].get("tetherball_sim")
+    if tether:
+        name = "tetherball court, one core"
+        rows += [
+            (name, "real-time factor, physics (target >= 20)", _fmt(tether["physics_rtf"], "x")),
+            (name, "real-time factor, with camera + UKF", _fmt(tether["court_rtf"], "x")),
+            (name, "real-time factor, analytical turns", _fmt(tether["analytical_turns_rtf"], "x")),
+            (name, f"analytical hit rate over {tether['turns']} turns",
+             _fmt(tether["analytical_hit_rate"])),
         ]  # fmt: skip
     for key in sorted(k for k in results["benchmarks"] if k.startswith("weights")):
         weights = results["benchmarks"][key]
@@ -275,6 +297,8 @@ def main(argv: list[str] | None = None) -> int:
                   env_id=bench.env_id, target=bench.target, profile=bench.profile)  # fmt: skip
     if "q_table_deltas" in args.only:
         timed("q_table_deltas", q_table_deltas.run, episodes=50 if args.quick else 300)
+    if "tetherball_sim" in args.only:
+        timed("tetherball_sim", tetherball_one_core, seconds=3.0 if args.quick else 30.0)
     results["duration_s"] = time.monotonic() - started
     results["machine"]["load_average_at_end"] = list(os.getloadavg())
 

@@ -41,3 +41,14 @@ def test_weights_broadcast_reaches_every_actor():
     assert result["payload_bytes"] > 1024 * 1024
     assert all(report["drops"] == {} for report in result["actor_reports"])
     assert all(report["received"] >= 6 for report in result["actor_reports"])
+
+
+def test_tetherball_sim_reports_its_real_time_factors_and_turns():
+    from bench import tetherball_sim
+
+    result = tetherball_sim.run(seconds=0.6)
+    for key in ("physics_rtf", "court_rtf", "analytical_turns_rtf"):
+        assert result[key] > 0
+    assert result["turns"] == sum(result["outcomes"].values()) >= 1
+    assert set(result["outcomes"]) <= {"hit", "wrong_direction", "miss"}
+    assert 0.0 <= result["analytical_hit_rate"] <= 1.0
