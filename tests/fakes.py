@@ -79,11 +79,13 @@ class TransitionRows:
     run_id: str = "run"
 
 
-def check_env_without_warnings(env_id: str, **kwargs: Any) -> None:
-    """gymnasium's check_env on the unwrapped env, failing on any warning it raises."""
+def check_env_without_warnings(env_id: str, allow: tuple[str, ...] = (), **kwargs: Any) -> None:
+    """gymnasium's check_env on the unwrapped env, failing on any warning it raises except
+    those containing one of the ``allow`` phrases."""
     env = gym.make(env_id, **kwargs)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env.unwrapped)
-    assert not caught, [str(w.message) for w in caught]
+    messages = [str(w.message) for w in caught]
+    assert not [m for m in messages if not any(phrase in m for phrase in allow)], messages
     env.close()

@@ -188,7 +188,7 @@ def test_the_learner_publishes_one_version_per_iteration_and_its_spaces():
     np.testing.assert_array_equal(params["a"], [2.0, 0.0])  # the centre of the action box
     np.testing.assert_array_equal(params["A"], np.zeros((2, 3)))
     np.testing.assert_array_equal(params["Sigma"], 0.25 * np.eye(2))
-    assert all(v.dtype == np.float32 for v in params.values())
+    assert all(v.dtype == np.float64 for v in params.values())
     policy = policy_from_weights(params, meta)
     np.testing.assert_array_equal(policy.clip_action(np.array([5.0, -3.0])), [4.0, -2.0])
 

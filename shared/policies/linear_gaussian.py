@@ -1,8 +1,9 @@
 """A linear-Gaussian upper-level policy pi(theta | s) = N(a + A s, Sigma), as contextual REPS
 learns it (the tetherball paper's Section IV-C): one draw of theta per episode, from its context.
 
-Published by the ``reps`` learner: ``params = {"a": float32 [d_theta], "A": float32 [d_theta,
-d_s], "Sigma": float32 [d_theta, d_theta]}`` and ``meta = {"family": "linear_gaussian",
+Published by the ``reps`` learner: ``params = {"a": float64 [d_theta], "A": float64 [d_theta,
+d_s], "Sigma": float64 [d_theta, d_theta]}`` (float64: Sigma from a few demonstrations is near
+singular, and float32 rounding can make it indefinite) and ``meta = {"family": "linear_gaussian",
 "context_dim", "theta_dim", ...}``, optionally with ``"action_low"``/``"action_high"`` (lists of
 d_theta numbers) when the action space is bounded: :meth:`LinearGaussianPolicy.clip_action`
 then clips what is sent to the env, while the unclipped draw (the one whose log-probability is

@@ -8,9 +8,10 @@ from shared.tasks.cartpole import CARTPOLE
 from shared.tasks.emitter import EMITTER
 from shared.tasks.khepera import KHEPERA
 from shared.tasks.sonar_nav import SONAR_NAV
+from shared.tasks.tetherball import TETHERBALL
 
 TASKS: dict[str, TaskSpec] = {
-    task.name: task for task in (CARTPOLE, EMITTER, SONAR_NAV, KHEPERA, ACTIVE_SENSING)
+    task.name: task for task in (CARTPOLE, EMITTER, SONAR_NAV, KHEPERA, ACTIVE_SENSING, TETHERBALL)
 }
 
 

@@ -416,9 +416,10 @@ class REPSLearner:
     # -- serving ----------------------------------------------------------------------------
     def get_variables(self) -> tuple[dict[str, np.ndarray], dict]:
         params = {
-            "a": self.policy.a.astype(np.float32),
-            "A": self.policy.A.astype(np.float32),
-            "Sigma": self.policy.Sigma.astype(np.float32),
+            # float64: a float32 Sigma of a few demonstrations can lose positive definiteness.
+            "a": self.policy.a.astype(np.float64),
+            "A": self.policy.A.astype(np.float64),
+            "Sigma": self.policy.Sigma.astype(np.float64),
         }
         meta: dict[str, Any] = {
             "family": "linear_gaussian", "algorithm": self.name, "task": self.task_name,

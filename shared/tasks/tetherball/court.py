@@ -23,7 +23,7 @@ import numpy as np
 from shared.tasks.tetherball.estimator import PivotUKF
 from shared.tasks.tetherball.params import TetherballParams
 from shared.tasks.tetherball.players import BallEstimate, TurnPlayer
-from shared.tasks.tetherball.rope import RopeState, free_length, unwound_rope
+from shared.tasks.tetherball.rope import RopeState, free_length, pivot_point, unwound_rope
 from shared.tasks.tetherball.world import (
     HIT_DIRECTION,
     TetherballWorld,
@@ -65,6 +65,36 @@ def wound_rope(world: TetherballParams, windings: float, theta: float) -> RopeSt
                      ((0.0, world.pole_height, 0.0), (depth, height, length)))  # fmt: skip
 
 
+def rope_and_ball(world: TetherballParams, windings: float, theta: float, phi: float
+                  ) -> tuple[RopeState, np.ndarray]:  # fmt: skip
+    """A rope wound about ``windings`` turns and a ball at about azimuth ``phi`` on its taut
+    end, ``theta`` out from the vertical, consistent with each other: the wound angle is where
+    the rope leaves the pole for that ball, so it is the whole number of turns nearest to
+    ``windings`` plus what the ball's azimuth makes it."""
+    r, tie = world.pole_radius, world.tie_azimuth
+    if abs(windings) < 1e-9:
+        rope = unwound_rope(world)
+        tie_point = pivot_point(world, rope)
+        direction = np.array([math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi),
+                              -math.cos(theta)])  # fmt: skip
+        return rope, tie_point + world.rope_length * direction
+    sign = math.copysign(1.0, windings)
+    rope = wound_rope(world, windings, theta)
+    for _ in range(2):  # the free length sets the tangent point, which sets the wound angle
+        reach = (world.rope_length - rope.wound_length) * math.sin(theta)
+        alpha = phi - sign * math.atan2(reach, r)
+        base = math.remainder(alpha - tie, math.tau)
+        turns = [base + math.tau * k for k in range(-4, 5)]
+        psi = min((c for c in turns if c * sign > 0), key=lambda c: abs(c - windings * math.tau))
+        rope = wound_rope(world, psi / math.tau, theta)
+    alpha = tie + rope.psi
+    length = world.rope_length - rope.wound_length
+    tangent = sign * np.array([-math.sin(alpha), math.cos(alpha)])
+    pivot = pivot_point(world, rope)
+    ball = pivot + length * np.concatenate([math.sin(theta) * tangent, [-math.cos(theta)]])
+    return rope, ball
+
+
 class Court:
     """One court with its camera. ``players[i]`` is arm i's current stroke (None: rest)."""
 
@@ -74,7 +104,10 @@ class Court:
         self.sim = TetherballWorld(world)
         self.camera_every = max(1, int(round(1.0 / (world.camera_rate * world.time_step))))
         self.players: list[TurnPlayer | None] = [None, None]
-        self.started = [0.0, 0.0]
+        # Time is counted in steps (exact) rather than in summed floats: a turn's clock must
+        # read the same however long the court has run.
+        self.tick = 0
+        self.started = [0, 0]
         self.ukf: PivotUKF | None = None
         self._steps = 0
         self._rng = np.random.default_rng(0)  # replaced by each throw's generator
@@ -94,21 +127,18 @@ class Court:
         if windings is None:
             windings = float(rng.uniform(-1.2, 1.2))
         theta = math.radians(float(rng.uniform(45.0, 65.0)))
-        rope = wound_rope(w, windings, theta)
-        length = w.rope_length - rope.wound_length
         away = 0.0 if toward == 0 else math.pi  # the other player's half-plane
         sense = 1.0 if rng.random() < 0.7 else -1.0
         if toward == 1:
             sense = -sense
         # From just before the other player's half-plane, as if it had just hit the ball.
         phi = away - sense * 0.5 + float(rng.uniform(-0.3, 0.3))
-        pivot = np.array([0.0, 0.0, rope.pivot_height])
-        position = pivot + length * np.array([math.sin(theta) * math.cos(phi),
-                                              math.sin(theta) * math.sin(phi),
-                                              -math.cos(theta)])  # fmt: skip
+        rope, position = rope_and_ball(w, windings, theta, phi)
+        length = w.rope_length - rope.wound_length
         speed = math.sqrt(9.81 * length * math.sin(theta) * math.tan(theta))
         speed *= float(rng.uniform(0.85, 1.1))
-        velocity = sense * speed * np.array([-math.sin(phi), math.cos(phi), 0.0])
+        azimuth = math.atan2(position[1], position[0])
+        velocity = sense * speed * np.array([-math.sin(azimuth), math.cos(azimuth), 0.0])
         self.sim.set_ball(position, velocity, rope)
         for player in (0, 1):
             self.sim.set_arm(player, np.asarray(w.rest_posture))
@@ -128,9 +158,11 @@ class Court:
         for player in (0, 1):
             current = self.players[player]
             if current is not None:
-                desired[player] = current.desired(self.sim.time - self.started[player], estimate)
+                t = (self.tick - self.started[player]) * self.world.time_step
+                desired[player] = current.desired(t, estimate)
         contacts = self.sim.step(desired)
         self._steps += 1
+        self.tick += 1
         return contacts, estimate
 
     def _camera_frame(self) -> BallEstimate:
@@ -140,7 +172,8 @@ class Court:
         if self.ukf is None:
             guess = w.pole_height - 0.1
             length = float(np.linalg.norm(measured - np.array([0.0, 0.0, guess])))
-            self.ukf = PivotUKF(w, measured, guess, length)
+            # The camera has watched the match so far: it knows how far the rope is wound.
+            self.ukf = PivotUKF(w, measured, guess, length, self.sim.rope.windings)
         else:
             self.ukf.update(measured)
         return self.estimate()
@@ -162,7 +195,7 @@ class Court:
         """Run ``player``'s turn with ``stroke`` until it is judged."""
         w, rules = self.world, self.rules
         self.players[player] = stroke
-        self.started[player] = self.sim.time
+        self.started[player] = self.tick
         side = -1.0 if player == 0 else 1.0
         plane_azimuth = 0.0 if player == 1 else math.pi
         min_distance = math.inf
@@ -170,13 +203,15 @@ class Court:
         previous_qd: np.ndarray | None = None
         previous_qdd: np.ndarray | None = None
         jerk = 0.0
-        start = self.sim.time
         dt = w.time_step
+        limit = int(round(rules.turn_limit_s / dt))
+        steps = 0
         crossed_at: float | None = None
         outcome = "miss"
-        while self.sim.time - start < rules.turn_limit_s:
+        while steps < limit:
             contacts, _ = self.step()
-            t = self.sim.time - start
+            steps += 1
+            t = steps * dt
             _, qd_des = stroke.desired(t, None)
             if previous_qd is not None:
                 qdd = (qd_des - previous_qd) / dt
@@ -209,8 +244,7 @@ class Court:
                 break
             if free_length(w, self.sim.rope) < 0.2 * w.rope_length:
                 break  # wound up: nobody can reach it any more
-        return TurnResult(outcome, max(0.0, min_distance), jerk, hit_base,
-                          self.sim.time - start)  # fmt: skip
+        return TurnResult(outcome, max(0.0, min_distance), jerk, hit_base, steps * dt)
 
     def reachable(self, player: int) -> bool:
         """Whether the ball's orbit still comes within the arm's reach (a match ends when it

@@ -28,9 +28,15 @@ class WindingCounter:
     """The winding seen from the ball's azimuth about the pole: the rope starts to wind once
     the ball passes a quarter turn beyond the tie (behind the tie's tangent plane)."""
 
-    def __init__(self, tie_azimuth: float, position: np.ndarray) -> None:
+    def __init__(self, tie_azimuth: float, position: np.ndarray, windings: float = 0.0) -> None:
+        """``windings``: what the count was when this camera started watching (a match starts
+        unwound; a throw into a wound rope stands for the match so far)."""
         self.tie = tie_azimuth
-        self.angle = math.remainder(math.atan2(position[1], position[0]) - tie_azimuth, math.tau)
+        angle = math.remainder(math.atan2(position[1], position[0]) - tie_azimuth, math.tau)
+        if windings != 0.0:
+            target = math.copysign(abs(windings) * math.tau + math.pi / 2, windings)
+            angle += math.tau * round((target - angle) / math.tau)
+        self.angle = angle
 
     def update(self, position: np.ndarray) -> None:
         azimuth = math.atan2(position[1], position[0]) - self.tie
@@ -82,7 +88,7 @@ class PivotUKF:
     """UKF over (ball position, ball velocity, pivot height, free length)."""
 
     def __init__(self, world: TetherballParams, position: np.ndarray, pivot_height: float,
-                 length: float) -> None:  # fmt: skip
+                 length: float, windings: float = 0.0) -> None:  # fmt: skip
         self.world = world
         dt = 1.0 / world.camera_rate
         points = MerweScaledSigmaPoints(8, alpha=0.3, beta=2.0, kappa=0.0)
@@ -93,7 +99,7 @@ class PivotUKF:
         self.ukf.P = np.diag([noise**2] * 3 + [4.0] * 3 + [0.15**2, 0.15**2])
         self.ukf.R = np.eye(3) * max(noise, 1e-4) ** 2
         self.ukf.Q = np.diag([1e-6] * 3 + [0.05**2] * 3 + [0.01**2, 0.01**2])
-        self.winding = WindingCounter(world.tie_azimuth, position)
+        self.winding = WindingCounter(world.tie_azimuth, position, windings)
 
     def update(self, measurement: np.ndarray) -> None:
         """One camera frame: predict over a frame period, correct with the measured position."""

@@ -1,0 +1,172 @@
+"""``zenrl/Tetherball-v0``: one player's turn at robot tetherball (Parisi et al., IROS 2015).
+
+A contextual episodic task, as the paper formulates it (Section IV): the observation is the
+turn's context s, the action the DMP parameters theta of the whole stroke, and the one step's
+reward the turn's return R(tau, s) = p1 + p2 + p3 + p4. The env is a thin shell over
+:class:`~shared.tasks.tetherball.court.Court`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from shared.tasks.tetherball.court import CONTEXT_DIM, Court, TurnResult
+from shared.tasks.tetherball.dmp import DMPParams
+from shared.tasks.tetherball.params import N_JOINTS, TetherballParams, tetherball_params
+from shared.tasks.tetherball.players import AnalyticalPlayer, AnalyticalSettings, DMPPlayer
+
+ENV_ID = "zenrl/Tetherball-v0"
+THETA_LIMIT = 200.0  # |theta| bound of the action box: forcing terms of up to 200 rad/s^2
+
+CONTEXT_LOW = np.array([-2.0, -2.0, -1.0, -15.0, -15.0, -15.0, -1.0, -10.0], np.float32)
+CONTEXT_HIGH = np.array([2.0, 2.0, 3.0, 15.0, 15.0, 15.0, 3.0, 10.0], np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardWeights:
+    """The scales k1..k4 of the paper's four reward terms (it gives no numbers)."""
+
+    distance: float = 1.0
+    """k1: p1 = -k1 (1 - exp(-(d / distance_scale)^2)), d the paddle's closest approach."""
+    distance_scale: float = 0.1
+    """m: the approach at which p1 has reached 63% of its worst."""
+    jerk: float = 2e-6
+    """k2: p2 = -k2 J, J the desired trajectory's integrated squared jerk (a typical stroke
+    costs 0.02-0.2)."""
+    miss: float = 1.0
+    """k3: p3 = -k3 for a miss or a hit in the wrong direction."""
+    own_base: float = 0.5
+    """k4: p4 = -k4 when the arm strikes its own pedestal."""
+
+
+def turn_return(result: TurnResult, weights: RewardWeights) -> tuple[float, dict[str, float]]:
+    """R(tau, s) = p1 + p2 + p3 + p4 of one turn, and its terms."""
+    terms = {
+        "p1_distance": -weights.distance
+        * (1.0 - math.exp(-((result.min_distance / weights.distance_scale) ** 2))),
+        "p2_jerk": -weights.jerk * result.jerk,
+        "p3_miss": -weights.miss if result.outcome != "hit" else 0.0,
+        "p4_own_base": -weights.own_base if result.hit_own_base else 0.0,
+    }
+    return float(sum(terms.values())), terms
+
+
+class TetherballEnv(gym.Env):
+    """One turn of player 0 (the arm at x < 0, which winds the ball clockwise).
+
+    ## Description
+    A pole, a ball on a rope tied to its top, two series-elastic 4-DoF arms facing each other
+    across it (:mod:`.params` has every dimension). A turn starts when the other player hit
+    the ball (here: the referee's throw from the other side, :meth:`Court.throw`) and ends when
+    it is judged: ``hit`` (the ball winds clockwise after the contact), ``wrong_direction`` or
+    ``miss`` (:mod:`.court`). The rope winds and unwinds around the pole physically
+    (:mod:`.rope`), shortening the free length and lowering the pivot.
+
+    ## Action Space
+    ``Box(-200, 200, (4 n_basis,))``: the weights theta of one DMP per joint (yaw, shoulder,
+    elbow, wrist; joint after joint), eq. 7 with the paper's constants. The stroke runs from
+    the rest posture back to it over ``stroke_s``; the world's PD controller with gravity
+    compensation follows it through the series-elastic drive.
+
+    ## Observation Space
+    ``Box(8)`` float32, the turn's context from the ceiling camera (30 Hz, 1 cm noise) and its
+    UKF: the ball's estimated position (m) and velocity (m/s), the estimated pivot height h
+    (the paper's s = (b0, b0', h0)), and the estimated windings (signed turns, > 0
+    counter-clockwise; ours: the sense of winding matters to where the ball goes).
+
+    ## Rewards
+    One step, R = p1 + p2 + p3 + p4 (:class:`RewardWeights`): the paddle's closest approach to
+    the ball, the desired trajectory's jerk, -1 for a miss or the wrong direction, -0.5 for
+    striking the own pedestal. ``info`` has each term.
+
+    ## Starting State
+    The referee throws the ball from the other player's side, 70% counter-clockwise (as that
+    player hits it), on a rope wound uniformly between -1.2 and 1.2 turns, swinging 45-65
+    degrees out at 0.85-1.1 times the speed of a steady orbit; the camera watches 0.2 s.
+
+    ## Episode End
+    Terminated after the one step (the turn); never truncated.
+
+    ## Arguments
+    ``world`` (:class:`~.params.TetherballParams` or a dict of its fields), ``n_basis`` (4),
+    ``stroke_s`` (1.5), ``windings`` (None: random; a number fixes the throw's winding),
+    ``reward`` (a dict of :class:`RewardWeights` fields).
+
+    The analytical player plays through the same env after :meth:`use_analytical_player`: it
+    then ignores the action and strokes closed-loop from the camera's estimates.
+
+    ## Version History
+    * v0: initial version, after Sections II-IV of the paper.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(
+        self,
+        world: TetherballParams | Mapping[str, Any] | None = None,
+        n_basis: int = 4,
+        stroke_s: float = 1.5,
+        windings: float | None = None,
+        reward: Mapping[str, float] | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        self.world = tetherball_params(world)
+        self.dmp = DMPParams(n_basis=int(n_basis), duration_s=float(stroke_s))
+        self.windings = None if windings is None else float(windings)
+        self.reward_weights = RewardWeights(**dict(reward or {}))
+        self.render_mode = render_mode
+        self.action_space = spaces.Box(-THETA_LIMIT, THETA_LIMIT, (N_JOINTS * self.dmp.n_basis,),
+                                       np.float32)  # fmt: skip
+        self.observation_space = spaces.Box(CONTEXT_LOW, CONTEXT_HIGH, (CONTEXT_DIM,), np.float32)
+        self.court = Court(self.world)
+        self._analytical: AnalyticalSettings | None = None
+        self._context: np.ndarray | None = None
+
+    def use_analytical_player(self, settings: AnalyticalSettings | None = None) -> None:
+        """From now on the analytical player takes player 0's turns (the action is ignored)."""
+        self._analytical = settings or AnalyticalSettings()
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        windings = (options or {}).get("windings", self.windings)
+        self.court.throw(self.np_random, toward=0, windings=windings)
+        self._context = self._observation()
+        return self._context.copy(), {"windings": self.court.sim.rope.windings}
+
+    def _observation(self) -> np.ndarray:
+        context = self.court.context()
+        return np.clip(context, CONTEXT_LOW, CONTEXT_HIGH).astype(np.float32)
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._context is None:
+            raise RuntimeError("step() before reset()")
+        theta = np.asarray(action, np.float64).reshape(-1)
+        if theta.shape != self.action_space.shape or not np.all(np.isfinite(theta)):
+            raise ValueError(f"action must be {self.action_space.shape} finite values, got "
+                             f"{np.shape(action)}")  # fmt: skip
+        theta = np.clip(theta, -THETA_LIMIT, THETA_LIMIT)
+        if self._analytical is not None:
+            stroke: Any = AnalyticalPlayer(self.world, 0, self._analytical)
+        else:
+            stroke = DMPPlayer(self.world, self.dmp, theta)
+        result = self.court.play_turn(0, stroke)
+        reward, terms = turn_return(result, self.reward_weights)
+        obs = self._observation()
+        self._context = None
+        info = {"outcome": result.outcome, "min_distance": result.min_distance,
+                "jerk": result.jerk, "hit_own_base": result.hit_own_base,
+                "turn_s": result.duration_s, "windings": self.court.sim.rope.windings,
+                **terms}  # fmt: skip
+        return obs, reward, True, False, info
+
+    def close(self) -> None:
+        self.court.close()

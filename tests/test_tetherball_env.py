@@ -1,0 +1,126 @@
+"""``zenrl/Tetherball-v0``, its analytical controller and demonstrations, and a REPS job on the
+in-memory bus."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.evaluator.contenders import resolve_policy
+from shared.tasks import get_task
+from shared.tasks.tetherball import ENV_ID, TETHERBALL
+from shared.tasks.tetherball.demonstrations import DEMONSTRATION_SEEDS, record_demonstrations
+from shared.tasks.tetherball.env import RewardWeights, TetherballEnv, turn_return
+from tests.fakes import check_env_without_warnings
+from tests.test_pipeline_memory import run_job
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def test_check_env():
+    # The one warning allowed: theta is a DMP weight in its own units (rad/s^2 of forcing,
+    # where the paper's Sigma = 100 I lives), not a [-1, 1] box.
+    check_env_without_warnings(ENV_ID, allow=("symmetric and normalized",))
+
+
+def test_a_turn_is_one_step_with_the_four_reward_terms():
+    env = TetherballEnv()
+    try:
+        obs, _ = env.reset(seed=4)
+        assert obs.shape == (8,) and env.observation_space.contains(obs)
+        _, reward, terminated, truncated, info = env.step(np.zeros(16, np.float32))
+        assert terminated and not truncated
+        assert info["outcome"] in ("hit", "wrong_direction", "miss")
+        terms = [info[k] for k in ("p1_distance", "p2_jerk", "p3_miss", "p4_own_base")]
+        assert reward == pytest.approx(sum(terms))
+        assert all(t <= 0.0 for t in terms)
+        with pytest.raises(RuntimeError, match="reset"):
+            env.step(np.zeros(16, np.float32))
+        env.reset(seed=4)
+        with pytest.raises(ValueError, match="finite"):
+            env.step(np.full(16, np.nan, np.float32))
+    finally:
+        env.close()
+
+
+def test_the_reward_terms():
+    from shared.tasks.tetherball.court import TurnResult
+
+    weights = RewardWeights()
+    hit, terms = turn_return(TurnResult("hit", 0.0, 0.0, False, 0.5), weights)
+    assert hit == 0.0 and terms["p3_miss"] == 0.0
+    miss, terms = turn_return(TurnResult("miss", 0.1, 1e5, True, 0.5), weights)
+    assert terms["p1_distance"] == pytest.approx(-(1 - np.exp(-1.0)))
+    assert terms["p2_jerk"] == pytest.approx(-0.2)
+    assert terms["p3_miss"] == -1.0 and terms["p4_own_base"] == -0.5
+    assert miss == pytest.approx(sum(terms.values()))
+
+
+def test_the_analytical_controller_plays_through_the_env():
+    task = get_task("tetherball")
+    env = task.make_env()
+    try:
+        controller = resolve_policy(task, "analytical")(env)
+        outcomes = []
+        for seed in range(8):
+            obs, _ = env.reset(seed=seed)
+            controller.reset()
+            _, _, _, _, info = env.step(controller.act(obs, np.random.default_rng(0)))
+            outcomes.append(task.outcome(True, False, info, 0.0))
+        assert any(o.success for o in outcomes)  # it hits some ...
+        assert {o.label for o in outcomes} <= {"hit", "wrong_direction", "miss"}
+    finally:
+        env.close()
+
+
+def test_imitated_demonstrations_replay_the_analytical_strokes():
+    contexts, thetas = record_demonstrations(4, 0, {})
+    assert contexts.shape == (4, 8) and thetas.shape == (4, 16)
+    assert np.all(np.isfinite(thetas)) and len({tuple(t) for t in thetas}) == 4
+    env = TetherballEnv()
+    try:
+        approaches = []
+        for i in range(4):
+            obs, _ = env.reset(seed=DEMONSTRATION_SEEDS + i)
+            np.testing.assert_allclose(obs, contexts[i], rtol=1e-6)  # the pair's own context
+            _, _, _, _, info = env.step(thetas[i].astype(np.float32))
+            approaches.append(info["min_distance"])
+        # Four bases per joint smooth the stroke, but it still comes to the ball.
+        assert np.median(approaches) < 0.15
+    finally:
+        env.close()
+
+
+def test_the_task_offers_demonstrations_to_reps():
+    assert TETHERBALL.demonstrations is record_demonstrations
+    assert "analytical" in TETHERBALL.controllers
+
+
+def test_a_reps_job_runs_on_the_bus(tmp_path):
+    experiment = {
+        "name": "tiny-tetherball",
+        "task": "tetherball",
+        "seed": 2,
+        "algorithm": {
+            "name": "reps",
+            "config": {
+                "rollouts_per_iteration": 10,
+                "demonstrations": 3,
+                "value_features": "linear",
+            },
+        },  # fmt: skip
+        "budget": {"env_steps": 30},
+        "actors": {"count": 2, "batch_size": 2},
+        "evaluation": {
+            "every_updates": 10,
+            "episodes": 2,
+            "final_episodes": 4,
+            "baselines": ["analytical"],
+        },
+        "checkpoint": {"every_updates": 10},
+    }
+    statuses, evaluations = run_job(tmp_path, experiment)
+    assert statuses[-1].state == "done", statuses[-1].message
+    assert statuses[-1].weights_version >= 2  # REPS updated from the actors' turns
+    final = [e for e in evaluations if e.phase == "final"]
+    assert final and [r.policy for r in final[0].rows] == ["learned", "analytical"]
