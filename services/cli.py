@@ -276,6 +276,8 @@ def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
     names = [p.strip() for p in args.policies.split(",") if p.strip()]
     if not names:
         raise SystemExit("zenrl: --policies needs at least one policy")
+    if _two_player(args.task):
+        return _match_two_players(args, names)
     played = _evaluate_rows(args.task, names, args.episodes, args.seed, args.task_arg)
     rows = [row_json(args.task, r) for r in played]
     print(format_table(rows), file=sys.stderr if args.json else sys.stdout)
@@ -294,6 +296,48 @@ def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
         print(f"trajectories for two fixed emitters: {args.trajectories}", file=sys.stderr)
     if args.json:
         print(json.dumps({"task": args.task, "episodes": args.episodes, "seed": args.seed,
+                          "results": rows}, sort_keys=True))  # fmt: skip
+    return 0
+
+
+def _two_player(task_name: str) -> bool:
+    from shared.tasks import get_task
+
+    try:
+        return get_task(task_name).two_player_matches is not None
+    except KeyError as exc:
+        raise SystemExit(f"zenrl: {exc.args[0]}") from None
+
+
+def _match_two_players(args: argparse.Namespace, names: list[str]) -> int:
+    """A two-player task: ``--episodes`` full matches between the two policies."""
+    from services.evaluator.contenders import PolicyNotFound, resolve_policy
+    from shared.tasks import get_task
+
+    task = get_task(args.task)
+    assert task.two_player_matches is not None
+    if len(names) != 2:
+        raise SystemExit(f"zenrl: a {task.name} match is between two policies, got {names}")
+    try:
+        # The same policy may play itself: label the second one apart.
+        labels = [names[0], names[1] if names[1] != names[0] else f"{names[1]} (2)"]
+        contenders = {
+            label: resolve_policy(task, name) for label, name in zip(labels, names, strict=True)
+        }
+        rows = task.two_player_matches(contenders, args.episodes, args.seed,
+                                       _parse_set(args.task_arg))  # fmt: skip
+    except (PolicyNotFound, ValueError) as exc:
+        raise SystemExit(f"zenrl: {exc.args[0]}") from None
+    header = f"{'policy':<40} {'matches':>7} {'won':>5} {'score':>6} {'hit rate':>9} {'turns':>6}"
+    lines = [header, "-" * len(header)]
+    for row in rows:
+        lines.append(
+            f"{row['policy']:<40} {row['matches']:>7d} {row['matches_won']:>5d} "
+            f"{row['score']:>6d} {100 * row['hit_rate']:>8.0f}% {row['turns']:>6d}"
+        )
+    print("\n".join(lines), file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(json.dumps({"task": args.task, "matches": args.episodes, "seed": args.seed,
                           "results": rows}, sort_keys=True))  # fmt: skip
     return 0
 
@@ -338,10 +382,12 @@ def cmd_figures(args: argparse.Namespace, settings: Settings) -> int:
         from services.evaluator.khepera_figures import main as figures
     elif args.task == "active_sensing":
         from services.evaluator.active_sensing_figures import main as figures
+    elif args.task == "tetherball":
+        from services.evaluator.tetherball_figures import main as figures
     else:
         raise SystemExit(
             f"zenrl: no figures for task {args.task!r} "
-            "(known: emitter, sonar_nav, khepera, active_sensing)"
+            "(known: emitter, sonar_nav, khepera, active_sensing, tetherball)"
         )
     return int(figures(args.rest) or 0)
 

@@ -224,7 +224,7 @@ def test_a_thrown_ball_reaches_the_analytical_player_and_is_judged():
     court = Court(WORLD)
     try:
         outcomes, aimed = [], 0
-        for seed in range(6):
+        for seed in range(10):
             court.throw(np.random.default_rng(seed), toward=0)
             context = court.context()
             assert context.shape == (8,) and np.all(np.isfinite(context))
@@ -234,8 +234,8 @@ def test_a_thrown_ball_reaches_the_analytical_player_and_is_judged():
             assert result.min_distance >= 0.0 and result.jerk >= 0.0
             outcomes.append(result.outcome)
             aimed += player.hit_point is not None
-        assert aimed >= 4  # the model found an interception in the plane to aim at
-        assert "hit" in outcomes
+        assert aimed >= 7  # the model found an interception in the plane to aim at
+        assert outcomes.count("hit") >= 2  # it hits about half of the throws
         court.throw(np.random.default_rng(0), toward=0)
         first = court.play_turn(0, AnalyticalPlayer(WORLD, 0))
         court.throw(np.random.default_rng(0), toward=0)

@@ -49,7 +49,7 @@ def test_the_reward_terms():
     weights = RewardWeights()
     hit, terms = turn_return(TurnResult("hit", 0.0, 0.0, False, 0.5), weights)
     assert hit == 0.0 and terms["p3_miss"] == 0.0
-    miss, terms = turn_return(TurnResult("miss", 0.1, 1e5, True, 0.5), weights)
+    miss, terms = turn_return(TurnResult("miss", 0.1, 2e6, True, 0.5), weights)
     assert terms["p1_distance"] == pytest.approx(-(1 - np.exp(-1.0)))
     assert terms["p2_jerk"] == pytest.approx(-0.2)
     assert terms["p3_miss"] == -1.0 and terms["p4_own_base"] == -0.5
@@ -124,3 +124,64 @@ def test_a_reps_job_runs_on_the_bus(tmp_path):
     assert statuses[-1].weights_version >= 2  # REPS updated from the actors' turns
     final = [e for e in evaluations if e.phase == "final"]
     assert final and [r.policy for r in final[0].rows] == ["learned", "analytical"]
+
+
+# -- matches and the figures' learning runs ----------------------------------------------------
+
+
+def test_mirroring_is_an_involution_that_flips_the_sense():
+    from shared.tasks.tetherball.match import mirror_context, mirror_theta
+
+    context = np.arange(8, dtype=float) + 1.0
+    mirrored = mirror_context(context)
+    assert mirrored[0] == -1.0 and mirrored[3] == -4.0 and mirrored[7] == -8.0
+    assert mirrored[1] == 2.0 and mirrored[6] == 7.0
+    np.testing.assert_array_equal(mirror_context(mirrored), context)
+    theta = np.arange(16, dtype=float)
+    np.testing.assert_array_equal(mirror_theta(theta, 4)[:4], -theta[:4])
+    np.testing.assert_array_equal(mirror_theta(theta, 4)[4:], theta[4:])
+
+
+def test_matches_are_scored_by_the_opponents_misses():
+    from shared.tasks.tetherball.court import Court
+    from shared.tasks.tetherball.dmp import DMPParams
+    from shared.tasks.tetherball.match import (
+        AnalyticalSide,
+        LearnedSide,
+        MatchRules,
+        play_match,
+        play_matches,
+    )
+    from shared.tasks.tetherball.params import TetherballParams
+
+    world = TetherballParams()
+    court = Court(world)
+    try:
+        resting = LearnedSide("resting", lambda s: np.zeros(16), DMPParams())  # never swings
+        rules = MatchRules(max_turns=6)
+        result = play_match(court, (resting, AnalyticalSide()), np.random.default_rng(1), rules)
+        assert result.hits[0] == 0  # an arm at rest hits nothing ...
+        assert result.score[1] == result.turns[0]  # ... and every miss scores for the other
+        assert result.score[0] == result.turns[1] - result.hits[1]
+        rows = play_matches(court, (resting, AnalyticalSide()), 2, 5, rules)
+        assert [r["policy"] for r in rows] == ["resting", "analytical"]
+        assert rows[0]["hit_rate"] == 0.0 and rows[1]["score"] >= rows[0]["turns"]
+        assert rows[0]["matches_won"] + rows[1]["matches_won"] <= 2
+        again = play_matches(court, (resting, AnalyticalSide()), 2, 5, rules)
+        assert again == rows  # seeded
+    finally:
+        court.close()
+
+
+def test_a_figures_learning_run_reports_each_iteration():
+    from services.evaluator.tetherball_figures import _blocks, reps_run
+
+    config = {"rollouts_per_iteration": 10, "demonstrations": 3, "value_features": "linear"}
+    run = reps_run(config, {}, 0, 30, eval_every=1, eval_episodes=2)
+    rows = run["rows"]
+    assert [r["episodes"] for r in rows] == [10.0, 20.0, 30.0]
+    assert all(0.0 <= r["hit_rate"] <= 1.0 and r["mean_return"] <= 0.0 for r in rows)
+    assert all(r["greedy_hit_rate"] in (0.0, 0.5, 1.0) for r in rows)
+    assert run["meta"]["family"] == "linear_gaussian" and run["meta"]["updates"] == 3
+    blocks = _blocks(rows, 15, 30)
+    assert len(blocks) == 2

@@ -36,12 +36,15 @@ class ControllerPolicy:
 
     @classmethod
     def from_weights(
-        cls, params: Mapping[str, np.ndarray], meta: Mapping[str, Any]
+        cls, params: Mapping[str, np.ndarray], meta: Mapping[str, Any], env: Any = None
     ) -> ControllerPolicy:
+        """``env``: the env the controller will play, for controllers that act through it
+        (tetherball's analytical player); None for those that only read observations."""
         from shared.tasks import get_task  # the task owns its controllers
 
         task = get_task(str(meta.get("task")))
-        return cls(build_controller(task, str(meta.get("controller")), meta.get("params") or {}))
+        settings = meta.get("params") or {}
+        return cls(build_controller(task, str(meta.get("controller")), settings, env))
 
     def reset(self) -> None:
         self.controller.reset()

@@ -86,5 +86,11 @@ class LearnedController:
 
 
 def learned_controller_factory(weights: Weights) -> Callable[[gym.Env], LearnedController]:
+    if weights.meta.get("family") == "controller":
+        ControllerPolicy.from_weights(weights.params, weights.meta)  # a bad file fails now
+        # A tuned controller is rebuilt for each env it plays: some act through their env.
+        return lambda env: LearnedController(
+            ControllerPolicy.from_weights(weights.params, weights.meta, env)
+        )
     policy = policy_from_weights(weights.params, weights.meta)
     return lambda env: LearnedController(policy)

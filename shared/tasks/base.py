@@ -98,6 +98,11 @@ class TaskSpec:
     demonstrations: (
         Callable[[int, int, Mapping[str, Any]], tuple[np.ndarray, np.ndarray]] | None
     ) = None
+    # For two-player tasks: (contenders by name, matches, seed, task_args) -> one row per
+    # contender (policy, hit_rate, matches_won, score, ...): what ``zenrl match`` prints.
+    two_player_matches: (
+        Callable[[Mapping[str, ControllerFactory], int, int, Mapping[str, Any]], list[dict]] | None
+    ) = None
 
     def outcome(
         self, terminated: bool, truncated: bool, info: Mapping[str, Any], episode_return: float

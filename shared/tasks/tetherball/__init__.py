@@ -37,19 +37,54 @@ class AnalyticalController:
     """The analytical player behind the Controller interface: it hands the env its settings
     once, then returns a placeholder action the env ignores."""
 
-    def __init__(self, env: gym.Env, **settings: Any) -> None:
+    def __init__(self, env: gym.Env | None, **settings: Any) -> None:
+        self.settings = AnalyticalSettings(**settings)  # unknown settings: TypeError
+        self._action: np.ndarray | None = None
+        if env is None:  # only checking the settings (zenrl tune does, before playing)
+            return
         unwrapped = env.unwrapped
         if not isinstance(unwrapped, TetherballEnv):
             raise TypeError(f"the analytical player plays zenrl/Tetherball-v0, not {unwrapped}")
-        unwrapped.use_analytical_player(AnalyticalSettings(**settings))
-        shape = env.action_space.shape or ()
-        self._action = np.zeros(shape, np.float32)
+        unwrapped.use_analytical_player(self.settings)
+        self._action = np.zeros(env.action_space.shape or (), np.float32)
 
     def reset(self) -> None:
         pass
 
     def act(self, obs: Any, rng: np.random.Generator) -> np.ndarray:
+        if self._action is None:
+            raise RuntimeError("the analytical player acts through its env: build it with one")
         return self._action
+
+
+def tetherball_matches(
+    contenders: Mapping[str, Any], matches: int, seed: int, task_args: Mapping[str, Any]
+) -> list[dict]:
+    """Table I: ``matches`` full matches between two contenders (the ``analytical`` controller
+    or learned policies), swapping court sides every match."""
+    from shared.tasks.tetherball.match import AnalyticalSide, LearnedSide, Side, play_matches
+
+    if len(contenders) != 2:
+        raise ValueError(f"a tetherball match needs two players, got {len(contenders)}")
+    env = TetherballEnv(**dict(task_args))
+    rng = np.random.default_rng(seed)
+    sides: list[Side] = []
+    try:
+        for name, factory in contenders.items():
+            controller = factory(env)
+            # The analytical player, by name or as a tuned controller file, strokes itself.
+            inner = getattr(getattr(controller, "policy", None), "controller", controller)
+            if isinstance(inner, AnalyticalController):
+                sides.append(AnalyticalSide(name, inner.settings))
+                continue
+
+            def theta(context: np.ndarray, controller: Any = controller) -> np.ndarray:
+                return np.asarray(controller.act(np.asarray(context, np.float32), rng))
+
+            sides.append(LearnedSide(name, theta, env.dmp))
+        return play_matches(env.court, (sides[0], sides[1]), matches, seed)
+    finally:
+        env.close()
 
 
 def judge_tetherball(
@@ -66,6 +101,7 @@ TETHERBALL = TaskSpec(
     judge=judge_tetherball,
     description="Robot tetherball: one turn of a series-elastic arm (zenrl/Tetherball-v0)",
     demonstrations=record_demonstrations,
+    two_player_matches=tetherball_matches,
 )
 
 __all__ = ["ENV_ID", "TETHERBALL", "AnalyticalController", "TetherballEnv", "make_tetherball"]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -50,6 +51,17 @@ class TurnResult:
     jerk: float  # sum over joints of the integral of the desired jerk squared
     hit_own_base: bool
     duration_s: float
+
+
+class FinishingStroke:
+    """A stroke whose turn is over: it plays out without new camera estimates, so that a
+    player that missed does not chase the ball into the other player's turn."""
+
+    def __init__(self, stroke: TurnPlayer) -> None:
+        self.stroke = stroke
+
+    def desired(self, t: float, estimate: BallEstimate | None) -> tuple[np.ndarray, np.ndarray]:
+        return self.stroke.desired(t, None)
 
 
 def wound_rope(world: TetherballParams, windings: float, theta: float) -> RopeState:
@@ -109,6 +121,12 @@ class Court:
         self.tick = 0
         self.started = [0, 0]
         self.ukf: PivotUKF | None = None
+        # Whether the camera's frames go through the UKF while a turn is played. A match needs
+        # it (the next turn's context); a single turn of a DMP, which strokes open-loop, does
+        # not, and the filter is most of a turn's cost (bench/tetherball_sim.py).
+        self.tracking = True
+        # Called after every physics step (e.g. to record a rally's frames); None: nothing.
+        self.on_step: Callable[[Court], None] | None = None
         self._steps = 0
         self._rng = np.random.default_rng(0)  # replaced by each throw's generator
 
@@ -144,6 +162,7 @@ class Court:
             self.sim.set_arm(player, np.asarray(w.rest_posture))
             self.players[player] = None
         self.ukf = None
+        self.tracking = True  # the turn's context needs the filter to have watched the throw
         self._steps = 0  # the camera's frames fall on the same steps after every throw
         for _ in range(int(round(settle_s / w.time_step))):
             self.step()
@@ -153,7 +172,7 @@ class Court:
         """One physics step with both arms; a camera frame every ``camera_every`` steps."""
         desired: list[tuple[np.ndarray, np.ndarray] | None] = [None, None]
         estimate = None
-        if self._steps % self.camera_every == 0:
+        if self._steps % self.camera_every == 0 and (self.tracking or self.ukf is None):
             estimate = self._camera_frame()
         for player in (0, 1):
             current = self.players[player]
@@ -163,6 +182,8 @@ class Court:
         contacts = self.sim.step(desired)
         self._steps += 1
         self.tick += 1
+        if self.on_step is not None:
+            self.on_step(self)
         return contacts, estimate
 
     def _camera_frame(self) -> BallEstimate:
@@ -244,6 +265,8 @@ class Court:
                 break
             if free_length(w, self.sim.rope) < 0.2 * w.rope_length:
                 break  # wound up: nobody can reach it any more
+        # The stroke plays on (the arm returns to rest) but no longer reacts to the ball.
+        self.players[player] = FinishingStroke(stroke)
         return TurnResult(outcome, max(0.0, min_distance), jerk, hit_base, steps * dt)
 
     def reachable(self, player: int) -> bool:

@@ -37,9 +37,10 @@ class RewardWeights:
     """k1: p1 = -k1 (1 - exp(-(d / distance_scale)^2)), d the paddle's closest approach."""
     distance_scale: float = 0.1
     """m: the approach at which p1 has reached 63% of its worst."""
-    jerk: float = 2e-6
-    """k2: p2 = -k2 J, J the desired trajectory's integrated squared jerk (a typical stroke
-    costs 0.02-0.2)."""
+    jerk: float = 1e-7
+    """k2: p2 = -k2 J, J the desired trajectory's integrated squared jerk. A regulariser: an
+    exploring stroke costs about 0.015 on average. (At 2e-6 the jerk of exploration noise made
+    up 90% of the return's variance, and REPS learned smoothness instead of hitting.)"""
     miss: float = 1.0
     """k3: p3 = -k3 for a miss or a hit in the wrong direction."""
     own_base: float = 0.5
@@ -158,9 +159,10 @@ class TetherballEnv(gym.Env):
             stroke: Any = AnalyticalPlayer(self.world, 0, self._analytical)
         else:
             stroke = DMPPlayer(self.world, self.dmp, theta)
+            self.court.tracking = False  # an open-loop stroke: the turn needs no estimates
         result = self.court.play_turn(0, stroke)
         reward, terms = turn_return(result, self.reward_weights)
-        obs = self._observation()
+        obs = self._observation()  # the filter's last estimate; the episode is over
         self._context = None
         info = {"outcome": result.outcome, "min_distance": result.min_distance,
                 "jerk": result.jerk, "hit_own_base": result.hit_own_base,

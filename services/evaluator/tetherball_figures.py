@@ -1,0 +1,402 @@
+"""Tetherball reproductions (reps-tetherball paper): Figs. 3-7 and Table I.
+
+``zenrl figures tetherball fig3|fig4|fig5|fig6 [--seeds 3] [--episodes 2500]``
+    contextual REPS learning curves, in process, one curve per setting, averaged over
+    ``--seeds`` runs: Fig. 3 bases per joint (3, 4, 5), Fig. 4 demonstrations (1, 5, 10, 20),
+    Fig. 5 rollouts per iteration (10, 25, 50), Fig. 6 value features (linear, squared,
+    kernel). Every other setting is the experiment's (``experiments/tetherball_reps.toml``).
+    The curve is the mean return (and hit rate) of the exploring rollouts per block of
+    ``--block`` episodes. ``<tag>_<fig>.csv`` / ``.png`` / ``.json``.
+``zenrl figures tetherball fig7 [--episodes 2500] [--eval-every 10] [--eval-episodes 20]``
+    single-player hit rate of the learned player (greedy, on fixed throws) every
+    ``--eval-every`` iterations against the analytical player's on the same throws; also
+    writes the final policy (``<tag>_policy.msgpack``).
+``zenrl figures tetherball table1 --policy PATH [--matches 25]``
+    Table I: full matches of the learned player against the analytical one
+    (``zenrl match --task tetherball`` under the hood); ``<tag>_table1.json`` / ``.md``.
+``zenrl figures tetherball rally --policy PATH [--frames 16] [--stride 3]``
+    a sequence of frames (side and top views) of one match's first turns; ``<tag>_rally.png``.
+
+Every command takes ``--seed``, ``--experiment``, ``--tag``, ``--out`` (default
+``docs/results/tetherball``) and ``--workers`` (parallel runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.evaluator.figure_files import pyplot, write_csv
+from services.evaluator.phases import build_learner
+from shared.bus.messages import TransitionBatch, Weights, encode_message
+from shared.experiment import load_experiment
+from shared.policies.loading import policy_from_weights
+from shared.tasks import get_task
+
+TASK = "tetherball"
+EXPERIMENT = "experiments/tetherball_reps.toml"
+LEARN_SEEDS = 2_000_000  # learning throws are seeded apart from evaluations and demonstrations
+EVAL_SEEDS = 3_000_000
+
+# Each figure: the setting it varies, where it lives, and the values (the paper's).
+SWEEPS: dict[str, tuple[str, str, tuple[Any, ...]]] = {
+    "fig3": ("bases per joint", "task_args.n_basis", (3, 4, 5)),
+    "fig4": ("demonstrations", "config.demonstrations", (1, 5, 10, 20)),
+    "fig5": ("rollouts per iteration", "config.rollouts_per_iteration", (10, 25, 50)),
+    "fig6": ("value features", "config.value_features", ("linear", "squared", "kernel")),
+}
+
+
+def _batch(obs: np.ndarray, theta: np.ndarray, reward: float, episode: int) -> TransitionBatch:
+    one = np.asarray(obs, np.float32)[None]
+    return TransitionBatch(
+        job_id="local", actor_id="local", run_id="figures", seq=episode, obs=one,
+        action=np.asarray(theta, np.float32)[None], reward=np.array([reward], np.float32),
+        next_obs=one, terminated=np.array([True]), truncated=np.array([False]),
+        episode_id=np.array([episode], np.int64), step_index=np.zeros(1, np.int64),
+        policy_version=np.zeros(1, np.int64),
+    )  # fmt: skip
+
+
+def greedy_hit_rate(env: Any, policy: Any, seeds: Sequence[int]) -> float:
+    """Hit rate of a policy's mean stroke (or, with ``policy=None``, of the analytical
+    player already set on ``env``) on the throws of ``seeds``."""
+    hits = 0
+    for seed in seeds:
+        obs, _ = env.reset(seed=int(seed))
+        theta = (np.zeros(env.action_space.shape, np.float32) if policy is None
+                 else policy.clip_action(policy.select_action(obs, None, True)[0]))  # fmt: skip
+        hits += env.step(theta)[4]["outcome"] == "hit"
+    return hits / max(1, len(seeds))
+
+
+def reps_run(
+    config: Mapping[str, Any], task_args: Mapping[str, Any], seed: int, episodes: int,
+    eval_every: int = 0, eval_episodes: int = 20,
+) -> dict[str, Any]:  # fmt: skip
+    """One REPS learning run in process: per iteration, the exploring rollouts' mean return
+    and hit rate, and (every ``eval_every`` iterations) the greedy hit rate on fixed throws."""
+    from shared.tasks.tetherball.env import TetherballEnv
+
+    task = get_task(TASK)
+    env = TetherballEnv(**dict(task_args))
+    try:
+        learner = build_learner(task, task_args, "reps", config, seed, env.observation_space,
+                                env.action_space)  # fmt: skip
+        rng = np.random.default_rng([seed, 0x7E7B])
+        eval_seeds = [EVAL_SEEDS + i for i in range(eval_episodes)]
+        rows: list[dict[str, float]] = []
+        played = iteration = 0
+        while played < episodes:
+            policy = policy_from_weights(*learner.get_variables())
+            if eval_every and iteration % eval_every == 0:
+                greedy = greedy_hit_rate(env, policy, eval_seeds)
+            else:
+                greedy = float("nan")
+            returns, hits = [], []
+            while not learner.ready() and played < episodes:
+                obs, _ = env.reset(seed=LEARN_SEEDS + 10_000 * seed + played)
+                theta, _ = policy.select_action(obs, rng)
+                _, reward, _, _, info = env.step(policy.clip_action(theta))
+                learner.observe(_batch(obs, theta, float(reward), played))
+                returns.append(float(reward))
+                hits.append(info["outcome"] == "hit")
+                played += 1
+            if learner.ready():
+                learner.update()
+            rows.append({"iteration": float(iteration), "episodes": float(played),
+                         "mean_return": float(np.mean(returns)),
+                         "hit_rate": float(np.mean(hits)), "greedy_hit_rate": greedy})  # fmt: skip
+            iteration += 1
+        params, meta = learner.get_variables()
+        return {"rows": rows, "params": params, "meta": meta}
+    finally:
+        env.close()
+
+
+def _setting(experiment: Any, path: str, value: Any) -> tuple[dict, dict]:
+    config, task_args = dict(experiment.algorithm.config), dict(experiment.task_args)
+    where, key = path.split(".", 1)
+    (config if where == "config" else task_args)[key] = value
+    return config, task_args
+
+
+def _run_one(job: tuple[dict, dict, int, int]) -> list[dict[str, float]]:
+    config, task_args, seed, episodes = job
+    return reps_run(config, task_args, seed, episodes)["rows"]
+
+
+def _blocks(rows: list[dict[str, float]], block: int, episodes: int) -> list[tuple[float, float]]:
+    """(mean return, hit rate) per block of ``block`` episodes, weighting iterations by their
+    rollouts."""
+    edges = np.arange(block, episodes + 1, block)
+    played = np.array([r["episodes"] for r in rows])
+    sizes = np.diff(np.concatenate([[0.0], played]))
+    out = []
+    for hi in edges:
+        mask = (played > hi - block) & (played <= hi)
+        weight = sizes[mask]
+        ret = np.array([r["mean_return"] for r in rows])[mask]
+        hit = np.array([r["hit_rate"] for r in rows])[mask]
+        out.append((float(np.average(ret, weights=weight)), float(np.average(hit, weights=weight))))
+    return out
+
+
+def sweep(args: argparse.Namespace) -> dict[str, Any]:
+    label, path, values = SWEEPS[args.figure]
+    experiment = load_experiment(args.experiment)
+    jobs = [(*_setting(experiment, path, v), args.seed + s, args.episodes)
+            for v in values for s in range(args.seeds)]  # fmt: skip
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        runs = list(pool.map(_run_one, jobs))
+    curves: dict[str, list[list[tuple[float, float]]]] = {}
+    for (config, task_args, _, _), rows in zip(jobs, runs, strict=True):
+        value = (config if path.startswith("config") else task_args)[path.split(".", 1)[1]]
+        curves.setdefault(str(value), []).append(_blocks(rows, args.block, args.episodes))
+    table = []
+    for i, episodes in enumerate(range(args.block, args.episodes + 1, args.block)):
+        row: dict[str, Any] = {"episodes": episodes}
+        for value, runs_of in curves.items():
+            row[f"return_{value}"] = float(np.mean([r[i][0] for r in runs_of]))
+            row[f"hit_rate_{value}"] = float(np.mean([r[i][1] for r in runs_of]))
+        table.append(row)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(table, out / f"{args.tag}_{args.figure}.csv")
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.4))
+    xs = [r["episodes"] for r in table]
+    for value in curves:
+        axes[0].plot(xs, [r[f"return_{value}"] for r in table], label=f"{value}")
+        axes[1].plot(xs, [r[f"hit_rate_{value}"] for r in table], label=f"{value}")
+    axes[0].set_ylabel("average return")
+    axes[1].set_ylabel("hit rate")
+    for ax in axes:
+        ax.set_xlabel("episodes")
+        ax.grid(alpha=0.3)
+    axes[1].legend(title=label, fontsize=8)
+    fig.suptitle(f"{args.figure}: {label} ({args.seeds} seeds)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / f"{args.tag}_{args.figure}.png", dpi=120)
+    plt.close(fig)
+    summary = {"figure": args.figure, "varies": path, "seeds": args.seeds,
+               "episodes": args.episodes, "block": args.block, "experiment": args.experiment,
+               "final_block": {v: {"return": float(np.mean([r[-1][0] for r in c])),
+                                   "hit_rate": float(np.mean([r[-1][1] for r in c]))}
+                               for v, c in curves.items()}}  # fmt: skip
+    (out / f"{args.tag}_{args.figure}.json").write_text(json.dumps(summary, indent=2))
+    for value, final in summary["final_block"].items():
+        line = (f"{args.figure} {value}: last {args.block} episodes return "
+                f"{final['return']:+.2f}, hit rate {final['hit_rate']:.0%}")  # fmt: skip
+        print(line, file=sys.stderr)
+    return summary
+
+
+def fig7(args: argparse.Namespace) -> dict[str, Any]:
+    from shared.tasks.tetherball.env import TetherballEnv
+
+    experiment = load_experiment(args.experiment)
+    config, task_args = dict(experiment.algorithm.config), dict(experiment.task_args)
+    run = reps_run(config, task_args, args.seed, args.episodes, args.eval_every,
+                   args.eval_episodes)  # fmt: skip
+    env = TetherballEnv(**task_args)
+    try:
+        env.use_analytical_player()
+        analytical = greedy_hit_rate(env, None, [EVAL_SEEDS + i for i in range(args.eval_episodes)])
+    finally:
+        env.close()
+    rows = [{"iteration": r["iteration"], "episodes": r["episodes"],
+             "learned_hit_rate": r["greedy_hit_rate"], "analytical_hit_rate": analytical}
+            for r in run["rows"] if r["greedy_hit_rate"] == r["greedy_hit_rate"]]  # fmt: skip
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(rows, out / f"{args.tag}_fig7.csv")
+    meta = dict(run["meta"], experiment=Path(args.experiment).name, seed=args.seed,
+                episodes=args.episodes)  # fmt: skip
+    weights = Weights(job_id=f"figures-{args.tag}", learner_id="figures", seq=0,
+                      version=int(meta.get("updates", 0)), params=run["params"],
+                      meta=meta)  # fmt: skip
+    (out / f"{args.tag}_policy.msgpack").write_bytes(encode_message(weights))
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.0, 3.6))
+    ax.plot([r["iteration"] for r in rows], [r["learned_hit_rate"] for r in rows], "k-o", ms=3,
+            label="learned (greedy)")  # fmt: skip
+    ax.axhline(analytical, ls="--", label="analytical")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(f"hit rate ({args.eval_episodes} throws)")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / f"{args.tag}_fig7.png", dpi=120)
+    plt.close(fig)
+    summary = {"episodes": args.episodes, "seed": args.seed,
+               "eval_episodes": args.eval_episodes, "analytical_hit_rate": analytical,
+               "learned_hit_rate": [r["learned_hit_rate"] for r in rows]}  # fmt: skip
+    (out / f"{args.tag}_fig7.json").write_text(json.dumps(summary, indent=2))
+    print(f"fig7: analytical {analytical:.0%}; learned from {rows[0]['learned_hit_rate']:.0%} "
+          f"to {rows[-1]['learned_hit_rate']:.0%}", file=sys.stderr)  # fmt: skip
+    return summary
+
+
+def table1(args: argparse.Namespace) -> list[dict]:
+    from services.evaluator.contenders import resolve_policy
+
+    task = get_task(TASK)
+    assert task.two_player_matches is not None
+    learned = f"checkpoint:{args.policy.removeprefix('checkpoint:')}"
+    contenders = {"analytical": resolve_policy(task, "analytical"),
+                  "learned": resolve_policy(task, learned)}  # fmt: skip
+    experiment = load_experiment(args.experiment)
+    rows = task.two_player_matches(contenders, args.matches, args.seed, experiment.task_args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    lines = ["| player | hit rate | matches won | total score |", "|---|---:|---:|---:|"]
+    lines += [f"| {r['policy']} | {r['hit_rate']:.0%} | {r['matches_won']}/{r['matches']} | "
+              f"{r['score']} |" for r in rows]  # fmt: skip
+    (out / f"{args.tag}_table1.md").write_text("\n".join(lines) + "\n")
+    (out / f"{args.tag}_table1.json").write_text(json.dumps(
+        {"matches": args.matches, "seed": args.seed, "policy": args.policy, "rows": rows},
+        indent=2))  # fmt: skip
+    print("\n".join(lines))
+    return rows
+
+
+def _arm_points(world: Any, player: int, q: np.ndarray) -> np.ndarray:
+    """Shoulder, elbow, wrist and paddle centre [4, 3] of an arm at joint angles ``q``."""
+    from shared.tasks.tetherball.world import base_position, base_yaw
+
+    yaw = base_yaw(player) + q[0]
+    heading = np.array([np.cos(yaw), np.sin(yaw)])
+    shoulder = base_position(world, player) + np.array([0.0, 0.0, world.shoulder_offset])
+    points, reach, drop, pitch = [shoulder], 0.0, 0.0, 0.0
+    for length, joint in ((world.upper_arm, q[1]), (world.forearm, q[2]),
+                          (0.5 * world.paddle_length, q[3])):  # fmt: skip
+        pitch += joint
+        reach += length * np.cos(pitch)
+        drop += length * np.sin(pitch)
+        points.append(shoulder + np.array([reach * heading[0], reach * heading[1], -drop]))
+    return np.array(points)
+
+
+def rally(args: argparse.Namespace) -> dict[str, Any]:
+    """Frames of the first turns of one match, learned (player 0) against analytical: a side
+    view (x-z) and a top view (x-y) per frame."""
+    from shared.tasks.tetherball.court import Court
+    from shared.tasks.tetherball.match import AnalyticalSide, LearnedSide, play_match
+    from shared.tasks.tetherball.params import TetherballParams
+    from shared.tasks.tetherball.rope import pivot_point
+
+    world = TetherballParams()
+    experiment = load_experiment(args.experiment)
+    from shared.tasks.tetherball.dmp import DMPParams
+
+    dmp = DMPParams(n_basis=int(experiment.task_args.get("n_basis", 4)))
+    from shared.policies.loading import decode_policy_file
+
+    weights = decode_policy_file(Path(args.policy.removeprefix("checkpoint:")).read_bytes())
+    policy = policy_from_weights(weights.params, weights.meta)
+
+    def theta(context: np.ndarray) -> np.ndarray:
+        return policy.clip_action(policy.select_action(context, None, True)[0])
+
+    court = Court(world)
+    frames: list[dict[str, Any]] = []
+    every = int(round(1.0 / (args.fps * world.time_step)))
+
+    def record(c: Court) -> None:
+        if c.tick % every == 0 and len(frames) < args.frames * args.stride:
+            ball, _ = c.sim.ball_state()
+            frames.append({"t": c.tick * world.time_step, "ball": ball,
+                           "pivot": pivot_point(world, c.sim.rope),
+                           "arms": [_arm_points(world, p, c.sim.joint_state(p)[0])
+                                    for p in (0, 1)]})  # fmt: skip
+
+    court.on_step = record
+    sides = (LearnedSide("learned", theta, dmp), AnalyticalSide())
+    try:
+        result = play_match(court, sides, np.random.default_rng(args.seed))
+    finally:
+        court.close()
+    shown = frames[:: args.stride][: args.frames]
+    plt = pyplot()
+    cols = 4
+    rows_n = (len(shown) + cols - 1) // cols
+    fig, axes = plt.subplots(rows_n * 2, cols, figsize=(3.0 * cols, 2.6 * rows_n * 2))
+    for i, frame in enumerate(shown):
+        side_ax, top_ax = axes[2 * (i // cols)][i % cols], axes[2 * (i // cols) + 1][i % cols]
+        for view, (a, b, ax) in enumerate(((0, 2, side_ax), (0, 1, top_ax))):
+            ax.plot([0, 0] if view == 0 else [0], [0, world.pole_height] if view == 0 else [0],
+                    "k-" if view == 0 else "ko", lw=3)  # fmt: skip
+            ax.plot([frame["pivot"][a], frame["ball"][a]], [frame["pivot"][b], frame["ball"][b]],
+                    "-", color="0.5", lw=1)  # fmt: skip
+            ax.add_patch(plt.Circle((frame["ball"][a], frame["ball"][b]), world.ball_radius,
+                                    color="tab:orange"))  # fmt: skip
+            for player, color in ((0, "tab:blue"), (1, "tab:red")):
+                arm = frame["arms"][player]
+                ax.plot(arm[:, a], arm[:, b], "-o", color=color, ms=2, lw=2)
+            ax.set_xlim(-1.7, 1.7)
+            ax.set_ylim((0.0, 1.9) if view == 0 else (-1.2, 1.2))
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(f"t = {frame['t']:.2f} s, {'side' if view == 0 else 'top'}", fontsize=7)
+    for j in range(len(shown), rows_n * cols):
+        axes[2 * (j // cols)][j % cols].axis("off")
+        axes[2 * (j // cols) + 1][j % cols].axis("off")
+    fig.suptitle("learned (blue, x < 0) against analytical (red)", fontsize=9)
+    fig.tight_layout()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / f"{args.tag}_rally.png", dpi=100)
+    plt.close(fig)
+    summary = {"frames": len(shown), "fps": args.fps / args.stride, "match": {
+        "hits": result.hits, "turns": result.turns, "score": result.score,
+        "winner": result.winner, "ended_by": result.ended_by}}  # fmt: skip
+    (out / f"{args.tag}_rally.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def main(argv: Sequence[str]) -> int:
+    parser = argparse.ArgumentParser(prog="zenrl figures tetherball")
+    sub = parser.add_subparsers(dest="figure", required=True)
+    for name in (*SWEEPS, "fig7", "table1", "rally"):
+        p = sub.add_parser(name)
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--experiment", default=EXPERIMENT)
+        p.add_argument("--tag", default=name)
+        p.add_argument("--out", default="docs/results/tetherball")
+        if name in SWEEPS:
+            p.add_argument("--seeds", type=int, default=3)
+            p.add_argument("--episodes", type=int, default=2500)
+            p.add_argument("--block", type=int, default=100)
+            p.add_argument("--workers", type=int, default=2)
+        elif name == "fig7":
+            p.add_argument("--episodes", type=int, default=2500)
+            p.add_argument("--eval-every", type=int, default=10)
+            p.add_argument("--eval-episodes", type=int, default=30)
+        elif name == "table1":
+            p.add_argument("--policy", required=True)
+            p.add_argument("--matches", type=int, default=25)
+        else:
+            p.add_argument("--policy", required=True)
+            p.add_argument("--frames", type=int, default=16)
+            p.add_argument("--fps", type=float, default=30.0)
+            p.add_argument("--stride", type=int, default=3)
+    args = parser.parse_args(list(argv))
+    if args.figure in SWEEPS:
+        sweep(args)
+    elif args.figure == "fig7":
+        fig7(args)
+    elif args.figure == "table1":
+        table1(args)
+    else:
+        rally(args)
+    return 0

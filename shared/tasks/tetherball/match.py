@@ -1,0 +1,168 @@
+"""Full two-player tetherball matches (the paper's Section V-F and Table I).
+
+A match starts with the referee throwing the ball at a random player on an unwound rope. The
+players then take turns: every turn, hit or not, hands the ball to the other player. A hit
+winds it in the hitter's direction. A miss (or a hit the wrong way) lets it wind once more in
+the direction the opponent sent it, which scores a point for the opponent: the paper's score is
+"how often the ball winds around the pole for each player, i.e., the number of misses of the
+opponent". The match ends when neither player can hit the ball any more: the rope is wound so
+short that the ball's orbit is out of reach, the ball has all but stopped, or after
+``max_turns``. The winner has the higher score; a tie goes to the player in whose direction the
+rope is wound, as in tetherball; otherwise it is a draw.
+
+A player is a :class:`Side`: how it makes a stroke for a turn from that turn's context. The
+learned player was trained as player 0 (at x < 0, winding clockwise); on player 1's side it
+sees the court mirrored through x = 0, which turns clockwise into counter-clockwise and
+negates its arm's yaw (:func:`mirror_context`, :func:`mirror_theta`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from shared.tasks.tetherball.court import Court
+from shared.tasks.tetherball.dmp import DMPParams
+from shared.tasks.tetherball.players import (
+    AnalyticalPlayer,
+    AnalyticalSettings,
+    DMPPlayer,
+    TurnPlayer,
+)
+from shared.tasks.tetherball.rope import free_length
+
+# obs/context -> theta, for the side it was trained on (player 0)
+ThetaPolicy = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclasses.dataclass(frozen=True)
+class MatchRules:
+    max_turns: int = 40
+    min_free_length: float = 0.45
+    """m of free rope below which the orbit is out of both arms' reach."""
+    min_speed: float = 0.5
+    """m/s: a slower ball at a turn's start has stopped winding."""
+
+
+@dataclasses.dataclass(frozen=True)
+class MatchResult:
+    hits: tuple[int, int]
+    turns: tuple[int, int]
+    score: tuple[int, int]
+    winner: int | None  # None: a draw
+    windings: float
+    ended_by: str  # "wound_up", "stopped" or "max_turns"
+
+
+def mirror_context(context: np.ndarray) -> np.ndarray:
+    """Player 1's context as player 0 would see it: x and x' negated, windings negated."""
+    mirrored = np.array(context, np.float64, copy=True)
+    mirrored[[0, 3, 7]] *= -1.0
+    return mirrored
+
+
+def mirror_theta(theta: np.ndarray, n_basis: int) -> np.ndarray:
+    """A stroke of player 0 made by player 1: the yaw joint's weights negated (the rest
+    posture's yaw is 0, so the DMP's yaw trajectory is negated with them)."""
+    mirrored = np.array(theta, np.float64, copy=True)
+    mirrored[:n_basis] *= -1.0
+    return mirrored
+
+
+class Side:
+    """A player in a match."""
+
+    name: str
+
+    def stroke(self, court: Court, player: int, context: np.ndarray) -> TurnPlayer:
+        raise NotImplementedError
+
+
+class AnalyticalSide(Side):
+    def __init__(self, name: str = "analytical", settings: AnalyticalSettings | None = None
+                 ) -> None:  # fmt: skip
+        self.name, self.settings = name, settings
+
+    def stroke(self, court: Court, player: int, context: np.ndarray) -> TurnPlayer:
+        return AnalyticalPlayer(court.world, player, self.settings)
+
+
+class LearnedSide(Side):
+    def __init__(self, name: str, policy: ThetaPolicy, dmp: DMPParams) -> None:
+        self.name, self.policy, self.dmp = name, policy, dmp
+
+    def stroke(self, court: Court, player: int, context: np.ndarray) -> TurnPlayer:
+        seen = context if player == 0 else mirror_context(context)
+        theta = np.asarray(self.policy(seen), np.float64)
+        if player == 1:
+            theta = mirror_theta(theta, self.dmp.n_basis)
+        return DMPPlayer(court.world, self.dmp, theta)
+
+
+def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
+               rules: MatchRules | None = None) -> MatchResult:  # fmt: skip
+    """One match between ``sides[0]`` (player 0) and ``sides[1]`` on ``court``."""
+    rules = rules or MatchRules()
+    w = court.world
+    active = int(rng.integers(2))
+    court.throw(rng, toward=active, windings=0.0)
+    hits, turns, score = [0, 0], [0, 0], [0, 0]
+    ended_by = "max_turns"
+    for _ in range(rules.max_turns):
+        if free_length(w, court.sim.rope) < rules.min_free_length:
+            ended_by = "wound_up"
+            break
+        if float(np.linalg.norm(court.sim.ball_state()[1])) < rules.min_speed:
+            ended_by = "stopped"
+            break
+        context = court.context()
+        result = court.play_turn(active, sides[active].stroke(court, active, context))
+        turns[active] += 1
+        if result.outcome == "hit":
+            hits[active] += 1
+        else:
+            score[1 - active] += 1
+        active = 1 - active
+    windings = court.sim.rope.windings
+    if score[0] != score[1]:
+        winner: int | None = int(score[1] > score[0])
+    elif abs(windings) > 0.25:
+        winner = 0 if windings < 0 else 1  # player 0 winds clockwise
+    else:
+        winner = None
+    return MatchResult((hits[0], hits[1]), (turns[0], turns[1]), (score[0], score[1]), winner,
+                       windings, ended_by)  # fmt: skip
+
+
+def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]]
+                ) -> list[dict]:  # fmt: skip
+    """Table I's rows, one per side: hit rate, matches won, total score. ``results`` pairs
+    each match with whether the sides were swapped (sides[0] played as player 1)."""
+    rows = []
+    for index, side in enumerate(sides):
+        hits = turns = won = score = 0
+        for result, swapped in results:
+            player = index ^ int(swapped)
+            hits += result.hits[player]
+            turns += result.turns[player]
+            score += result.score[player]
+            won += result.winner == player
+        rows.append({"policy": side.name, "hit_rate": hits / turns if turns else math.nan,
+                     "matches_won": won, "score": score, "matches": len(results),
+                     "turns": turns, "hits": hits})  # fmt: skip
+    return rows
+
+
+def play_matches(court: Court, sides: tuple[Side, Side], matches: int, seed: int,
+                 rules: MatchRules | None = None) -> list[dict]:  # fmt: skip
+    """``matches`` seeded matches, the sides swapping court sides every match."""
+    results = []
+    for i in range(matches):
+        swapped = bool(i % 2)
+        order = (sides[1], sides[0]) if swapped else sides
+        results.append((play_match(court, order, np.random.default_rng(seed + i), rules),
+                        swapped))  # fmt: skip
+    return match_table(sides, results)
