@@ -29,7 +29,6 @@ from shared.tasks.tetherball.world import (
     HIT_DIRECTION,
     TetherballWorld,
     angular_momentum_sign,
-    base_position,
 )
 
 CONTEXT_DIM = 8  # ball position [3], velocity [3], estimated pivot height, estimated windings
@@ -202,7 +201,7 @@ class Court:
     def estimate(self) -> BallEstimate:
         assert self.ukf is not None, "the camera has not seen the ball yet"
         return BallEstimate(self.ukf.position, self.ukf.velocity, self.ukf.pivot_height,
-                            self.ukf.winding.sigma)  # fmt: skip
+                            self.ukf.winding.angle)  # fmt: skip
 
     def context(self) -> np.ndarray:
         """The turn's context s: the ball's estimated position and velocity, the estimated
@@ -268,14 +267,3 @@ class Court:
         # The stroke plays on (the arm returns to rest) but no longer reacts to the ball.
         self.players[player] = FinishingStroke(stroke)
         return TurnResult(outcome, max(0.0, min_distance), jerk, hit_base, steps * dt)
-
-    def reachable(self, player: int) -> bool:
-        """Whether the ball's orbit still comes within the arm's reach (a match ends when it
-        does not for either player)."""
-        w = self.world
-        position, _ = self.sim.ball_state()
-        pivot_to_ball = free_length(w, self.sim.rope)
-        orbit = min(pivot_to_ball, math.hypot(position[0], position[1]) + 0.2)
-        shoulder = base_position(w, player)
-        nearest = float(np.linalg.norm(shoulder[:2])) - orbit
-        return nearest < w.upper_arm + w.forearm + w.paddle_length

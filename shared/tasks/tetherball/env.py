@@ -23,6 +23,7 @@ from shared.tasks.tetherball.params import N_JOINTS, TetherballParams, tetherbal
 from shared.tasks.tetherball.players import AnalyticalPlayer, AnalyticalSettings, DMPPlayer
 
 ENV_ID = "zenrl/Tetherball-v0"
+OPENINGS = ("opponent", "throw")  # how a turn is set up: after the opponent's turn, or thrown
 THETA_LIMIT = 200.0  # |theta| bound of the action box: forcing terms of up to 200 rad/s^2
 
 CONTEXT_LOW = np.array([-2.0, -2.0, -1.0, -15.0, -15.0, -15.0, -1.0, -10.0], np.float32)
@@ -88,9 +89,12 @@ class TetherballEnv(gym.Env):
     striking the own pedestal. ``info`` has each term.
 
     ## Starting State
-    The referee throws the ball from the other player's side, 70% counter-clockwise (as that
-    player hits it), on a rope wound uniformly between -1.2 and 1.2 turns, swinging 45-65
-    degrees out at 0.85-1.1 times the speed of a steady orbit; the camera watches 0.2 s.
+    As in a match (``opening="opponent"``): the referee throws the ball to the other player
+    (player 1, the analytical player), on a rope wound uniformly between -1.2 and 1.2 turns,
+    swinging 45-65 degrees out at 0.85-1.1 times the speed of a steady orbit, the camera
+    watching 0.2 s; that player's turn is played (hit or miss), and this turn starts where it
+    ended, the ball on its way to player 0. ``opening="throw"``: the referee throws straight to
+    player 0 instead (from just before the other player's half-plane, 70% counter-clockwise).
 
     ## Episode End
     Terminated after the one step (the turn); never truncated.
@@ -98,7 +102,7 @@ class TetherballEnv(gym.Env):
     ## Arguments
     ``world`` (:class:`~.params.TetherballParams` or a dict of its fields), ``n_basis`` (4),
     ``stroke_s`` (1.5), ``windings`` (None: random; a number fixes the throw's winding),
-    ``reward`` (a dict of :class:`RewardWeights` fields).
+    ``opening`` ("opponent" or "throw"), ``reward`` (a dict of :class:`RewardWeights` fields).
 
     The analytical player plays through the same env after :meth:`use_analytical_player`: it
     then ignores the action and strokes closed-loop from the camera's estimates.
@@ -115,12 +119,16 @@ class TetherballEnv(gym.Env):
         n_basis: int = 4,
         stroke_s: float = 1.5,
         windings: float | None = None,
+        opening: str = "opponent",
         reward: Mapping[str, float] | None = None,
         render_mode: str | None = None,
     ) -> None:
         self.world = tetherball_params(world)
         self.dmp = DMPParams(n_basis=int(n_basis), duration_s=float(stroke_s))
         self.windings = None if windings is None else float(windings)
+        if opening not in OPENINGS:
+            raise ValueError(f"opening must be one of {OPENINGS}, got {opening!r}")
+        self.opening = opening
         self.reward_weights = RewardWeights(**dict(reward or {}))
         self.render_mode = render_mode
         self.action_space = spaces.Box(-THETA_LIMIT, THETA_LIMIT, (N_JOINTS * self.dmp.n_basis,),
@@ -128,6 +136,7 @@ class TetherballEnv(gym.Env):
         self.observation_space = spaces.Box(CONTEXT_LOW, CONTEXT_HIGH, (CONTEXT_DIM,), np.float32)
         self.court = Court(self.world)
         self._analytical: AnalyticalSettings | None = None
+        self._opponent_settings = AnalyticalSettings()
         self._context: np.ndarray | None = None
 
     def use_analytical_player(self, settings: AnalyticalSettings | None = None) -> None:
@@ -139,7 +148,13 @@ class TetherballEnv(gym.Env):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         windings = (options or {}).get("windings", self.windings)
-        self.court.throw(self.np_random, toward=0, windings=windings)
+        if self.opening == "opponent":
+            # As in a match: the referee throws to the other player, whose turn (hit or miss)
+            # hands the ball over; this turn starts where that one ended.
+            self.court.throw(self.np_random, toward=1, windings=windings)
+            self.court.play_turn(1, AnalyticalPlayer(self.world, 1, self._opponent_settings))
+        else:
+            self.court.throw(self.np_random, toward=0, windings=windings)
         self._context = self._observation()
         return self._context.copy(), {"windings": self.court.sim.rope.windings}
 

@@ -102,26 +102,41 @@ def accelerations(q: np.ndarray, qd: np.ndarray, sigma: float, r: float, mass: f
     return np.linalg.solve(kkt, rhs)[:4]
 
 
+def winding_sense(angle: float) -> float:
+    """The winding sense for a ball ``angle`` rad round the pole from the rope's tie
+    (unwrapped): the rope winds once the ball is more than a quarter turn past the tie."""
+    return 0.0 if abs(angle) <= math.pi / 2 else math.copysign(1.0, angle)
+
+
 def _derivative(y: np.ndarray, sigma: float, r: float) -> np.ndarray:
     return np.concatenate([y[4:], accelerations(y[:4], y[4:], sigma, r)])
 
 
 def predict(state: ModelState, r: float, duration: float, dt: float = 1.0 / 240.0,
-            until: Callable[[np.ndarray, np.ndarray], bool] | None = None
-            ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+            until: Callable[[np.ndarray, np.ndarray], bool] | None = None,
+            winding_angle: float | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The ball's predicted positions and velocities [n, 3] every ``dt`` over ``duration``,
     stopping early after the first position for which ``until(previous, position)`` holds, or
-    where the model leaves its domain (a rope wound to nothing, a non-finite state)."""
+    where the model leaves its domain (a rope wound to nothing, a non-finite state).
+
+    With ``winding_angle`` (the ball's unwrapped angle from the tie, :func:`winding_sense`)
+    the winding sense follows the predicted ball: a rope that unwinds past the tie stops
+    shortening, then winds the other way. Without it, ``state.sigma`` holds throughout."""
     y = np.concatenate([state.q, state.qd]).astype(float)
     n = max(1, int(round(duration / dt)))
     positions, velocities = np.empty((n, 3)), np.empty((n, 3))
     previous = cartesian(y[:4])
+    sigma = state.sigma if winding_angle is None else winding_sense(winding_angle)
     for i in range(n):
-        k1 = _derivative(y, state.sigma, r)
-        k2 = _derivative(y + 0.5 * dt * k1, state.sigma, r)
-        k3 = _derivative(y + 0.5 * dt * k2, state.sigma, r)
-        k4 = _derivative(y + dt * k3, state.sigma, r)
+        k1 = _derivative(y, sigma, r)
+        k2 = _derivative(y + 0.5 * dt * k1, sigma, r)
+        k3 = _derivative(y + 0.5 * dt * k2, sigma, r)
+        k4 = _derivative(y + dt * k3, sigma, r)
+        phi_before = y[1]
         y = y + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if winding_angle is not None:
+            winding_angle += float(y[1] - phi_before)
+            sigma = winding_sense(winding_angle)
         if not np.all(np.isfinite(y)) or y[2] < MIN_LENGTH:
             return positions[:i], velocities[:i]
         y[0] = min(max(y[0], math.asin(MIN_SIN)), math.pi - math.asin(MIN_SIN))

@@ -24,7 +24,7 @@ from typing import Protocol
 import numpy as np
 
 from shared.tasks.tetherball import dmp
-from shared.tasks.tetherball.model import predict, state_from_ball
+from shared.tasks.tetherball.model import predict, state_from_ball, winding_sense
 from shared.tasks.tetherball.params import N_JOINTS, TetherballParams
 from shared.tasks.tetherball.world import base_position, base_yaw
 
@@ -36,7 +36,7 @@ class BallEstimate:
     position: np.ndarray  # [3]
     velocity: np.ndarray  # [3]
     pivot_height: float
-    sigma: float  # the winding sense: +1, -1 or 0
+    winding_angle: float  # the ball's unwrapped angle round the pole from the tie (rad)
 
 
 class TurnPlayer(Protocol):
@@ -126,11 +126,8 @@ class AnalyticalPlayer:
         return self._evaluate(t)
 
     def _evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        for start, end, c in self._segments:
-            if t <= end:
-                q, qd, _ = dmp.evaluate_polynomial(c, [min(max(t, start), end) - start])
-                return q[0], qd[0]
-        return self.rest.copy(), np.zeros(N_JOINTS)
+        q, qd, _ = self._state_at(t)
+        return q, qd
 
     def _state_at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         for start, end, c in self._segments:
@@ -142,7 +139,7 @@ class AnalyticalPlayer:
     def _plan(self, t: float, estimate: BallEstimate) -> None:
         s, w = self.settings, self.world
         self._last_plan = t
-        sigma = estimate.sigma
+        sigma = winding_sense(estimate.winding_angle)
         state = state_from_ball(estimate.position, estimate.velocity, estimate.pivot_height,
                                 sigma, w.pole_radius)  # fmt: skip
         side = -1.0 if self.player == 0 else 1.0
@@ -151,7 +148,8 @@ class AnalyticalPlayer:
             return position[0] * side > 0 and (previous[1] > 0) != (position[1] > 0)
 
         with np.errstate(all="ignore"):  # a bad estimate may send the model off its domain
-            positions, _ = predict(state, w.pole_radius, s.horizon_s, s.prediction_dt, crossing)
+            positions, _ = predict(state, w.pole_radius, s.horizon_s, s.prediction_dt, crossing,
+                                   estimate.winding_angle)  # fmt: skip
         index = hitting_plane_crossing(w, self.player, positions)
         if index is None:
             return  # nothing to intercept within the horizon: keep the current plan
