@@ -8,7 +8,7 @@ UPLOT_VERSION := 1.6.32
 VENDOR := services/api/static/vendor
 SEEDS ?= 0 1 2
 
-.PHONY: demo test lint bench reproduce-cartpole reproduce-sonar reproduce-khepera reproduce-active-sensing up clean vendor tools
+.PHONY: demo test lint bench reproduce-cartpole reproduce-sonar reproduce-khepera reproduce-active-sensing reproduce-tetherball up clean vendor tools
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -107,6 +107,26 @@ reproduce-active-sensing: $(STAMP)
 	$(VENV)/bin/zenrl figures active_sensing ceiling --error-deg 1.5 --tag oracle15 --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing looks --tag pointing \
 		--policy checkpoint:$(ACTIVE_POLICIES)/pointing_tuned.msgpack --out $(ACTIVE_OUT)
+
+# The tetherball paper: the analytical player's swing grid, Figs. 3-6 (REPS settings; two
+# seeds for Fig. 3, one for the others, for time), Fig. 7 (single-player hit rates), Table I
+# (25 matches) and a rally's frames;
+# docs/results/tetherball.md reads it. Table I and the frames use the shipped policy, which
+# `zenrl train experiments/tetherball_reps.toml` made (not rerun here: a bus run is not
+# bit-reproducible).
+TETHER_OUT = docs/results/tetherball
+TETHER_LEARNED = policies/tetherball/tetherball_reps_seed0.msgpack
+reproduce-tetherball: $(STAMP)
+	$(VENV)/bin/zenrl tune --task tetherball --policy analytical --grid swing_speed=1.5,2,2.5,3 \
+		--grid commit_s=0.15,0.25 --episodes 60 --seed 0 --objective success \
+		--out policies/tetherball/analytical_tuned.msgpack
+	$(VENV)/bin/zenrl figures tetherball fig3 --seeds 2 --out $(TETHER_OUT)
+	$(VENV)/bin/zenrl figures tetherball fig4 --seeds 1 --out $(TETHER_OUT)
+	$(VENV)/bin/zenrl figures tetherball fig5 --seeds 1 --out $(TETHER_OUT)
+	$(VENV)/bin/zenrl figures tetherball fig6 --seeds 1 --out $(TETHER_OUT)
+	$(VENV)/bin/zenrl figures tetherball fig7 --out $(TETHER_OUT)
+	$(VENV)/bin/zenrl figures tetherball table1 --policy $(TETHER_LEARNED) --out $(TETHER_OUT)
+	$(VENV)/bin/zenrl figures tetherball rally --policy $(TETHER_LEARNED) --stride 6 --out $(TETHER_OUT)
 
 bench: $(STAMP) vendor
 	$(PY) -m pip install --quiet -e '.[dev,bench]'

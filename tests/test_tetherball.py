@@ -171,6 +171,35 @@ def test_the_ukf_tracks_the_unseen_pivot_height(sim):
     assert ukf.winding.windings == pytest.approx(sim.rope.windings, abs=0.05)
 
 
+def test_the_ukf_follows_a_hit_without_losing_the_pivot(sim):
+    """A hit reverses the ball in one step, which the process model knows nothing of: the
+    filter must follow it within a few frames and keep its pivot height."""
+    orbit(sim)
+    rng = np.random.default_rng(4)
+    every = int(round(1 / (WORLD.camera_rate * WORLD.time_step)))
+    position, _ = sim.ball_state()
+    ukf = PivotUKF(WORLD, position, WORLD.pole_height - 0.1, WORLD.rope_length)
+
+    def watch(seconds: float) -> list[tuple[float, float]]:
+        errors = []
+        for k in range(int(seconds / WORLD.time_step)):
+            sim.step([None, None])
+            if k % every == every - 1:
+                ball, velocity = sim.ball_state()
+                ukf.update(ball + WORLD.camera_noise * rng.normal(size=3))
+                errors.append((abs(ukf.pivot_height - sim.rope.pivot_height),
+                               float(np.linalg.norm(ukf.velocity - velocity))))  # fmt: skip
+        return errors
+
+    watch(1.0)
+    ball, velocity = sim.ball_state()
+    sim.set_ball(ball, -velocity, sim.rope)  # the paddle's hit, as a sudden reversal
+    after = watch(1.0)
+    assert max(e[0] for e in after) < 0.1  # the pivot is not bent to explain the hit
+    assert max(e[1] for e in after[5:]) < 0.5  # and the velocity is found again in 0.2 s
+    assert after[0][1] > 1.0  # (the hit did surprise it)
+
+
 # -- the arms ----------------------------------------------------------------------------------
 
 

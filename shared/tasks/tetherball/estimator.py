@@ -130,9 +130,17 @@ class PivotUKF:
             innovation = z - self.ukf.x[:3]
             spread = self.ukf.P[:3, :3] + self.ukf.R
             if float(innovation @ np.linalg.solve(spread, innovation)) > IMPACT_GATE**2:
-                self.ukf.P[3:6, 3:6] += np.eye(3) * IMPACT_VELOCITY_SD**2
+                # Forget what the velocity had to do with the rest (a hit changed it alone),
+                # so this surprise moves the velocity, not the pivot or the rope's length.
+                self.ukf.P[3:6, :] = 0.0
+                self.ukf.P[:, 3:6] = 0.0
+                self.ukf.P[3:6, 3:6] = np.eye(3) * IMPACT_VELOCITY_SD**2
             self.ukf.update(z)
             self.ukf.P = 0.5 * (self.ukf.P + self.ukf.P.T)
+            # The pivot is on the pole and the free rope no longer than the rope.
+            w = self.world
+            self.ukf.x[6] = min(max(self.ukf.x[6], 0.0), w.pole_height)
+            self.ukf.x[7] = min(max(self.ukf.x[7], 0.05), w.rope_length)
             np.linalg.cholesky(self.ukf.P)  # the next frame's sigma points need it
         except np.linalg.LinAlgError:
             # The spread collapsed (a violent hit, a rope wound to nothing): start the filter

@@ -88,10 +88,10 @@ def hitting_plane_crossing(world: TetherballParams, player: int, positions: np.n
 class AnalyticalSettings:
     """The hand-tuned numbers of the analytical player."""
 
-    swing_speed: float = 2.5
+    swing_speed: float = 1.5
     """Paddle speed at the interception (m/s), in the player's hitting direction. Tuned:
     ``zenrl tune --task tetherball --policy analytical --grid swing_speed=1.5,2,2.5,3 --grid
-    commit_s=0.15,0.25,0.35 --episodes 60 --objective success`` (docs/results/tetherball.md)."""
+    commit_s=0.15,0.25 --episodes 60 --objective success`` (docs/results/tetherball.md)."""
     horizon_s: float = 1.6
     """How far ahead the model is integrated when searching for the interception."""
     prediction_dt: float = 1.0 / 60.0
