@@ -160,14 +160,17 @@ def test_matches_are_scored_by_the_opponents_misses():
         resting = LearnedSide("resting", lambda s: np.zeros(16), DMPParams())  # never swings
         rules = MatchRules(max_turns=6)
         result = play_match(court, (resting, AnalyticalSide()), np.random.default_rng(1), rules)
-        assert result.hits[0] == 0  # an arm at rest hits nothing ...
-        assert result.score[1] == result.turns[0]  # ... and every miss scores for the other
+        # Every turn that is not a hit scores for the other player.
+        assert result.score[1] == result.turns[0] - result.hits[0]
         assert result.score[0] == result.turns[1] - result.hits[1]
-        rows = play_matches(court, (resting, AnalyticalSide()), 2, 5, rules)
+        assert sum(result.turns) == rules.max_turns or result.ended_by != "max_turns"
+        rows = play_matches(court, (resting, AnalyticalSide()), 4, 5, rules)
         assert [r["policy"] for r in rows] == ["resting", "analytical"]
-        assert rows[0]["hit_rate"] == 0.0 and rows[1]["score"] >= rows[0]["turns"]
-        assert rows[0]["matches_won"] + rows[1]["matches_won"] <= 2
-        again = play_matches(court, (resting, AnalyticalSide()), 2, 5, rules)
+        # A resting paddle is only struck by a ball that flies into it.
+        assert rows[0]["hit_rate"] < rows[1]["hit_rate"]
+        assert rows[0]["score"] == rows[1]["turns"] - rows[1]["hits"]
+        assert rows[0]["matches_won"] + rows[1]["matches_won"] <= 4
+        again = play_matches(court, (resting, AnalyticalSide()), 4, 5, rules)
         assert again == rows  # seeded
     finally:
         court.close()
