@@ -39,9 +39,9 @@ class RewardWeights:
     distance_scale: float = 0.1
     """m: the approach at which p1 has reached 63% of its worst."""
     jerk: float = 1e-7
-    """k2: p2 = -k2 J, J the desired trajectory's integrated squared jerk. A regulariser: an
-    exploring stroke costs about 0.015 on average. (At 2e-6 the jerk of exploration noise made
-    up 90% of the return's variance, and REPS learned smoothness instead of hitting.)"""
+    """k2: p2 = -k2 J, J the desired trajectory's integrated squared jerk: a regulariser. (At
+    2e-6 the jerk of exploration noise dominated the return, and REPS learned smoothness
+    instead of hitting.)"""
     miss: float = 1.0
     """k3: p3 = -k3 for a miss or a hit in the wrong direction."""
     own_base: float = 0.5
