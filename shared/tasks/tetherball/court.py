@@ -115,8 +115,8 @@ class Court:
         self.sim = TetherballWorld(world)
         self.camera_every = max(1, int(round(1.0 / (world.camera_rate * world.time_step))))
         self.players: list[TurnPlayer | None] = [None, None]
-        # Time is counted in steps (exact) rather than in summed floats: a turn's clock must
-        # read the same however long the court has run.
+        # Time is counted in steps since the last throw (exact, rather than summed floats): the
+        # turns' clocks and the camera's frames fall on the same steps after every throw.
         self.tick = 0
         self.started = [0, 0]
         self.ukf: PivotUKF | None = None
@@ -126,7 +126,6 @@ class Court:
         self.tracking = True
         # Called after every physics step (e.g. to record a rally's frames); None: nothing.
         self.on_step: Callable[[Court], None] | None = None
-        self._steps = 0
         self._rng = np.random.default_rng(0)  # replaced by each throw's generator
 
     def close(self) -> None:
@@ -162,7 +161,7 @@ class Court:
             self.players[player] = None
         self.ukf = None
         self.tracking = True  # the turn's context needs the filter to have watched the throw
-        self._steps = 0  # the camera's frames fall on the same steps after every throw
+        self.tick = 0
         for _ in range(int(round(settle_s / w.time_step))):
             self.step()
 
@@ -171,7 +170,7 @@ class Court:
         """One physics step with both arms; a camera frame every ``camera_every`` steps."""
         desired: list[tuple[np.ndarray, np.ndarray] | None] = [None, None]
         estimate = None
-        if self._steps % self.camera_every == 0 and (self.tracking or self.ukf is None):
+        if self.tick % self.camera_every == 0 and (self.tracking or self.ukf is None):
             estimate = self._camera_frame()
         for player in (0, 1):
             current = self.players[player]
@@ -179,7 +178,6 @@ class Court:
                 t = (self.tick - self.started[player]) * self.world.time_step
                 desired[player] = current.desired(t, estimate)
         contacts = self.sim.step(desired)
-        self._steps += 1
         self.tick += 1
         if self.on_step is not None:
             self.on_step(self)
@@ -226,7 +224,7 @@ class Court:
         dt = w.time_step
         limit = int(round(rules.turn_limit_s / dt))
         steps = 0
-        crossed_at: float | None = None
+        crossed = False  # whether the ball has come to the player's half-plane
         outcome = "miss"
         while steps < limit:
             contacts, _ = self.step()
@@ -258,9 +256,8 @@ class Court:
             # Untouched: has the ball gone past the player's half-plane by miss_angle?
             azimuth = math.atan2(position[1], position[0])
             offset = math.remainder(azimuth - plane_azimuth, math.tau)
-            if position[0] * side > 0 and abs(offset) < 0.2:
-                crossed_at = crossed_at if crossed_at is not None else t
-            if crossed_at is not None and abs(offset) > rules.miss_angle:
+            crossed = crossed or (position[0] * side > 0 and abs(offset) < 0.2)
+            if crossed and abs(offset) > rules.miss_angle:
                 break
             if free_length(w, self.sim.rope) < 0.2 * w.rope_length:
                 break  # wound up: nobody can reach it any more

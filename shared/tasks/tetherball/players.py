@@ -18,6 +18,7 @@ series-elastic drive then try to follow it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Protocol
 
@@ -71,14 +72,20 @@ def inverse_kinematics(world: TetherballParams, player: int, target: np.ndarray)
     return np.clip(q, world.joint_lower, world.joint_upper)
 
 
-def hitting_plane_crossing(world: TetherballParams, player: int, positions: np.ndarray
-                           ) -> int | None:  # fmt: skip
-    """The index of the first predicted position on the player's half-plane (y = 0 on its
-    side of the pole), or None."""
+def crosses_half_plane(player: int, previous: np.ndarray, position: np.ndarray) -> bool:
+    """Whether a ball moving from ``previous`` to ``position`` [3] crosses the player's
+    half-plane: y = 0, on the player's side of the pole."""
     side = -1.0 if player == 0 else 1.0
-    y = positions[:, 1]
-    crossing = np.nonzero((np.sign(y[1:]) != np.sign(y[:-1])) & (positions[1:, 0] * side > 0))[0]
-    return int(crossing[0]) + 1 if crossing.size else None
+    return bool(position[0] * side > 0 and (previous[1] > 0) != (position[1] > 0))
+
+
+def hitting_plane_crossing(player: int, positions: np.ndarray) -> int | None:
+    """The index of the first predicted position [n, 3] past the player's half-plane, or
+    None."""
+    for i in range(1, len(positions)):
+        if crosses_half_plane(player, positions[i - 1], positions[i]):
+            return i
+    return None
 
 
 # -- the analytical player ---------------------------------------------------------------------
@@ -142,15 +149,11 @@ class AnalyticalPlayer:
         sigma = winding_sense(estimate.winding_angle)
         state = state_from_ball(estimate.position, estimate.velocity, estimate.pivot_height,
                                 sigma, w.pole_radius)  # fmt: skip
-        side = -1.0 if self.player == 0 else 1.0
-
-        def crossing(previous: np.ndarray, position: np.ndarray) -> bool:
-            return position[0] * side > 0 and (previous[1] > 0) != (position[1] > 0)
-
+        crossing = functools.partial(crosses_half_plane, self.player)
         with np.errstate(all="ignore"):  # a bad estimate may send the model off its domain
             positions, _ = predict(state, w.pole_radius, s.horizon_s, s.prediction_dt, crossing,
                                    estimate.winding_angle)  # fmt: skip
-        index = hitting_plane_crossing(w, self.player, positions)
+        index = hitting_plane_crossing(self.player, positions)
         if index is None:
             return  # nothing to intercept within the horizon: keep the current plan
         arrival = t + (index + 1) * s.prediction_dt

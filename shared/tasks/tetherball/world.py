@@ -49,19 +49,26 @@ def base_yaw(player: int) -> float:
     return 0.0 if player == 0 else math.pi
 
 
-def forward_kinematics(world: TetherballParams, player: int, q: np.ndarray) -> np.ndarray:
-    """The paddle's centre [3] in the world for joint angles ``q`` [4] (the analytical player's
-    kinematic model; the same geometry pybullet builds)."""
+def arm_points(world: TetherballParams, player: int, q: np.ndarray) -> np.ndarray:
+    """Shoulder, elbow, wrist and paddle centre [4, 3] in the world for joint angles ``q`` [4]
+    (the analytical player's kinematic model; the same geometry pybullet builds)."""
     yaw = base_yaw(player) + q[0]
-    s1, s12 = q[1], q[1] + q[2]
-    s123 = s12 + q[3]
+    heading = np.array([math.cos(yaw), math.sin(yaw)])
+    shoulder = base_position(world, player) + np.array([0.0, 0.0, world.shoulder_offset])
+    points, reach, drop, pitch = [shoulder], 0.0, 0.0, 0.0
     # Pitch about the arm's horizontal axis: positive pitch lowers the link (x toward -z).
-    reach = (world.upper_arm * math.cos(s1) + world.forearm * math.cos(s12)
-             + 0.5 * world.paddle_length * math.cos(s123))  # fmt: skip
-    drop = (world.upper_arm * math.sin(s1) + world.forearm * math.sin(s12)
-            + 0.5 * world.paddle_length * math.sin(s123))  # fmt: skip
-    origin = base_position(world, player) + np.array([0.0, 0.0, world.shoulder_offset])
-    return origin + np.array([reach * math.cos(yaw), reach * math.sin(yaw), -drop])
+    for length, joint in ((world.upper_arm, q[1]), (world.forearm, q[2]),
+                          (0.5 * world.paddle_length, q[3])):  # fmt: skip
+        pitch += joint
+        reach += length * math.cos(pitch)
+        drop += length * math.sin(pitch)
+        points.append(shoulder + np.array([reach * heading[0], reach * heading[1], -drop]))
+    return np.array(points)
+
+
+def forward_kinematics(world: TetherballParams, player: int, q: np.ndarray) -> np.ndarray:
+    """The paddle's centre [3] in the world for joint angles ``q`` [4]."""
+    return arm_points(world, player, q)[-1]
 
 
 class TetherballWorld:
@@ -77,7 +84,6 @@ class TetherballWorld:
             raise
         self.rope = unwound_rope(world)
         self.drives = [ArmDrive(np.zeros(N_JOINTS), np.zeros(N_JOINTS)) for _ in range(2)]
-        self.time = 0.0
 
     # -- building ------------------------------------------------------------------------------
     def _build(self) -> None:
@@ -167,7 +173,8 @@ class TetherballWorld:
     # -- state ---------------------------------------------------------------------------------
     def hanging_ball(self) -> list[float]:
         w = self.world
-        return [w.pole_radius * math.cos(w.tie_azimuth) * 3, w.pole_radius * 3,
+        return [3 * w.pole_radius * math.cos(w.tie_azimuth),
+                3 * w.pole_radius * math.sin(w.tie_azimuth),
                 w.pole_height - w.rope_length]  # fmt: skip
 
     def ball_state(self) -> tuple[np.ndarray, np.ndarray]:
@@ -222,7 +229,6 @@ class TetherballWorld:
         for player in (0, 1):
             self._drive(player, desired[player])
         pybullet.stepSimulation(physicsClientId=c)
-        self.time += w.time_step
         return self._contacts()
 
     def _drive(self, player: int, desired: tuple[np.ndarray, np.ndarray] | None) -> None:
