@@ -37,7 +37,7 @@ from services.evaluator.figure_files import pyplot, write_csv
 from services.evaluator.phases import build_learner
 from shared.bus.messages import TransitionBatch, Weights, encode_message
 from shared.experiment import load_experiment
-from shared.policies.loading import policy_from_weights
+from shared.policies.loading import LearnedController, policy_from_weights
 from shared.tasks import get_task
 
 TASK = "tetherball"
@@ -68,11 +68,12 @@ def _batch(obs: np.ndarray, theta: np.ndarray, reward: float, episode: int) -> T
 def greedy_hit_rate(env: Any, policy: Any, seeds: Sequence[int]) -> float:
     """Hit rate of a policy's mean stroke (or, with ``policy=None``, of the analytical
     player already set on ``env``) on the throws of ``seeds``."""
+    rest = np.zeros(env.action_space.shape, np.float32)
+    controller = None if policy is None else LearnedController(policy)  # greedy, clipped
     hits = 0
     for seed in seeds:
         obs, _ = env.reset(seed=int(seed))
-        theta = (np.zeros(env.action_space.shape, np.float32) if policy is None
-                 else policy.clip_action(policy.select_action(obs, None, True)[0]))  # fmt: skip
+        theta = rest if controller is None else controller.act(obs, np.random.default_rng(0))
         hits += env.step(theta)[4]["outcome"] == "hit"
     return hits / max(1, len(seeds))
 
@@ -269,62 +270,41 @@ def table1(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
-def _arm_points(world: Any, player: int, q: np.ndarray) -> np.ndarray:
-    """Shoulder, elbow, wrist and paddle centre [4, 3] of an arm at joint angles ``q``."""
-    from shared.tasks.tetherball.world import base_position, base_yaw
-
-    yaw = base_yaw(player) + q[0]
-    heading = np.array([np.cos(yaw), np.sin(yaw)])
-    shoulder = base_position(world, player) + np.array([0.0, 0.0, world.shoulder_offset])
-    points, reach, drop, pitch = [shoulder], 0.0, 0.0, 0.0
-    for length, joint in ((world.upper_arm, q[1]), (world.forearm, q[2]),
-                          (0.5 * world.paddle_length, q[3])):  # fmt: skip
-        pitch += joint
-        reach += length * np.cos(pitch)
-        drop += length * np.sin(pitch)
-        points.append(shoulder + np.array([reach * heading[0], reach * heading[1], -drop]))
-    return np.array(points)
-
-
 def rally(args: argparse.Namespace) -> dict[str, Any]:
     """Frames of the first turns of one match, learned (player 0) against analytical: a side
     view (x-z) and a top view (x-y) per frame."""
-    from shared.tasks.tetherball.court import Court
-    from shared.tasks.tetherball.match import AnalyticalSide, LearnedSide, play_match
-    from shared.tasks.tetherball.params import TetherballParams
+    from services.evaluator.contenders import resolve_policy
+    from shared.tasks.tetherball import match_side
+    from shared.tasks.tetherball.env import TetherballEnv
+    from shared.tasks.tetherball.match import play_match
     from shared.tasks.tetherball.rope import pivot_point
+    from shared.tasks.tetherball.world import arm_points
 
-    world = TetherballParams()
+    task = get_task(TASK)
     experiment = load_experiment(args.experiment)
-    from shared.tasks.tetherball.dmp import DMPParams
-
-    dmp = DMPParams(n_basis=int(experiment.task_args.get("n_basis", 4)))
-    from shared.policies.loading import decode_policy_file
-
-    weights = decode_policy_file(Path(args.policy.removeprefix("checkpoint:")).read_bytes())
-    policy = policy_from_weights(weights.params, weights.meta)
-
-    def theta(context: np.ndarray) -> np.ndarray:
-        return policy.clip_action(policy.select_action(context, None, True)[0])
-
-    court = Court(world)
+    env = TetherballEnv(**dict(experiment.task_args))
+    world, court = env.world, env.court
     frames: list[dict[str, Any]] = []
     every = int(round(1.0 / (args.fps * world.time_step)))
 
-    def record(c: Court) -> None:
+    def record(c: Any) -> None:
         if c.tick % every == 0 and len(frames) < args.frames * args.stride:
             ball, _ = c.sim.ball_state()
             frames.append({"t": c.tick * world.time_step, "ball": ball,
                            "pivot": pivot_point(world, c.sim.rope),
-                           "arms": [_arm_points(world, p, c.sim.joint_state(p)[0])
+                           "arms": [arm_points(world, p, c.sim.joint_state(p)[0])
                                     for p in (0, 1)]})  # fmt: skip
 
-    court.on_step = record
-    sides = (LearnedSide("learned", theta, dmp), AnalyticalSide())
     try:
+        rng = np.random.default_rng(args.seed)
+        learned = resolve_policy(task, f"checkpoint:{args.policy.removeprefix('checkpoint:')}")
+        analytical = resolve_policy(task, "analytical")
+        sides = (match_side("learned", learned, env, rng),
+                 match_side("analytical", analytical, env, rng))  # fmt: skip
+        court.on_step = record
         result = play_match(court, sides, np.random.default_rng(args.seed))
     finally:
-        court.close()
+        env.close()
     shown = frames[:: args.stride][: args.frames]
     plt = pyplot()
     cols = 4

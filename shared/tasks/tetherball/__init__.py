@@ -57,32 +57,37 @@ class AnalyticalController:
         return self._action
 
 
+def match_side(name: str, factory: Any, env: TetherballEnv, rng: np.random.Generator) -> Any:
+    """A contender (a controller factory) as a player in a match on ``env``'s court: the
+    analytical player, by name or as a tuned controller file, strokes itself; any other
+    policy strokes with the DMP weights it picks from each turn's context."""
+    from shared.tasks.tetherball.match import AnalyticalSide, LearnedSide
+
+    controller = factory(env)
+    inner = getattr(getattr(controller, "policy", None), "controller", controller)
+    if isinstance(inner, AnalyticalController):
+        return AnalyticalSide(name, inner.settings)
+
+    def theta(context: np.ndarray) -> np.ndarray:
+        return np.asarray(controller.act(np.asarray(context, np.float32), rng))
+
+    return LearnedSide(name, theta, env.dmp)
+
+
 def tetherball_matches(
     contenders: Mapping[str, Any], matches: int, seed: int, task_args: Mapping[str, Any]
 ) -> list[dict]:
     """Table I: ``matches`` full matches between two contenders (the ``analytical`` controller
     or learned policies), swapping court sides every match."""
-    from shared.tasks.tetherball.match import AnalyticalSide, LearnedSide, Side, play_matches
+    from shared.tasks.tetherball.match import play_matches
 
     if len(contenders) != 2:
         raise ValueError(f"a tetherball match needs two players, got {len(contenders)}")
     env = TetherballEnv(**dict(task_args))
     rng = np.random.default_rng(seed)
-    sides: list[Side] = []
     try:
-        for name, factory in contenders.items():
-            controller = factory(env)
-            # The analytical player, by name or as a tuned controller file, strokes itself.
-            inner = getattr(getattr(controller, "policy", None), "controller", controller)
-            if isinstance(inner, AnalyticalController):
-                sides.append(AnalyticalSide(name, inner.settings))
-                continue
-
-            def theta(context: np.ndarray, controller: Any = controller) -> np.ndarray:
-                return np.asarray(controller.act(np.asarray(context, np.float32), rng))
-
-            sides.append(LearnedSide(name, theta, env.dmp))
-        return play_matches(env.court, (sides[0], sides[1]), matches, seed)
+        first, second = (match_side(name, f, env, rng) for name, f in contenders.items())
+        return play_matches(env.court, (first, second), matches, seed)
     finally:
         env.close()
 

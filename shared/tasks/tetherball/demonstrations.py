@@ -53,8 +53,7 @@ def demonstrate(env: Any, seed: int) -> Demonstration:
     context, _ = env.reset(seed=seed)
     world, params = env.world, env.dmp
     recorder = RecordingPlayer(AnalyticalPlayer(world, 0), world.time_step)
-    result = env.court.play_turn(0, recorder)
-    env._context = None  # the turn was played outside step(): a new reset is due
+    result = env.play_turn(recorder)
     q, qd = recorder.trajectory(stroke_steps(params, world.time_step))
     qdd = np.gradient(qd, world.time_step, axis=0)
     theta = imitate(params, q, qd, qdd, world.time_step, np.asarray(world.rest_posture))

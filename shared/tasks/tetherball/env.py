@@ -175,15 +175,22 @@ class TetherballEnv(gym.Env):
         else:
             stroke = DMPPlayer(self.world, self.dmp, theta)
             self.court.tracking = False  # an open-loop stroke: the turn needs no estimates
-        result = self.court.play_turn(0, stroke)
+        result = self.play_turn(stroke)
         reward, terms = turn_return(result, self.reward_weights)
         obs = self._observation()  # the filter's last estimate; the episode is over
-        self._context = None
         info = {"outcome": result.outcome, "min_distance": result.min_distance,
                 "jerk": result.jerk, "hit_own_base": result.hit_own_base,
                 "turn_s": result.duration_s, "windings": self.court.sim.rope.windings,
                 **terms}  # fmt: skip
         return obs, reward, True, False, info
+
+    def play_turn(self, stroke: Any) -> TurnResult:
+        """Player 0's turn with any stroke (``step`` plays the DMP or the analytical player's;
+        demonstrations record the analytical player's). The episode is then over."""
+        if self._context is None:
+            raise RuntimeError("a turn before reset()")
+        self._context = None
+        return self.court.play_turn(0, stroke)
 
     def close(self) -> None:
         self.court.close()
