@@ -124,36 +124,34 @@ def _fmt(value: Any, unit: str = "") -> str:
     return f"{text} {unit}".rstrip()
 
 
+def _one_core(command: list[str]) -> dict[str, Any]:
+    """Run ``command`` in a fresh process with BLAS threads 1 (it pins itself to one core) and
+    read the JSON object on its last line of output."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    out = subprocess.run(command, env=env, capture_output=True, text=True, check=True).stdout
+    return dict(json.loads(out.strip().splitlines()[-1]))
+
+
 def env_one_core(seconds: float, env_id: str, target: int | None, profile: bool = False
                  ) -> dict[str, Any]:  # fmt: skip
     """An env's steps/s with random actions in a fresh process pinned to one core (BLAS
     threads 1), so that the figure is per core whatever else this process holds; with
     ``profile``, also where that core's time goes (a second, profiled run)."""
-    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     command = [sys.executable, "-m", "bench.env_speed", "--env", env_id,
                "--seconds", str(seconds), "--cpu", "0"]  # fmt: skip
-
-    def run(extra: list[str]) -> dict[str, Any]:
-        out = subprocess.run(command + extra, env=env, capture_output=True, text=True,
-                             check=True).stdout  # fmt: skip
-        return dict(json.loads(out.strip().splitlines()[-1]))
-
-    result = run([])
+    result = _one_core(command)
     result["target_steps_per_s"] = target
     if profile:
-        result["time_shares"] = run(["--profile"])["shares"]
+        result["time_shares"] = _one_core([*command, "--profile"])["shares"]
     return result
 
 
 def tetherball_one_core(seconds: float) -> dict[str, Any]:
     """:mod:`bench.tetherball_sim` in a fresh process pinned to one core (BLAS threads 1)."""
-    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    code = ("import json, os, sys; os.sched_setaffinity(0, {0}); "
+    code = ("import json, os; os.sched_setaffinity(0, {0}); "
             "from bench import tetherball_sim; "
             f"print(json.dumps(tetherball_sim.run(seconds={seconds!r})))")  # fmt: skip
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         check=True).stdout  # fmt: skip
-    return dict(json.loads(out.strip().splitlines()[-1]))
+    return _one_core([sys.executable, "-c", code])
 
 
 def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
