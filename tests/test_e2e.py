@@ -15,6 +15,12 @@ import pytest
 
 from services.common.api_client import ApiClient
 from services.launcher import Stack
+from services.learner.registry import build_algorithm
+from shared.bus.messages import Weights
+from shared.evaluation import evaluate
+from shared.experiment import parse_experiment
+from shared.policies.loading import learned_controller_factory
+from shared.tasks import get_task
 from tests.fakes import tiny_cartpole_experiment
 
 pytestmark = pytest.mark.e2e
@@ -138,20 +144,41 @@ def test_learner_restart_resumes_from_checkpoint(stack, client):
     assert done["weights_version"] > before["weights_version"]
 
 
+def initial_policy_return(experiment: dict) -> float:
+    """The job's version-0 policy (built from the same seed as the learner builds it), scored on
+    the periodic evaluation's own episodes. The evaluator's first periodic point comes after
+    ``every_updates`` updates, so it is not the initial policy."""
+    parsed = parse_experiment(experiment)
+    task = get_task(parsed.task)
+    env = task.make_env(**parsed.task_args)
+    algorithm = build_algorithm(parsed, env.observation_space, env.action_space)
+    env.close()
+    params, meta = algorithm.get_variables()
+    factory = learned_controller_factory(
+        Weights(job_id="initial", learner_id="test", seq=0, version=0, params=params, meta=meta)
+    )
+    section = parsed.evaluation
+    row = evaluate(task, "initial", factory, section.episodes, section.seed,
+                   parsed.evaluation_task_args)  # fmt: skip
+    return row.mean_return
+
+
 def test_short_emitter_ppo_improves_on_its_initial_policy(stack, client):
-    """experiments/emitter_ppo.toml cut to 40k steps over zenoh: the greedy initial policy never
-    localizes (-500); PPO on the localization-gain reward soon does."""
+    """experiments/emitter_ppo.toml cut to 40k steps over zenoh: PPO on the localization-gain
+    reward soon localizes far faster than the policy it started from."""
     with open(ROOT / "experiments" / "emitter_ppo.toml", "rb") as handle:
         experiment = tomllib.load(handle)
     experiment["budget"]["env_steps"] = 40_000
     experiment["evaluation"].update(final_episodes=20, baselines=[])
-    job = client.submit(experiment, seed=1)
+    experiment["seed"] = 1
+    initial = initial_policy_return(experiment)
+    job = client.submit(experiment)
     done = client.wait(job["id"], timeout=600)
     assert done["state"] == "done", done
     curve = httpx.get(f"{stack.api_url}/jobs/{job['id']}/curve").json()
     periodic = [e["mean_return"] for e in curve["evaluations"] if e["phase"] == "periodic"]
     assert len(periodic) >= 10
-    assert max(periodic) >= periodic[0] + 100, periodic
+    assert max(periodic) >= initial + 100, (initial, periodic)
 
 
 def test_cartpole_ppo_reaches_450(stack, client):
