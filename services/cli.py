@@ -107,11 +107,16 @@ def cmd_actor(args: argparse.Namespace, settings: Settings) -> int:
 
 # -- the embedded stack -----------------------------------------------------------------------
 def cmd_up(args: argparse.Namespace, settings: Settings) -> int:
-    from services.launcher import Stack
+    from services.launcher import BusSecurity, Stack
 
+    var_dir = Path(settings.var_dir)
+    security = None
+    if args.secure:
+        # Fresh passwords and certificates per start: nothing long-lived to leak or rotate.
+        security = BusSecurity.generate(var_dir / "bus-secrets", tls=not args.no_tls)
     stack = Stack(
-        var_dir=Path(settings.var_dir), actors=args.actors, api_port=args.port,
-        zenoh_port=args.zenoh_port, token=settings.api_token,
+        var_dir=var_dir, actors=args.actors, api_port=args.port,
+        zenoh_port=args.zenoh_port, token=settings.api_token, security=security,
     )  # fmt: skip
     stop = threading.Event()
     stop_on_signals(stop)
@@ -119,6 +124,8 @@ def cmd_up(args: argparse.Namespace, settings: Settings) -> int:
         print(f"zenrl stack up: dashboard {stack.api_url}/", flush=True)
         print(f"API token: {stack.token}", flush=True)
         print(f"zenoh router: {stack.router_endpoint}; logs in {stack.log_dir}", flush=True)
+        if security is not None:
+            print(f"locked-down bus: credentials in {security.auth_dictionary.parent}", flush=True)
         print("Ctrl-C to stop.", flush=True)
         stop.wait()
     return 0
@@ -410,6 +417,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--actors", type=int, default=2)
     p.add_argument("--port", type=int, default=8642, help="API port")
     p.add_argument("--zenoh-port", type=int, default=7447)
+    p.add_argument(
+        "--secure", action="store_true",
+        help="locked-down bus: deploy/zenoh/router-acl.json5, a password per role, mutual TLS",
+    )  # fmt: skip
+    p.add_argument("--no-tls", action="store_true", help="with --secure: plain TCP links")
     p.set_defaults(func=cmd_up)
     p = sub.add_parser("train", help="train an experiment and print its evaluation table")
     p.add_argument("experiment")

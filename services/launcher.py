@@ -1,7 +1,10 @@
 """The embedded stack: router, API, learner, evaluator and N actors as local processes.
 
 Every process runs the same ``zenrl`` subcommand that ``deploy/docker-compose.yml`` runs, with
-the same ``ZENRL_*`` variables, so tests of this stack exercise what compose starts.
+the same ``ZENRL_*`` variables, so tests of this stack exercise what compose starts. With a
+:class:`BusSecurity` the stack runs on the locked-down bus of docs/scale-out.md: the router
+carries ``deploy/zenoh/router-acl.json5``, each service signs in as its role, and with
+certificates every link is mutual TLS.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,6 +30,82 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
+
+
+REPO = Path(__file__).resolve().parents[1]
+ZENOH_CONFIG_DIR = REPO / "deploy" / "zenoh"
+SERVICE_ROLES = {"api": "api", "learner": "learner", "evaluator": "evaluator", "sim_actor": "actor"}
+"""The bus identity (username, certificate) each service signs in with."""
+BUS_IDENTITY_VARIABLES = (
+    "ZENRL_ZENOH_CONFIG", "ZENRL_AUTH_DICTIONARY", "ZENRL_USER", "ZENRL_PASSWORD",
+    "ZENRL_TLS_ROOT_CA", "ZENRL_TLS_CERT", "ZENRL_TLS_KEY",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class BusSecurity:
+    """Credentials and rules for a locked-down stack bus.
+
+    ``passwords`` maps each role of :data:`SERVICE_ROLES` to its password, which the router's
+    ``auth_dictionary`` file lists; ``certs`` is a ``deploy/make-test-certs.sh`` directory, and
+    without it the links stay plain TCP (authenticated and access-controlled all the same).
+    """
+
+    auth_dictionary: Path
+    passwords: Mapping[str, str]
+    certs: Path | None = None
+    router_config: Path = ZENOH_CONFIG_DIR / "router-acl.json5"
+    client_config: Path = ZENOH_CONFIG_DIR / "client.json5"
+
+    @classmethod
+    def generate(cls, directory: Path, tls: bool = True) -> BusSecurity:
+        """Fresh random passwords, and with ``tls`` fresh test certificates, under ``directory``
+        (readable by its owner only)."""
+        directory.mkdir(parents=True, exist_ok=True)
+        directory.chmod(0o700)
+        passwords = {
+            role: secrets.token_urlsafe(18) for role in sorted(set(SERVICE_ROLES.values()))
+        }
+        dictionary = directory / "users.txt"
+        dictionary.write_text("".join(f"{user}:{word}\n" for user, word in passwords.items()))
+        dictionary.chmod(0o600)
+        certs = None
+        if tls:
+            if shutil.which("openssl") is None:
+                raise RuntimeError("a TLS bus needs openssl to make its test certificates")
+            certs = directory / "tls"
+            subprocess.run(
+                ["sh", str(REPO / "deploy" / "make-test-certs.sh"), str(certs)],
+                check=True, capture_output=True, timeout=120,
+            )  # fmt: skip
+        return cls(dictionary, passwords, certs)
+
+    @property
+    def scheme(self) -> str:
+        return "tls" if self.certs is not None else "tcp"
+
+    def environment(self, service: str) -> dict[str, str]:
+        """The ``ZENRL_*`` variables that put ``service`` on this bus."""
+        name = "router" if service == "router" else SERVICE_ROLES[service]
+        env: dict[str, str] = {}
+        if self.certs is not None:
+            env.update(
+                ZENRL_TLS_ROOT_CA=str(self.certs / "ca.pem"),
+                ZENRL_TLS_CERT=str(self.certs / f"{name}.pem"),
+                ZENRL_TLS_KEY=str(self.certs / f"{name}-key.pem"),
+            )
+        if service == "router":
+            env.update(
+                ZENRL_ZENOH_CONFIG=str(self.router_config),
+                ZENRL_AUTH_DICTIONARY=str(self.auth_dictionary),
+            )
+        else:
+            env.update(
+                ZENRL_ZENOH_CONFIG=str(self.client_config),
+                ZENRL_USER=name,
+                ZENRL_PASSWORD=self.passwords[name],
+            )
+        return env
 
 
 def zenrl_command(service: str) -> list[str]:
@@ -46,6 +126,7 @@ class Stack:
     zenoh_port: int = 0
     token: str = ""
     log_level: str = "INFO"
+    security: BusSecurity | None = None  # None: an open bus on loopback
     processes: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -61,6 +142,8 @@ class Stack:
 
     @property
     def router_endpoint(self) -> str:
+        if self.security is not None and self.security.scheme == "tls":
+            return f"tls/localhost:{self.zenoh_port}"  # the name the router's certificate holds
         return f"tcp/127.0.0.1:{self.zenoh_port}"
 
     def environment(self, service: str) -> dict[str, str]:
@@ -80,6 +163,11 @@ class Stack:
         else:
             env.update(ZENRL_MODE="client", ZENRL_CONNECT=self.router_endpoint)
             env.pop("ZENRL_LISTEN", None)
+        if self.security is not None:
+            # The stack's own bus identities, not whatever the caller's shell was set up for.
+            for name in BUS_IDENTITY_VARIABLES:
+                env.pop(name, None)
+            env.update(self.security.environment(service))
         return env
 
     def spawn(self, name: str, service: str) -> subprocess.Popen[bytes]:
