@@ -171,7 +171,7 @@ def _stack_client(settings: Settings, actors: int) -> Iterator[Any]:
     # SIGTERM (a timeout, a supervisor) must unwind through ``finally`` and stop the embedded
     # stack's processes, which run in their own sessions and would otherwise be left behind.
     signal.signal(signal.SIGTERM, _raise_system_exit)
-    client = ApiClient(settings.base_url, settings.api_token)
+    client = ApiClient(settings.base_url, settings.api_token, verify=settings.api_verify)
     stack = None
     if not (settings.api_token and client.healthy()):
         client.close()

@@ -157,6 +157,8 @@ class Stack:
             ZENRL_LOG_LEVEL=self.log_level,
             PYTHONUNBUFFERED="1",
         )
+        for name in ("ZENRL_API_TLS_CERT", "ZENRL_API_TLS_KEY"):
+            env.pop(name, None)  # the embedded API serves plain http on loopback (api_url)
         if service == "router":
             env.update(ZENRL_MODE="router", ZENRL_LISTEN=self.router_endpoint)
             env.pop("ZENRL_CONNECT", None)

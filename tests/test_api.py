@@ -7,6 +7,7 @@ import csv
 import io
 import math
 import re
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -25,7 +26,8 @@ from services.api.bridge import Bridge
 from services.api.main import ApiServer
 from services.api.routes.dashboard import STATIC_DIR
 from services.api.store import Store
-from services.common.settings import Settings
+from services.common.api_client import ApiClient
+from services.common.settings import Settings, load_settings
 from shared.bus import keys, qos
 from shared.bus.codec import pack
 from shared.bus.memory import InMemoryBus
@@ -446,10 +448,42 @@ def test_server_starts_and_stops(tmp_path: Path) -> None:
         reopened.close()
 
 
+def test_the_api_serves_https_with_its_certificate(tmp_path: Path) -> None:
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl makes the test certificates")
+    certs = tmp_path / "tls"
+    script = Path(__file__).resolve().parents[1] / "deploy" / "make-test-certs.sh"
+    subprocess.run(["sh", str(script), str(certs)], check=True, capture_output=True, timeout=60)
+    settings = Settings(
+        api_token=TOKEN, var_dir=str(tmp_path), api_port=0,
+        api_tls_cert=str(certs / "router.pem"), api_tls_key=str(certs / "router-key.pem"),
+    )  # fmt: skip
+    server = ApiServer(settings, InMemoryBus()).start()
+    url = server.url
+    assert url.startswith("https://127.0.0.1:")
+    client = ApiClient(url, TOKEN, verify=str(certs / "ca.pem"))
+    try:
+        assert client.healthy()
+        assert client.submit(experiment())["state"] == "queued"
+        with pytest.raises(httpx.ConnectError):  # a client that does not trust the CA
+            httpx.get(f"{url}/healthz", timeout=5)
+        with pytest.raises(httpx.TransportError):  # plain http is not served
+            httpx.get(url.replace("https://", "http://") + "/healthz", timeout=5)
+    finally:
+        client.close()
+        server.stop()
+
+
+def test_half_an_api_certificate_is_refused() -> None:
+    with pytest.raises(ValueError, match="ZENRL_API_TLS_CERT and ZENRL_API_TLS_KEY"):
+        load_settings({"ZENRL_API_TLS_CERT": "/etc/zenrl/api.pem"})
+
+
 _SERVE_UNTIL_SIGTERM = """
 import os, signal, sys, threading, time
 from services.api.main import ApiServer
-from services.common.settings import Settings
+from services.common.api_client import ApiClient
+from services.common.settings import Settings, load_settings
 from shared.bus.memory import InMemoryBus
 
 server = ApiServer(Settings(api_token="t", var_dir=sys.argv[1], api_port=0), InMemoryBus())

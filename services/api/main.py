@@ -80,6 +80,9 @@ class ApiServer:
             log_config=None,  # keep the process's logging setup
             log_level=settings.log_level.lower(),
             access_log=False,  # the dashboard polls every 2 s
+            # Over TLS the bearer token and job specs cannot be read off the wire.
+            ssl_certfile=settings.api_tls_cert or None,
+            ssl_keyfile=settings.api_tls_key or None,
         )
         self._server = _Uvicorn(config)
         self._thread: threading.Thread | None = None
@@ -96,7 +99,8 @@ class ApiServer:
 
     @property
     def url(self) -> str:
-        return f"http://{self.settings.api_host}:{self.port}"
+        scheme = "https" if self.settings.api_tls else "http"
+        return f"{scheme}://{self.settings.api_host}:{self.port}"
 
     def serve(self) -> None:
         """Serve on this thread until stopped; closes the store at the end."""

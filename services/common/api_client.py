@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ssl
 import time
 from typing import Any
 
@@ -13,9 +14,17 @@ class ApiError(RuntimeError):
 
 
 class ApiClient:
-    def __init__(self, base_url: str, token: str = "", timeout: float = 10.0) -> None:
+    def __init__(
+        self, base_url: str, token: str = "", timeout: float = 10.0, verify: str | bool = True
+    ) -> None:
+        """``verify``: for an https API, the CA file (PEM) its certificate is checked against, or
+        True for the system's CAs."""
         headers = {"Authorization": f"Bearer {token}"} if token else {}
-        self._http = httpx.Client(base_url=base_url, headers=headers, timeout=timeout)
+        if isinstance(verify, str):
+            verify = ssl.create_default_context(cafile=verify)
+        self._http = httpx.Client(
+            base_url=base_url, headers=headers, timeout=timeout, verify=verify
+        )
 
     def healthy(self) -> bool:
         try:
