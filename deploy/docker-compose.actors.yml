@@ -31,6 +31,10 @@ services:
       # (ZENRL_AUTH_DICTIONARY there). Empty: no authentication.
       ZENRL_USER: ${ZENRL_USER:-}
       ZENRL_PASSWORD: ${ZENRL_PASSWORD:-}
+      # Names this machine in every actor's id (actor-<label>-<random>), so the API shows which
+      # machine serves which job; inside a container the host name is a random container id.
+      # Set it to the machine's name: ZENRL_HOST_LABEL=$(hostname) docker compose ... up.
+      ZENRL_HOST_LABEL: ${ZENRL_HOST_LABEL:-}
     volumes:
       - ./zenoh/client.json5:/etc/zenrl/zenoh/client.json5:ro
     # Healthy = an established TCP link to port 7447 (0x1D17) on the head, read from the

@@ -86,7 +86,8 @@ def cmd_learner(args: argparse.Namespace, settings: Settings) -> int:
         torch.set_num_threads(settings.torch_threads)
 
     options = LearnerOptions(
-        learner_id=args.id or new_instance_id("learner"), checkpoint_root=settings.checkpoint_root
+        learner_id=args.id or new_instance_id("learner", settings.host_label),
+        checkpoint_root=settings.checkpoint_root,
     )
     return _run_service(LearnerService(_open_bus(settings), options), args.max_jobs)
 
@@ -94,14 +95,16 @@ def cmd_learner(args: argparse.Namespace, settings: Settings) -> int:
 def cmd_evaluator(args: argparse.Namespace, settings: Settings) -> int:
     from services.evaluator.service import EvaluatorOptions, EvaluatorService
 
-    options = EvaluatorOptions(evaluator_id=args.id or new_instance_id("evaluator"))
+    options = EvaluatorOptions(
+        evaluator_id=args.id or new_instance_id("evaluator", settings.host_label)
+    )
     return _run_service(EvaluatorService(_open_bus(settings), options), args.max_jobs)
 
 
 def cmd_actor(args: argparse.Namespace, settings: Settings) -> int:
     from services.sim_actor.actor import ActorOptions, SimActor
 
-    options = ActorOptions(actor_id=args.id or new_instance_id("actor"))
+    options = ActorOptions(actor_id=args.id or new_instance_id("actor", settings.host_label))
     return _run_service(SimActor(_open_bus(settings), options), args.max_jobs)
 
 

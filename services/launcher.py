@@ -17,7 +17,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -58,9 +58,12 @@ class BusSecurity:
     client_config: Path = ZENOH_CONFIG_DIR / "client.json5"
 
     @classmethod
-    def generate(cls, directory: Path, tls: bool = True) -> BusSecurity:
+    def generate(
+        cls, directory: Path, tls: bool = True, router_names: Sequence[str] = ()
+    ) -> BusSecurity:
         """Fresh random passwords, and with ``tls`` fresh test certificates, under ``directory``
-        (readable by its owner only)."""
+        (readable by its owner only). ``router_names`` are subjectAltNames the router's
+        certificate holds besides localhost, e.g. ``IP:10.0.0.2`` for clients on other hosts."""
         directory.mkdir(parents=True, exist_ok=True)
         directory.chmod(0o700)
         passwords = {
@@ -75,7 +78,7 @@ class BusSecurity:
                 raise RuntimeError("a TLS bus needs openssl to make its test certificates")
             certs = directory / "tls"
             subprocess.run(
-                ["sh", str(REPO / "deploy" / "make-test-certs.sh"), str(certs)],
+                ["sh", str(REPO / "deploy" / "make-test-certs.sh"), str(certs), *router_names],
                 check=True, capture_output=True, timeout=120,
             )  # fmt: skip
         return cls(dictionary, passwords, certs)

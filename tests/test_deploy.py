@@ -41,8 +41,14 @@ ROUTER_PORT = 7447
 
 
 def _compose(
-    *args: str, token: str | None = API_TOKEN, file: Path = COMPOSE_FILE, head: str | None = None
+    *args: str,
+    token: str | None = API_TOKEN,
+    file: Path = COMPOSE_FILE,
+    head: str | None = None,
+    **zenrl: str,
 ) -> subprocess.CompletedProcess[str]:
+    """``docker-compose`` with none of the caller's ``ZENRL_*`` variables, only ``zenrl``'s
+    (``host_label="a1"`` sets ``ZENRL_HOST_LABEL=a1``)."""
     if shutil.which("docker-compose") is None:
         pytest.skip("docker-compose is not installed (Debian package docker-compose)")
     env = {k: v for k, v in os.environ.items() if not k.startswith("ZENRL_") and k != "HEAD"}
@@ -50,6 +56,7 @@ def _compose(
         env["ZENRL_API_TOKEN"] = token
     if head is not None:
         env["HEAD"] = head
+    env.update({f"ZENRL_{name.upper()}": value for name, value in zenrl.items()})
     return subprocess.run(
         ["docker-compose", "-f", str(file), *args],
         env=env,
@@ -108,6 +115,9 @@ def test_actor_machine_compose_runs_only_actors_that_dial_the_head() -> None:
     assert env["ZENRL_SHM"] == "false"
     assert _mounted(actor, env["ZENRL_ZENOH_CONFIG"]) == ZENOH_DIR / "client.json5"
     assert "container_name" not in actor and not actor.get("ports")  # `--scale sim_actor=N`
+    labelled = _compose("config", file=ACTORS_COMPOSE_FILE, token=None, head="h", host_label="a1")
+    [actor] = yaml.safe_load(labelled.stdout)["services"].values()
+    assert actor["environment"]["ZENRL_HOST_LABEL"] == "a1"  # the machine's name in actor ids
 
 
 def test_router_listens_for_the_clients(services: dict[str, dict[str, Any]]) -> None:

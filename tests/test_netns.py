@@ -8,6 +8,12 @@ off); each actor host runs two ``zenrl actor`` processes dialling the same addre
 ``deploy/docker-compose.actors.yml`` does. The API listens on the head's loopback and is queried
 with ``ip netns exec <head> curl``, so no traffic leaves the test's namespaces.
 
+The test runs twice: on the open bus compose starts by default, and on the locked-down bus of
+docs/scale-out.md (router-acl.json5, a password per role, mutual TLS with a router certificate
+naming 10.213.7.1), so authentication and access control are proven across hosts, not only on
+loopback. Actors get no ``--id``: as under compose, ``ZENRL_HOST_LABEL`` names their machine in
+the ids they make up, which is how the API tells the hosts apart.
+
 Mid-job one actor host is removed the way a machine dies: its cable is pulled first (the veth
 deleted, so no FIN or RST reaches the head and only the 2 s zenoh lease can tell), then its
 processes are killed and its namespace deleted. The job must still finish and the API must list
@@ -31,7 +37,7 @@ from typing import Any, TypeVar
 
 import pytest
 
-from services.launcher import zenrl_command
+from services.launcher import BusSecurity, zenrl_command
 from tests.fakes import tiny_cartpole_experiment
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(300)]
@@ -40,7 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
 SUBNET = "10.213.7"
 HEAD_IP = f"{SUBNET}.1"
-ROUTER_ENDPOINT = f"tcp/{HEAD_IP}:7447"  # what compose's clients dial as tcp/router:7447
+ROUTER_PORT = 7447
 API_URL = "http://127.0.0.1:8642"  # the head namespace's own loopback
 API_TOKEN = "test-netns-token"
 ACTOR_HOSTS = {"a1": f"{SUBNET}.11", "a2": f"{SUBNET}.12"}
@@ -188,9 +194,14 @@ class Lab:
         return "\n".join(tails)
 
 
-def _environment(workdir: Path, service: str, **zenrl: str) -> dict[str, str]:
-    """The ZENRL_* variables that deploy/docker-compose*.yml give ``service``, and no others."""
+def _environment(
+    workdir: Path, service: str, security: BusSecurity | None, **zenrl: str
+) -> dict[str, str]:
+    """The ZENRL_* variables that deploy/docker-compose*.yml give ``service``, and no others;
+    with ``security``, those of the locked-down bus on top."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("ZENRL_")}
+    # What compose's clients dial as tcp/router:7447 (tls/: the name the certificate holds).
+    router = f"{'tcp' if security is None else security.scheme}/{HEAD_IP}:{ROUTER_PORT}"
     config = "router.json5" if service == "router" else "client.json5"
     env.update(
         PYTHONUNBUFFERED="1",
@@ -200,11 +211,22 @@ def _environment(workdir: Path, service: str, **zenrl: str) -> dict[str, str]:
         ZENRL_VAR_DIR=str(workdir / "var"),
     )
     if service == "router":
-        env.update(ZENRL_MODE="router", ZENRL_LISTEN=ROUTER_ENDPOINT)
+        env.update(ZENRL_MODE="router", ZENRL_LISTEN=router)
     else:
-        env.update(ZENRL_MODE="client", ZENRL_CONNECT=ROUTER_ENDPOINT)
+        env.update(ZENRL_MODE="client", ZENRL_CONNECT=router)
+    if security is not None:
+        env.update(security.environment(service))
     env.update({f"ZENRL_{k.upper()}": v for k, v in zenrl.items()})
     return env
+
+
+def _hosts(actor_ids: list[str]) -> dict[str, int]:
+    """How many of ``actor_ids`` (``actor-<host label>-<random>``) each host runs."""
+    counts: dict[str, int] = {}
+    for actor_id in actor_ids:
+        host = actor_id.split("-")[1]
+        counts[host] = counts.get(host, 0) + 1
+    return counts
 
 
 @pytest.fixture
@@ -232,22 +254,26 @@ def _wait_for(lab: Lab, predicate: Callable[[], T | None], timeout: float, what:
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}\n{lab.log_tails()}")
 
 
-def test_job_survives_losing_an_actor_host(lab: Lab) -> None:
+@pytest.mark.parametrize("bus", ["open", "locked-down"])
+def test_job_survives_losing_an_actor_host(lab: Lab, bus: str) -> None:
+    security = None
+    if bus == "locked-down":
+        if shutil.which("openssl") is None:
+            pytest.skip("openssl makes the test certificates")
+        security = BusSecurity.generate(lab.workdir / "secrets", router_names=[f"IP:{HEAD_IP}"])
     head = lab.workdir / "head"
     for service in ("router", "api", "learner", "evaluator"):
-        env = _environment(head, service, api_host="127.0.0.1", api_port="8642",
+        env = _environment(head, service, security, api_host="127.0.0.1", api_port="8642",
                            api_token=API_TOKEN)  # fmt: skip
         if service == "learner":
             # Every "host" shares this machine's cores with the others: one torch thread is much
             # faster for a small net on busy cores (services/common/settings.py).
             env["ZENRL_TORCH_THREADS"] = "1"
         lab.spawn("head", service, service, env)
-    actor_ids = {host: [f"{host}-actor-{i}" for i in range(1, ACTORS_PER_HOST + 1)]
-                 for host in ACTOR_HOSTS}  # fmt: skip
-    for host, ids in actor_ids.items():
-        env = _environment(lab.workdir / host, "sim_actor")
-        for actor_id in ids:
-            lab.spawn(host, actor_id, "sim_actor", env, "--id", actor_id)
+    for host in ACTOR_HOSTS:
+        env = _environment(lab.workdir / host, "sim_actor", security, host_label=host)
+        for i in range(1, ACTORS_PER_HOST + 1):
+            lab.spawn(host, f"{host}-actor-{i}", "sim_actor", env)
 
     def api(method: str, path: str, body: Any = None) -> tuple[int, Any]:
         return lab.curl("head", method, f"{API_URL}{path}", body)
@@ -266,8 +292,8 @@ def test_job_survives_losing_an_actor_host(lab: Lab) -> None:
     job_id = created["id"]
     submitted = time.monotonic()
 
-    everyone = sorted(sum(actor_ids.values(), []))
-    _wait_for(lab, lambda: job().get("actors_alive") == everyone, 120,
+    everyone = dict.fromkeys(ACTOR_HOSTS, ACTORS_PER_HOST)
+    _wait_for(lab, lambda: _hosts(job().get("actors_alive", [])) == everyone, 120,
               f"actors from both hosts on the job ({everyone})")  # fmt: skip
     _wait_for(lab, lambda: job().get("env_steps", 0) >= BUDGET_STEPS // 5, 120, "progress")
     before = job()
@@ -279,9 +305,8 @@ def test_job_survives_losing_an_actor_host(lab: Lab) -> None:
     lab.unplug("a2")
     unplugged = time.monotonic()
     lab.remove("a2")
-    survivors = sorted(actor_ids["a1"])
-    _wait_for(lab, lambda: job().get("actors_alive") == survivors, 15,
-              f"only host a1's actors ({survivors}) to be listed")  # fmt: skip
+    _wait_for(lab, lambda: _hosts(job().get("actors_alive", [])) == {"a1": ACTORS_PER_HOST}, 15,
+              "only host a1's actors to be listed")  # fmt: skip
     gone_after = time.monotonic() - unplugged
 
     done = _wait_for(lab, lambda: (j := job()).get("state") in ("done", "failed", "stopped") and j,
@@ -292,13 +317,13 @@ def test_job_survives_losing_an_actor_host(lab: Lab) -> None:
     # Both hosts' actors fed the learner, and the tail of the run came from the survivor alone.
     code, curve = api("GET", f"/jobs/{job_id}/curve")
     assert code == 200
-    by_host = {e["actor_id"].split("-")[0] for e in curve["episodes"]}
-    assert by_host == set(ACTOR_HOSTS), by_host
+    assert set(_hosts([e["actor_id"] for e in curve["episodes"]])) == set(ACTOR_HOSTS)
     last = max(curve["episodes"], key=lambda e: e["env_steps"])
-    assert last["actor_id"] in survivors, last
+    assert _hosts([last["actor_id"]]) == {"a1": 1}, last
 
     print(
-        f"\nnetns job {job_id}: {done['env_steps']} env steps, {done['updates']} updates in "
-        f"{wall:.1f} s wall (submit to done); host a2 pulled at {before['env_steps']} steps, "
+        f"\nnetns job {job_id} ({bus} bus): {done['env_steps']} env steps, "
+        f"{done['updates']} updates in {wall:.1f} s wall (submit to done); "
+        f"host a2 pulled at {before['env_steps']} steps, "
         f"its actors gone from the API {gone_after:.1f} s after the cable was pulled"
     )

@@ -6,7 +6,9 @@ import dataclasses
 
 import pytest
 
+from services.common.jobs import new_instance_id
 from services.common.settings import Settings, load_settings
+from shared.bus import keys
 
 
 def test_numbers_and_flags_from_the_environment_get_their_types():
@@ -28,3 +30,13 @@ def test_every_int_field_is_parsed_as_an_int():
 def test_bad_values_are_refused_with_the_variable_named():
     with pytest.raises(ValueError, match="ZENRL_TORCH_THREADS"):
         load_settings({"ZENRL_TORCH_THREADS": "many"})
+
+
+def test_instance_ids_name_their_machine_and_stay_key_segments():
+    labelled = new_instance_id("actor", "gpu 3.lab")
+    assert labelled.startswith("actor-gpu-3.lab-") and keys.check_id(labelled)
+    assert new_instance_id("actor", "gpu 3.lab") != labelled  # the random suffix
+    assert keys.check_id(new_instance_id("evaluator", "h" * 200))  # cut to fit 64 characters
+    assert new_instance_id("learner", "//").startswith("learner-")
+    assert keys.check_id(new_instance_id("actor"))  # this machine's host name, whatever it is
+    assert load_settings({"ZENRL_HOST_LABEL": "a1"}).host_label == "a1"

@@ -8,8 +8,11 @@ from __future__ import annotations
 
 import collections
 import logging
+import re
 import signal
+import socket
 import threading
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -160,8 +163,13 @@ def serve_jobs(
         token.close()
 
 
-def new_instance_id(role: str) -> str:
-    """A fresh id for a service instance, e.g. ``actor-1a2b3c4d``."""
-    import uuid
+def new_instance_id(role: str, host: str = "") -> str:
+    """A fresh id for a service instance that names its machine, e.g. ``actor-gpu3-1a2b3c4d``.
 
-    return f"{role}-{uuid.uuid4().hex[:8]}"
+    ``host`` defaults to this machine's host name; under compose, where that is a random container
+    id, ``ZENRL_HOST_LABEL`` passes the machine's name in. Characters a key segment cannot hold
+    become ``-``, and the label is cut so that the id fits a segment's 64 characters.
+    """
+    label = re.sub(r"[^A-Za-z0-9_.-]+", "-", host or socket.gethostname()).strip("-.")[:40]
+    suffix = uuid.uuid4().hex[:8]
+    return f"{role}-{label}-{suffix}" if label else f"{role}-{suffix}"

@@ -45,6 +45,7 @@ class Settings:
     api_tls_key: str = ""
     api_tls_ca: str = ""  # client side: the CA (PEM) that signed an https API's certificate
     log_level: str = "INFO"
+    host_label: str = ""  # names this machine in service ids; default: the host name
     # torch intra-op threads in a learner process. 0 keeps torch's own default; on a machine
     # shared with busy actors, 1 can be much faster for small nets (neural_q measured 5-20x
     # slower per gradient step with 2 threads on 2 busy cores).
