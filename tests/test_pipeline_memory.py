@@ -11,6 +11,7 @@ import numpy as np
 from services.evaluator.service import EvaluatorOptions, EvaluatorService
 from services.learner.service import LearnerOptions, LearnerService
 from services.sim_actor.actor import ActorOptions, SimActor
+from services.sim_actor.timing import TimeShares
 from shared.bus import keys
 from shared.bus.memory import InMemoryBus
 from shared.bus.messages import Evaluation, LearnerStatus, decode_message, encode_message
@@ -19,7 +20,7 @@ from tests.fakes import FakeJobSource, tiny_cartpole_experiment
 from tests.test_messages import transition_batch
 
 
-def run_job(tmp_path, experiment, job_id="job-1", inject=None, sync_wait_s=0.5):
+def run_job(tmp_path, experiment, job_id="job-1", inject=None, sync_wait_s=0.5, services_out=None):
     bus = InMemoryBus()
     source = FakeJobSource(bus)
     statuses: list[LearnerStatus] = []
@@ -37,6 +38,8 @@ def run_job(tmp_path, experiment, job_id="job-1", inject=None, sync_wait_s=0.5):
         SimActor(bus, ActorOptions(actor_id="actor-a", sync_wait_s=sync_wait_s)),
         SimActor(bus, ActorOptions(actor_id="actor-b", sync_wait_s=sync_wait_s)),
     ]
+    if services_out is not None:
+        services_out.extend(services)
     threads = [
         threading.Thread(target=s.run, args=(stop,), kwargs={"max_jobs": 1}, daemon=True)
         for s in services
@@ -117,3 +120,27 @@ def test_lspi_batches_are_played_by_the_policy_they_evaluate(tmp_path):
         per_version[summary.policy_version] = per_version.get(summary.policy_version, 0) + 1
     played = [per_version[v] for v in sorted(per_version)[:-1]]  # the last may be cut short
     assert played and all(batch <= n <= 2 * batch for n in played), per_version
+
+
+def test_actors_account_for_their_time():
+    """Every stretch of the actor loop lands in one bucket: env, policy, record, bus or wait."""
+    shares = TimeShares()
+    shares.add("env", 3.0)
+    shares.add("bus", 1.0)
+    assert shares.shares()["env"] == 0.75 and shares.shares()["wait"] == 0.0
+    assert shares.since(TimeShares({**shares.seconds, "env": 1.0})).seconds["env"] == 2.0
+    assert TimeShares().shares()["bus"] == 0.0  # nothing measured: no division by zero
+
+
+def test_an_actor_job_fills_its_time_buckets(tmp_path):
+    services: list = []
+    started = time.perf_counter()
+    statuses, _ = run_job(tmp_path, tiny_cartpole_experiment(), services_out=services)
+    wall = time.perf_counter() - started
+    assert statuses[-1].state == "done"
+    actors = [s for s in services if isinstance(s, SimActor)]
+    for actor in actors:
+        seconds = actor.timing.seconds
+        assert all(seconds[b] > 0 for b in ("env", "policy", "record", "bus")), seconds
+        assert actor.timing.total() < wall  # only the job loop is measured, never twice
+    assert sum(a.env_steps for a in actors) >= 1500

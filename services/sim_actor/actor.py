@@ -38,6 +38,7 @@ from services.sim_actor.pool import (
     should_make_room,
     spare_actors,
 )
+from services.sim_actor.timing import TimeShares
 from shared.bus import keys, qos
 from shared.bus.interface import Bus, BusTimeout, Publisher
 from shared.bus.messages import EpisodeSummary, JobSpec, encode_message
@@ -82,6 +83,7 @@ class SimActor:
         self.done_jobs: set[str] = set()  # finished here (or failed): never joined again
         self._resume: dict[str, _Resume] = {}
         self._jitter = random.Random(self.run_id)
+        self.timing = TimeShares()  # over every job this actor served
 
     def run(self, stop: threading.Event, max_jobs: int | None = None) -> None:
         """Serve jobs until ``stop`` is set (or ``max_jobs`` jobs are finished)."""
@@ -142,7 +144,12 @@ class SimActor:
             if not transitions.wait_for_subscribers(self.options.subscriber_wait_s):
                 raise BusTimeout(f"no learner subscribed to job {job_id}")
             run = _JobRun(self, experiment, job_id, events, follower, transitions, episodes, resume)
-            return run.loop(stop)
+            before = self.timing.copy()
+            try:
+                return run.loop(stop)
+            finally:
+                log.info("actor %s on job %s, time spent: %s", self.options.actor_id, job_id,
+                         self.timing.since(before).summary())  # fmt: skip
         finally:
             for handle in (transitions, episodes, member, follower, events):
                 handle.close()
@@ -255,14 +262,18 @@ class _JobRun:
     def _wait_for_next_version(self) -> bool:
         """Wait up to ``sync_wait_s`` for newer weights, in short slices so that the end of the
         job (no newer weights will ever come) is noticed at once, not after the whole wait."""
-        deadline = time.monotonic() + self.actor.options.sync_wait_s
-        while (remaining := deadline - time.monotonic()) > 0:
-            if self.follower.wait_newer(min(0.2, remaining)):
-                return True
-            self.events.poll()
-            if self.events.finished:
-                return False
-        return False
+        started = time.perf_counter()
+        try:
+            deadline = time.monotonic() + self.actor.options.sync_wait_s
+            while (remaining := deadline - time.monotonic()) > 0:
+                if self.follower.wait_newer(min(0.2, remaining)):
+                    return True
+                self.events.poll()
+                if self.events.finished:
+                    return False
+            return False
+        finally:
+            self.actor.timing.add("wait", time.perf_counter() - started)
 
     def _time_to_move(self) -> bool:
         """Every ``pool_check_s``: should this actor leave its job for the pool? One liveliness
@@ -294,7 +305,9 @@ class _JobRun:
         obs, _ = self.env.reset(seed=self.env_seed)
         episode_id, step_index, episode_return = self.resume.episode_id, 0, 0.0
         left = False
+        clock, timing = time.perf_counter, self.actor.timing
         while not stop.is_set():
+            started, waited = clock(), timing.seconds["wait"]
             self.events.poll()
             if self.events.finished:
                 break
@@ -302,10 +315,17 @@ class _JobRun:
                 left = True
                 break
             self._refresh_weights()
+            polled = clock()
+            # The bus's share of this stretch is what the wait for the next version did not take.
+            timing.add("bus", polled - started - (timing.seconds["wait"] - waited))
             action, logp = self.policy.select_action(np.asarray(obs, np.float32), self.rng)
             clip = getattr(self.policy, "clip_action", None)
             env_action = clip(action) if clip is not None else action
+            acted = clock()
+            timing.add("policy", acted - polled)
             next_obs, reward, terminated, truncated, info = self.env.step(env_action)
+            stepped = clock()
+            timing.add("env", stepped - acted)
             reward = float(reward)
             self.writer.add(
                 obs, action, reward, next_obs, terminated, truncated,
@@ -315,6 +335,8 @@ class _JobRun:
             self.actor.env_steps += 1
             episode_return += reward
             step_index += 1
+            recorded = clock()
+            timing.add("record", recorded - stepped)
             if self.writer.full:
                 self._ship()
             if terminated or truncated:
@@ -325,8 +347,12 @@ class _JobRun:
                 episode_id += 1
                 self.episodes_at_version += 1
                 step_index, episode_return = 0, 0.0
+                shipped = clock()
+                timing.add("bus", shipped - recorded)
                 obs, _ = self.env.reset()
+                timing.add("env", clock() - shipped)
             else:
+                timing.add("bus", clock() - recorded)
                 obs = next_obs
         self._ship()
         self.env.close()
