@@ -1,16 +1,22 @@
-"""What the bus benchmarks share: a zenoh router in its own process, client settings, cleanup.
+"""What the bus benchmarks share: a zenoh router in its own process, client settings, cleanup,
+and where each process runs (:class:`Placement`).
 
 Every benchmark process is started with the ``spawn`` method, so that no process inherits
-another's zenoh session (or torch threads) and each has its own GIL.
+another's zenoh session (or torch threads) and each has its own GIL. A process placed in a
+network namespace enters it first thing, before it opens any socket, so every thread zenoh
+starts afterwards lives there too.
 """
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing as mp
+import os
 import socket
 import statistics
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
 from multiprocessing.context import SpawnContext, SpawnProcess
 from multiprocessing.synchronize import Event
 from typing import Any
@@ -20,52 +26,86 @@ from services.common.settings import Settings
 SPAWN: SpawnContext = mp.get_context("spawn")
 
 
+CLONE_NEWNET = 0x40000000  # <linux/sched.h>
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where a benchmark's processes run. The default, :data:`LOOPBACK`: all on this host's
+    loopback. Across namespaces (``bench/netns_bus.py``): the router and the learner side in the
+    head's namespace, the router listening on ``router_address``, and actor ``i`` in the
+    namespace ``actor_ns[i % len(actor_ns)]``; ``None`` is this process's own namespace."""
+
+    router_address: str = "127.0.0.1"
+    head_ns: str | None = None
+    actor_ns: tuple[str | None, ...] = (None,)
+
+    def actor(self, index: int) -> str | None:
+        return self.actor_ns[index % len(self.actor_ns)]
+
+
+LOOPBACK = Placement()
+
+
+def enter_netns(name: str) -> None:
+    """Move the calling thread into the network namespace ``ip netns`` calls ``name``."""
+    fd = os.open(f"/run/netns/{name}", os.O_RDONLY)
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.setns(fd, CLONE_NEWNET) != 0:
+            errno = ctypes.get_errno()
+            raise OSError(errno, f"setns into {name}: {os.strerror(errno)}")
+    finally:
+        os.close(fd)
+
+
+def _in_namespace(ns: str | None, target: Callable[..., None], args: tuple[Any, ...]) -> None:
+    if ns is not None:
+        enter_netns(ns)
+    target(*args)
+
+
+def process(
+    target: Callable[..., None], args: tuple[Any, ...], name: str, ns: str | None = None
+) -> SpawnProcess:
+    """A spawned (not started) process that runs ``target(*args)`` in namespace ``ns``."""
+    return SPAWN.Process(target=_in_namespace, args=(ns, target, args), name=name)
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
 
 
-def router_settings(port: int, shm: bool) -> Settings:
-    return Settings(mode="router", listen=(f"tcp/127.0.0.1:{port}",), shm=shm)
+def client_settings(router: str, shm: bool) -> Settings:
+    """A client of the benchmark's router (``tcp/ADDRESS:PORT``), as every service of the real
+    stack is."""
+    return Settings(mode="client", connect=(router,), shm=shm)
 
 
-def client_settings(port: int, shm: bool) -> Settings:
-    """A client of the benchmark's router, as every service of the real stack is."""
-    return Settings(mode="client", connect=(f"tcp/127.0.0.1:{port}",), shm=shm)
-
-
-def router_main(port: int, shm: bool, stop: Event) -> None:
-    """A zenoh router on ``tcp/127.0.0.1:port`` until ``stop`` is set."""
+def router_main(router: str, shm: bool, ready: Event, stop: Event) -> None:
+    """A zenoh router listening on ``router`` until ``stop`` is set."""
     from services.common.zenoh_bus import ZenohBus
 
-    bus = ZenohBus(router_settings(port, shm))
+    bus = ZenohBus(Settings(mode="router", listen=(router,), shm=shm))
     try:
+        ready.set()  # zenoh.open returns with its listeners bound
         stop.wait()
     finally:
         bus.close()
 
 
-def wait_port(port: int, timeout: float, process: SpawnProcess | None = None) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if process is not None and not process.is_alive():
-            raise RuntimeError(f"router process exited with {process.exitcode}")
-        with socket.socket() as sock:
-            if sock.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"no zenoh router listening on {port} within {timeout:.0f} s")
-
-
-def start_router(shm: bool, timeout: float = 30.0) -> tuple[int, SpawnProcess, Event]:
-    """Start a router process on a free loopback port; returns ``(port, process, stop)``."""
-    port = free_port()
-    stop = SPAWN.Event()
-    process = SPAWN.Process(target=router_main, args=(port, shm, stop), name="bench-router")
-    process.start()
-    wait_port(port, timeout, process)
-    return port, process, stop
+def start_router(
+    shm: bool, timeout: float = 30.0, placement: Placement = LOOPBACK
+) -> tuple[str, SpawnProcess, Event]:
+    """Start a router process on a free port; returns ``(endpoint, process, stop)``."""
+    router = f"tcp/{placement.router_address}:{free_port()}"
+    ready, stop = SPAWN.Event(), SPAWN.Event()
+    started = process(router_main, (router, shm, ready, stop), "bench-router", placement.head_ns)
+    started.start()
+    wait_events([ready], timeout, [started])
+    return router, started, stop
 
 
 def wait_events(events: Iterable[Event], timeout: float, processes: Sequence[SpawnProcess]) -> None:

@@ -32,9 +32,12 @@ from typing import Any
 import numpy as np
 
 from bench._common import (
+    LOOPBACK,
     SPAWN,
+    Placement,
     client_settings,
     median,
+    process,
     reap,
     start_router,
     wait_events,
@@ -110,7 +113,7 @@ def make_job_learner(bus: Any, checkpoint_root: Path) -> Any:
 
 def publisher_main(
     index: int,
-    port: int,
+    router: str,
     shm: bool,
     rows: int,
     max_messages: int,
@@ -123,7 +126,7 @@ def publisher_main(
     from services.common.zenoh_bus import ZenohBus
     from shared.bus import keys, qos
 
-    bus = ZenohBus(client_settings(port, shm))
+    bus = ZenohBus(client_settings(router, shm))
     actor_id = f"actor-{index}"
     run_id = f"run{index}-{time.time_ns() % 10**9}"
     try:
@@ -160,7 +163,7 @@ def publisher_main(
 
 def receiver_main(
     mode: str,
-    port: int,
+    router: str,
     shm: bool,
     rows: int,
     expected_messages: int,
@@ -178,7 +181,7 @@ def receiver_main(
     from services.common.zenoh_bus import ZenohBus
     from shared.bus import keys
 
-    bus = ZenohBus(client_settings(port, shm))
+    bus = ZenohBus(client_settings(router, shm))
     checkpoint_root = Path(tempfile.mkdtemp(prefix="zenrl-bench-ingest-"))
     try:
         if mode == "learner":
@@ -328,19 +331,21 @@ def run_once(
     max_messages: int = 10**9,
     shm: bool = True,
     timeout_s: float = 120.0,
+    placement: Placement = LOOPBACK,
 ) -> dict[str, Any]:
-    """One measurement: router, receiver and publishers as fresh processes."""
+    """One measurement: router, receiver and publishers as fresh processes, placed by
+    ``placement`` (the receiver beside the router, publisher ``i`` on ``placement.actor(i)``)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}")
-    port, router, router_stop = start_router(shm)
+    endpoint, router, router_stop = start_router(shm, placement=placement)
     results = SPAWN.Queue()
     go, stop = SPAWN.Event(), SPAWN.Event()
     receiver_ready = SPAWN.Event()
-    receiver = SPAWN.Process(
-        target=receiver_main,
-        args=(
+    receiver = process(
+        receiver_main,
+        (
             mode,
-            port,
+            endpoint,
             shm,
             rows,
             publishers * max_messages,
@@ -350,14 +355,16 @@ def run_once(
             go,
             results,
         ),  # fmt: skip
-        name=f"bench-receiver-{mode}",
+        f"bench-receiver-{mode}",
+        placement.head_ns,
     )
     pubs_ready = [SPAWN.Event() for _ in range(publishers)]
     pubs = [
-        SPAWN.Process(
-            target=publisher_main,
-            args=(i, port, shm, rows, max_messages, pubs_ready[i], go, stop, results),
-            name=f"bench-publisher-{i}",
+        process(
+            publisher_main,
+            (i, endpoint, shm, rows, max_messages, pubs_ready[i], go, stop, results),
+            f"bench-publisher-{i}",
+            placement.actor(i),
         )
         for i in range(publishers)
     ]
@@ -365,8 +372,8 @@ def run_once(
     try:
         receiver.start()
         wait_events([receiver_ready], timeout_s, processes)  # subscribed before anyone publishes
-        for process in pubs:
-            process.start()
+        for publisher in pubs:
+            publisher.start()
         wait_events(pubs_ready, timeout_s, processes)
         go.set()
         collected: list[dict[str, Any]] = []

@@ -32,6 +32,7 @@ BENCHMARKS = (
     "khepera_env",
     "q_table_deltas",
     "tetherball_sim",
+    "netns_bus",
 )  # fmt: skip  (the *_env ones: ENV_BENCHMARKS)
 DEFAULT_OUT = Path(__file__).resolve().parent / "results.json"
 
@@ -213,6 +214,7 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
             ),  # fmt: skip
             (name, "complete publishes", f"{weights['complete_publishes']}/{weights['publishes']}"),
         ]
+    rows += netns_rows(results["benchmarks"].get("netns_bus"))
     ppo = results["benchmarks"].get("ppo")
     if ppo:
         name = f"ppo cartpole {ppo['budget_env_steps'] // 1000}k steps"
@@ -224,6 +226,41 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
             ]
         rows.append((name, "ratio zenrl/sb3 seconds", _fmt(ppo["ratio_zenrl_over_sb3"])))
     rows.append(("run", "duration", _fmt(results["duration_s"], "s")))
+    return rows
+
+
+def netns_rows(netns: dict[str, Any] | None) -> list[tuple[str, str, str]]:
+    """The bus across namespace hosts, each figure as loopback / namespaces (ratio)."""
+    if not netns:
+        return []
+    if "skipped" in netns:
+        return [("bus across namespaces", "skipped", netns["skipped"])]
+
+    def pair(loop: float, net: float, unit: str = "") -> str:
+        return f"{_fmt(loop)} / {_fmt(net, unit)} ({_fmt(net / loop)}x)"
+
+    rows: list[tuple[str, str, str]] = []
+    for layout in netns["layouts"].values():
+        name = f"netns: {layout['hosts']} actor host(s), {layout['actors']} actors"
+        loop, net = layout["loopback"], layout["netns"]
+        rows += [
+            (name, "ingest, loopback / netns", pair(loop["ingest_rows_per_s"],
+                                                    net["ingest_rows_per_s"], "rows/s")),
+            (name, "weights 1 MiB all actors p50, loopback / netns",
+             pair(loop["weights_all_actors_ms"]["p50"], net["weights_all_actors_ms"]["p50"], "ms")),
+        ]  # fmt: skip
+        for task, job in net["jobs"].items():
+            there = loop["jobs"][task]
+            rows += [
+                (name, f"{task} PPO job, loopback / netns",
+                 pair(there["steps_per_s"], job["steps_per_s"], "steps/s")),
+                (name, f"{task} actor time in bus I/O (of working time)",
+                 f"{100 * there['actor_bus_share_of_working_time']:.1f}% / "
+                 f"{100 * job['actor_bus_share_of_working_time']:.1f}%"),
+                (name, f"{task} actor time waiting for weights",
+                 f"{100 * there['actor_shares']['wait']:.0f}% / "
+                 f"{100 * job['actor_shares']['wait']:.0f}%"),
+            ]  # fmt: skip
     return rows
 
 
@@ -260,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     shm = args.shm == "on"
 
-    from bench import ingest, ppo_wallclock, q_table_deltas, weights_broadcast
+    from bench import ingest, netns_bus, ppo_wallclock, q_table_deltas, weights_broadcast
 
     command = shlex.join(getattr(sys, "orig_argv", [sys.executable, *sys.argv]))
     started = time.monotonic()
@@ -297,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
         timed("q_table_deltas", q_table_deltas.run, episodes=50 if args.quick else 300)
     if "tetherball_sim" in args.only:
         timed("tetherball_sim", tetherball_one_core, seconds=3.0 if args.quick else 30.0)
+    if "netns_bus" in args.only:
+        timed("netns_bus", netns_bus.run, quick=args.quick)
     results["duration_s"] = time.monotonic() - started
     results["machine"]["load_average_at_end"] = list(os.getloadavg())
 

@@ -26,7 +26,17 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from bench._common import SPAWN, client_settings, percentile, reap, start_router, wait_events
+from bench._common import (
+    LOOPBACK,
+    SPAWN,
+    Placement,
+    client_settings,
+    percentile,
+    process,
+    reap,
+    start_router,
+    wait_events,
+)
 
 JOB_ID = "bench-weights"
 ARRAY_SHAPE = (512, 256)  # float32: two of these are 1 MiB
@@ -46,7 +56,7 @@ def make_params(version: int) -> dict[str, np.ndarray]:
     return params
 
 
-def actor_main(index: int, port: int, shm: bool, ready: Event, stop: Event, results: Any) -> None:
+def actor_main(index: int, router: str, shm: bool, ready: Event, stop: Event, results: Any) -> None:
     """Follow the job's weights; ack each new version with the time it was verified."""
     from services.common.jobs import DropCounter
     from services.common.weights import WeightsFollower
@@ -54,7 +64,7 @@ def actor_main(index: int, port: int, shm: bool, ready: Event, stop: Event, resu
     from shared.bus import qos
 
     actor_id = f"actor-{index}"
-    bus = ZenohBus(client_settings(port, shm))
+    bus = ZenohBus(client_settings(router, shm))
     drops = DropCounter()
     try:
         follower = WeightsFollower(bus, JOB_ID, drops)
@@ -79,7 +89,7 @@ def actor_main(index: int, port: int, shm: bool, ready: Event, stop: Event, resu
 
 
 def publisher_main(
-    port: int,
+    router: str,
     shm: bool,
     actors: int,
     publishes: int,
@@ -95,7 +105,7 @@ def publisher_main(
     from shared.bus import keys, qos
     from shared.bus.messages import Weights, decode_message, encode_message
 
-    bus = ZenohBus(client_settings(port, shm))
+    bus = ZenohBus(client_settings(router, shm))
     inbox: queue.SimpleQueue[tuple[int, bytes]] = queue.SimpleQueue()
     try:
         ack_handle = bus.subscribe(ack_key(), lambda key, p: inbox.put((time.monotonic_ns(), p)))
@@ -178,16 +188,19 @@ def run(
     ack_timeout_s: float = 5.0,
     shm: bool = True,
     timeout_s: float = 120.0,
+    placement: Placement = LOOPBACK,
 ) -> dict[str, Any]:
-    port, router, router_stop = start_router(shm)
+    """The measurement; the publisher runs beside the router, actor ``i`` on
+    ``placement.actor(i)``."""
+    endpoint, router, router_stop = start_router(shm, placement=placement)
     results = SPAWN.Queue()
     go, stop = SPAWN.Event(), SPAWN.Event()
     actor_ready = [SPAWN.Event() for _ in range(actors)]
     pub_ready = SPAWN.Event()
-    publisher = SPAWN.Process(
-        target=publisher_main,
-        args=(
-            port,
+    publisher = process(
+        publisher_main,
+        (
+            endpoint,
             shm,
             actors,
             publishes,
@@ -198,13 +211,15 @@ def run(
             go,
             results,
         ),  # fmt: skip
-        name="bench-weights-publisher",
+        "bench-weights-publisher",
+        placement.head_ns,
     )
     actor_procs = [
-        SPAWN.Process(
-            target=actor_main,
-            args=(i, port, shm, actor_ready[i], stop, results),
-            name=f"bench-weights-actor-{i}",
+        process(
+            actor_main,
+            (i, endpoint, shm, actor_ready[i], stop, results),
+            f"bench-weights-actor-{i}",
+            placement.actor(i),
         )
         for i in range(actors)
     ]
@@ -213,8 +228,8 @@ def run(
     try:
         publisher.start()  # its ack subscriber exists before any actor waits for it
         wait_events([pub_ready], timeout_s, processes)
-        for process in actor_procs:
-            process.start()
+        for actor in actor_procs:
+            actor.start()
         wait_events(actor_ready, timeout_s, processes)
         go.set()
         deadline = time.monotonic() + timeout_s + publishes * (ack_timeout_s + gap_s)

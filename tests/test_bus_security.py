@@ -358,6 +358,33 @@ def test_membership_tokens_reach_the_api_only_under_the_holders_role(router: Rou
                 handle.close()
 
 
+def test_an_actor_watches_its_peers_on_a_job_and_nothing_else(router: Router) -> None:
+    """The actors' JobPeers watch: pushed joins of other actors arrive; a learner's token, under
+    a key the actor role may not watch, does not."""
+    with (
+        _client(router, "actor") as watcher,
+        _client(router, "actor") as peer,
+        _client(router, "learner") as learner,
+    ):
+        seen = _Received()
+        watches = [
+            watcher.watch_alive(keys.job_member(JOB, "actor", "*"),
+                                lambda key, alive: seen(key, key.encode())),
+            watcher.watch_alive(keys.job_member(JOB, "learner", "*"),
+                                lambda key, alive: seen(key, key.encode())),
+        ]  # fmt: skip
+        tokens = [learner.declare_alive(keys.job_member(JOB, "learner", "learner-1"))]
+        try:
+            time.sleep(GRACE_S)  # the learner's token, if it could reach the watcher, has
+            tokens.append(peer.declare_alive(keys.job_member(JOB, "actor", "actor-2")))
+            assert seen.wait_for(keys.job_member(JOB, "actor", "actor-2").encode())
+            time.sleep(GRACE_S)
+            assert seen.payloads == [keys.job_member(JOB, "actor", "actor-2").encode()]
+        finally:
+            for handle in (*tokens, *watches):
+                handle.close()
+
+
 # --- the shipped file --------------------------------------------------------------------------
 
 

@@ -24,12 +24,8 @@ Needs root (CAP_SYS_ADMIN and CAP_NET_ADMIN) for ``ip netns``; skips with the re
 
 from __future__ import annotations
 
-import json
 import os
-import secrets
 import shutil
-import signal
-import subprocess
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -37,7 +33,8 @@ from typing import Any, TypeVar
 
 import pytest
 
-from services.launcher import BusSecurity, zenrl_command
+from bench.netns_lab import Lab, netns_refusal
+from services.launcher import BusSecurity
 from tests.fakes import tiny_cartpole_experiment
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(300)]
@@ -53,145 +50,6 @@ ACTOR_HOSTS = {"a1": f"{SUBNET}.11", "a2": f"{SUBNET}.12"}
 ACTORS_PER_HOST = 2
 BUDGET_STEPS = 40_000  # long enough that the host goes mid-job, at a fifth of it
 T = TypeVar("T")
-
-
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30, check=check)
-
-
-def _netns_refusal() -> str | None:
-    """Why this test cannot build namespaces here, or None if it can."""
-    if shutil.which("ip") is None:
-        return "iproute2's `ip` is not installed"
-    if shutil.which("curl") is None:
-        return "curl queries the API from inside the head namespace and is not installed"
-    probe = f"zrl-probe-{secrets.token_hex(3)}"
-    added = _ip("netns", "add", probe, check=False)
-    if added.returncode != 0:
-        why = added.stderr.strip()
-        return f"`ip netns add` is not permitted (needs root / CAP_SYS_ADMIN): {why}"
-    try:
-        bridge = _ip("-n", probe, "link", "add", "br0", "type", "bridge", check=False)
-        if bridge.returncode != 0:
-            return f"cannot create a bridge in a namespace: {bridge.stderr.strip()}"
-    finally:
-        _ip("netns", "del", probe, check=False)
-    return None
-
-
-class Lab:
-    """The namespaces, the links between them and the processes in them; ``close`` undoes all."""
-
-    def __init__(self, workdir: Path) -> None:
-        self.prefix = f"zrl-{secrets.token_hex(3)}"
-        self.switch = f"{self.prefix}-sw"
-        self.workdir = workdir
-        self.namespaces: list[str] = []
-        self.processes: dict[str, tuple[str, subprocess.Popen[bytes]]] = {}  # name -> (ns, proc)
-
-    def ns(self, host: str) -> str:
-        return f"{self.prefix}-{host}"
-
-    def build(self, hosts: dict[str, str]) -> None:
-        self._add_namespace(self.switch)
-        _ip("-n", self.switch, "link", "add", "br0", "type", "bridge")
-        _ip("-n", self.switch, "link", "set", "br0", "up")
-        for host, address in hosts.items():
-            ns = self.ns(host)
-            self._add_namespace(ns)
-            # The host's end is its eth0; the switch's end is a bridge port named after the host.
-            _ip("-n", self.switch, "link", "add", f"p-{host}", "type", "veth",
-                "peer", "name", "eth0", "netns", ns)  # fmt: skip
-            _ip("-n", self.switch, "link", "set", f"p-{host}", "master", "br0", "up")
-            _ip("-n", ns, "addr", "add", f"{address}/24", "dev", "eth0")
-            _ip("-n", ns, "link", "set", "eth0", "up")
-
-    def _add_namespace(self, ns: str) -> None:
-        _ip("netns", "add", ns)
-        self.namespaces.append(ns)
-        _ip("-n", ns, "link", "set", "lo", "up")
-
-    def spawn(self, host: str, name: str, service: str, env: dict[str, str], *args: str) -> None:
-        log_dir = self.workdir / "logs"
-        log_dir.mkdir(parents=True, exist_ok=True)
-        with open(log_dir / f"{name}.log", "ab") as log:
-            # `ip netns exec` execs the command, so the Popen's pid is the zenrl process itself.
-            process = subprocess.Popen(
-                ["ip", "netns", "exec", self.ns(host), *zenrl_command(service), *args],
-                env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                start_new_session=True,
-            )  # fmt: skip
-        self.processes[name] = (self.ns(host), process)
-
-    def unplug(self, host: str) -> None:
-        """Pull the host's cable: deleting the switch's end of the veth pair deletes both ends."""
-        _ip("-n", self.switch, "link", "del", f"p-{host}")
-
-    def remove(self, host: str) -> None:
-        """Kill every process in the host's namespace, then delete the namespace."""
-        ns = self.ns(host)
-        self._kill(ns, signal.SIGKILL, 0)
-        _ip("netns", "del", ns)
-        self.namespaces.remove(ns)
-        self.processes = {k: (where, p) for k, (where, p) in self.processes.items() if where != ns}
-
-    def exited(self) -> list[str]:
-        """Processes that ended by themselves (every service here should run until stopped)."""
-        return [name for name, (_, process) in self.processes.items() if process.poll() is not None]
-
-    def _kill(self, ns: str, sig: int, grace_s: float) -> None:
-        mine = [p for where, p in self.processes.values() if where == ns]
-        # Anything else in a namespace this test made was started by this test's processes.
-        pids = {int(pid) for pid in _ip("netns", "pids", ns, check=False).stdout.split()}
-        pids |= {p.pid for p in mine if p.poll() is None}
-        for pid in pids:
-            try:
-                os.kill(pid, sig)
-            except ProcessLookupError:
-                pass
-        deadline = time.monotonic() + grace_s
-        for process in mine:
-            try:
-                process.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(timeout=10)
-
-    def close(self) -> None:
-        # Actor hosts first, the head's services last, then the namespaces (and with them the
-        # veths and the bridge).
-        for ns in reversed(self.namespaces):
-            self._kill(ns, signal.SIGTERM, 10.0)
-        for ns in reversed(self.namespaces):
-            self._kill(ns, signal.SIGKILL, 0)
-            _ip("netns", "del", ns, check=False)
-        self.namespaces.clear()
-
-    def curl(self, host: str, method: str, url: str, body: Any = None) -> tuple[int, Any]:
-        """(HTTP status, decoded JSON or None) of a request made inside ``host``'s namespace."""
-        command = ["ip", "netns", "exec", self.ns(host), "curl", "-sS", "--max-time", "5",
-                   "-X", method, "-H", f"Authorization: Bearer {API_TOKEN}",
-                   "-w", "\n%{http_code}", url]  # fmt: skip
-        if body is not None:
-            command += ["-H", "Content-Type: application/json", "--data-binary", "@-"]
-        result = subprocess.run(
-            command, input=None if body is None else json.dumps(body), capture_output=True,
-            text=True, timeout=15,
-        )  # fmt: skip
-        text, _, code = result.stdout.rpartition("\n")
-        if result.returncode != 0 or not code.isdigit():
-            return 0, None  # not listening yet, or timed out
-        try:
-            return int(code), json.loads(text) if text else None
-        except json.JSONDecodeError:
-            return int(code), None
-
-    def log_tails(self, lines: int = 15) -> str:
-        tails = []
-        for log in sorted((self.workdir / "logs").glob("*.log")):
-            tail = log.read_text(errors="replace").splitlines()[-lines:]
-            tails.append(f"--- {log.name}\n" + "\n".join(tail))
-        return "\n".join(tails)
 
 
 def _environment(
@@ -231,7 +89,7 @@ def _hosts(actor_ids: list[str]) -> dict[str, int]:
 
 @pytest.fixture
 def lab(tmp_path: Path) -> Iterator[Lab]:
-    reason = _netns_refusal()
+    reason = netns_refusal()
     if reason:
         pytest.skip(reason)
     lab = Lab(tmp_path)
@@ -276,7 +134,7 @@ def test_job_survives_losing_an_actor_host(lab: Lab, bus: str) -> None:
             lab.spawn(host, f"{host}-actor-{i}", "sim_actor", env)
 
     def api(method: str, path: str, body: Any = None) -> tuple[int, Any]:
-        return lab.curl("head", method, f"{API_URL}{path}", body)
+        return lab.curl("head", method, f"{API_URL}{path}", body, API_TOKEN)
 
     def job() -> dict[str, Any]:
         code, value = api("GET", f"/jobs/{job_id}")

@@ -137,13 +137,15 @@ class SimActor:
             keys.transitions(job_id, self.options.actor_id), qos.EXPERIENCE
         )
         episodes = self.bus.publisher(keys.episodes(job_id, self.options.actor_id), qos.REPORTS)
+        peers = JobPeers(self.bus, job_id)
         resume = self._resume.setdefault(job_id, _Resume())
         try:
             log.info("actor %s joins job %s", self.options.actor_id, job_id)
             follower.require(self.options.weights_timeout_s)
             if not transitions.wait_for_subscribers(self.options.subscriber_wait_s):
                 raise BusTimeout(f"no learner subscribed to job {job_id}")
-            run = _JobRun(self, experiment, job_id, events, follower, transitions, episodes, resume)
+            run = _JobRun(self, experiment, job_id, events, follower, peers, transitions, episodes,
+                          resume)  # fmt: skip
             before = self.timing.copy()
             try:
                 return run.loop(stop)
@@ -151,12 +153,45 @@ class SimActor:
                 log.info("actor %s on job %s, time spent: %s", self.options.actor_id, job_id,
                          self.timing.since(before).summary())  # fmt: skip
         finally:
-            for handle in (transitions, episodes, member, follower, events):
+            for handle in (transitions, episodes, peers, member, follower, events):
                 handle.close()
 
 
 def job_member_key(job_id: str, actor_id: str) -> str:
     return keys.job_member(job_id, "actor", actor_id)
+
+
+class JobPeers:
+    """The actors serving a job, kept current by a liveliness watch: the bus pushes every join
+    and leave, so an on-policy quota (set at every new version) costs no round trip to the
+    router. A snapshot at the start covers buses that do not replay the tokens already there;
+    it never overrides what the watch has reported on."""
+
+    def __init__(self, bus: Bus, job_id: str) -> None:
+        self._lock = threading.Lock()
+        self._alive: set[str] = set()
+        self._reported: set[str] = set()  # keys the watch has reported on
+        key = keys.job_member(job_id, "actor", "*")
+        self._handle = bus.watch_alive(key, self._on_change)
+        for member in bus.alive(key, 0.5):
+            with self._lock:
+                if member not in self._reported:
+                    self._alive.add(member)
+
+    def _on_change(self, member: str, alive: bool) -> None:  # on a transport thread
+        with self._lock:
+            self._reported.add(member)
+            if alive:
+                self._alive.add(member)
+            else:
+                self._alive.discard(member)
+
+    def count(self) -> int:
+        with self._lock:
+            return len(self._alive)
+
+    def close(self) -> None:
+        self._handle.close()
 
 
 class _JobRun:
@@ -169,11 +204,13 @@ class _JobRun:
         job_id: str,
         events: JobEvents,
         follower: WeightsFollower,
+        peers: JobPeers,
         transitions: Publisher,
         episodes: Publisher,
         resume: _Resume,
     ) -> None:
         self.actor, self.job_id, self.events, self.follower = actor, job_id, events, follower
+        self.peers = peers
         self.transitions, self.episodes = transitions, episodes
         self.limits = experiment.actors
         self.task = get_task(experiment.task)
@@ -224,8 +261,7 @@ class _JobRun:
         for key, in_episodes in (("rows_per_version", False), ("episodes_per_version", True)):
             amount = weights.meta.get(key)
             if isinstance(amount, int) and amount > 0:
-                peers = self.actor.bus.alive(keys.job_member(self.job_id, "actor", "*"), 0.5)
-                self.quota = math.ceil(amount / max(1, len(peers)))
+                self.quota = math.ceil(amount / max(1, self.peers.count()))
                 self.quota_in_episodes = in_episodes
 
     def _quota_reached(self) -> bool:
