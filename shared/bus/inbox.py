@@ -50,6 +50,10 @@ class Inbox:
 
     def drain(self, limit: int | None = None) -> list[tuple[str, bytes]]:
         """Everything queued now (up to ``limit`` items), without waiting."""
+        if not self._items:
+            # Actors drain two inboxes every env step, nearly always empty: skip the lock. A put
+            # racing this read is drained by the next call.
+            return []
         with self._cond:
             count = len(self._items) if limit is None else min(limit, len(self._items))
             return [self._items.popleft() for _ in range(count)]
