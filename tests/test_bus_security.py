@@ -24,8 +24,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from services.common.acl import actor_username
 from services.common.settings import Settings
-from services.common.zenoh_bus import ZenohBus, open_bus
+from services.common.zenoh_bus import ZenohBus, open_bus, zenoh_config
 from shared.bus import keys, qos
 from shared.bus.interface import BusTimeout
 from shared.bus.messages import Control, JobSpec, encode_message
@@ -383,6 +384,108 @@ def test_an_actor_watches_its_peers_on_a_job_and_nothing_else(router: Router) ->
         finally:
             for handle in (*tokens, *watches):
                 handle.close()
+
+
+# --- one identity per actor host (ZENRL_ACL_ACTOR_HOSTS) ---------------------------------------
+
+HOSTS = ("a1", "a2")
+HOST_PASSWORDS = {**PASSWORDS, **{actor_username(h): f"{h}-test-password" for h in HOSTS}}
+
+
+@pytest.fixture(scope="module")
+def host_router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Router]:
+    """The ACL router with a username per actor host (plain TCP: the TLS path is the same)."""
+    dictionary = tmp_path_factory.mktemp("acl-hosts") / "users.txt"
+    dictionary.write_text("".join(f"{u}:{p}\n" for u, p in HOST_PASSWORDS.items()))
+    spec = Router(_free_port(), "tcp")
+    settings = Settings(
+        mode="router", listen=(spec.endpoint(),), shm=False, zenoh_config=str(ACL_CONFIG),
+        auth_dictionary=str(dictionary), acl_actor_hosts=HOSTS,
+    )  # fmt: skip
+    bus = ZenohBus(settings)
+    try:
+        yield spec
+    finally:
+        bus.close()
+
+
+@contextmanager
+def _host_client(router: Router, user: str) -> Iterator[ZenohBus]:
+    bus = ZenohBus(_client_settings(router, user, HOST_PASSWORDS[user]))
+    try:
+        yield bus
+    finally:
+        bus.close()
+
+
+@pytest.mark.parametrize("kind", ["transitions", "rollouts", "episodes"])
+def test_an_actor_host_publishes_only_under_its_own_actor_ids(host_router: Router, kind: str):
+    key = {"transitions": keys.transitions, "rollouts": keys.rollouts, "episodes": keys.episodes}[
+        kind
+    ](JOB, "actor-a2-0001")
+    with (
+        _host_client(host_router, "actor-a1") as a1,
+        _host_client(host_router, "actor-a2") as a2,
+        _host_client(host_router, "api" if kind == "episodes" else "learner") as subscriber,
+    ):
+        arrived = _only_genuine_arrives(
+            subscriber,
+            key.rsplit("/", 1)[0] + "/*",
+            lambda payload: _put(a1, key, payload, qos.EXPERIENCE),  # a1 posing as a2's actor
+            lambda payload: _put(a2, key, payload, qos.EXPERIENCE),
+        )
+        assert arrived == [b"genuine"]
+
+
+def test_an_actor_host_holds_membership_only_under_its_own_ids(host_router: Router) -> None:
+    with (
+        _host_client(host_router, "api") as api,
+        _host_client(host_router, "actor-a1") as a1,
+    ):
+        own = a1.declare_alive(keys.job_member(JOB, "actor", "actor-a1-0001"))
+        impostor = a1.declare_alive(keys.job_member(JOB, "actor", "actor-a2-0001"))
+        try:
+            deadline = time.monotonic() + WAIT_S
+            members: list[str] = []
+            while time.monotonic() < deadline and not members:
+                members = api.alive(keys.job_member(JOB), 0.5)
+            time.sleep(GRACE_S)
+            assert api.alive(keys.job_member(JOB), 0.5) == [
+                keys.job_member(JOB, "actor", "actor-a1-0001")
+            ]
+        finally:
+            for handle in (own, impostor):
+                handle.close()
+
+
+def test_with_host_identities_the_shared_actor_username_publishes_nothing(
+    host_router: Router,
+) -> None:
+    key = keys.transitions(JOB, "actor-a1-0001")
+    with (
+        _host_client(host_router, "actor") as shared,
+        _host_client(host_router, "actor-a1") as a1,
+        _host_client(host_router, "learner") as learner,
+    ):
+        arrived = _only_genuine_arrives(
+            learner,
+            keys.transitions(JOB),
+            lambda payload: _put(shared, key, payload, qos.EXPERIENCE),
+            lambda payload: _put(a1, key, payload, qos.EXPERIENCE),
+        )
+        assert arrived == [b"genuine"]
+
+
+def test_host_identities_need_an_access_controlled_router() -> None:
+    with pytest.raises(ValueError, match="access_control enabled"):
+        zenoh_config(Settings(mode="router", zenoh_config=str(ZENOH_DIR / "router.json5"),
+                              acl_actor_hosts=("a1",)))  # fmt: skip
+    with pytest.raises(ValueError, match="access_control enabled"):
+        zenoh_config(Settings(mode="client", zenoh_config=str(ACL_CONFIG), acl_actor_hosts=("a1",)))
+    with pytest.raises(ValueError, match="actor host 'a-1'"):
+        zenoh_config(
+            Settings(mode="router", zenoh_config=str(ACL_CONFIG), acl_actor_hosts=("a-1",))
+        )
 
 
 # --- the shipped file --------------------------------------------------------------------------

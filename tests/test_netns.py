@@ -9,10 +9,11 @@ off); each actor host runs two ``zenrl actor`` processes dialling the same addre
 with ``ip netns exec <head> curl``, so no traffic leaves the test's namespaces.
 
 The test runs twice: on the open bus compose starts by default, and on the locked-down bus of
-docs/scale-out.md (router-acl.json5, a password per role, mutual TLS with a router certificate
-naming 10.213.7.1), so authentication and access control are proven across hosts, not only on
-loopback. Actors get no ``--id``: as under compose, ``ZENRL_HOST_LABEL`` names their machine in
-the ids they make up, which is how the API tells the hosts apart.
+docs/scale-out.md (router-acl.json5, a password per role and per actor host, mutual TLS with a
+router certificate naming 10.213.7.1), so authentication and access control are proven across
+hosts, not only on loopback. Actors get no ``--id``: as under compose, ``ZENRL_HOST_LABEL``
+names their machine in the ids they make up, which is how the API tells the hosts apart (and,
+on the locked-down bus, which ids each host's username may use).
 
 Mid-job one actor host is removed the way a machine dies: its cable is pulled first (the veth
 deleted, so no FIN or RST reaches the head and only the 2 s zenoh lease can tell), then its
@@ -73,7 +74,7 @@ def _environment(
     else:
         env.update(ZENRL_MODE="client", ZENRL_CONNECT=router)
     if security is not None:
-        env.update(security.environment(service))
+        env.update(security.environment(service, zenrl.get("host_label", "")))
     env.update({f"ZENRL_{k.upper()}": v for k, v in zenrl.items()})
     return env
 
@@ -118,7 +119,9 @@ def test_job_survives_losing_an_actor_host(lab: Lab, bus: str) -> None:
     if bus == "locked-down":
         if shutil.which("openssl") is None:
             pytest.skip("openssl makes the test certificates")
-        security = BusSecurity.generate(lab.workdir / "secrets", router_names=[f"IP:{HEAD_IP}"])
+        security = BusSecurity.generate(
+            lab.workdir / "secrets", router_names=[f"IP:{HEAD_IP}"], actor_hosts=tuple(ACTOR_HOSTS)
+        )
     head = lab.workdir / "head"
     for service in ("router", "api", "learner", "evaluator"):
         env = _environment(head, service, security, api_host="127.0.0.1", api_port="8642",

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-_LIST_FIELDS = {"connect", "listen"}
+_LIST_FIELDS = {"connect", "listen", "acl_actor_hosts"}
 _BOOL_FIELDS = {"shm", "multicast_scouting"}
 _INT_FIELDS = {"lease_ms", "api_port", "torch_threads"}
 
@@ -33,6 +33,9 @@ class Settings:
     user: str = ""  # zenoh usrpwd authentication
     password: str = ""
     auth_dictionary: str = ""  # router side: file of user:password lines
+    # Router side, with an access-control config: one username per actor host (actor-<host>),
+    # each allowed only actor ids that start with actor-<host>- (services/common/acl.py).
+    acl_actor_hosts: tuple[str, ...] = ()
     var_dir: str = "var"  # checkpoints, the SQLite store
     db_path: str = ""  # default: <var_dir>/zenrl.db
     api_host: str = "127.0.0.1"

@@ -16,6 +16,7 @@ from typing import Any
 
 import zenoh
 
+from services.common.acl import per_host_actor_rules
 from services.common.settings import Settings
 from shared.bus.inbox import Inbox
 from shared.bus.interface import AliveCallback, BusTimeout, QueryHandler, SampleCallback
@@ -61,6 +62,14 @@ def zenoh_config(settings: Settings) -> zenoh.Config:
         put("transport/link/tls/connect_certificate", settings.tls_cert)
         put("transport/link/tls/connect_private_key", settings.tls_key)
         put("transport/link/tls/enable_mtls", True)
+    if settings.acl_actor_hosts:
+        acl = json.loads(config.get_json("access_control"))
+        if settings.mode != "router" or not acl.get("enabled"):
+            raise ValueError(
+                "ZENRL_ACL_ACTOR_HOSTS is for a router whose config has access_control enabled "
+                "(deploy/zenoh/router-acl.json5)"
+            )
+        put("access_control", per_host_actor_rules(acl, settings.acl_actor_hosts))
     if settings.user or settings.auth_dictionary:
         usrpwd: dict[str, str] = {}
         if settings.user:
