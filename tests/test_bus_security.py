@@ -171,6 +171,18 @@ def _only_genuine_arrives(
         handle.close()
 
 
+def _transitions_arriving(
+    learner: ZenohBus, key: str, forger: ZenohBus, actor: ZenohBus
+) -> list[bytes]:
+    """What the learner gets of a forged and then a genuine transitions put on ``key``."""
+    return _only_genuine_arrives(
+        learner,
+        keys.transitions(JOB),
+        lambda payload: _put(forger, key, payload, qos.EXPERIENCE),
+        lambda payload: _put(actor, key, payload, qos.EXPERIENCE),
+    )
+
+
 def _query_all(bus: ZenohBus, key: str, expected: bytes) -> list[bytes]:
     """Replies from every queryable on ``key``, retried until ``expected`` is among them (the
     queryables' declarations take a moment to reach the router). Unconsolidated and to all
@@ -280,13 +292,7 @@ def test_only_the_actor_identity_publishes_transitions(router: Router) -> None:
         _client(router, "actor") as actor,
         _client(router, "evaluator") as evaluator,
     ):
-        arrived = _only_genuine_arrives(
-            learner,
-            keys.transitions(JOB),
-            lambda payload: _put(evaluator, key, payload, qos.EXPERIENCE),
-            lambda payload: _put(actor, key, payload, qos.EXPERIENCE),
-        )
-        assert arrived == [b"genuine"]
+        assert _transitions_arriving(learner, key, evaluator, actor) == [b"genuine"]
 
 
 # --- job control and job specs -----------------------------------------------------------------
@@ -467,13 +473,7 @@ def test_with_host_identities_the_shared_actor_username_publishes_nothing(
         _host_client(host_router, "actor-a1") as a1,
         _host_client(host_router, "learner") as learner,
     ):
-        arrived = _only_genuine_arrives(
-            learner,
-            keys.transitions(JOB),
-            lambda payload: _put(shared, key, payload, qos.EXPERIENCE),
-            lambda payload: _put(a1, key, payload, qos.EXPERIENCE),
-        )
-        assert arrived == [b"genuine"]
+        assert _transitions_arriving(learner, key, shared, a1) == [b"genuine"]
 
 
 def test_host_identities_need_an_access_controlled_router() -> None:
