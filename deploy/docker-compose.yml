@@ -63,6 +63,9 @@ services:
       ZENRL_LEASE_MS: "2000"
       ZENRL_SHM: "false"
       ZENRL_ZENOH_CONFIG: /etc/zenrl/zenoh/router.json5
+      # With router-acl.json5 (an override file, docs/scale-out.md): one username per actor
+      # machine, e.g. ZENRL_ACL_ACTOR_HOSTS=a1,a2. Empty: the shared `actor` username.
+      ZENRL_ACL_ACTOR_HOSTS: ${ZENRL_ACL_ACTOR_HOSTS:-}
     volumes:
       - ./zenoh/router.json5:/etc/zenrl/zenoh/router.json5:ro
     ports:
