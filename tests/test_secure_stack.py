@@ -9,6 +9,7 @@ evaluations, episode summaries, and the liveliness watches behind the API's memb
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import time
 
@@ -21,7 +22,7 @@ from services.common.zenoh_bus import open_bus
 from services.launcher import BusSecurity, Stack
 from shared.bus import keys, qos
 from shared.bus.interface import BusTimeout
-from shared.bus.messages import Control, encode_message
+from shared.bus.messages import Control, Weights, decode_message, encode_message
 from tests.fakes import tiny_cartpole_experiment
 
 pytestmark = pytest.mark.e2e
@@ -57,7 +58,7 @@ def test_a_job_runs_to_its_final_match_on_the_locked_down_bus(secure_stack):
         job = client.submit(experiment)
         running = _wait(client, job["id"], lambda j: len(j["actors_alive"]) == 2)
         assert running["learners_alive"], running  # the API's liveliness watch sees the learner
-        _forge_a_stop(secure_stack, job["id"])
+        _forge_as_an_actor(secure_stack, job["id"])
         done = client.wait(job["id"], timeout=300)
     finally:
         client.close()
@@ -69,21 +70,32 @@ def test_a_job_runs_to_its_final_match_on_the_locked_down_bus(secure_stack):
     final = {e["policy"] for e in curve["evaluations"] if e["phase"] == "final"}
     assert final == {"learned", "pole_angle", "random"}
     assert curve["episodes"], "the actors' episode summaries reach the API"
+    # The forged weights never reached an actor: every episode was played by a learner version.
+    assert max(e["policy_version"] for e in curve["episodes"]) <= done["weights_version"]
 
 
-def _forge_a_stop(stack: Stack, job_id: str) -> None:
-    """What a stolen actor credential could try mid-job: stop it. The router drops the put, so
-    the job still ends ``done``, not ``stopped``. And without credentials there is no session."""
+def _forge_as_an_actor(stack: Stack, job_id: str) -> None:
+    """What a stolen actor credential could try mid-job: push weights of its own (the learner's
+    latest, renumbered far ahead, which every actor would take) and stop the job. The router
+    drops both puts, so no episode is played with a version the learner never made and the job
+    ends ``done``, not ``stopped``. And without credentials there is no session at all."""
     actor = load_settings(stack.environment("sim_actor"))
     with pytest.raises(BusTimeout):
         open_bus(actor.with_overrides(user="", password=""), wait_s=0.0).close()
     bus = open_bus(actor, wait_s=5.0)
     try:
-        publisher = bus.publisher(keys.control(job_id), qos.CONTROL)
-        publisher.wait_for_subscribers(1.0)  # a denied publisher never sees one; it sends anyway
-        publisher.put(encode_message(Control(job_id=job_id, command="stop", reason="forged")))
-        time.sleep(0.2)
-        publisher.close()
+        [(_, latest)] = bus.query(keys.weights_latest(job_id), 5.0)  # actors may ask for it
+        real = decode_message(latest, expected=Weights)
+        forged = dataclasses.replace(real, learner_id="forger", version=10**6, sha256="")
+        for key, payload, quality in (
+            (keys.weights(job_id), encode_message(forged), qos.WEIGHTS),
+            (keys.control(job_id), encode_message(Control(job_id, "stop", "forged")), qos.CONTROL),
+        ):
+            publisher = bus.publisher(key, quality)
+            publisher.wait_for_subscribers(1.0)  # a denied publisher never sees one; it sends
+            publisher.put(payload)
+            time.sleep(0.2)
+            publisher.close()
     finally:
         bus.close()
 
