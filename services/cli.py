@@ -266,7 +266,12 @@ def _evaluate_rows(
         contenders = {name: resolve_policy(task, name) for name in policies}
     except (KeyError, PolicyNotFound) as exc:
         raise SystemExit(f"zenrl: {exc.args[0]}") from None
-    return match(task, contenders, episodes, seed, _parse_set(task_args))
+    env_args = _parse_set(task_args)
+    try:  # a wrong --task-arg fails here, named, and not as a traceback from inside the env
+        task.make_env(**env_args).close()
+    except (TypeError, ValueError) as exc:
+        raise SystemExit(f"zenrl: --task-arg {env_args}: {exc}") from None
+    return match(task, contenders, episodes, seed, env_args)
 
 
 def cmd_eval(args: argparse.Namespace, settings: Settings) -> int:

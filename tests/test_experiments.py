@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from services.cli import main as cli_main
 from services.learner.registry import algorithm_config
 from shared.experiment import load_experiment
 from shared.tasks import get_task
@@ -40,3 +41,14 @@ def test_sweep_file_expands_to_valid_experiments(name):
     assert runs
     for run in runs[:3]:
         parse_experiment(run.experiment)
+
+
+@pytest.mark.parametrize(
+    ("task_arg", "named"),
+    [("nope=1", "unexpected keyword argument 'nope'"), ("world=1.5", "float")],
+)
+def test_zenrl_eval_names_a_bad_task_argument(task_arg: str, named: str) -> None:
+    with pytest.raises(SystemExit) as raised:
+        cli_main(["eval", "--task", "active_sensing", "--policy", "pointing", "--episodes", "1",
+                  "--task-arg", task_arg])  # fmt: skip
+    assert str(raised.value).startswith("zenrl: --task-arg") and named in str(raised.value)
