@@ -62,7 +62,8 @@ def test_an_adp_job_runs_on_the_bus(tmp_path):
         },  # fmt: skip
         "checkpoint": {"every_updates": 40},
     }
-    statuses, evaluations = run_job(tmp_path, experiment)
+    # 60 decisions of pybullet foraging and a final match take 60-95 s alone, more under load.
+    statuses, evaluations = run_job(tmp_path, experiment, learner_timeout_s=400.0)
     assert statuses[-1].state == "done", statuses[-1].message
     final = [e for e in evaluations if e.phase == "final"]
     assert final and [r.policy for r in final[0].rows] == ["learned", "handcrafted"]

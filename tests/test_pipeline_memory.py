@@ -20,7 +20,12 @@ from tests.fakes import FakeJobSource, tiny_cartpole_experiment
 from tests.test_messages import transition_batch
 
 
-def run_job(tmp_path, experiment, job_id="job-1", inject=None, sync_wait_s=0.5, services_out=None):
+def run_job(
+    tmp_path, experiment, job_id="job-1", inject=None, sync_wait_s=0.5, services_out=None,
+    learner_timeout_s=120.0,
+):  # fmt: skip
+    """Run one job on an in-memory bus to its end; ``learner_timeout_s`` bounds the learner's
+    run (heavy envs on a loaded 2-core machine need more than the default)."""
     bus = InMemoryBus()
     source = FakeJobSource(bus)
     statuses: list[LearnerStatus] = []
@@ -48,7 +53,7 @@ def run_job(tmp_path, experiment, job_id="job-1", inject=None, sync_wait_s=0.5, 
         thread.start()
     if inject is not None:
         inject(bus, statuses)
-    threads[0].join(timeout=120)
+    threads[0].join(timeout=learner_timeout_s)
     threads[1].join(timeout=60)
     stop.set()
     for thread in threads:
