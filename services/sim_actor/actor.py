@@ -31,6 +31,7 @@ import numpy as np
 from services.common.jobs import DropCounter, JobEvents, fetch_active_jobs, serve_jobs
 from services.common.weights import WeightsFollower
 from services.sim_actor.pool import (
+    JobPeers,
     JobStates,
     actor_members,
     neediest_job,
@@ -159,39 +160,6 @@ class SimActor:
 
 def job_member_key(job_id: str, actor_id: str) -> str:
     return keys.job_member(job_id, "actor", actor_id)
-
-
-class JobPeers:
-    """The actors serving a job, kept current by a liveliness watch: the bus pushes every join
-    and leave, so an on-policy quota (set at every new version) costs no round trip to the
-    router. A snapshot at the start covers buses that do not replay the tokens already there;
-    it never overrides what the watch has reported on."""
-
-    def __init__(self, bus: Bus, job_id: str) -> None:
-        self._lock = threading.Lock()
-        self._alive: set[str] = set()
-        self._reported: set[str] = set()  # keys the watch has reported on
-        key = keys.job_member(job_id, "actor", "*")
-        self._handle = bus.watch_alive(key, self._on_change)
-        for member in bus.alive(key, 0.5):
-            with self._lock:
-                if member not in self._reported:
-                    self._alive.add(member)
-
-    def _on_change(self, member: str, alive: bool) -> None:  # on a transport thread
-        with self._lock:
-            self._reported.add(member)
-            if alive:
-                self._alive.add(member)
-            else:
-                self._alive.discard(member)
-
-    def count(self) -> int:
-        with self._lock:
-            return len(self._alive)
-
-    def close(self) -> None:
-        self._handle.close()
 
 
 class _JobRun:

@@ -15,11 +15,13 @@ counts them all. The rule, applied by each actor on its own (there is no coordin
 The pool only counts jobs a learner works on (:class:`JobStates`): a queued job with no learner
 yet would hold actors idle until their weights wait runs out, and a job whose learner reported
 the end (``done``, ``failed``, ``stopped``) stays active at the API until its final match.
+An actor serving a job counts the job's actors with :class:`JobPeers`, a liveliness watch.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Iterable, Sequence
 
@@ -112,6 +114,39 @@ class JobStates:
             self._state[status.job_id] = (status.state, now)
         state, heard = self._state.get(job_id, ("", -math.inf))
         return state not in ENDED_STATES and now - heard <= self.fresh_s
+
+    def close(self) -> None:
+        self._handle.close()
+
+
+class JobPeers:
+    """The actors serving a job, kept current by a liveliness watch: the bus pushes every join
+    and leave, so an on-policy quota (set at every new version) costs no round trip to the
+    router. A snapshot at the start covers buses that do not replay the tokens already there;
+    it never overrides what the watch has reported on."""
+
+    def __init__(self, bus: Bus, job_id: str) -> None:
+        self._lock = threading.Lock()
+        self._alive: set[str] = set()
+        self._reported: set[str] = set()  # keys the watch has reported on
+        key = keys.job_member(job_id, "actor", "*")
+        self._handle = bus.watch_alive(key, self._on_change)
+        for member in bus.alive(key, 0.5):
+            with self._lock:
+                if member not in self._reported:
+                    self._alive.add(member)
+
+    def _on_change(self, member: str, alive: bool) -> None:  # on a transport thread
+        with self._lock:
+            self._reported.add(member)
+            if alive:
+                self._alive.add(member)
+            else:
+                self._alive.discard(member)
+
+    def count(self) -> int:
+        with self._lock:
+            return len(self._alive)
 
     def close(self) -> None:
         self._handle.close()
