@@ -42,6 +42,7 @@ from bench._common import (
     start_router,
     wait_events,
 )
+from shared.bus import keys
 
 ROOT = Path(__file__).resolve().parents[1]
 JOB_ID = "bench-ingest"
@@ -416,9 +417,10 @@ def ingest_cpu_cost(rows: int = 1000, messages: int = 2000) -> dict[str, float]:
         learner = make_job_learner(None, checkpoint_root)
         arrays = make_batch_arrays(rows, seed=0)
         payloads = [encoded_batch("actor-0", "run0", seq, arrays) for seq in range(messages)]
+        key = keys.transitions(JOB_ID, "actor-0")
         started = time.perf_counter()
         for payload in payloads:
-            learner._ingest("k", payload)
+            learner._ingest(key, payload)
         seconds = time.perf_counter() - started
         assert learner.algorithm.rows == rows * messages, "the learner refused bench batches"
         encode_started = time.perf_counter()

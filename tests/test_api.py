@@ -312,12 +312,15 @@ def test_bad_messages_are_counted_and_do_not_break_later_ones(api: Api) -> None:
     api.publish(key, episode(job_id, 2))
     other = api.submit()["id"]
     api.publish(key, episode(other, 3))  # a message for another job on this job's key
+    api.publish(keys.episodes(job_id, "a2"), episode(job_id, 4))  # a1's summary on a2's key
     learner_dropped = {"stale": 4, "garbage": 1}
     api.publish(keys.status(job_id), status(job_id, "running", 0, dropped=learner_dropped))
 
     job = api.job(job_id)
     assert job["state"] == "running"
-    assert job["dropped"] == {"garbage": 2, "version": 1, "nonfinite": 1, "foreign": 1, "stale": 4}
+    assert job["dropped"] == {
+        "garbage": 2, "version": 1, "nonfinite": 1, "foreign": 1, "sender": 1, "stale": 4,
+    }  # fmt: skip
     curve = api.client.get(f"/jobs/{job_id}/curve").json()
     assert [p["episode_return"] for p in curve["episodes"]] == [20.0]
     assert api.client.get("/healthz").json()["status"] == "ok"

@@ -87,6 +87,7 @@ def test_bad_messages_are_counted_and_the_job_goes_on(tmp_path):
         pub.put(b"\x00garbage")
         pub.put(encode_message(transition_batch(reward=np.array([0, 1, np.nan, 0, 0], np.float32))))
         pub.put(encode_message(transition_batch(job_id="other-job")))
+        pub.put(encode_message(transition_batch()))  # names actor-1 on the intruder's key
         bad_version = msgpack.packb({"v": 2, "kind": "transitions"})
         pub.put(bad_version)
 
@@ -96,6 +97,7 @@ def test_bad_messages_are_counted_and_the_job_goes_on(tmp_path):
     assert dropped["garbage"] == 1
     assert dropped["nonfinite"] == 1
     assert dropped["foreign"] == 1
+    assert dropped["sender"] == 1
     assert dropped["version"] == 1
     assert any(e.phase == "final" for e in evaluations)
 

@@ -194,7 +194,9 @@ class Bridge:
         if isinstance(message, EpisodeSummary):
             if message.length < 0:
                 raise DecodeError("schema", "episode length is negative")
-            sender = f"episodes/{message.run_id}"
+            if parts[-1] != message.actor_id:  # as the learner checks batches
+                raise DecodeError("sender", f"actor {message.actor_id!r} on {key}")
+            sender = f"episodes/{message.actor_id}/{message.run_id}"
         elif isinstance(message, LearnerStatus):
             sender = f"status/{message.learner_id}"
         else:

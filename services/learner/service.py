@@ -214,14 +214,20 @@ class JobLearner:
         if batch.job_id != self.job_id:
             self.drops.add("foreign")
             return
-        if not self.sequences.observe(batch.run_id, batch.seq):
+        if key.rsplit("/", 1)[-1] != batch.actor_id:
+            # The router vouches for the key (one identity per actor host); the payload must
+            # name the same actor, or one host could feed batches as another's.
+            self.drops.add("sender")
+            return
+        stream = f"{batch.actor_id}/{batch.run_id}"
+        if not self.sequences.observe(stream, batch.seq):
             return  # a duplicate: counted by the sequence tracker
         previous_run = self.run_ids.get(batch.actor_id)
         if previous_run is not None and previous_run != batch.run_id:
             log.info(
                 "actor %s restarted (run %s -> %s)", batch.actor_id, previous_run, batch.run_id
             )
-            self.sequences.forget(previous_run)
+            self.sequences.forget(f"{batch.actor_id}/{previous_run}")
         self.run_ids[batch.actor_id] = batch.run_id
         rows = len(batch)
         self.env_steps += rows

@@ -33,6 +33,7 @@ DROP_REASONS = (
     "overflow",  # a receive queue was full
     "stale",  # on-policy data from an older policy version
     "foreign",  # message for another job
+    "sender",  # actor id in the payload is not the one in the key it came on
 )
 
 
