@@ -365,6 +365,22 @@ def test_membership_tokens_reach_the_api_only_under_the_holders_role(router: Rou
                 handle.close()
 
 
+@pytest.mark.parametrize("role", ["learner", "evaluator"])
+def test_a_worker_sees_whether_a_job_has_one_of_its_kind_already(router: Router, role: str):
+    """The claim check of services/{learner,evaluator}/service.py: one learner and one
+    evaluator per job, so a second one takes another job."""
+    with _client(router, role) as first, _client(router, role) as second:
+        token = first.declare_alive(keys.job_member(JOB, role, f"{role}-1"))
+        try:
+            deadline = time.monotonic() + WAIT_S
+            seen: list[str] = []
+            while time.monotonic() < deadline and not seen:
+                seen = second.alive(keys.job_member(JOB, role, "*"), 0.5)
+            assert seen == [keys.job_member(JOB, role, f"{role}-1")]
+        finally:
+            token.close()
+
+
 def test_an_actor_watches_its_peers_on_a_job_and_nothing_else(router: Router) -> None:
     """The actors' JobPeers watch: pushed joins of other actors arrive; a learner's token, under
     a key the actor role may not watch, does not."""
