@@ -230,8 +230,8 @@ def run(quick: bool = False, repeats: int = 3) -> dict[str, Any]:
             "actor hosts and a head as Linux network namespaces on one bridge (veth pairs), "
             f"{ACTORS_PER_HOST} actor processes per host, against the same processes on "
             "loopback; zenoh shared memory off on both sides; ingest = bench.ingest learner "
-            "path, weights = bench.weights_broadcast (1 MiB), actor time = a real CartPole PPO "
-            "job (LearnerService on the head, SimActor processes on the hosts)"
+            "path, weights = bench.weights_broadcast (1 MiB), actor time = real CartPole and "
+            "emitter PPO jobs (LearnerService on the head, SimActor processes on the hosts)"
         ),
         "repeats": repeats,
         "layouts": layouts,

@@ -104,7 +104,15 @@ def cmd_evaluator(args: argparse.Namespace, settings: Settings) -> int:
 def cmd_actor(args: argparse.Namespace, settings: Settings) -> int:
     from services.sim_actor.actor import ActorOptions, SimActor
 
-    options = ActorOptions(actor_id=args.id or new_instance_id("actor", settings.host_label))
+    actor_id = args.id or new_instance_id("actor", settings.host_label)
+    if settings.user.startswith("actor-") and not actor_id.startswith(f"{settings.user}-"):
+        # A per-host identity may only use ids actor-<host>-*: the router would drop every put
+        # and token of this actor without a word, and it would idle on the job.
+        raise SystemExit(
+            f"zenrl: actor id {actor_id!r} is not one that user {settings.user!r} may use; "
+            f"set ZENRL_HOST_LABEL={settings.user.removeprefix('actor-')} (docs/scale-out.md)"
+        )
+    options = ActorOptions(actor_id=actor_id)
     return _run_service(SimActor(_open_bus(settings), options), args.max_jobs)
 
 
@@ -114,6 +122,8 @@ def cmd_up(args: argparse.Namespace, settings: Settings) -> int:
 
     var_dir = Path(settings.var_dir)
     security = None
+    if args.no_tls and not args.secure:
+        raise SystemExit("zenrl: --no-tls goes with --secure")
     if args.secure:
         # Fresh passwords and certificates per start: nothing long-lived to leak or rotate.
         security = BusSecurity.generate(var_dir / "bus-secrets", tls=not args.no_tls)
@@ -168,13 +178,16 @@ def _raise_system_exit(signum: int, frame: object) -> None:
 @contextlib.contextmanager
 def _stack_client(settings: Settings, actors: int) -> Iterator[Any]:
     """A client of the running stack (``ZENRL_API_URL`` + token), else of an embedded one."""
-    from services.common.api_client import ApiClient
+    from services.common.api_client import ApiClient, ApiError
     from services.launcher import Stack
 
     # SIGTERM (a timeout, a supervisor) must unwind through ``finally`` and stop the embedded
     # stack's processes, which run in their own sessions and would otherwise be left behind.
     signal.signal(signal.SIGTERM, _raise_system_exit)
-    client = ApiClient(settings.base_url, settings.api_token, verify=settings.api_verify)
+    try:
+        client = ApiClient(settings.base_url, settings.api_token, verify=settings.api_verify)
+    except ApiError as exc:
+        raise SystemExit(f"zenrl: {exc} (ZENRL_API_TLS_CA)") from None
     stack = None
     if not (settings.api_token and client.healthy()):
         client.close()

@@ -156,6 +156,9 @@ class Stack:
         self.zenoh_port = self.zenoh_port or free_port()
         self.token = self.token or secrets.token_urlsafe(24)
         self.log_dir = self.var_dir / "logs"
+        if self.security is not None and self.security.actor_hosts:
+            raise ValueError("per-host actor identities are for actors on other machines; "
+                             "the embedded stack's actors share the `actor` identity")  # fmt: skip
 
     @property
     def api_url(self) -> str:
@@ -180,6 +183,7 @@ class Stack:
         )
         for name in ("ZENRL_API_TLS_CERT", "ZENRL_API_TLS_KEY"):
             env.pop(name, None)  # the embedded API serves plain http on loopback (api_url)
+        env.pop("ZENRL_ACL_ACTOR_HOSTS", None)  # a router setting; only BusSecurity sets it
         if service == "router":
             env.update(ZENRL_MODE="router", ZENRL_LISTEN=self.router_endpoint)
             env.pop("ZENRL_CONNECT", None)

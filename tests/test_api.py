@@ -485,8 +485,7 @@ def test_half_an_api_certificate_is_refused() -> None:
 _SERVE_UNTIL_SIGTERM = """
 import os, signal, sys, threading, time
 from services.api.main import ApiServer
-from services.common.api_client import ApiClient
-from services.common.settings import Settings, load_settings
+from services.common.settings import Settings
 from shared.bus.memory import InMemoryBus
 
 server = ApiServer(Settings(api_token="t", var_dir=sys.argv[1], api_port=0), InMemoryBus())

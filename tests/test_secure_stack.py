@@ -57,6 +57,7 @@ def test_a_job_runs_to_its_final_match_on_the_locked_down_bus(secure_stack):
     try:
         job = client.submit(experiment)
         running = _wait(client, job["id"], lambda j: len(j["actors_alive"]) == 2)
+        assert running["state"] == "running", running  # the forgeries below land mid-job
         assert running["learners_alive"], running  # the API's liveliness watch sees the learner
         _forge_as_an_actor(secure_stack, job["id"])
         done = client.wait(job["id"], timeout=300)

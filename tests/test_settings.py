@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import re
+from pathlib import Path
 
 import pytest
+import zenoh
 
+from services.cli import main as cli_main
+from services.common.acl import per_host_actor_rules
 from services.common.jobs import new_instance_id
 from services.common.settings import Settings, load_settings
 from shared.bus import keys
+
+ACL_CONFIG = Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "router-acl.json5"
 
 
 def test_numbers_and_flags_from_the_environment_get_their_types():
@@ -37,6 +45,34 @@ def test_instance_ids_name_their_machine_and_stay_key_segments():
     assert labelled.startswith("actor-gpu-3.lab-") and keys.check_id(labelled)
     assert new_instance_id("actor", "gpu 3.lab") != labelled  # the random suffix
     assert keys.check_id(new_instance_id("evaluator", "h" * 200))  # cut to fit 64 characters
-    assert new_instance_id("learner", "//").startswith("learner-")
+    assert re.fullmatch(r"learner-[0-9a-f]{8}", new_instance_id("learner", "//"))  # no label left
+    assert re.fullmatch(r"actor-x-[0-9a-f]{8}", new_instance_id("actor", "x" + "-" * 39 + "y"))
     assert keys.check_id(new_instance_id("actor"))  # this machine's host name, whatever it is
     assert load_settings({"ZENRL_HOST_LABEL": "a1"}).host_label == "a1"
+
+
+def test_a_per_host_actor_refuses_an_id_its_user_may_not_use(monkeypatch):
+    monkeypatch.setenv("ZENRL_USER", "actor-a1")
+    monkeypatch.setenv("ZENRL_HOST_LABEL", "a2")
+    with pytest.raises(SystemExit, match="ZENRL_HOST_LABEL=a1"):
+        cli_main(["actor"])
+
+
+def test_per_host_rules_confine_each_host_to_its_own_actor_ids():
+    acl = json.loads(zenoh.Config.from_file(str(ACL_CONFIG)).get_json("access_control"))
+    rewritten = per_host_actor_rules(acl, ["a1", "egress"])
+    subjects = {s["id"]: s["usernames"] for s in rewritten["subjects"]}
+    assert "actor" not in subjects and subjects["actor-egress"] == ["actor-egress"]
+    ids = [rule["id"] for rule in rewritten["rules"]]
+    assert len(ids) == len(set(ids))  # a host named like a rule suffix clashes with nothing
+    rules = {rule["id"]: rule for rule in rewritten["rules"]}
+    assert rules["actor-publish@a1"]["key_exprs"] == [
+        "zenrl/v1/jobs/*/transitions/actor-a1-$*", "zenrl/v1/jobs/*/rollouts/actor-a1-$*",
+        "zenrl/v1/jobs/*/episodes/actor-a1-$*",
+    ]  # fmt: skip
+    policy = next(p for p in rewritten["policies"] if p["id"] == "actor-a1")
+    assert "actor-publish" not in policy["rules"] and "actor-publish@a1" in policy["rules"]
+    assert acl["subjects"] != rewritten["subjects"]  # the input is left as it was
+    for bad in (["a-1"], ["a1", "a1"], ["a1\n"], []):
+        with pytest.raises(ValueError):
+            per_host_actor_rules(acl, bad)

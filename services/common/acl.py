@@ -23,7 +23,7 @@ from typing import Any
 ACTOR = "actor"
 # The rules whose key expressions end in the actor's own id (the last chunk, a ``*``).
 OWN_ID_RULES = ("actor-publish", "actor-liveliness")
-_HOST = re.compile(r"^[A-Za-z0-9_]([A-Za-z0-9_.]{0,30}[A-Za-z0-9_])?$")
+_HOST = re.compile(r"[A-Za-z0-9_]([A-Za-z0-9_.]{0,30}[A-Za-z0-9_])?")
 
 
 def actor_username(host: str) -> str:
@@ -33,7 +33,7 @@ def actor_username(host: str) -> str:
 def check_host(host: str) -> str:
     """A host label that can name a username and start an actor id (no ``-``: the id's next
     chunk starts after the label's dash, so ``a1`` must not match ``a1-b``'s ids)."""
-    if not _HOST.match(host):
+    if not _HOST.fullmatch(host):
         raise ValueError(
             f"actor host {host!r}: use letters, digits, '_' and inner '.', up to 32 characters"
         )
@@ -63,7 +63,7 @@ def per_host_actor_rules(acl: dict[str, Any], hosts: Sequence[str]) -> dict[str,
         own = []
         for name in OWN_ID_RULES:
             rule = copy.deepcopy(rules[name])
-            rule["id"] = f"{name}-{host}"
+            rule["id"] = f"{name}@{host}"  # '@' is never in a host: no clash with other ids
             rule["key_exprs"] = [_own_ids(key, host) for key in rule["key_exprs"]]
             out["rules"].append(rule)
             own.append(rule["id"])

@@ -21,7 +21,10 @@ class ApiClient:
         True for the system's CAs."""
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         if isinstance(verify, str):
-            verify = ssl.create_default_context(cafile=verify)
+            try:
+                verify = ssl.create_default_context(cafile=verify)
+            except (OSError, ssl.SSLError) as exc:
+                raise ApiError(f"cannot use {verify} as the API's CA certificate: {exc}") from None
         self._http = httpx.Client(
             base_url=base_url, headers=headers, timeout=timeout, verify=verify
         )

@@ -170,6 +170,6 @@ def new_instance_id(role: str, host: str = "") -> str:
     id, ``ZENRL_HOST_LABEL`` passes the machine's name in. Characters a key segment cannot hold
     become ``-``, and the label is cut so that the id fits a segment's 64 characters.
     """
-    label = re.sub(r"[^A-Za-z0-9_.-]+", "-", host or socket.gethostname()).strip("-.")[:40]
+    label = re.sub(r"[^A-Za-z0-9_.-]+", "-", host or socket.gethostname())[:40].strip("-.")
     suffix = uuid.uuid4().hex[:8]
     return f"{role}-{label}-{suffix}" if label else f"{role}-{suffix}"

@@ -17,6 +17,7 @@ its sequence numbers and episode ids on that job go on from where they stopped.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import random
@@ -25,6 +26,7 @@ import time
 import uuid
 import zlib
 from dataclasses import dataclass
+from typing import Protocol, TypeVar
 
 import numpy as np
 
@@ -59,6 +61,13 @@ class ActorOptions:
     subscriber_wait_s: float = 5.0  # wait for a learner to subscribe before streaming
     idle_poll_s: float = 1.0  # how often to ask for jobs while idle
     pool_check_s: float = 3.0  # how often an actor with spare peers looks for a needier job
+
+
+class _Closes(Protocol):
+    def close(self) -> None: ...
+
+
+_Handle = TypeVar("_Handle", bound=_Closes)
 
 
 @dataclass
@@ -123,24 +132,32 @@ class SimActor:
     def _serve(self, spec: JobSpec, stop: threading.Event) -> bool:
         experiment = parse_experiment(spec.experiment)
         job_id = spec.job_id
-        member = self.bus.declare_alive(job_member_key(job_id, self.options.actor_id))
-        peers = self.bus.alive(keys.job_member(job_id, "actor", "*"), 0.5)
-        if len(peers) > experiment.actors.count:
-            # Another actor joined at the same moment: the later one backs off, and a short
-            # random wait keeps two that keep meeting from backing off in step.
-            member.close()
-            log.info("actor %s: job %s is full, backing off", self.options.actor_id, job_id)
-            stop.wait(self._jitter.uniform(0.1, 1.0))
-            return True
-        events = JobEvents(self.bus, job_id, self.drops)
-        follower = WeightsFollower(self.bus, job_id, self.drops)
-        transitions = self.bus.publisher(
-            keys.transitions(job_id, self.options.actor_id), qos.EXPERIENCE
-        )
-        episodes = self.bus.publisher(keys.episodes(job_id, self.options.actor_id), qos.REPORTS)
-        peers = JobPeers(self.bus, job_id)
-        resume = self._resume.setdefault(job_id, _Resume())
-        try:
+        with contextlib.ExitStack() as handles:  # every handle closed, on any way out
+            member = self.bus.declare_alive(job_member_key(job_id, self.options.actor_id))
+            handles.callback(member.close)
+            serving = self.bus.alive(keys.job_member(job_id, "actor", "*"), 0.5)
+            if len(serving) > experiment.actors.count:
+                # Another actor joined at the same moment: the later one backs off, and a short
+                # random wait keeps two that keep meeting from backing off in step.
+                member.close()
+                log.info("actor %s: job %s is full, backing off", self.options.actor_id, job_id)
+                stop.wait(self._jitter.uniform(0.1, 1.0))
+                return True
+
+            def opened(handle: _Handle) -> _Handle:
+                handles.callback(handle.close)
+                return handle
+
+            events = opened(JobEvents(self.bus, job_id, self.drops))
+            follower = opened(WeightsFollower(self.bus, job_id, self.drops))
+            transitions = opened(self.bus.publisher(
+                keys.transitions(job_id, self.options.actor_id), qos.EXPERIENCE
+            ))  # fmt: skip
+            episodes = opened(
+                self.bus.publisher(keys.episodes(job_id, self.options.actor_id), qos.REPORTS)
+            )
+            peers = opened(JobPeers(self.bus, job_id))
+            resume = self._resume.setdefault(job_id, _Resume())
             log.info("actor %s joins job %s", self.options.actor_id, job_id)
             follower.require(self.options.weights_timeout_s)
             if not transitions.wait_for_subscribers(self.options.subscriber_wait_s):
@@ -153,9 +170,6 @@ class SimActor:
             finally:
                 log.info("actor %s on job %s, time spent: %s", self.options.actor_id, job_id,
                          self.timing.since(before).summary())  # fmt: skip
-        finally:
-            for handle in (transitions, episodes, peers, member, follower, events):
-                handle.close()
 
 
 def job_member_key(job_id: str, actor_id: str) -> str:
