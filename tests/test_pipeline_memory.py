@@ -129,8 +129,8 @@ def test_lspi_batches_are_played_by_the_policy_they_evaluate(tmp_path):
     assert played and all(batch <= n <= 2 * batch for n in played), per_version
 
 
-def test_actors_account_for_their_time():
-    """Every stretch of the actor loop lands in one bucket: env, policy, record, bus or wait."""
+def test_time_shares_add_up():
+    """The arithmetic of the actor's time buckets (env, policy, record, bus, wait)."""
     shares = TimeShares()
     shares.add("env", 3.0)
     shares.add("bus", 1.0)

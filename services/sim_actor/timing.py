@@ -5,6 +5,9 @@ action), ``record`` (writing the row into the batch), ``bus`` (encoding and putt
 episode summaries, polling job events, taking and decoding new weights, the pool's liveliness
 queries) and ``wait`` (idle at an on-policy quota until the learner's next version comes, which
 is the learner's pace, not bus I/O). ``bench/netns_bus.py`` reports them across hosts.
+
+Only the job's step loop is measured: joining (waiting for the first weights and a learner),
+the first reset, and the last batch shipped when the job ends fall outside every bucket.
 """
 
 from __future__ import annotations
