@@ -164,21 +164,25 @@ def initial_policy_return(experiment: dict) -> float:
 
 
 def test_short_emitter_ppo_improves_on_its_initial_policy(stack, client):
-    """experiments/emitter_ppo.toml cut to 40k steps over zenoh: PPO on the localization-gain
-    reward soon localizes far faster than the policy it started from."""
+    """experiments/emitter_ppo.toml over zenoh, stopping as soon as a periodic evaluation beats
+    the policy it started from by 100 (the initial policy never localizes: -500). Asynchronous
+    PPO on a busy machine gets there anywhere from 10k to past 40k steps, so the budget is a
+    bound, not the expected length."""
     with open(ROOT / "experiments" / "emitter_ppo.toml", "rb") as handle:
         experiment = tomllib.load(handle)
-    experiment["budget"]["env_steps"] = 40_000
-    experiment["evaluation"].update(final_episodes=20, baselines=[])
     experiment["seed"] = 1
     initial = initial_policy_return(experiment)
+    target = initial + 100
+    experiment["budget"]["env_steps"] = 160_000
+    experiment["stop"] = {"eval_mean_return": target}
+    experiment["evaluation"].update(final_episodes=20, baselines=[])
     job = client.submit(experiment)
-    done = client.wait(job["id"], timeout=600)
+    done = client.wait(job["id"], timeout=500)
     assert done["state"] == "done", done
+    assert done["message"].startswith("evaluation reached"), (initial, done["message"])
     curve = httpx.get(f"{stack.api_url}/jobs/{job['id']}/curve").json()
     periodic = [e["mean_return"] for e in curve["evaluations"] if e["phase"] == "periodic"]
-    assert len(periodic) >= 10
-    assert max(periodic) >= initial + 100, (initial, periodic)
+    assert max(periodic) >= target, (initial, periodic)
 
 
 def test_cartpole_ppo_reaches_450(stack, client):
