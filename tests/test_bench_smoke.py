@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from bench import ingest, weights_broadcast
+from bench import ingest, netns_bus, weights_broadcast
+from bench._common import Placement
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -52,3 +53,14 @@ def test_tetherball_sim_reports_its_real_time_factors_and_turns():
     assert result["turns"] == sum(result["outcomes"].values()) >= 1
     assert set(result["outcomes"]) <= {"hit", "wrong_direction", "miss"}
     assert 0.0 <= result["analytical_hit_rate"] <= 1.0
+
+
+def test_a_bench_job_reports_its_actors_time_on_loopback():
+    """bench.netns_bus's real job (learner service and sim actors as processes), on loopback:
+    the namespace lab needs root, the job and its accounting do not."""
+    placement = Placement("127.0.0.1", None, (None, None))
+    job = netns_bus.actor_time("cartpole", placement, env_steps=2048, timeout_s=100.0)
+    assert job["actors"] == 2 and job["env_steps"] >= 2048
+    assert abs(sum(job["shares"].values()) - 1.0) < 1e-9
+    assert all(job["actor_seconds"][b] > 0 for b in ("env", "policy", "record", "bus"))
+    assert 0 < job["bus_share_of_working_time"] < 1 and job["steps_per_s"] > 0
