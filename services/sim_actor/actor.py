@@ -133,20 +133,20 @@ class SimActor:
         experiment = parse_experiment(spec.experiment)
         job_id = spec.job_id
         with contextlib.ExitStack() as handles:  # every handle closed, on any way out
-            member = self.bus.declare_alive(job_member_key(job_id, self.options.actor_id))
-            handles.callback(member.close)
-            serving = self.bus.alive(keys.job_member(job_id, "actor", "*"), 0.5)
-            if len(serving) > experiment.actors.count:
+
+            def opened(handle: _Handle) -> _Handle:
+                handles.callback(handle.close)
+                return handle
+
+            member = opened(self.bus.declare_alive(job_member_key(job_id, self.options.actor_id)))
+            peers = opened(JobPeers(self.bus, job_id))  # this actor's token among them
+            if peers.count() > experiment.actors.count:
                 # Another actor joined at the same moment: the later one backs off, and a short
                 # random wait keeps two that keep meeting from backing off in step.
                 member.close()
                 log.info("actor %s: job %s is full, backing off", self.options.actor_id, job_id)
                 stop.wait(self._jitter.uniform(0.1, 1.0))
                 return True
-
-            def opened(handle: _Handle) -> _Handle:
-                handles.callback(handle.close)
-                return handle
 
             events = opened(JobEvents(self.bus, job_id, self.drops))
             follower = opened(WeightsFollower(self.bus, job_id, self.drops))
@@ -156,7 +156,6 @@ class SimActor:
             episodes = opened(
                 self.bus.publisher(keys.episodes(job_id, self.options.actor_id), qos.REPORTS)
             )
-            peers = opened(JobPeers(self.bus, job_id))
             resume = self._resume.setdefault(job_id, _Resume())
             log.info("actor %s joins job %s", self.options.actor_id, job_id)
             follower.require(self.options.weights_timeout_s)
