@@ -39,8 +39,7 @@ SERVICE_ROLES = {"api": "api", "learner": "learner", "evaluator": "evaluator", "
 """The bus identity (username, certificate) each service signs in with."""
 BUS_IDENTITY_VARIABLES = (
     "ZENRL_ZENOH_CONFIG", "ZENRL_AUTH_DICTIONARY", "ZENRL_USER", "ZENRL_PASSWORD",
-    "ZENRL_TLS_ROOT_CA", "ZENRL_TLS_CERT", "ZENRL_TLS_KEY", "ZENRL_ACL_ACTOR_HOSTS",
-    "ZENRL_HOST_LABEL",
+    "ZENRL_TLS_ROOT_CA", "ZENRL_TLS_CERT", "ZENRL_TLS_KEY", "ZENRL_HOST_LABEL",
 )  # fmt: skip
 
 

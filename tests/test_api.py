@@ -28,6 +28,7 @@ from services.api.routes.dashboard import STATIC_DIR
 from services.api.store import Store
 from services.common.api_client import ApiClient
 from services.common.settings import Settings, load_settings
+from services.launcher import BusSecurity
 from shared.bus import keys, qos
 from shared.bus.codec import pack
 from shared.bus.memory import InMemoryBus
@@ -454,9 +455,8 @@ def test_server_starts_and_stops(tmp_path: Path) -> None:
 def test_the_api_serves_https_with_its_certificate(tmp_path: Path) -> None:
     if shutil.which("openssl") is None:
         pytest.skip("openssl makes the test certificates")
-    certs = tmp_path / "tls"
-    script = Path(__file__).resolve().parents[1] / "deploy" / "make-test-certs.sh"
-    subprocess.run(["sh", str(script), str(certs)], check=True, capture_output=True, timeout=60)
+    certs = BusSecurity.generate(tmp_path / "secrets", tls=True).certs
+    assert certs is not None
     settings = Settings(
         api_token=TOKEN, var_dir=str(tmp_path), api_port=0,
         api_tls_cert=str(certs / "router.pem"), api_tls_key=str(certs / "router-key.pem"),

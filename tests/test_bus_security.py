@@ -17,7 +17,7 @@ import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -117,8 +117,8 @@ def _client_settings(router: Router, user: str = "", password: str = "") -> Sett
 
 
 @contextmanager
-def _client(router: Router, role: str) -> Iterator[ZenohBus]:
-    bus = ZenohBus(_client_settings(router, role, PASSWORDS[role]))
+def _client(router: Router, role: str, passwords: dict[str, str] = PASSWORDS) -> Iterator[ZenohBus]:
+    bus = ZenohBus(_client_settings(router, role, passwords[role]))
     try:
         yield bus
     finally:
@@ -431,13 +431,8 @@ def host_router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Router]:
         bus.close()
 
 
-@contextmanager
-def _host_client(router: Router, user: str) -> Iterator[ZenohBus]:
-    bus = ZenohBus(_client_settings(router, user, HOST_PASSWORDS[user]))
-    try:
-        yield bus
-    finally:
-        bus.close()
+def _host_client(router: Router, user: str) -> AbstractContextManager[ZenohBus]:
+    return _client(router, user, HOST_PASSWORDS)
 
 
 @pytest.mark.parametrize("kind", ["transitions", "rollouts", "episodes"])

@@ -24,6 +24,7 @@ from shared.bus import keys, qos
 from shared.bus.interface import BusTimeout
 from shared.bus.messages import Control, Weights, decode_message, encode_message
 from tests.fakes import tiny_cartpole_experiment
+from tests.test_e2e import wait_for
 
 pytestmark = pytest.mark.e2e
 
@@ -56,7 +57,12 @@ def test_a_job_runs_to_its_final_match_on_the_locked_down_bus(secure_stack):
     client = ApiClient(secure_stack.api_url, secure_stack.token)
     try:
         job = client.submit(experiment)
-        running = _wait(client, job["id"], lambda j: len(j["actors_alive"]) == 2)
+        running = wait_for(
+            lambda: (j := client.job(job["id"]))
+            and (len(j["actors_alive"]) == 2 or j["state"] in ("done", "failed", "stopped"))
+            and j,
+            120, "two actors on the job",
+        )  # fmt: skip
         assert running["state"] == "running", running  # the forgeries below land mid-job
         assert running["learners_alive"], running  # the API's liveliness watch sees the learner
         _forge_as_an_actor(secure_stack, job["id"])
@@ -99,13 +105,3 @@ def _forge_as_an_actor(stack: Stack, job_id: str) -> None:
             publisher.close()
     finally:
         bus.close()
-
-
-def _wait(client: ApiClient, job_id: str, predicate, timeout: float = 120.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        job = client.job(job_id)
-        if predicate(job) or job["state"] in ("done", "failed", "stopped"):
-            return job
-        time.sleep(0.2)
-    raise AssertionError(f"job {job_id}: timed out; last {job}")
