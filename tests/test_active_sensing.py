@@ -173,6 +173,8 @@ def test_camera_sees_only_inside_the_view_and_a_close_ball_hides_the_landmarks()
 def test_world_params_reject_unknown_and_bad_values():
     with pytest.raises(ValueError, match="unknown world parameters"):
         world_params({"walk_sped": 3})
+    with pytest.raises(ValueError, match="world must be a table"):
+        world_params('{"walk_speed": 3}')  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="walk_speed"):
         world_params({"walk_speed": -1})
 

@@ -285,6 +285,8 @@ def test_world_parameters_are_checked():
     assert tetherball_params({"rope_length": 1.0}).rope_length == 1.0
     with pytest.raises(ValueError, match="unknown"):
         tetherball_params({"rope_lenght": 1.0})
+    with pytest.raises(ValueError, match="world must be a table"):  # e.g. JSON TOML can't read
+        tetherball_params('{"rope_length": 1.0}')  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="pole_radius"):
         TetherballParams(pole_radius=0.0)
     with pytest.raises(ValueError, match="rest_posture"):

@@ -163,6 +163,9 @@ def world_params(
     over ``base`` overrides (the hard world's)."""
     if isinstance(value, WorldParams):
         return value
+    if value is not None and not isinstance(value, Mapping):
+        raise ValueError(f"world must be a table of parameters (TOML: world = {{kick_speed = "
+                         f"250}}), not {type(value).__name__} {value!r}")  # fmt: skip
     fields = {f.name for f in dataclasses.fields(WorldParams)}
     merged = dict(base or {}, **dict(value or {}))
     unknown = sorted(set(merged) - fields)

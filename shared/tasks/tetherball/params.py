@@ -134,6 +134,9 @@ def tetherball_params(
         return TetherballParams()
     if isinstance(overrides, TetherballParams):
         return overrides
+    if not isinstance(overrides, Mapping):
+        raise ValueError(f"world must be a table of parameters (TOML: world = {{kp = [...]}}), "
+                         f"not {type(overrides).__name__} {overrides!r}")  # fmt: skip
     known = {f.name for f in dataclasses.fields(TetherballParams)}
     unknown = sorted(set(overrides) - known)
     if unknown:
