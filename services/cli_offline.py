@@ -1,0 +1,179 @@
+"""``zenrl eval``, ``match``, ``tune`` and ``figures``: the commands that need no stack.
+
+They play policies in this process (hand-crafted controllers or policy files) on the task's
+env; ``services.cli`` builds the parser and dispatches here. Errors a user can make (an unknown
+task or policy, a bad ``--task-arg``) leave as one ``zenrl: ...`` line, not a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from services.common.settings import Settings
+
+
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """``--set`` / ``--task-arg`` items (``PATH=VALUE``, the value in TOML syntax) as a dict."""
+    from shared.sweep import parse_set_items
+
+    try:
+        return parse_set_items(items)
+    except ValueError as exc:
+        raise SystemExit(f"zenrl: {exc}") from None
+
+
+def _evaluate_rows(
+    task_name: str, policies: list[str], episodes: int, seed: int, task_args: list[str]
+) -> list[Any]:
+    from services.evaluator.contenders import PolicyNotFound, resolve_policy
+    from shared.evaluation import match
+    from shared.tasks import get_task
+
+    try:
+        task = get_task(task_name)
+        contenders = {name: resolve_policy(task, name) for name in policies}
+    except (KeyError, PolicyNotFound) as exc:
+        raise SystemExit(f"zenrl: {exc.args[0]}") from None
+    env_args = parse_set(task_args)
+    try:  # a wrong --task-arg fails here, named, and not as a traceback from inside the env
+        task.make_env(**env_args).close()
+    except (TypeError, ValueError) as exc:
+        raise SystemExit(f"zenrl: --task-arg {env_args}: {exc}") from None
+    return match(task, contenders, episodes, seed, env_args)
+
+
+def cmd_eval(args: argparse.Namespace, settings: Settings) -> int:
+    from services.common.report import format_table, row_json
+
+    [row] = _evaluate_rows(args.task, [args.policy], args.episodes, args.seed, args.task_arg)
+    result = row_json(args.task, row)
+    print(format_table([result]), file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(json.dumps(result, sort_keys=True))
+    return 0
+
+
+def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
+    from services.common.report import format_table, row_json
+
+    names = [p.strip() for p in args.policies.split(",") if p.strip()]
+    if not names:
+        raise SystemExit("zenrl: --policies needs at least one policy")
+    if _two_player(args.task):
+        return _match_two_players(args, names)
+    played = _evaluate_rows(args.task, names, args.episodes, args.seed, args.task_arg)
+    rows = [row_json(args.task, r) for r in played]
+    print(format_table(rows), file=sys.stderr if args.json else sys.stdout)
+    if args.trajectories:
+        if args.task != "emitter":
+            raise SystemExit("zenrl: --trajectories is available for the emitter task")
+        from services.evaluator.contenders import resolve_policy
+        from services.evaluator.emitter_figures import plot_trajectories
+        from shared.tasks import get_task
+
+        task = get_task(args.task)
+        plot_trajectories(
+            {name: resolve_policy(task, name) for name in names}, Path(args.trajectories),
+            seed=args.seed,
+        )  # fmt: skip
+        print(f"trajectories for two fixed emitters: {args.trajectories}", file=sys.stderr)
+    if args.json:
+        print(json.dumps({"task": args.task, "episodes": args.episodes, "seed": args.seed,
+                          "results": rows}, sort_keys=True))  # fmt: skip
+    return 0
+
+
+def _two_player(task_name: str) -> bool:
+    from shared.tasks import get_task
+
+    try:
+        return get_task(task_name).two_player_matches is not None
+    except KeyError as exc:
+        raise SystemExit(f"zenrl: {exc.args[0]}") from None
+
+
+def _match_two_players(args: argparse.Namespace, names: list[str]) -> int:
+    """A two-player task: ``--episodes`` full matches between the two policies."""
+    from services.evaluator.contenders import PolicyNotFound, resolve_policy
+    from shared.tasks import get_task
+
+    task = get_task(args.task)
+    assert task.two_player_matches is not None
+    if len(names) != 2:
+        raise SystemExit(f"zenrl: a {task.name} match is between two policies, got {names}")
+    try:
+        # The same policy may play itself: label the second one apart.
+        labels = [names[0], names[1] if names[1] != names[0] else f"{names[1]} (2)"]
+        contenders = {
+            label: resolve_policy(task, name) for label, name in zip(labels, names, strict=True)
+        }
+        rows = task.two_player_matches(contenders, args.episodes, args.seed,
+                                       parse_set(args.task_arg))  # fmt: skip
+    except (PolicyNotFound, ValueError) as exc:
+        raise SystemExit(f"zenrl: {exc.args[0]}") from None
+    header = f"{'policy':<40} {'matches':>7} {'won':>5} {'score':>6} {'hit rate':>9} {'turns':>6}"
+    lines = [header, "-" * len(header)]
+    for row in rows:
+        lines.append(
+            f"{row['policy']:<40} {row['matches']:>7d} {row['matches_won']:>5d} "
+            f"{row['score']:>6d} {100 * row['hit_rate']:>8.0f}% {row['turns']:>6d}"
+        )
+    print("\n".join(lines), file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(json.dumps({"task": args.task, "matches": args.episodes, "seed": args.seed,
+                          "results": rows}, sort_keys=True))  # fmt: skip
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace, settings: Settings) -> int:
+    from services.evaluator.tune import parse_grid, tune, tuned_weights
+    from shared.bus.messages import encode_message
+    from shared.tasks import get_task
+
+    try:
+        task = get_task(args.task)
+        grid = parse_grid(args.grid)
+        task_args = parse_set(args.task_arg)
+        best, rows = tune(task, args.policy, grid, args.episodes, args.seed, task_args,
+                          args.objective)  # fmt: skip
+    except (KeyError, ValueError) as exc:
+        raise SystemExit(f"zenrl tune: {exc.args[0]}") from None
+    out = sys.stderr if args.json else sys.stdout
+    for row in rows:
+        print(f"{row['params']}  return {row['mean_return']:+.3f} +- {row['ci95_return']:.3f}  "
+              f"success {row['success_rate']:.0%}  {row['outcomes']}", file=out)  # fmt: skip
+    print(f"best ({args.objective}): {best}", file=out)
+    tuning = {"episodes": args.episodes, "seed": args.seed, "objective": args.objective,
+              "task_args": task_args}  # fmt: skip
+    if args.out:
+        path = Path(args.out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(encode_message(tuned_weights(task, args.policy, best, rows, tuning)))
+        print(f"wrote {path} (use checkpoint:{path})", file=out)
+    if args.json:
+        print(json.dumps({"task": args.task, "controller": args.policy, "best": best,
+                          "rows": rows, **tuning}, sort_keys=True))  # fmt: skip
+    return 0
+
+
+def cmd_figures(args: argparse.Namespace, settings: Settings) -> int:
+    if args.task == "emitter":
+        from services.evaluator.emitter_figures import main as figures
+    elif args.task == "sonar_nav":
+        from services.evaluator.sonar_figures import main as figures
+    elif args.task == "khepera":
+        from services.evaluator.khepera_figures import main as figures
+    elif args.task == "active_sensing":
+        from services.evaluator.active_sensing_figures import main as figures
+    elif args.task == "tetherball":
+        from services.evaluator.tetherball_figures import main as figures
+    else:
+        raise SystemExit(
+            f"zenrl: no figures for task {args.task!r} "
+            "(known: emitter, sonar_nav, khepera, active_sensing, tetherball)"
+        )
+    return int(figures(args.rest) or 0)
