@@ -72,7 +72,7 @@ def walk_command(world: WorldParams, pose: np.ndarray, ball: np.ndarray, dock: D
         if gap <= 0.5 and abs(heading_error) < math.radians(5) and abs(across) < 2.5:
             return (0.0, 0.0, 0.0), True
         forward = max(0.0, min(world.walk_speed * 0.5, 2.0 * gap + 3.0))
-        side = float(np.clip(-1.5 * across, -world.side_speed, world.side_speed))
+        side = min(max(-1.5 * across, -world.side_speed), world.side_speed)
         return (forward, side, 3.0 * heading_error), False
     target = ball - (world.mouth_distance + STAGING) * unit
     goal = target - pose[:2]
@@ -94,7 +94,7 @@ def head_target(world: WorldParams, pose: np.ndarray, positions: np.ndarray, tar
     1..8 the landmarks) seen from the estimated pose, within the pan range."""
     rel = positions[target] - pose[:2]
     bearing = wrap_angle(math.atan2(rel[1], rel[0]) - float(pose[2]))
-    return float(np.clip(bearing, -world.pan_limit, world.pan_limit))
+    return min(max(bearing, -world.pan_limit), world.pan_limit)
 
 
 def relative_bearings(pose: np.ndarray, positions: np.ndarray) -> np.ndarray:
