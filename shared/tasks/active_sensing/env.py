@@ -44,7 +44,7 @@ from shared.tasks.active_sensing.world import (
     WalkBias,
     clip_command,
     detect,
-    elevations,
+    elevation,
     move_pan,
     roll_kick,
     walk,
@@ -266,7 +266,7 @@ class ActiveSensingEnv(gym.Env):
         pose_est, positions = est.pf_mean(particles), self._positions(ball_est)
         self._pan = move_pan(w, self._pan, head_target(w, pose_est, positions, target), self.dt)
         distance = float(np.hypot(*(positions[target] - pose_est[:2])))
-        tilt = float(elevations(w, np.full(N_TARGETS, distance))[target])
+        tilt = elevation(w, target, distance)
         truth = [self._ball[None], self._landmarks]
         if self._opponent is not None:
             truth.append(self._opponent.position[None])

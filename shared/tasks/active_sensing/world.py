@@ -8,6 +8,7 @@ reports) and the commanded motion (its odometry).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -84,10 +85,28 @@ class Detection:
     bearing_sd: float
 
 
+def elevation(world: WorldParams, target: int, distance: float) -> float:
+    """:func:`elevations` of one target at ``distance``: the tilt that centres it."""
+    height = world.ball_radius if target == BALL else world.landmark_height
+    return math.atan2(height - world.camera_height, max(distance, 1.0))
+
+
+@functools.lru_cache(maxsize=8)
+def _target_columns(world: WorldParams, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per target (the ball first): detection range limit and height, read-only. Cached: the
+    camera asks every frame, and a world and its target count rarely change."""
+    limit = np.full(n, world.landmark_range)
+    limit[BALL] = world.ball_range
+    heights = np.full(n, world.landmark_height)
+    heights[BALL] = world.ball_radius
+    for column in (limit, heights):
+        column.setflags(write=False)
+    return limit, heights
+
+
 def elevations(world: WorldParams, ranges: np.ndarray) -> np.ndarray:
     """The angle above the camera's horizontal at which each target [9] appears."""
-    heights = np.full(ranges.size, world.landmark_height)
-    heights[BALL] = world.ball_radius
+    heights = _target_columns(world, ranges.size)[1]
     return np.arctan2(heights - world.camera_height, np.maximum(ranges, 1.0))
 
 
@@ -100,8 +119,7 @@ def detect(world: WorldParams, pose: np.ndarray, pan: float, tilt: float, positi
     rel = positions - pose[:2]
     ranges = np.hypot(rel[:, 0], rel[:, 1])
     bearings = wrap(np.arctan2(rel[:, 1], rel[:, 0]) - pose[2])
-    limit = np.full(ranges.size, world.landmark_range)
-    limit[BALL] = world.ball_range
+    limit = _target_columns(world, ranges.size)[0]
     in_view = visible & (np.abs(wrap(bearings - pan)) < world.fov / 2) & (ranges < limit)
     in_view &= (ranges > 1.0) & (np.abs(elevations(world, ranges) - tilt) < world.vfov / 2)
     p = world.detect_prob * (1.0 - 0.5 * ranges / limit)
