@@ -1,4 +1,7 @@
-"""``python -m bench.env_speed [--env ID]``: a zenrl env's steps per second on one core.
+"""``python -m bench.env_speed [--env ID] [--env-arg K=V ...]``: env steps per second on one core.
+
+With ``--env-arg``, the env with those arguments is measured beside the default one in the same
+process, and the ratio is printed: a speed figure against a reference from the same run.
 
 Random actions through ``gym.make`` (so the registration's wrappers are timed too), episodes
 reset as they end; no torch. Run as a script, the module pins numpy's BLAS/OpenMP pools to one
@@ -95,6 +98,16 @@ def time_shares(seconds: float, seed: int, env_id: str, top: int = 10) -> dict[s
     return {"env": env_id, "profiled_steps_per_s": measured["steps_per_s"], "shares": shares}
 
 
+def against_default(seconds: float, seed: int, env_id: str, env_args: dict[str, Any]
+                    ) -> dict[str, Any]:  # fmt: skip
+    """The env with ``env_args`` and with its defaults, one after the other in this process:
+    both measurements and the ratio of their steps per second (variant / default)."""
+    reference = measure_env_steps_per_second(seconds, seed, env_id=env_id)
+    variant = measure_env_steps_per_second(seconds, seed, env_id=env_id, **env_args)
+    return {"env_args": env_args, "reference": reference, "variant": variant,
+            "ratio": round(variant["steps_per_s"] / reference["steps_per_s"], 3)}  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--env", default="zenrl/Emitter-v0")
@@ -102,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cpu", type=int, default=None, help="pin to this CPU (default: one)")
     parser.add_argument("--profile", action="store_true", help="where the time goes, instead")
+    parser.add_argument("--env-arg", action="append", default=[], metavar="KEY=VALUE",
+                        help="an env argument (TOML value); with any, the default env is also "
+                             "measured in the same process, and the ratio printed")  # fmt: skip
     args = parser.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
         cpu = args.cpu if args.cpu is not None else min(os.sched_getaffinity(0))
@@ -109,11 +125,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.profile:
         print(json.dumps(time_shares(args.seconds, args.seed, args.env), sort_keys=True))
         return 0
-    print(
-        json.dumps(
-            measure_env_steps_per_second(args.seconds, args.seed, env_id=args.env), sort_keys=True
-        )
-    )
+    if not args.env_arg:
+        measured = measure_env_steps_per_second(args.seconds, args.seed, env_id=args.env)
+        print(json.dumps(measured, sort_keys=True))
+        return 0
+    from shared.sweep import parse_set_items
+
+    compared = against_default(args.seconds, args.seed, args.env, parse_set_items(args.env_arg))
+    print(json.dumps(compared, sort_keys=True))
     return 0
 
 

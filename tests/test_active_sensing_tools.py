@@ -87,4 +87,10 @@ def test_fig3_tiny_budget(tmp_path: Path):
     assert (out / "learned_looks.png").stat().st_size > 0
     assert figures_main(["ceiling", "--episodes", "2", "--out", str(out)]) == 0
     oracle = json.loads((out / "oracle_ceiling.json").read_text())
-    assert sum(oracle["outcomes"].values()) == 2
+    assert sum(oracle["outcomes"].values()) == 2 and oracle["task_args"] == {}
+    assert figures_main(["ceiling", "--episodes", "1", "--task-arg", "frames_per_decision=2",
+                         "--tag", "two", "--out", str(out)]) == 0  # fmt: skip
+    two = json.loads((out / "two_ceiling.json").read_text())
+    assert two["task_args"] == {"frames_per_decision": 2}
+    with pytest.raises(SystemExit, match="--task-arg"):
+        figures_main(["ceiling", "--task-arg", "frames_per_decison=2", "--out", str(out)])

@@ -64,3 +64,13 @@ def test_a_bench_job_reports_its_actors_time_on_loopback():
     assert abs(sum(job["shares"].values()) - 1.0) < 1e-9
     assert all(job["actor_seconds"][b] > 0 for b in ("env", "policy", "record", "bus"))
     assert 0 < job["bus_share_of_working_time"] < 1 and job["steps_per_s"] > 0
+
+
+def test_env_speed_measures_a_variant_beside_the_default():
+    from bench.env_speed import against_default
+
+    result = against_default(0.2, 0, "zenrl/Emitter-v0", {"reward": "gain"})
+    assert result["env_args"] == {"reward": "gain"}
+    assert result["reference"]["steps"] > 0 and result["variant"]["steps"] > 0
+    ratio = result["variant"]["steps_per_s"] / result["reference"]["steps_per_s"]
+    assert result["ratio"] == round(ratio, 3)

@@ -18,7 +18,7 @@
     of episodes with the ball lost per batch: the no-opponent policy ``--policy`` (a level),
     LSPI warm-started from its A and b (embedded into the ``eq6_opponent`` features) and LSPI
     from scratch. ``<tag>_opponent.csv`` / ``.png`` / ``.json``.
-``zenrl figures active_sensing ceiling [--episodes 300] [--error-deg 2.5]``
+``zenrl figures active_sensing ceiling [--episodes 300] [--error-deg 2.5] [--task-arg K=V ...]``
     how well *any* sensing strategy could do: an oracle that knows its true pose error looks at
     the landmark nearest ahead (alternating with the second) whenever the heading error exceeds
     ``--error-deg`` or the position error 15 cm, and at the ball otherwise and below 30 cm - the
@@ -232,8 +232,14 @@ def opponent(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def ceiling(args: argparse.Namespace) -> dict[str, Any]:
+    from shared.sweep import parse_set_items
+
     task = get_task(TASK)
-    env = task.make_env()
+    try:
+        task_args = parse_set_items(args.task_arg)
+        env = task.make_env(**task_args)
+    except (TypeError, ValueError) as exc:
+        raise SystemExit(f"zenrl figures active_sensing ceiling: --task-arg: {exc}") from None
     counts: dict[str, int] = {}
     total = 0.0
     try:
@@ -256,7 +262,7 @@ def ceiling(args: argparse.Namespace) -> dict[str, Any]:
     finally:
         env.close()
     summary = {"episodes": args.episodes, "seed": args.seed, "error_deg": args.error_deg,
-               "outcomes": dict(sorted(counts.items())),
+               "task_args": task_args, "outcomes": dict(sorted(counts.items())),
                "success_ratio": counts.get("goal", 0) / args.episodes,
                "average_reward": total / args.episodes}  # fmt: skip
     out = Path(args.out)
@@ -370,6 +376,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=300)
     p.add_argument("--seed", type=int, default=10_000)
     p.add_argument("--error-deg", type=float, default=2.5)
+    p.add_argument(
+        "--task-arg",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an env argument, TOML value (world={kick_direction_noise_deg=1.5})",
+    )
     _output_arguments(p, "oracle")
     p = sub.add_parser("looks", help="what a policy looks at against the ball distance")
     p.add_argument("--policy", default=DEFAULT_POLICIES.split(",")[0])
