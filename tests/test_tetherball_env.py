@@ -3,6 +3,8 @@ in-memory bus."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -188,3 +190,25 @@ def test_a_figures_learning_run_reports_each_iteration():
     assert run["meta"]["family"] == "linear_gaussian" and run["meta"]["updates"] == 3
     blocks = _blocks(rows, 15, 30)
     assert len(blocks) == 2
+
+
+def test_the_open_loop_diagnostic_plays_both_openings(tmp_path):
+    from services.evaluator.tetherball_figures import main as figures
+    from services.evaluator.tetherball_openloop import true_context
+
+    env = TetherballEnv(opening="throw")
+    try:
+        context, _ = env.reset(seed=5)
+        position, velocity = env.court.sim.ball_state()
+        truth = true_context(env, context)
+        assert np.allclose(truth[:6], np.concatenate([position, velocity]))
+        assert np.array_equal(truth[6:], context[6:])  # pivot height and windings: the UKF's
+    finally:
+        env.close()
+    figures(["openloop", "--turns", "2", "--demos", "2", "--out", str(tmp_path)])
+    rows = json.loads((tmp_path / "openloop_openloop.json").read_text())["rows"]
+    assert [r["opening"] for r in rows] == ["opponent", "throw"]
+    rates = ("analytical", "analytical_first_plan", "eq9_ukf_context", "eq9_true_state")
+    assert all(r[k] in (0.0, 0.5, 1.0) for r in rows for k in rates)
+    assert all(r["velocity_error_p90"] >= r["velocity_error_median"] >= 0.0 for r in rows)
+    assert (tmp_path / "openloop_openloop.md").read_text().count("\n") == 4

@@ -16,6 +16,8 @@
     (``zenrl match --task tetherball`` under the hood); ``<tag>_table1.json`` / ``.md``.
 ``zenrl figures tetherball rally --policy PATH [--frames 16] [--stride 3]``
     a sequence of frames (side and top views) of one match's first turns; ``<tag>_rally.png``.
+``zenrl figures tetherball openloop [--turns 60] [--demos 20]``
+    what an open-loop stroke can know when a turn starts (:mod:`.tetherball_openloop`).
 
 Every command takes ``--seed``, ``--experiment``, ``--tag``, ``--out`` (default
 ``docs/results/tetherball``) and ``--workers`` (parallel runs).
@@ -347,7 +349,7 @@ def rally(args: argparse.Namespace) -> dict[str, Any]:
 def main(argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(prog="zenrl figures tetherball")
     sub = parser.add_subparsers(dest="figure", required=True)
-    for name in (*SWEEPS, "fig7", "table1", "rally"):
+    for name in (*SWEEPS, "fig7", "table1", "rally", "openloop"):
         p = sub.add_parser(name)
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--experiment", default=EXPERIMENT)
@@ -365,6 +367,9 @@ def main(argv: Sequence[str]) -> int:
         elif name == "table1":
             p.add_argument("--policy", required=True)
             p.add_argument("--matches", type=int, default=25)
+        elif name == "openloop":
+            p.add_argument("--turns", type=int, default=60)
+            p.add_argument("--demos", type=int, default=20)
         else:
             p.add_argument("--policy", required=True)
             p.add_argument("--frames", type=int, default=16)
@@ -377,6 +382,10 @@ def main(argv: Sequence[str]) -> int:
         fig7(args)
     elif args.figure == "table1":
         table1(args)
+    elif args.figure == "openloop":
+        from services.evaluator.tetherball_openloop import openloop
+
+        openloop(args)
     else:
         rally(args)
     return 0
