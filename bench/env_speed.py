@@ -118,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--env-arg", action="append", default=[], metavar="KEY=VALUE",
                         help="an env argument (TOML value); with any, the default env is also "
                              "measured in the same process, and the ratio printed")  # fmt: skip
+    parser.add_argument("--out", default=None, help="also write the JSON to this file")
     args = parser.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
         cpu = args.cpu if args.cpu is not None else min(os.sched_getaffinity(0))
@@ -125,14 +126,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.profile:
         print(json.dumps(time_shares(args.seconds, args.seed, args.env), sort_keys=True))
         return 0
-    if not args.env_arg:
-        measured = measure_env_steps_per_second(args.seconds, args.seed, env_id=args.env)
-        print(json.dumps(measured, sort_keys=True))
-        return 0
-    from shared.sweep import parse_set_items
+    if args.env_arg:
+        from shared.sweep import parse_set_items
 
-    compared = against_default(args.seconds, args.seed, args.env, parse_set_items(args.env_arg))
-    print(json.dumps(compared, sort_keys=True))
+        env_args = parse_set_items(args.env_arg)
+        result = against_default(args.seconds, args.seed, args.env, env_args)
+    else:
+        result = measure_env_steps_per_second(args.seconds, args.seed, env_id=args.env)
+    text = json.dumps(result, sort_keys=True)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
     return 0
 
 

@@ -74,3 +74,5 @@ def test_env_speed_measures_a_variant_beside_the_default():
     assert result["reference"]["steps"] > 0 and result["variant"]["steps"] > 0
     ratio = result["variant"]["steps_per_s"] / result["reference"]["steps_per_s"]
     assert result["ratio"] == round(ratio, 3)
+    with pytest.raises(TypeError, match="bogus"):  # the arguments do reach the env
+        against_default(0.05, 0, "zenrl/Emitter-v0", {"bogus": 1})

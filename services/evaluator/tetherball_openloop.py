@@ -32,13 +32,13 @@ from typing import Any
 
 import numpy as np
 
+from services.evaluator.tetherball_figures import EVAL_SEEDS
 from services.learner.algorithms.reps import from_demonstrations
 from shared.experiment import load_experiment
 from shared.tasks.tetherball.demonstrations import DEMONSTRATION_SEEDS, demonstrate
 from shared.tasks.tetherball.env import CONTEXT_HIGH, CONTEXT_LOW, TetherballEnv
 from shared.tasks.tetherball.players import AnalyticalSettings
 
-EVAL_SEEDS = 3_000_000  # as the other tetherball figures: apart from learning and demonstrations
 OPENINGS = ("opponent", "throw")
 NEVER_COMMIT_S = 60.0  # longer than any turn: the first plan is the only one
 
