@@ -35,7 +35,7 @@ import numpy as np
 from services.evaluator.tetherball_figures import EVAL_SEEDS
 from services.learner.algorithms.reps import from_demonstrations
 from shared.experiment import load_experiment
-from shared.tasks.tetherball.demonstrations import DEMONSTRATION_SEEDS, demonstrate
+from shared.tasks.tetherball.demonstrations import DEMONSTRATION_SEEDS, demonstrate_turn
 from shared.tasks.tetherball.env import CONTEXT_HIGH, CONTEXT_LOW, TetherballEnv
 from shared.tasks.tetherball.players import AnalyticalSettings
 
@@ -88,7 +88,7 @@ def opening_row(task_args: dict[str, Any], turns: int, demos: int, seed: int, ri
             demo_seed = DEMONSTRATION_SEEDS + 1000 * seed + i  # the learner's demonstrations
             context, _ = env.reset(seed=demo_seed)
             truths.append(true_context(env, context))
-            shown.append(demonstrate(env, demo_seed))  # replays the same turn
+            shown.append(demonstrate_turn(env, context))
         thetas = np.stack([d.theta for d in shown])
         fit_ukf = _fit(np.stack([d.context for d in shown]), thetas, ridge)
         fit_true = _fit(np.stack(truths), thetas, ridge)

@@ -26,6 +26,11 @@ def wrap_angle(angle: float) -> float:
     return (angle + math.pi) % TWO_PI - math.pi
 
 
+def clip_scalar(value: float, low: float, high: float) -> float:
+    """``np.clip`` for one float, without numpy's per-call overhead (called every frame)."""
+    return min(max(float(value), low), high)
+
+
 def wrap(angle: np.ndarray | float) -> np.ndarray:
     """Angles into [-pi, pi) (a 0-d array for a scalar: ``float()`` it)."""
     return np.asarray((np.asarray(angle) + math.pi) % TWO_PI - math.pi)

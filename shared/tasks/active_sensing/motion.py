@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from shared.tasks.active_sensing.estimators import wrap, wrap_angle
+from shared.tasks.active_sensing.estimators import clip_scalar, wrap, wrap_angle
 from shared.tasks.active_sensing.params import BALL, WorldParams
 
 KICK_OFFSETS = (0.0, math.pi / 2, -math.pi / 2)  # straight, left head kick, right head kick
@@ -72,7 +72,7 @@ def walk_command(world: WorldParams, pose: np.ndarray, ball: np.ndarray, dock: D
         if gap <= 0.5 and abs(heading_error) < math.radians(5) and abs(across) < 2.5:
             return (0.0, 0.0, 0.0), True
         forward = max(0.0, min(world.walk_speed * 0.5, 2.0 * gap + 3.0))
-        side = min(max(-1.5 * across, -world.side_speed), world.side_speed)
+        side = clip_scalar(-1.5 * across, -world.side_speed, world.side_speed)
         return (forward, side, 3.0 * heading_error), False
     target = ball - (world.mouth_distance + STAGING) * unit
     goal = target - pose[:2]
@@ -94,7 +94,7 @@ def head_target(world: WorldParams, pose: np.ndarray, positions: np.ndarray, tar
     1..8 the landmarks) seen from the estimated pose, within the pan range."""
     rel = positions[target] - pose[:2]
     bearing = wrap_angle(math.atan2(rel[1], rel[0]) - float(pose[2]))
-    return min(max(bearing, -world.pan_limit), world.pan_limit)
+    return clip_scalar(bearing, -world.pan_limit, world.pan_limit)
 
 
 def relative_bearings(pose: np.ndarray, positions: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from shared.tasks.active_sensing.estimators import wrap, wrap_angle
+from shared.tasks.active_sensing.estimators import clip_scalar, wrap, wrap_angle
 from shared.tasks.active_sensing.params import BALL, WorldParams
 
 
@@ -36,18 +36,13 @@ class WalkBias:
                         b * turn / world.walk_speed * 0.1 * float(g[3]))  # fmt: skip
 
 
-def _clip(value: float, low: float, high: float) -> float:
-    """``np.clip`` for one float, without numpy's per-call overhead (called every frame)."""
-    return min(max(float(value), low), high)
-
-
 def clip_command(world: WorldParams, forward: float, side: float, turn: float
                  ) -> tuple[float, float, float]:  # fmt: skip
     """A walk command (cm/s, cm/s, rad/s) within the robot's speeds."""
     turn_max = math.radians(world.turn_speed_deg)
-    return (_clip(forward, -world.walk_speed / 2, world.walk_speed),
-            _clip(side, -world.side_speed, world.side_speed),
-            _clip(turn, -turn_max, turn_max))  # fmt: skip
+    return (clip_scalar(forward, -world.walk_speed / 2, world.walk_speed),
+            clip_scalar(side, -world.side_speed, world.side_speed),
+            clip_scalar(turn, -turn_max, turn_max))  # fmt: skip
 
 
 def walk(world: WorldParams, pose: np.ndarray, command: tuple[float, float, float], dt: float,
@@ -64,16 +59,16 @@ def walk(world: WorldParams, pose: np.ndarray, command: tuple[float, float, floa
     new = np.array(
         [pose[0] + c * dx - s * dy, pose[1] + s * dx + c * dy, wrap_angle(float(pose[2]) + dth)]
     )
-    new[0] = _clip(float(new[0]), -world.half_length - 30, world.half_length + 30)
-    new[1] = _clip(float(new[1]), -world.half_width - 30, world.half_width + 30)
+    new[0] = clip_scalar(float(new[0]), -world.half_length - 30, world.half_length + 30)
+    new[1] = clip_scalar(float(new[1]), -world.half_width - 30, world.half_width + 30)
     return new, odometry
 
 
 def move_pan(world: WorldParams, pan: float, target: float, dt: float) -> float:
     """The head turns toward ``target`` at the pan speed, within +-pan_limit."""
-    target = _clip(target, -world.pan_limit, world.pan_limit)
+    target = clip_scalar(target, -world.pan_limit, world.pan_limit)
     step = math.radians(world.pan_speed_deg) * dt
-    return pan + _clip(target - pan, -step, step)
+    return pan + clip_scalar(target - pan, -step, step)
 
 
 @dataclasses.dataclass(frozen=True)

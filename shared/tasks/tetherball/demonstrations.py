@@ -51,6 +51,11 @@ def demonstrate(env: Any, seed: int) -> Demonstration:
     """One throw of ``env`` (a :class:`~.env.TetherballEnv`, unwrapped) played by the
     analytical player, its stroke imitated by the env's DMP."""
     context, _ = env.reset(seed=seed)
+    return demonstrate_turn(env, context)
+
+
+def demonstrate_turn(env: Any, context: np.ndarray) -> Demonstration:
+    """:func:`demonstrate` on a turn ``env`` was just reset to, whose context is ``context``."""
     world, params = env.world, env.dmp
     recorder = RecordingPlayer(AnalyticalPlayer(world, 0), world.time_step)
     result = env.play_turn(recorder)
