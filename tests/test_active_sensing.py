@@ -30,7 +30,7 @@ from shared.tasks.active_sensing.opponent import (
     view_clearance,
 )
 from shared.tasks.active_sensing.params import WorldParams, world_params
-from shared.tasks.active_sensing.world import detect, elevation, elevations, roll_kick
+from shared.tasks.active_sensing.world import detect, roll_kick
 from tests.fakes import check_env_without_warnings
 
 WORLD = WorldParams()
@@ -168,13 +168,6 @@ def test_camera_sees_only_inside_the_view_and_a_close_ball_hides_the_landmarks()
     tilt = math.atan2(world.ball_radius - world.camera_height, 30.0)  # looking down at the ball
     seen = {d.target for d in detect(world, pose, 0.0, tilt, close, np.ones(9, bool), rng)}
     assert seen == {0}
-
-
-def test_the_tilt_of_one_target_is_that_of_the_camera_table():
-    for distance in (0.5, 30.0, 250.0):
-        table = elevations(WORLD, np.full(9, distance))
-        # approx: numpy may take arctan2 from SIMD code that differs from libm in the last bit
-        assert [elevation(WORLD, t, distance) for t in range(9)] == pytest.approx(table, rel=1e-14)
 
 
 def test_world_params_reject_unknown_and_bad_values():

@@ -183,6 +183,13 @@ class ActiveSensingEnv(gym.Env):
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self._obs_low, self._obs_high = low, high
         self._landmarks = self.world.landmarks()
+        # Every frame's target tables [ball, 8 landmarks (, opponent)], filled in place: the
+        # true positions the camera sees, and the robot's estimates.
+        self._truth = np.vstack(
+            [np.zeros((1, 2)), self._landmarks, np.zeros((int(self.opponent), 2))]
+        )
+        self._visible = np.ones(self._truth.shape[0], bool)
+        self._estimates = np.vstack([np.zeros((1, 2)), self._landmarks])
         self._ball_models = est.ball_models(self.dt, self.world.ball_friction, 60.0, 0.3,
                                             p_stop=0.1, p_start=0.01)  # fmt: skip
 
@@ -265,18 +272,21 @@ class ActiveSensingEnv(gym.Env):
         )
         pose_est, positions = est.pf_mean(particles), self._positions(ball_est)
         self._pan = move_pan(w, self._pan, head_target(w, pose_est, positions, target), self.dt)
-        distance = float(np.hypot(*(positions[target] - pose_est[:2])))
+        distance = math.hypot(
+            positions[target, 0] - pose_est[0], positions[target, 1] - pose_est[1]
+        )
         tilt = elevation(w, target, distance)
-        truth = [self._ball[None], self._landmarks]
+        truth = self._truth
+        truth[BALL] = self._ball
         if self._opponent is not None:
-            truth.append(self._opponent.position[None])
-        positions = np.vstack(truth)
-        visible = np.ones(positions.shape[0], bool)
+            truth[OPPONENT] = self._opponent.position
+        visible = self._visible
         self._belief = est.imm_predict(self._belief, self._ball_models)
-        self._opponent_info = self._opponent_info.decay(self.opponent_speed, self.dt)
+        if self._opponent is not None:
+            self._opponent_info = self._opponent_info.decay(self.opponent_speed, self.dt)
         ball_seen: Any = None
         opponent_seen: Any = None
-        for d in detect(w, self._pose, self._pan, tilt, positions, visible, rng):
+        for d in detect(w, self._pose, self._pan, tilt, truth, visible, rng):
             self._detections[d.target] += 1
             if d.target == BALL:
                 ball_seen = d
@@ -373,7 +383,9 @@ class ActiveSensingEnv(gym.Env):
         """Estimated positions [9, 2] of the targets: the ball's estimate, the known landmarks."""
         if ball is None:
             ball = est.imm_estimate(self._belief)[0][:2]
-        return np.vstack([ball[None], self._landmarks])
+        positions = self._estimates.copy()
+        positions[BALL] = ball
+        return positions
 
     def _obs(self) -> np.ndarray:
         pose = est.pf_mean(self._particles)

@@ -60,16 +60,18 @@ def pf_predict(
     n = state.poses.shape[0]
     dx, dy, dth = (float(v) for v in odometry)
     step = math.hypot(dx, dy)
-    eps = rng.normal(size=(n, 3))
-    mx = dx + eps[:, 0] * (noise * abs(dx) + 0.2)
-    my = dy + eps[:, 1] * (noise * abs(dy) + 0.2)
-    mth = dth + eps[:, 2] * (noise * abs(dth) + drift * step / 100.0 + 0.002)
+    sd = (noise * abs(dx) + 0.2, noise * abs(dy) + 0.2,
+          noise * abs(dth) + drift * step / 100.0 + 0.002)  # fmt: skip
+    moves = rng.normal(size=(n, 3))
+    moves *= np.array(sd)
+    moves += np.array((dx, dy, dth))
     theta = state.poses[:, 2]
     c, s = np.cos(theta), np.sin(theta)
+    mx, my = moves[:, 0], moves[:, 1]
     poses = np.empty_like(state.poses)
     poses[:, 0] = state.poses[:, 0] + c * mx - s * my
     poses[:, 1] = state.poses[:, 1] + s * mx + c * my
-    poses[:, 2] = wrap(theta + mth)
+    poses[:, 2] = (theta + moves[:, 2] + math.pi) % TWO_PI - math.pi
     return Particles(poses, state.weights)
 
 
@@ -80,10 +82,11 @@ def pf_update(
     """Weight by the likelihood of one landmark detection (range, bearing from the body
     heading); Gaussian in both, with a 1% floor so that one wild detection cannot wipe out
     every particle."""
-    rel = np.asarray(landmark, float) - state.poses[:, :2]
-    expected_range = np.hypot(rel[:, 0], rel[:, 1])
-    expected_bearing = np.arctan2(rel[:, 1], rel[:, 0]) - state.poses[:, 2]
-    e_b = wrap(measured_bearing - expected_bearing) / bearing_sd
+    rel_x = float(landmark[0]) - state.poses[:, 0]
+    rel_y = float(landmark[1]) - state.poses[:, 1]
+    expected_range = np.hypot(rel_x, rel_y)
+    expected_bearing = np.arctan2(rel_y, rel_x) - state.poses[:, 2]
+    e_b = ((measured_bearing - expected_bearing + math.pi) % TWO_PI - math.pi) / bearing_sd
     e_r = (measured_range - expected_range) / range_sd
     likelihood = np.exp(-0.5 * (e_b * e_b + e_r * e_r)) + 0.01
     weights = state.weights * likelihood
@@ -94,7 +97,7 @@ def pf_update(
 
 
 def effective_size(state: Particles) -> float:
-    return float(1.0 / np.sum(state.weights * state.weights))
+    return 1.0 / float(state.weights @ state.weights)
 
 
 def pf_resample(state: Particles, rng: np.random.Generator) -> Particles:
@@ -137,15 +140,20 @@ def pf_roughen(state: Particles, rng: np.random.Generator, floor_xy: float = 0.5
 def pf_mean(state: Particles) -> np.ndarray:
     """Weighted mean pose, the heading by its circular mean."""
     w = state.weights
+    mean = w @ state.poses  # the heading's plain mean is replaced below
     theta = state.poses[:, 2]
-    heading = math.atan2(float(w @ np.sin(theta)), float(w @ np.cos(theta)))
-    return np.array([float(w @ state.poses[:, 0]), float(w @ state.poses[:, 1]), heading])
+    mean[2] = math.atan2(float(w @ np.sin(theta)), float(w @ np.cos(theta)))
+    return mean
 
 
 def histogram_entropy(cells: np.ndarray, weights: np.ndarray) -> float:
     """-sum_j p_j log p_j of the weights summed per integer cell code."""
-    _, inverse = np.unique(cells, return_inverse=True)
-    p = np.bincount(inverse.ravel(), weights=weights)
+    order = np.argsort(cells)
+    ordered = cells[order]
+    first = np.empty(ordered.size, bool)  # where a run of equal codes starts
+    first[0] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
+    p = np.add.reduceat(weights[order], np.flatnonzero(first))
     p = p[p > 0.0]
     return float(-(p @ np.log(p)))
 
@@ -181,6 +189,10 @@ class BallModels:
     F: np.ndarray
     Q: np.ndarray
     M: np.ndarray
+
+    @property
+    def F_T(self) -> np.ndarray:
+        return np.transpose(self.F, (0, 2, 1))
 
 
 def ball_models(dt: float, friction: float, rolling_accel_sd: float, still_sd: float,
@@ -225,15 +237,18 @@ def imm_predict(belief: BallBelief, models: BallModels) -> BallBelief:
     omega = models.M * belief.mu[:, None] / cbar[None, :]  # [i, j]
     x0 = omega.T @ belief.x  # [j, 4]
     P0 = _mixed_cov(omega, belief, x0)
-    x = np.einsum("jab,jb->ja", models.F, x0)
-    P = models.F @ P0 @ np.transpose(models.F, (0, 2, 1)) + models.Q
+    x = (models.F @ x0[:, :, None])[:, :, 0]
+    P = models.F @ P0 @ models.F_T + models.Q
     return BallBelief(x, P, cbar)
 
 
 def _mixed_cov(omega: np.ndarray, belief: BallBelief, x0: np.ndarray) -> np.ndarray:
-    d = belief.x[:, None, :] - x0[None, :, :]  # [i, j, 4]
-    spread = belief.P[:, None, :, :] + d[..., :, None] * d[..., None, :]  # [i, j, 4, 4]
-    return np.einsum("ij,ijab->jab", omega, spread)
+    """P0_j = sum_i omega_ij (P_i + d_ij d_ij^T), d_ij = x_i - x0_j, as two matrix products
+    (cheaper than one einsum over [i, j, 4, 4] at this size)."""
+    m = omega.shape[0]
+    d = belief.x[None, :, :] - x0[:, None, :]  # [j, i, 4]
+    weighted = np.transpose(d * omega.T[:, :, None], (0, 2, 1))  # [j, 4, i]
+    return (omega.T @ belief.P.reshape(m, 16)).reshape(m, 4, 4) + weighted @ d
 
 
 def imm_update(belief: BallBelief, z: np.ndarray, R: np.ndarray) -> tuple[BallBelief, float]:
@@ -241,17 +256,21 @@ def imm_update(belief: BallBelief, z: np.ndarray, R: np.ndarray) -> tuple[BallBe
     probabilities weighted by each model's likelihood. Also returns the total likelihood."""
     y = np.asarray(z, float)[None, :] - belief.x[:, :2]  # [m, 2]
     S = belief.P[:, :2, :2] + R  # [m, 2, 2]
-    S_inv = np.linalg.inv(S)
+    # 2 x 2 inverse and determinant in closed form (np.linalg's batched calls cost more).
+    det_S = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+    S_inv = np.empty_like(S)
+    S_inv[:, 0, 0], S_inv[:, 1, 1] = S[:, 1, 1] / det_S, S[:, 0, 0] / det_S
+    S_inv[:, 0, 1], S_inv[:, 1, 0] = -S[:, 0, 1] / det_S, -S[:, 1, 0] / det_S
     K = belief.P[:, :, :2] @ S_inv  # [m, 4, 2]
-    x = belief.x + np.einsum("mab,mb->ma", K, y)
+    x = belief.x + (K @ y[:, :, None])[:, :, 0]
     identity = np.eye(4)[None]
     KH = np.zeros((K.shape[0], 4, 4))
     KH[:, :, :2] = K
     A = identity - KH
     # Joseph form, as filterpy's KalmanFilter.update: stays symmetric positive definite.
     P = A @ belief.P @ np.transpose(A, (0, 2, 1)) + K @ R @ np.transpose(K, (0, 2, 1))
-    maha = np.einsum("ma,mab,mb->m", y, S_inv, y)
-    likelihood = np.exp(-0.5 * maha) / (TWO_PI * np.sqrt(np.linalg.det(S)))
+    maha = ((y[:, None, :] @ S_inv) @ y[:, :, None])[:, 0, 0]
+    likelihood = np.exp(-0.5 * maha) / (TWO_PI * np.sqrt(det_S))
     likelihood = np.maximum(likelihood, 1e-300)
     mu = belief.mu * likelihood
     total = float(mu.sum())
@@ -262,8 +281,8 @@ def imm_estimate(belief: BallBelief) -> tuple[np.ndarray, np.ndarray]:
     """The combined mean [4] and covariance [4, 4]."""
     x = belief.mu @ belief.x
     d = belief.x - x
-    P = np.einsum("m,mab->ab", belief.mu, belief.P + d[:, :, None] * d[:, None, :])
-    return x, P
+    spread = (belief.P + d[:, :, None] * d[:, None, :]).reshape(-1, 16)
+    return x, (belief.mu @ spread).reshape(4, 4)
 
 
 def gaussian_entropy(cov: np.ndarray) -> float:

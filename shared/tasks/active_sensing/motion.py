@@ -29,30 +29,37 @@ HYSTERESIS = 0.75  # switch dock only if the new one costs less than this fracti
 @dataclasses.dataclass(frozen=True)
 class Dock:
     kind: int  # index into KICK_OFFSETS
-    point: np.ndarray  # robot centre at docking [2]
+    point: tuple[float, float]  # robot centre at docking
     heading: float  # robot heading at docking
+
+
+# The controller runs every camera frame on two-element vectors, so it works in Python floats:
+# numpy's per-call overhead on arrays this small costs more than the arithmetic.
 
 
 def docking_options(world: WorldParams, ball: np.ndarray) -> list[Dock]:
     """The three docking positions for a ball estimated at ``ball`` [2]."""
-    to_goal = math.atan2(world.goal_centre[1] - ball[1], world.goal_centre[0] - ball[0])
+    bx, by = float(ball[0]), float(ball[1])
+    to_goal = math.atan2(world.goal_centre[1] - by, world.goal_centre[0] - bx)
     out = []
     for kind, offset in enumerate(KICK_OFFSETS):
         heading = wrap_angle(to_goal - offset)
-        unit = np.array([math.cos(heading), math.sin(heading)])
-        out.append(Dock(kind, ball - world.mouth_distance * unit, heading))
+        back = world.mouth_distance
+        point = (bx - back * math.cos(heading), by - back * math.sin(heading))
+        out.append(Dock(kind, point, heading))
     return out
 
 
-def dock_cost(pose: np.ndarray, dock: Dock) -> float:
-    return float(np.hypot(*(dock.point - pose[:2]))) + TURN_COST * abs(
-        wrap_angle(dock.heading - float(pose[2]))
+def dock_cost(x: float, y: float, theta: float, dock: Dock) -> float:
+    return math.hypot(dock.point[0] - x, dock.point[1] - y) + TURN_COST * abs(
+        wrap_angle(dock.heading - theta)
     )
 
 
 def choose_dock(pose: np.ndarray, options: list[Dock], current: int | None) -> int:
-    costs = [dock_cost(pose, d) for d in options]
-    best = int(np.argmin(costs))
+    x, y, theta = (float(v) for v in pose)
+    costs = [dock_cost(x, y, theta, d) for d in options]
+    best = min(range(len(costs)), key=costs.__getitem__)
     if current is not None and costs[best] > HYSTERESIS * costs[current]:
         return current
     return best
@@ -61,11 +68,15 @@ def choose_dock(pose: np.ndarray, options: list[Dock], current: int | None) -> i
 def walk_command(world: WorldParams, pose: np.ndarray, ball: np.ndarray, dock: Dock
                  ) -> tuple[tuple[float, float, float], bool]:  # fmt: skip
     """(forward, side, turn) in the robot frame toward ``dock``, and whether to grab now."""
-    unit = np.array([math.cos(dock.heading), math.sin(dock.heading)])
-    normal = np.array([-unit[1], unit[0]])
-    rel = pose[:2] - ball
-    along, across = float(rel @ unit), float(rel @ normal)  # along < 0: behind the ball
-    heading_error = wrap_angle(dock.heading - float(pose[2]))
+    x, y, theta = (float(v) for v in pose)
+    bx, by = float(ball[0]), float(ball[1])
+    ux, uy = (
+        math.cos(dock.heading),
+        math.sin(dock.heading),
+    )  # the docking direction; normal (-uy, ux)
+    rx, ry = x - bx, y - by
+    along, across = rx * ux + ry * uy, -rx * uy + ry * ux  # along < 0: behind the ball
+    heading_error = wrap_angle(dock.heading - theta)
     on_line = along < 0.0 and abs(across) < 4.0 and abs(heading_error) < math.radians(15)
     gap = -along - world.mouth_distance  # how far the chin still is from the ball
     if on_line and -along < world.mouth_distance + STAGING + 6.0:
@@ -74,18 +85,18 @@ def walk_command(world: WorldParams, pose: np.ndarray, ball: np.ndarray, dock: D
         forward = max(0.0, min(world.walk_speed * 0.5, 2.0 * gap + 3.0))
         side = clip_scalar(-1.5 * across, -world.side_speed, world.side_speed)
         return (forward, side, 3.0 * heading_error), False
-    target = ball - (world.mouth_distance + STAGING) * unit
-    goal = target - pose[:2]
-    distance = float(np.hypot(*goal))
-    velocity = goal / max(distance, 1e-6) * min(world.walk_speed, 2.0 * distance + 5.0)
-    away = pose[:2] - ball
-    d_ball = float(np.hypot(*away))
+    back = world.mouth_distance + STAGING
+    gx, gy = bx - back * ux - x, by - back * uy - y  # to the staging point
+    distance = math.hypot(gx, gy)
+    speed = min(world.walk_speed, 2.0 * distance + 5.0) / max(distance, 1e-6)
+    vx, vy = gx * speed, gy * speed
+    d_ball = math.hypot(rx, ry)
     if d_ball < AVOID_RADIUS:  # off the approach line and too near: step away from the ball
-        velocity = velocity + (AVOID_RADIUS - d_ball) * 2.0 * away / max(d_ball, 1e-6)
-    face = dock.heading if distance < 40.0 else math.atan2(goal[1], goal[0])
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    forward, side = c * velocity[0] + s * velocity[1], -s * velocity[0] + c * velocity[1]
-    return (float(forward), float(side), 3.0 * wrap_angle(face - float(pose[2]))), False
+        push = (AVOID_RADIUS - d_ball) * 2.0 / max(d_ball, 1e-6)
+        vx, vy = vx + push * rx, vy + push * ry
+    face = dock.heading if distance < 40.0 else math.atan2(gy, gx)
+    c, s = math.cos(theta), math.sin(theta)
+    return (c * vx + s * vy, -s * vx + c * vy, 3.0 * wrap_angle(face - theta)), False
 
 
 def head_target(world: WorldParams, pose: np.ndarray, positions: np.ndarray, target: int

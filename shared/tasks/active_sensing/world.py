@@ -8,12 +8,11 @@ reports) and the commanded motion (its odometry).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import numpy as np
 
-from shared.tasks.active_sensing.estimators import clip_scalar, wrap, wrap_angle
+from shared.tasks.active_sensing.estimators import TWO_PI, clip_scalar, wrap_angle
 from shared.tasks.active_sensing.params import BALL, WorldParams
 
 
@@ -81,51 +80,41 @@ class Detection:
 
 
 def elevation(world: WorldParams, target: int, distance: float) -> float:
-    """:func:`elevations` of one target at ``distance``: the tilt that centres it."""
+    """The angle above the camera's horizontal at which ``target`` appears at ``distance``:
+    the tilt that centres it."""
     height = world.ball_radius if target == BALL else world.landmark_height
     return math.atan2(height - world.camera_height, max(distance, 1.0))
-
-
-@functools.lru_cache(maxsize=8)
-def _target_columns(world: WorldParams, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per target (the ball first): detection range limit and height, read-only. Cached: the
-    camera asks every frame, and a world and its target count rarely change."""
-    limit = np.full(n, world.landmark_range)
-    limit[BALL] = world.ball_range
-    heights = np.full(n, world.landmark_height)
-    heights[BALL] = world.ball_radius
-    for column in (limit, heights):
-        column.setflags(write=False)
-    return limit, heights
-
-
-def elevations(world: WorldParams, ranges: np.ndarray) -> np.ndarray:
-    """The angle above the camera's horizontal at which each target [9] appears."""
-    heights = _target_columns(world, ranges.size)[1]
-    return np.arctan2(heights - world.camera_height, np.maximum(ranges, 1.0))
 
 
 def detect(world: WorldParams, pose: np.ndarray, pan: float, tilt: float, positions: np.ndarray,
            visible: np.ndarray, rng: np.random.Generator) -> list[Detection]:  # fmt: skip
     """One camera frame: every target inside the view (pan and tilt) and range is reported with
     a probability falling with distance, with range and bearing noise growing with distance.
-    ``positions`` [9, 2] are the true target positions, ``visible`` [9] bool says which exist
-    in the world now."""
-    rel = positions - pose[:2]
-    ranges = np.hypot(rel[:, 0], rel[:, 1])
-    bearings = wrap(np.arctan2(rel[:, 1], rel[:, 0]) - pose[2])
-    limit = _target_columns(world, ranges.size)[0]
-    in_view = visible & (np.abs(wrap(bearings - pan)) < world.fov / 2) & (ranges < limit)
-    in_view &= (ranges > 1.0) & (np.abs(elevations(world, ranges) - tilt) < world.vfov / 2)
-    p = world.detect_prob * (1.0 - 0.5 * ranges / limit)
-    seen = in_view & (rng.random(ranges.size) < p)
+    ``positions`` [n, 2] are the true target positions (the ball first), ``visible`` [n] bool
+    says which exist in the world now."""
+    x, y, heading = (float(v) for v in pose)
+    rel_x, rel_y = positions[:, 0] - x, positions[:, 1] - y
+    ranges = np.hypot(rel_x, rel_y)
+    directions = np.arctan2(rel_y, rel_x)  # field frame
+    off_axis = (directions - (heading + pan) + math.pi) % TWO_PI - math.pi
+    near = (np.abs(off_axis) < world.fov / 2) & (ranges > 1.0) & visible
+    chance = rng.random(ranges.size)  # one draw per target every frame, seen or not
+    half_vfov = world.vfov / 2
     out = []
-    for i in np.flatnonzero(seen):
-        r_sd = world.range_noise * ranges[i] + world.range_noise_floor
-        b_sd = math.radians(world.bearing_noise_deg + world.bearing_noise_growth * ranges[i] / 100)
-        measured_range = max(1.0, float(ranges[i] + r_sd * rng.normal()))
-        measured_bearing = wrap_angle(float(bearings[i]) + b_sd * float(rng.normal()))
-        out.append(Detection(int(i), measured_range, measured_bearing, r_sd, b_sd))
+    # Few targets pass the pan test; the rest of the view test is scalar for those few.
+    for i in np.flatnonzero(near).tolist():
+        distance = float(ranges[i])
+        limit = world.ball_range if i == BALL else world.landmark_range
+        if distance >= limit or abs(elevation(world, i, distance) - tilt) >= half_vfov:
+            continue
+        if chance[i] >= world.detect_prob * (1.0 - 0.5 * distance / limit):
+            continue
+        r_sd = world.range_noise * distance + world.range_noise_floor
+        b_sd = math.radians(world.bearing_noise_deg + world.bearing_noise_growth * distance / 100)
+        measured_range = max(1.0, distance + r_sd * float(rng.normal()))
+        bearing = wrap_angle(float(directions[i]) - heading)
+        measured_bearing = wrap_angle(bearing + b_sd * float(rng.normal()))
+        out.append(Detection(i, measured_range, measured_bearing, r_sd, b_sd))
     return out
 
 
