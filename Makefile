@@ -74,14 +74,17 @@ reproduce-khepera: $(STAMP)
 	$(VENV)/bin/zenrl figures khepera compare --tag level --out $(KHEPERA_OUT)
 	$(VENV)/bin/zenrl figures khepera compare --set task_args.tilt_deg=1 --tag tilt --out $(KHEPERA_OUT)
 
-# The active-sensing paper: the hand-tuned baselines' grid search, Fig. 3(a)(b) (LSPI learning),
-# Table 1's columns in the easy and the hard world, Fig. 3(c) (the opponent) and what the
-# learned policy looks at; docs/results/active_sensing.md reads it. The tables use the shipped
+# The active-sensing paper: the hand-tuned baselines' grid search, Fig. 3(a)(b) (LSPI learning,
+# three seeds), Table 1's columns in the easy and the hard world, Fig. 3(c) (the opponent), what
+# the learned policy looks at, and the oracle-triggered ceiling in the default world and with
+# each of its two settings (frames per decision, kick noise) put back to the old values;
+# docs/results/active_sensing.md reads it (11 min). The tables use the shipped
 # policy, which `zenrl train experiments/active_sensing_lspi.toml` made (not rerun here: a bus
 # run is not bit-reproducible).
 ACTIVE_OUT = docs/results/active_sensing
 ACTIVE_POLICIES = policies/active_sensing
 THRESHOLDS = threshold=0.3,0.6,0.9,1.2,1.6,2.0
+KICK3 = 'world={kick_direction_noise_deg=3.0}'
 ACTIVE_LEARNED = $(ACTIVE_POLICIES)/active_sensing_lspi_seed0.msgpack
 ACTIVE_TABLE1 = checkpoint:$(ACTIVE_LEARNED),$\
 checkpoint:$(ACTIVE_POLICIES)/pointing_tuned.msgpack,$\
@@ -92,6 +95,8 @@ reproduce-active-sensing: $(STAMP)
 	$(VENV)/bin/zenrl tune --task active_sensing --policy panning --grid $(THRESHOLDS) \
 		--episodes 200 --seed 0 --out $(ACTIVE_POLICIES)/panning_tuned.msgpack
 	$(VENV)/bin/zenrl figures active_sensing fig3 --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing fig3 --seed 1 --tag fig3_seed1 --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing fig3 --seed 2 --tag fig3_seed2 --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing table1 --tag easy \
 		--policies $(ACTIVE_TABLE1) --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing table1 --hard --tag hard \
@@ -105,6 +110,13 @@ reproduce-active-sensing: $(STAMP)
 		--out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing ceiling --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing ceiling --error-deg 1.5 --tag oracle15 --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing ceiling --task-arg frames_per_decision=4 \
+		--tag frames4 --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing ceiling --task-arg $(KICK3) --tag kick3 --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing ceiling --task-arg frames_per_decision=4 \
+		--task-arg $(KICK3) --tag frames4_kick3 --out $(ACTIVE_OUT)
+	$(VENV)/bin/zenrl figures active_sensing ceiling --task-arg 'world={turn_bias=0.0}' \
+		--tag turnbias0 --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing looks --tag pointing \
 		--policy checkpoint:$(ACTIVE_POLICIES)/pointing_tuned.msgpack --out $(ACTIVE_OUT)
 

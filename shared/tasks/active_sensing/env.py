@@ -123,8 +123,10 @@ class ActiveSensingEnv(gym.Env):
     ## Arguments
     ``world`` (:class:`~shared.tasks.active_sensing.params.WorldParams` or a dict of its
     fields: field, robot, camera, ball and kick numbers); ``n_particles`` (100);
-    ``frames_per_decision`` (4: 8 processed frames per second); ``decision_s`` (0.5);
-    ``lost_timeout_s`` (4.0); ``lost_sd_cm`` (60.0); ``entropy_cell_cm`` (10.0);
+    ``frames_per_decision`` (8: 16 processed frames per second, of the ERS-7 camera's 30;
+    each frame also steers the walk, and at 4 even an oracle-triggered sensing rule scores
+    fewer goals: docs/results/active_sensing.md); ``decision_s`` (0.5); ``lost_timeout_s``
+    (4.0); ``lost_sd_cm`` (60.0); ``entropy_cell_cm`` (10.0);
     ``entropy_cell_deg`` (10.0); ``hard`` (False: True applies
     :data:`~shared.tasks.active_sensing.params.HARD_WORLD` under ``world``); ``opponent``
     (False: True adds the opponent of :mod:`.opponent` and three observations) and
@@ -144,7 +146,7 @@ class ActiveSensingEnv(gym.Env):
         self,
         world: WorldParams | Mapping[str, Any] | None = None,
         n_particles: int = 100,
-        frames_per_decision: int = 4,
+        frames_per_decision: int = 8,
         decision_s: float = 0.5,
         lost_timeout_s: float = 4.0,
         lost_sd_cm: float = 60.0,

@@ -104,8 +104,10 @@ class WorldParams:
     """Mean kick speed; a kick rolls about speed^2 / (2 friction) = 4.4 m."""
     kick_speed_noise: float = 25.0
     """Sd of the kick speed."""
-    kick_direction_noise_deg: float = 3.0
-    """Sd of the kick direction about the heading (straight) or +-90 degrees (head kicks)."""
+    kick_direction_noise_deg: float = 1.5
+    """Sd of the kick direction about the heading (straight) or +-90 degrees (head kicks). At
+    3 degrees a long head kick misses whatever the robot knows, and even an oracle-triggered
+    sensing rule scores fewer goals (docs/results/active_sensing.md)."""
 
     def __post_init__(self) -> None:
         positive = ("half_length", "half_width", "goal_half_width", "ball_radius", "walk_speed",
