@@ -205,10 +205,13 @@ def test_the_open_loop_diagnostic_plays_both_openings(tmp_path):
         assert np.array_equal(truth[6:], context[6:])  # pivot height and windings: the UKF's
     finally:
         env.close()
-    figures(["openloop", "--turns", "2", "--demos", "2", "--out", str(tmp_path)])
+    figures(
+        ["openloop", "--turns", "2", "--demos", "2", "--commit-s", "0.5", "--out", str(tmp_path)]
+    )
     rows = json.loads((tmp_path / "openloop_openloop.json").read_text())["rows"]
     assert [r["opening"] for r in rows] == ["opponent", "throw"]
     rates = ("analytical", "analytical_first_plan", "eq9_ukf_context", "eq9_true_state")
     assert all(r[k] in (0.0, 0.5, 1.0) for r in rows for k in rates)
+    assert all(set(r["analytical_committed"]) == {"0.5"} for r in rows)
     assert all(r["velocity_error_p90"] >= r["velocity_error_median"] >= 0.0 for r in rows)
     assert (tmp_path / "openloop_openloop.md").read_text().count("\n") == 4

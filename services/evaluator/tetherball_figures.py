@@ -16,7 +16,7 @@
     (``zenrl match --task tetherball`` under the hood); ``<tag>_table1.json`` / ``.md``.
 ``zenrl figures tetherball rally --policy PATH [--frames 16] [--stride 3]``
     a sequence of frames (side and top views) of one match's first turns; ``<tag>_rally.png``.
-``zenrl figures tetherball openloop [--turns 60] [--demos 20]``
+``zenrl figures tetherball openloop [--turns 60] [--demos 20] [--commit-s 0.5,0.75]``
     what an open-loop stroke can know when a turn starts (:mod:`.tetherball_openloop`).
 
 Every command takes ``--seed``, ``--experiment``, ``--tag``, ``--out`` (default
@@ -370,6 +370,11 @@ def main(argv: Sequence[str]) -> int:
         elif name == "openloop":
             p.add_argument("--turns", type=int, default=60)
             p.add_argument("--demos", type=int, default=20)
+            p.add_argument(
+                "--commit-s",
+                default="0.5,0.75",
+                help="comma-separated commitment horizons for the analytical player",
+            )
         else:
             p.add_argument("--policy", required=True)
             p.add_argument("--frames", type=int, default=16)

@@ -1,6 +1,6 @@
 """What an open-loop stroke can know when a tetherball turn starts: why the learned player plateaus.
 
-``zenrl figures tetherball openloop [--turns 60] [--demos 20] [--seed 0]``
+``zenrl figures tetherball openloop [--turns 60] [--demos 20] [--commit-s 0.5,0.75] [--seed 0]``
 
 The learned player (Section IV) chooses its whole stroke, theta ~ N(a + A s, Sigma), from the
 context s read when its turn starts; the analytical player replans from fresh estimates until
@@ -12,6 +12,10 @@ its paddle) and once after a referee's throw (``opening="throw"``), with:
 - ``analytical, first plan``: the same player committed to its first plan, made from the
   turn's first estimate (``commit_s`` longer than any turn): an open-loop stroke chosen by the
   mechanical model;
+- ``analytical, committed C s before the hit``, for each C of ``--commit-s``: the player
+  replans until the interception is C s away and then strokes open-loop. How far ahead a stroke
+  is committed, from its 0.25 s to the whole turn, is what separates it from the learned
+  player;
 - ``eq. 9 fit, UKF context``: the mean a + A s of the policy that eq. 9 fits to ``--demos``
   demonstrations of the analytical player (the learned player before REPS), from the context
   the env gives;
@@ -77,9 +81,9 @@ def _analytical_hits(task_args: dict[str, Any], seeds: list[int], commit_s: floa
         env.close()
 
 
-def opening_row(task_args: dict[str, Any], turns: int, demos: int, seed: int, ridge: float
-                ) -> dict[str, Any]:  # fmt: skip
-    """One opening's row: hit rates of the four strokes on ``turns`` turns, velocity errors."""
+def opening_row(task_args: dict[str, Any], turns: int, demos: int, seed: int, ridge: float,
+                commits: tuple[float, ...] = ()) -> dict[str, Any]:  # fmt: skip
+    """One opening's row: hit rates of the strokes on ``turns`` turns, velocity errors."""
     seeds = [EVAL_SEEDS + i for i in range(turns)]
     env = TetherballEnv(**task_args)
     try:
@@ -108,6 +112,8 @@ def opening_row(task_args: dict[str, Any], turns: int, demos: int, seed: int, ri
         "demonstration_hit_rate": float(np.mean([d.outcome == "hit" for d in shown])),
         "analytical": _analytical_hits(task_args, seeds, None) / turns,
         "analytical_first_plan": _analytical_hits(task_args, seeds, NEVER_COMMIT_S) / turns,
+        "analytical_committed": {f"{c:g}": _analytical_hits(task_args, seeds, c) / turns
+                                 for c in commits},
         "eq9_ukf_context": ukf_hits / turns, "eq9_true_state": true_hits / turns,
         "velocity_error_median": float(np.median(velocity_errors)),
         "velocity_error_p90": float(np.percentile(velocity_errors, 90)),
@@ -115,13 +121,17 @@ def opening_row(task_args: dict[str, Any], turns: int, demos: int, seed: int, ri
 
 
 def _markdown(rows: list[dict[str, Any]]) -> str:
-    lines = ["| turn starts after | analytical | analytical, first plan | eq. 9 fit, UKF context "
-             "| eq. 9 fit, true ball state | UKF velocity error at the start (median / p90) |",
-             "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+    commits = list(rows[0]["analytical_committed"]) if rows else []
+    lines = ["| turn starts after | analytical | "
+             + "".join(f"analytical, committed {c} s before the hit | " for c in commits)
+             + "analytical, first plan | eq. 9 fit, UKF context | eq. 9 fit, true ball state "
+             "| UKF velocity error at the start (median / p90) |",
+             "|---|---:|" + "---:|" * len(commits) + "---:|---:|---:|---:|"]  # fmt: skip
     for r in rows:
         after = "the opponent's hit" if r["opening"] == "opponent" else "a referee's throw"
+        committed = "".join(f" {r['analytical_committed'][c]:.0%} |" for c in commits)
         lines.append(
-            f"| {after} | {r['analytical']:.0%} | {r['analytical_first_plan']:.0%} "
+            f"| {after} | {r['analytical']:.0%} |{committed} {r['analytical_first_plan']:.0%} "
             f"| {r['eq9_ukf_context']:.0%} | {r['eq9_true_state']:.0%} "
             f"| {r['velocity_error_median']:.2f} / {r['velocity_error_p90']:.2f} m/s |"
         )
@@ -132,8 +142,9 @@ def openloop(args: argparse.Namespace) -> dict[str, Any]:
     experiment = load_experiment(args.experiment)
     ridge = float(dict(experiment.algorithm.config).get("ridge", 1e-6))
     base = dict(experiment.task_args)
-    rows = [opening_row(dict(base, opening=opening), args.turns, args.demos, args.seed, ridge)
-            for opening in OPENINGS]  # fmt: skip
+    commits = tuple(float(c) for c in str(args.commit_s).split(",") if c.strip())
+    rows = [opening_row(dict(base, opening=opening), args.turns, args.demos, args.seed, ridge,
+                        commits) for opening in OPENINGS]  # fmt: skip
     summary = {"experiment": Path(args.experiment).name, "seed": args.seed, "rows": rows}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
