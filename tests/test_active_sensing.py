@@ -25,6 +25,7 @@ from shared.tasks.active_sensing.opponent import (
     FAR,
     Opponent,
     OpponentInfo,
+    hides,
     opponent_walk,
     roll_free,
     view_clearance,
@@ -317,6 +318,27 @@ def test_opponent_walks_to_the_ball_kicks_it_once_and_the_ball_bounces_off_the_w
     position, velocity = roll_free(WORLD, np.array([219.0, 0.0]), np.array([200.0, 0.0]), 0.1)
     assert position[0] < WORLD.half_length and velocity[0] < 0  # bounced back, slower
     assert abs(velocity[0]) < 200.0 * 0.7
+
+
+def test_a_body_in_the_line_of_sight_hides_the_ball():
+    viewer, ball = np.array([0.0, 0.0]), np.array([100.0, 0.0])
+    assert hides(viewer, np.array([50.0, 5.0]), ball, 11.0)
+    assert not hides(viewer, np.array([50.0, 15.0]), ball, 11.0)  # beside the line
+    assert not hides(viewer, np.array([120.0, 0.0]), ball, 11.0)  # behind the ball
+    assert not hides(viewer, np.array([-20.0, 0.0]), ball, 11.0)  # behind the viewer
+
+
+def test_the_opponent_hides_the_ball_from_the_camera():
+    def ball_detections(opponent_at: tuple[float, float]) -> int:
+        env = gym.make(ENV_ID, opponent=True).unwrapped
+        env.reset(seed=3, options={"robot": [0.0, 0.0, 0.0], "ball": [120.0, 0.0]})
+        env._opponent = Opponent(np.array(opponent_at), True)  # kicked: it stands still
+        for _ in range(2):
+            env.step(0)  # look at the ball
+        return int(env._detections[0])
+
+    assert ball_detections((60.0, 0.0)) == 0  # between the robot and the ball
+    assert ball_detections((60.0, 60.0)) > 0  # off to the side
 
 
 def test_negative_information_from_the_view():

@@ -28,6 +28,7 @@ from shared.tasks.active_sensing.motion import (
 from shared.tasks.active_sensing.opponent import (
     Opponent,
     OpponentInfo,
+    hides,
     opponent_walk,
     roll_free,
     view_clearance,
@@ -129,12 +130,12 @@ class ActiveSensingEnv(gym.Env):
     (4.0); ``lost_sd_cm`` (60.0); ``entropy_cell_cm`` (10.0);
     ``entropy_cell_deg`` (10.0); ``hard`` (False: True applies
     :data:`~shared.tasks.active_sensing.params.HARD_WORLD` under ``world``); ``opponent``
-    (False: True adds the opponent of :mod:`.opponent` and three observations) and
-    ``opponent_speed`` (25 cm/s); ``pf_motion_noise`` (0.35) and ``pf_drift`` (0.2 rad per
-    metre): the particle filter's allowance for odometry error, relative per component and as
-    heading drift per distance walked - wider than the per-frame noise, because the walk's
-    bias is the same all episode and a filter that assumed independent errors would grow
-    overconfident.
+    (False: True adds the opponent of :mod:`.opponent`, whose body hides the ball, and three
+    observations) and ``opponent_speed`` (25 cm/s); ``pf_motion_noise`` (0.35) and
+    ``pf_drift`` (0.2 rad per metre): the particle filter's allowance for odometry error,
+    relative per component and as heading drift per distance walked - wider than the
+    per-frame noise, because the walk's bias is the same all episode and a filter that assumed
+    independent errors would grow overconfident.
 
     ## Version History
     * v0: initial version, after Sections IV-V of the paper.
@@ -280,9 +281,12 @@ class ActiveSensingEnv(gym.Env):
         tilt = elevation(w, target, distance)
         truth = self._truth
         truth[BALL] = self._ball
+        visible = self._visible
         if self._opponent is not None:
             truth[OPPONENT] = self._opponent.position
-        visible = self._visible
+            # The opponent's body hides the ball behind it (the landmarks stand taller).
+            visible[BALL] = not hides(self._pose[:2], self._opponent.position, self._ball,
+                                      w.body_radius)  # fmt: skip
         self._belief = est.imm_predict(self._belief, self._ball_models)
         if self._opponent is not None:
             self._opponent_info = self._opponent_info.decay(self.opponent_speed, self.dt)

@@ -1,6 +1,7 @@
 """The opponent experiment (the paper's Section V-A, last part): a randomly placed opponent
 walks straight to the ball and kicks it as soon as it reaches it; the robot should not be
-looking away when that happens, or it loses the rolling ball.
+looking away when that happens, or it loses the rolling ball. The opponent's body (a robot like
+ours, ``body_radius``) hides the ball when it stands in the line of sight.
 
 What the robot knows of opponents (Section V-A's extra features), kept by :class:`OpponentInfo`:
 ``o_d``, the distance from the ball of the closest opponent it has *seen* (positive
@@ -46,6 +47,20 @@ def opponent_walk(
         return Opponent(opponent.position.copy(), True), velocity
     step = min(speed * dt, distance - REACH)
     return Opponent(opponent.position + rel / distance * step, False), None
+
+
+def hides(viewer: np.ndarray, body: np.ndarray, target: np.ndarray, radius: float) -> bool:
+    """Whether a body of ``radius`` at ``body`` [2] stands in the line of sight from ``viewer``
+    [2] to ``target`` [2] (a robot hides a ball behind it, on the ground)."""
+    sight_x, sight_y = float(target[0] - viewer[0]), float(target[1] - viewer[1])
+    to_x, to_y = float(body[0] - viewer[0]), float(body[1] - viewer[1])
+    sight = math.hypot(sight_x, sight_y)
+    if sight < 1e-9:
+        return False
+    along = (to_x * sight_x + to_y * sight_y) / sight  # the body's distance along the sight line
+    if not 0.0 < along < sight:
+        return False
+    return abs(to_x * sight_y - to_y * sight_x) / sight < radius
 
 
 def roll_free(world: WorldParams, ball: np.ndarray, velocity: np.ndarray, dt: float
