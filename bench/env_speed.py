@@ -1,7 +1,8 @@
 """``python -m bench.env_speed [--env ID] [--env-arg K=V ...]``: env steps per second on one core.
 
 With ``--env-arg``, the env with those arguments is measured beside the default one in the same
-process, and the ratio is printed: a speed figure against a reference from the same run.
+process, in interleaved slices (``--rounds``), and the ratio is printed: a speed figure against a
+reference from the same run.
 
 Random actions through ``gym.make`` (so the registration's wrappers are timed too), episodes
 reset as they end; no torch. Run as a script, the module pins numpy's BLAS/OpenMP pools to one
@@ -26,6 +27,63 @@ from typing import Any
 import numpy as np
 
 
+class _Stepper:
+    """One env stepped with seeded random actions through ``gym.make`` (so the registration's
+    wrappers are timed too), episodes reset as they end; steps and time add up over slices."""
+
+    def __init__(self, env_id: str, seed: int, warmup_steps: int, env_kwargs: dict[str, Any]
+                 ) -> None:  # fmt: skip
+        import gymnasium as gym
+
+        import shared.tasks  # noqa: F401  (registers every zenrl env id)
+
+        self.env_id = env_id
+        self.env = gym.make(env_id, **env_kwargs)
+        rng = np.random.default_rng(seed)
+        n_actions = int(self.env.action_space.n)  # type: ignore[attr-defined]
+        self.actions = rng.integers(n_actions, size=65_536)
+        self.env.reset(seed=seed)
+        for i in range(warmup_steps):
+            _, _, terminated, truncated, _ = self.env.step(self.actions[i])
+            if terminated or truncated:
+                self.env.reset()
+        self.env.reset(seed=seed + 1)
+        self.steps = self.episodes = self.terminated_episodes = 0
+        self.elapsed = 0.0
+
+    def run_for(self, seconds: float) -> None:
+        env, actions = self.env, self.actions
+        start = time.perf_counter()
+        deadline = start + seconds
+        while True:
+            for _ in range(256):
+                _, _, terminated, truncated, _ = env.step(actions[self.steps & 65_535])
+                self.steps += 1
+                if terminated or truncated:
+                    self.episodes += 1
+                    self.terminated_episodes += bool(terminated)
+                    env.reset()
+            now = time.perf_counter()
+            if now >= deadline:
+                break
+        self.elapsed += now - start
+
+    def result(self) -> dict[str, Any]:
+        self.env.close()
+        return {
+            "env": self.env_id,
+            "policy": "random",
+            "steps": self.steps,
+            "seconds": round(self.elapsed, 3),
+            "steps_per_s": round(self.steps / self.elapsed, 1),
+            "us_per_step": round(1e6 * self.elapsed / self.steps, 2),
+            "episodes": self.episodes,
+            "terminated_episodes": self.terminated_episodes,
+            "omp_threads": os.environ.get("OMP_NUM_THREADS"),
+            "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        }
+
+
 def measure_env_steps_per_second(
     seconds: float = 5.0,
     seed: int = 0,
@@ -34,48 +92,9 @@ def measure_env_steps_per_second(
     **env_kwargs: Any,
 ) -> dict[str, Any]:
     """Step the env with uniformly random actions for ``seconds``; steps/s and episode counts."""
-    import gymnasium as gym
-
-    import shared.tasks  # noqa: F401  (registers every zenrl env id)
-
-    env = gym.make(env_id, **env_kwargs)
-    rng = np.random.default_rng(seed)
-    n_actions = int(env.action_space.n)  # type: ignore[attr-defined]
-    actions = rng.integers(n_actions, size=65_536)
-    env.reset(seed=seed)
-    for i in range(warmup_steps):
-        _, _, terminated, truncated, _ = env.step(actions[i])
-        if terminated or truncated:
-            env.reset()
-    env.reset(seed=seed + 1)
-    steps = episodes = terminated_episodes = 0
-    start = time.perf_counter()
-    deadline = start + seconds
-    while True:
-        for _ in range(256):
-            _, _, terminated, truncated, _ = env.step(actions[steps & 65_535])
-            steps += 1
-            if terminated or truncated:
-                episodes += 1
-                terminated_episodes += bool(terminated)
-                env.reset()
-        now = time.perf_counter()
-        if now >= deadline:
-            break
-    elapsed = now - start
-    env.close()
-    return {
-        "env": env_id,
-        "policy": "random",
-        "steps": steps,
-        "seconds": round(elapsed, 3),
-        "steps_per_s": round(steps / elapsed, 1),
-        "us_per_step": round(1e6 * elapsed / steps, 2),
-        "episodes": episodes,
-        "terminated_episodes": terminated_episodes,
-        "omp_threads": os.environ.get("OMP_NUM_THREADS"),
-        "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-    }
+    stepper = _Stepper(env_id, seed, warmup_steps, env_kwargs)
+    stepper.run_for(seconds)
+    return stepper.result()
 
 
 def time_shares(seconds: float, seed: int, env_id: str, top: int = 10) -> dict[str, Any]:
@@ -98,14 +117,27 @@ def time_shares(seconds: float, seed: int, env_id: str, top: int = 10) -> dict[s
     return {"env": env_id, "profiled_steps_per_s": measured["steps_per_s"], "shares": shares}
 
 
-def against_default(seconds: float, seed: int, env_id: str, env_args: dict[str, Any]
-                    ) -> dict[str, Any]:  # fmt: skip
-    """The env with ``env_args`` and with its defaults, one after the other in this process:
-    both measurements and the ratio of their steps per second (variant / default)."""
-    reference = measure_env_steps_per_second(seconds, seed, env_id=env_id)
-    variant = measure_env_steps_per_second(seconds, seed, env_id=env_id, **env_args)
-    return {"env_args": env_args, "reference": reference, "variant": variant,
-            "ratio": round(variant["steps_per_s"] / reference["steps_per_s"], 3)}  # fmt: skip
+def against_default(seconds: float, seed: int, env_id: str, env_args: dict[str, Any],
+                    rounds: int = 4) -> dict[str, Any]:  # fmt: skip
+    """The env with ``env_args`` and with its defaults, ``seconds`` each, in this process: both
+    measurements and the ratio of their steps per second (variant / default).
+
+    The time is cut into ``rounds`` slices per env, taken in the order ABBA ABBA ..., so that a
+    machine getting faster or slower during the run (other jobs, clocks) weighs on both alike.
+    """
+    if rounds < 1:
+        raise ValueError(f"rounds must be >= 1, got {rounds}")
+    reference = _Stepper(env_id, seed, 500, {})
+    variant = _Stepper(env_id, seed, 500, env_args)
+    slice_s = seconds / rounds
+    for i in range(rounds):
+        first, second = (reference, variant) if i % 2 == 0 else (variant, reference)
+        first.run_for(slice_s / 2)
+        second.run_for(slice_s)
+        first.run_for(slice_s / 2)
+    ref, var = reference.result(), variant.result()
+    return {"env_args": env_args, "reference": ref, "variant": var, "rounds": rounds,
+            "ratio": round(var["steps_per_s"] / ref["steps_per_s"], 3)}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,6 +150,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--env-arg", action="append", default=[], metavar="KEY=VALUE",
                         help="an env argument (TOML value); with any, the default env is also "
                              "measured in the same process, and the ratio printed")  # fmt: skip
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=4,
+        help="with --env-arg: interleaved slices per env (ABBA order)",
+    )
     parser.add_argument("--out", default=None, help="also write the JSON to this file")
     args = parser.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
@@ -130,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         from shared.sweep import parse_set_items
 
         env_args = parse_set_items(args.env_arg)
-        result = against_default(args.seconds, args.seed, args.env, env_args)
+        result = against_default(args.seconds, args.seed, args.env, env_args, args.rounds)
     else:
         result = measure_env_steps_per_second(args.seconds, args.seed, env_id=args.env)
     text = json.dumps(result, sort_keys=True)

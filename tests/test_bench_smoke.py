@@ -73,6 +73,10 @@ def test_env_speed_measures_a_variant_beside_the_default():
     assert result["env_args"] == {"reward": "gain"}
     assert result["reference"]["steps"] > 0 and result["variant"]["steps"] > 0
     ratio = result["variant"]["steps_per_s"] / result["reference"]["steps_per_s"]
-    assert result["ratio"] == round(ratio, 3)
+    assert result["ratio"] == round(ratio, 3) and result["rounds"] == 4
+    # each env gets the seconds asked for, cut into interleaved slices
+    assert result["reference"]["seconds"] >= 0.2 and result["variant"]["seconds"] >= 0.2
+    with pytest.raises(ValueError, match="rounds"):
+        against_default(0.05, 0, "zenrl/Emitter-v0", {"reward": "gain"}, rounds=0)
     with pytest.raises(TypeError, match="bogus"):  # the arguments do reach the env
         against_default(0.05, 0, "zenrl/Emitter-v0", {"bogus": 1})
