@@ -178,6 +178,53 @@ def test_matches_are_scored_by_the_opponents_misses():
         court.close()
 
 
+def test_a_delayed_context_is_read_later_and_knows_the_velocity_better():
+    with pytest.raises(ValueError, match="context_delay_s"):
+        TetherballEnv(context_delay_s=-0.1)
+    errors = {}
+    for delay in (0.0, 0.1):
+        env = TetherballEnv(context_delay_s=delay)
+        try:
+            errors[delay] = []
+            for seed in range(4):
+                context, _ = env.reset(seed=seed)
+                _, velocity = env.court.sim.ball_state()
+                errors[delay].append(float(np.linalg.norm(context[3:6] - velocity)))
+        finally:
+            env.close()
+    # Right after the opponent's hit the filter has seen at most one frame of the new flight.
+    assert np.median(errors[0.1]) < 0.5 * np.median(errors[0.0])
+
+
+def test_a_learned_side_with_a_delay_reads_its_context_later_in_a_match():
+    from shared.tasks.tetherball.court import Court
+    from shared.tasks.tetherball.dmp import DMPParams
+    from shared.tasks.tetherball.match import AnalyticalSide, LearnedSide, MatchRules, play_match
+    from shared.tasks.tetherball.params import TetherballParams
+
+    court = Court(TetherballParams())
+    try:
+        asked_at: dict[float, list[int]] = {}
+        for delay in (0.0, 0.1):
+            asked_at[delay] = []
+            seen = asked_at[delay]
+
+            def policy(context: np.ndarray, seen: list[int] = seen) -> np.ndarray:
+                seen.append(court.tick)
+                return np.zeros(16)
+
+            side = LearnedSide("resting", policy, DMPParams(), context_delay_s=delay)
+            rules = MatchRules(max_turns=1)
+            for seed in range(6):  # a match whose first turn is the learned side's
+                play_match(court, (side, AnalyticalSide()), np.random.default_rng(seed), rules)
+                if seen:
+                    break
+        steps = round(0.1 / court.world.time_step)
+        assert asked_at[0.1][0] - asked_at[0.0][0] == steps
+    finally:
+        court.close()
+
+
 def test_a_figures_learning_run_reports_each_iteration():
     from services.evaluator.tetherball_figures import _blocks, reps_run
 

@@ -183,6 +183,11 @@ class Court:
             self.on_step(self)
         return contacts, estimate
 
+    def wait(self, seconds: float) -> None:
+        """Let ``seconds`` of the match pass (whole physics steps), the camera watching."""
+        for _ in range(int(round(seconds / self.world.time_step))):
+            self.step()
+
     def _camera_frame(self) -> BallEstimate:
         w = self.world
         position, _ = self.sim.ball_state()

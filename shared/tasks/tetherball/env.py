@@ -102,7 +102,11 @@ class TetherballEnv(gym.Env):
     ## Arguments
     ``world`` (:class:`~.params.TetherballParams` or a dict of its fields), ``n_basis`` (4),
     ``stroke_s`` (1.5), ``windings`` (None: random; a number fixes the throw's winding),
-    ``opening`` ("opponent" or "throw"), ``reward`` (a dict of :class:`RewardWeights` fields).
+    ``opening`` ("opponent" or "throw"), ``reward`` (a dict of :class:`RewardWeights` fields),
+    ``context_delay_s`` (0.0): how long after its turn starts the learned player reads its
+    context and starts its stroke, the arm at rest until then. Right after a hit the filter's
+    velocity is far off (it has seen at most one frame of the new flight); a few frames later
+    it is not. The analytical player, which replans throughout, starts at once.
 
     The analytical player plays through the same env after :meth:`use_analytical_player`: it
     then ignores the action and strokes closed-loop from the camera's estimates.
@@ -121,9 +125,13 @@ class TetherballEnv(gym.Env):
         windings: float | None = None,
         opening: str = "opponent",
         reward: Mapping[str, float] | None = None,
+        context_delay_s: float = 0.0,
         render_mode: str | None = None,
     ) -> None:
         self.world = tetherball_params(world)
+        if not (math.isfinite(context_delay_s) and 0.0 <= context_delay_s <= 0.5):
+            raise ValueError(f"context_delay_s must lie in [0, 0.5] s, got {context_delay_s!r}")
+        self.context_delay_s = float(context_delay_s)
         self.dmp = DMPParams(n_basis=int(n_basis), duration_s=float(stroke_s))
         self.windings = None if windings is None else float(windings)
         if opening not in OPENINGS:
@@ -155,6 +163,8 @@ class TetherballEnv(gym.Env):
             self.court.play_turn(1, AnalyticalPlayer(self.world, 1, self._opponent_settings))
         else:
             self.court.throw(self.np_random, toward=0, windings=windings)
+        if self._analytical is None:  # the learned player reads its context this much later
+            self.court.wait(self.context_delay_s)
         self._context = self._observation()
         return self._context.copy(), {"windings": self.court.sim.rope.windings}
 

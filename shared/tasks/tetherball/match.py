@@ -73,9 +73,11 @@ def mirror_theta(theta: np.ndarray, n_basis: int) -> np.ndarray:
 
 
 class Side:
-    """A player in a match."""
+    """A player in a match. ``context_delay_s``: how long after its turn starts it reads the
+    context and strokes (the learned player's env argument of that name)."""
 
     name: str
+    context_delay_s: float = 0.0
 
     def stroke(self, court: Court, player: int, context: np.ndarray) -> TurnPlayer:
         raise NotImplementedError
@@ -91,8 +93,10 @@ class AnalyticalSide(Side):
 
 
 class LearnedSide(Side):
-    def __init__(self, name: str, policy: ThetaPolicy, dmp: DMPParams) -> None:
+    def __init__(self, name: str, policy: ThetaPolicy, dmp: DMPParams,
+                 context_delay_s: float = 0.0) -> None:  # fmt: skip
         self.name, self.policy, self.dmp = name, policy, dmp
+        self.context_delay_s = float(context_delay_s)
 
     def stroke(self, court: Court, player: int, context: np.ndarray) -> TurnPlayer:
         seen = context if player == 0 else mirror_context(context)
@@ -118,6 +122,7 @@ def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
         if float(np.linalg.norm(court.sim.ball_state()[1])) < rules.min_speed:
             ended_by = "stopped"
             break
+        court.wait(sides[active].context_delay_s)
         context = court.context()
         result = court.play_turn(active, sides[active].stroke(court, active, context))
         turns[active] += 1
