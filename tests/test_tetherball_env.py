@@ -196,6 +196,20 @@ def test_a_delayed_context_is_read_later_and_knows_the_velocity_better():
     assert np.median(errors[0.1]) < 0.5 * np.median(errors[0.0])
 
 
+def test_a_match_opening_starts_the_turn_inside_a_match():
+    env = TetherballEnv(opening="match")
+    try:
+        first, _ = env.reset(seed=7)
+        _, reward, terminated, _, info = env.step(np.zeros(env.action_space.shape, np.float32))
+        assert terminated and info["outcome"] in ("hit", "wrong_direction", "miss")
+        again, _ = env.reset(seed=7)
+        np.testing.assert_array_equal(first, again)  # the match's start is the seed's
+        others = [env.reset(seed=seed)[0] for seed in (8, 9)]
+        assert not any(np.array_equal(first, o) for o in others)
+    finally:
+        env.close()
+
+
 def test_a_learned_side_with_a_delay_reads_its_context_later_in_a_match():
     from shared.tasks.tetherball.court import Court
     from shared.tasks.tetherball.dmp import DMPParams

@@ -19,11 +19,14 @@ from gymnasium import spaces
 
 from shared.tasks.tetherball.court import CONTEXT_DIM, Court, TurnResult
 from shared.tasks.tetherball.dmp import DMPParams
+from shared.tasks.tetherball.match import MatchRules, match_over
 from shared.tasks.tetherball.params import N_JOINTS, TetherballParams, tetherball_params
 from shared.tasks.tetherball.players import AnalyticalPlayer, AnalyticalSettings, DMPPlayer
 
 ENV_ID = "zenrl/Tetherball-v0"
-OPENINGS = ("opponent", "throw")  # how a turn is set up: after the opponent's turn, or thrown
+OPENINGS = ("opponent", "throw", "match")  # how a turn is set up (the env's Starting State)
+MATCH_PREFIX_TURNS = 6  # opening="match": up to this many turns are played before the env's
+MATCH_RETHROWS = 50  # ... and a match that ends first is thrown again, this many times at most
 THETA_LIMIT = 200.0  # |theta| bound of the action box: forcing terms of up to 200 rad/s^2
 
 CONTEXT_LOW = np.array([-2.0, -2.0, -1.0, -15.0, -15.0, -15.0, -1.0, -10.0], np.float32)
@@ -95,6 +98,11 @@ class TetherballEnv(gym.Env):
     watching 0.2 s; that player's turn is played (hit or miss), and this turn starts where it
     ended, the ball on its way to player 0. ``opening="throw"``: the referee throws straight to
     player 0 instead (from just before the other player's half-plane, 70% counter-clockwise).
+    ``opening="match"``: a match's start, as Table I plays them: the referee throws to a random
+    player on an unwound rope, the analytical player plays both sides for up to
+    ``MATCH_PREFIX_TURNS`` turns (a random number, ending with player 1's), and this turn
+    starts where the last one ended (``windings`` is ignored; a match that ends first is
+    thrown again).
 
     ## Episode End
     Terminated after the one step (the turn); never truncated.
@@ -161,12 +169,32 @@ class TetherballEnv(gym.Env):
             # hands the ball over; this turn starts where that one ended.
             self.court.throw(self.np_random, toward=1, windings=windings)
             self.court.play_turn(1, AnalyticalPlayer(self.world, 1, self._opponent_settings))
+        elif self.opening == "match":
+            self._match_prefix()
         else:
             self.court.throw(self.np_random, toward=0, windings=windings)
         if self._analytical is None:  # the learned player reads its context this much later
             self.court.wait(self.context_delay_s)
         self._context = self._observation()
         return self._context.copy(), {"windings": self.court.sim.rope.windings}
+
+    def _match_prefix(self) -> None:
+        """The start of a match on an unwound rope, the analytical player on both sides, for a
+        random number of turns up to one of player 0's; a match that ends first is thrown
+        again."""
+        rng, rules = self.np_random, MatchRules()
+        for _ in range(MATCH_RETHROWS):
+            active = int(rng.integers(2))
+            self.court.throw(rng, toward=active, windings=0.0)
+            before = int(rng.integers(MATCH_PREFIX_TURNS + 1))
+            played = 0
+            while (played < before or active != 0) and match_over(self.court, rules) is None:
+                stroke = AnalyticalPlayer(self.world, active, self._opponent_settings)
+                self.court.play_turn(active, stroke)
+                active, played = 1 - active, played + 1
+            if active == 0 and match_over(self.court, rules) is None:
+                return
+        raise RuntimeError(f"no match lasted to player 0's turn in {MATCH_RETHROWS} throws")
 
     def _observation(self) -> np.ndarray:
         context = self.court.context()

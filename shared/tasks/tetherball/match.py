@@ -106,21 +106,27 @@ class LearnedSide(Side):
         return DMPPlayer(court.world, self.dmp, theta)
 
 
+def match_over(court: Court, rules: MatchRules) -> str | None:
+    """Why a match on ``court`` cannot go on (``wound_up`` or ``stopped``), or None."""
+    if free_length(court.world, court.sim.rope) < rules.min_free_length:
+        return "wound_up"
+    if float(np.linalg.norm(court.sim.ball_state()[1])) < rules.min_speed:
+        return "stopped"
+    return None
+
+
 def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
                rules: MatchRules | None = None) -> MatchResult:  # fmt: skip
     """One match between ``sides[0]`` (player 0) and ``sides[1]`` on ``court``."""
     rules = rules or MatchRules()
-    w = court.world
     active = int(rng.integers(2))
     court.throw(rng, toward=active, windings=0.0)
     hits, turns, score = [0, 0], [0, 0], [0, 0]
     ended_by = "max_turns"
     for _ in range(rules.max_turns):
-        if free_length(w, court.sim.rope) < rules.min_free_length:
-            ended_by = "wound_up"
-            break
-        if float(np.linalg.norm(court.sim.ball_state()[1])) < rules.min_speed:
-            ended_by = "stopped"
+        over = match_over(court, rules)
+        if over is not None:
+            ended_by = over
             break
         court.wait(sides[active].context_delay_s)
         context = court.context()
