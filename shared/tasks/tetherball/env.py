@@ -110,7 +110,8 @@ class TetherballEnv(gym.Env):
     ## Arguments
     ``world`` (:class:`~.params.TetherballParams` or a dict of its fields), ``n_basis`` (4),
     ``stroke_s`` (1.5), ``windings`` (None: random; a number fixes the throw's winding),
-    ``opening`` ("opponent" or "throw"), ``reward`` (a dict of :class:`RewardWeights` fields),
+    ``opening`` ("opponent", "throw" or "match"), ``reward`` (a dict of :class:`RewardWeights`
+    fields),
     ``context_delay_s`` (0.0): how long after its turn starts the learned player reads its
     context and starts its stroke, the arm at rest until then. Right after a hit the filter's
     velocity is far off (it has seen at most one frame of the new flight); a few frames later
