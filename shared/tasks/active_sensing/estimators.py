@@ -71,7 +71,7 @@ def pf_predict(
     poses = np.empty_like(state.poses)
     poses[:, 0] = state.poses[:, 0] + c * mx - s * my
     poses[:, 1] = state.poses[:, 1] + s * mx + c * my
-    poses[:, 2] = (theta + moves[:, 2] + math.pi) % TWO_PI - math.pi
+    poses[:, 2] = wrap(theta + moves[:, 2])
     return Particles(poses, state.weights)
 
 
@@ -86,7 +86,7 @@ def pf_update(
     rel_y = float(landmark[1]) - state.poses[:, 1]
     expected_range = np.hypot(rel_x, rel_y)
     expected_bearing = np.arctan2(rel_y, rel_x) - state.poses[:, 2]
-    e_b = ((measured_bearing - expected_bearing + math.pi) % TWO_PI - math.pi) / bearing_sd
+    e_b = wrap(measured_bearing - expected_bearing) / bearing_sd
     e_r = (measured_range - expected_range) / range_sd
     likelihood = np.exp(-0.5 * (e_b * e_b + e_r * e_r)) + 0.01
     weights = state.weights * likelihood

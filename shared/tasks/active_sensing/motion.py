@@ -41,10 +41,10 @@ def docking_options(world: WorldParams, ball: np.ndarray) -> list[Dock]:
     """The three docking positions for a ball estimated at ``ball`` [2]."""
     bx, by = float(ball[0]), float(ball[1])
     to_goal = math.atan2(world.goal_centre[1] - by, world.goal_centre[0] - bx)
+    back = world.mouth_distance
     out = []
     for kind, offset in enumerate(KICK_OFFSETS):
         heading = wrap_angle(to_goal - offset)
-        back = world.mouth_distance
         point = (bx - back * math.cos(heading), by - back * math.sin(heading))
         out.append(Dock(kind, point, heading))
     return out

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from shared.tasks.active_sensing.estimators import TWO_PI, clip_scalar, wrap_angle
+from shared.tasks.active_sensing.estimators import clip_scalar, wrap, wrap_angle
 from shared.tasks.active_sensing.params import BALL, WorldParams
 
 
@@ -96,7 +96,7 @@ def detect(world: WorldParams, pose: np.ndarray, pan: float, tilt: float, positi
     rel_x, rel_y = positions[:, 0] - x, positions[:, 1] - y
     ranges = np.hypot(rel_x, rel_y)
     directions = np.arctan2(rel_y, rel_x)  # field frame
-    off_axis = (directions - (heading + pan) + math.pi) % TWO_PI - math.pi
+    off_axis = wrap(directions - (heading + pan))
     near = (np.abs(off_axis) < world.fov / 2) & (ranges > 1.0) & visible
     chance = rng.random(ranges.size)  # one draw per target every frame, seen or not
     half_vfov = world.vfov / 2
