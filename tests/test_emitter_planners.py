@@ -166,6 +166,11 @@ def test_steering_mismatch_study_and_figures_smoke(tmp_path):
     rows = emitter_figures.steering_mismatch_study([10.0, 20.0], episodes=3, seed=0)
     assert [r["believed_limit_deg"] for r in rows] == [10.0, 20.0]
     assert all(r["episodes"] == 3 and r["mean_steps"] > 0 for r in rows)
+    # Same episodes for every U: the paired difference is the difference of the means.
+    assert rows[1]["paired_diff_steps"] == 0.0 and rows[1]["paired_diff_ci95"] == 0.0
+    assert rows[0]["paired_diff_steps"] == pytest.approx(
+        rows[0]["mean_steps"] - rows[1]["mean_steps"]
+    )
     emitter_figures.write_csv(rows, tmp_path / "mismatch.csv")
     assert (tmp_path / "mismatch.csv").read_text().startswith("believed_limit_deg,")
     pytest.importorskip("matplotlib")

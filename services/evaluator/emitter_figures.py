@@ -41,15 +41,23 @@ def steering_mismatch_study(
     episodes: int = 1000,
     seed: int = 0,
     task_args: Mapping[str, Any] | None = None,
+    true_limit_deg: float = 20.0,
 ) -> list[dict[str, Any]]:
-    """One row per believed limit U: mean steps to localization, its 95% CI, success rate."""
+    """One row per believed limit U: mean steps to localization, its 95% CI, success rate.
+
+    Every U plays the same episodes, so each row also gives the paired difference of its steps
+    from those of the true limit ``true_limit_deg`` (when that limit is among ``limits_deg``):
+    a far tighter test of which U is best than the overlap of the rows' own intervals.
+    """
     env = EMITTER.make_env(**dict(task_args or {}))
     rows = []
+    lengths_by_limit: list[np.ndarray] = []
     try:
         for limit in limits_deg:
             controller = MyopicController(env, steering_limit_deg=float(limit))
             results = [run_episode(EMITTER, env, controller, seed + i) for i in range(episodes)]
             lengths = [float(r.length) for r in results]
+            lengths_by_limit.append(np.array(lengths))
             rows.append(
                 {
                     "believed_limit_deg": float(limit),
@@ -63,6 +71,15 @@ def steering_mismatch_study(
             )
     finally:
         env.close()
+    true_index = next(
+        (i for i, limit in enumerate(limits_deg) if float(limit) == true_limit_deg), None
+    )
+    for row, lengths in zip(rows, lengths_by_limit, strict=True):
+        if true_index is None:
+            continue
+        difference = lengths - lengths_by_limit[true_index]
+        row["paired_diff_steps"] = float(np.mean(difference))
+        row["paired_diff_ci95"] = ci95_half_width(difference.tolist())
     return rows
 
 
