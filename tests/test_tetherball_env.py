@@ -93,6 +93,54 @@ def test_imitated_demonstrations_replay_the_analytical_strokes():
         env.close()
 
 
+def test_a_learned_tempo_is_thetas_last_entry_and_scales_the_stroke():
+    import math
+
+    from shared.tasks.tetherball.dmp import DMPParams, stroke_steps
+    from shared.tasks.tetherball.params import TetherballParams
+    from shared.tasks.tetherball.players import TEMPO_REFERENCE_S, DMPStroke
+
+    plain, timed = DMPStroke(DMPParams()), DMPStroke(DMPParams(), tempo=True)
+    assert (plain.size, timed.size) == (16, 17)
+    assert plain.demonstrated_params(0.3) == plain.dmp  # no tempo: always the paper's tau = 1
+    assert timed.demonstrated_params(TEMPO_REFERENCE_S).tau == pytest.approx(1.0)
+    assert timed.demonstrated_params(None).tau == 1.0
+    assert timed.demonstrated_params(0.01).tau == pytest.approx(2.0)  # clipped to the bound
+    late = timed.demonstrated_params(1.0)
+    assert late.tau == pytest.approx(TEMPO_REFERENCE_S / 1.0)
+    weights = np.linspace(-20.0, 20.0, 16)
+    theta = timed.action(weights, late)
+    assert theta.shape == (17,) and timed.params(theta).tau == pytest.approx(late.tau)
+    world = TetherballParams()
+    slow = timed.player(world, theta)
+    fast = timed.player(world, np.append(weights, math.log(2.0 * late.tau)))
+    assert len(slow.q) == stroke_steps(late, world.time_step)
+    # The same shape at twice the speed: sample k of the fast stroke is sample 2k of the slow.
+    np.testing.assert_allclose(fast.q[10], slow.q[20], atol=1e-2)
+    with pytest.raises(ValueError, match="17 entries"):
+        timed.player(world, weights)
+
+
+def test_demonstrations_with_a_tempo_put_their_hit_at_the_reference_time():
+    contexts, thetas = record_demonstrations(4, 0, {"tempo": True})
+    assert thetas.shape == (4, 17)
+    env = TetherballEnv(tempo=True)
+    try:
+        assert env.action_space.shape == (17,)
+        assert env.action_space.high[-1] == pytest.approx(np.log(2.0))
+        assert np.all(np.abs(thetas[:, -1]) <= env.action_space.high[-1] + 1e-6)
+        assert len({round(float(t), 6) for t in thetas[:, -1]}) > 1  # timed turn by turn
+        approaches = []
+        for i in range(4):
+            obs, _ = env.reset(seed=DEMONSTRATION_SEEDS + i)
+            np.testing.assert_allclose(obs, contexts[i], rtol=1e-6)
+            _, _, _, _, info = env.step(thetas[i].astype(np.float32))
+            approaches.append(info["min_distance"])
+        assert np.median(approaches) < 0.15  # the time-scaled imitation still reaches the ball
+    finally:
+        env.close()
+
+
 def test_the_task_offers_demonstrations_to_reps():
     assert TETHERBALL.demonstrations is record_demonstrations
     assert "analytical" in TETHERBALL.controllers
@@ -155,11 +203,14 @@ def test_matches_are_scored_by_the_opponents_misses():
         play_matches,
     )
     from shared.tasks.tetherball.params import TetherballParams
+    from shared.tasks.tetherball.players import DMPStroke
 
     world = TetherballParams()
     court = Court(world)
     try:
-        resting = LearnedSide("resting", lambda s: np.zeros(16), DMPParams())  # never swings
+        resting = LearnedSide(
+            "resting", lambda s: np.zeros(16), DMPStroke(DMPParams())
+        )  # never swings
         rules = MatchRules(max_turns=6)
         result = play_match(court, (resting, AnalyticalSide()), np.random.default_rng(1), rules)
         # Every turn that is not a hit scores for the other player.
@@ -215,6 +266,7 @@ def test_a_learned_side_with_a_delay_reads_its_context_later_in_a_match():
     from shared.tasks.tetherball.dmp import DMPParams
     from shared.tasks.tetherball.match import AnalyticalSide, LearnedSide, MatchRules, play_match
     from shared.tasks.tetherball.params import TetherballParams
+    from shared.tasks.tetherball.players import DMPStroke
 
     court = Court(TetherballParams())
     try:
@@ -227,7 +279,7 @@ def test_a_learned_side_with_a_delay_reads_its_context_later_in_a_match():
                 seen.append(court.tick)
                 return np.zeros(16)
 
-            side = LearnedSide("resting", policy, DMPParams(), context_delay_s=delay)
+            side = LearnedSide("resting", policy, DMPStroke(DMPParams()), context_delay_s=delay)
             rules = MatchRules(max_turns=1)
             for seed in range(6):  # a match whose first turn is the learned side's
                 play_match(court, (side, AnalyticalSide()), np.random.default_rng(seed), rules)

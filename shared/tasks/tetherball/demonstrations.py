@@ -56,13 +56,17 @@ def demonstrate(env: Any, seed: int) -> Demonstration:
 
 def demonstrate_turn(env: Any, context: np.ndarray) -> Demonstration:
     """:func:`demonstrate` on a turn ``env`` was just reset to, whose context is ``context``."""
-    world, params = env.world, env.dmp
-    recorder = RecordingPlayer(AnalyticalPlayer(world, 0), world.time_step)
+    world, analytical = env.world, AnalyticalPlayer(env.world, 0)
+    recorder = RecordingPlayer(analytical, world.time_step)
     result = env.play_turn(recorder)
+    # With a learned tempo the stroke is imitated time-scaled, its last planned hit put at the
+    # canonical reference time; the scale becomes theta's last entry.
+    params = env.stroke.demonstrated_params(analytical.hit_time)
     q, qd = recorder.trajectory(stroke_steps(params, world.time_step))
     qdd = np.gradient(qd, world.time_step, axis=0)
-    theta = imitate(params, q, qd, qdd, world.time_step, np.asarray(world.rest_posture))
-    return Demonstration(np.asarray(context, np.float64), theta.reshape(-1), result.outcome)
+    weights = imitate(params, q, qd, qdd, world.time_step, np.asarray(world.rest_posture))
+    theta = env.stroke.action(weights, params)
+    return Demonstration(np.asarray(context, np.float64), theta, result.outcome)
 
 
 def record_demonstrations(

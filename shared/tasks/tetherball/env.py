@@ -20,8 +20,13 @@ from gymnasium import spaces
 from shared.tasks.tetherball.court import CONTEXT_DIM, Court, TurnResult
 from shared.tasks.tetherball.dmp import DMPParams
 from shared.tasks.tetherball.match import MatchRules, match_over
-from shared.tasks.tetherball.params import N_JOINTS, TetherballParams, tetherball_params
-from shared.tasks.tetherball.players import AnalyticalPlayer, AnalyticalSettings, DMPPlayer
+from shared.tasks.tetherball.params import TetherballParams, tetherball_params
+from shared.tasks.tetherball.players import (
+    TEMPO_LIMIT,
+    AnalyticalPlayer,
+    AnalyticalSettings,
+    DMPStroke,
+)
 
 ENV_ID = "zenrl/Tetherball-v0"
 OPENINGS = ("opponent", "throw", "match")  # how a turn is set up (the env's Starting State)
@@ -78,7 +83,8 @@ class TetherballEnv(gym.Env):
     ``Box(-200, 200, (4 n_basis,))``: the weights theta of one DMP per joint (yaw, shoulder,
     elbow, wrist; joint after joint), eq. 7 with the paper's constants. The stroke runs from
     the rest posture back to it over ``stroke_s``; the world's PD controller with gravity
-    compensation follows it through the series-elastic drive.
+    compensation follows it through the series-elastic drive. With ``tempo`` one last entry,
+    log tau in [-log 2, log 2], sets the stroke's execution speed (:class:`~.players.DMPStroke`).
 
     ## Observation Space
     ``Box(8)`` float32, the turn's context from the ceiling camera (30 Hz, 1 cm noise) and its
@@ -116,6 +122,7 @@ class TetherballEnv(gym.Env):
     context and starts its stroke, the arm at rest until then. Right after a hit the filter's
     velocity is far off (it has seen at most one frame of the new flight); a few frames later
     it is not. The analytical player, which replans throughout, starts at once.
+    ``tempo`` (False): the action's last entry is the stroke's log tau (see Action Space).
 
     The analytical player plays through the same env after :meth:`use_analytical_player`: it
     then ignores the action and strokes closed-loop from the camera's estimates.
@@ -135,6 +142,7 @@ class TetherballEnv(gym.Env):
         opening: str = "opponent",
         reward: Mapping[str, float] | None = None,
         context_delay_s: float = 0.0,
+        tempo: bool = False,
         render_mode: str | None = None,
     ) -> None:
         self.world = tetherball_params(world)
@@ -142,14 +150,18 @@ class TetherballEnv(gym.Env):
             raise ValueError(f"context_delay_s must lie in [0, 0.5] s, got {context_delay_s!r}")
         self.context_delay_s = float(context_delay_s)
         self.dmp = DMPParams(n_basis=int(n_basis), duration_s=float(stroke_s))
+        self.stroke = DMPStroke(self.dmp, tempo=bool(tempo))
         self.windings = None if windings is None else float(windings)
         if opening not in OPENINGS:
             raise ValueError(f"opening must be one of {OPENINGS}, got {opening!r}")
         self.opening = opening
         self.reward_weights = RewardWeights(**dict(reward or {}))
         self.render_mode = render_mode
-        self.action_space = spaces.Box(-THETA_LIMIT, THETA_LIMIT, (N_JOINTS * self.dmp.n_basis,),
-                                       np.float32)  # fmt: skip
+        high = np.full(self.stroke.size, THETA_LIMIT, np.float32)
+        if self.stroke.tempo:
+            high[-1] = TEMPO_LIMIT
+        self._theta_high = high.astype(np.float64)
+        self.action_space = spaces.Box(-high, high, dtype=np.float32)
         self.observation_space = spaces.Box(CONTEXT_LOW, CONTEXT_HIGH, (CONTEXT_DIM,), np.float32)
         self.court = Court(self.world)
         self._analytical: AnalyticalSettings | None = None
@@ -208,11 +220,11 @@ class TetherballEnv(gym.Env):
         if theta.shape != self.action_space.shape or not np.all(np.isfinite(theta)):
             raise ValueError(f"action must be {self.action_space.shape} finite values, got "
                              f"{np.shape(action)}")  # fmt: skip
-        theta = np.clip(theta, -THETA_LIMIT, THETA_LIMIT)
+        theta = np.clip(theta, -self._theta_high, self._theta_high)
         if self._analytical is not None:
             stroke: Any = AnalyticalPlayer(self.world, 0, self._analytical)
         else:
-            stroke = DMPPlayer(self.world, self.dmp, theta)
+            stroke = self.stroke.player(self.world, theta)
             self.court.tracking = False  # an open-loop stroke: the turn needs no estimates
         result = self.play_turn(stroke)
         reward, terms = turn_return(result, self.reward_weights)

@@ -25,11 +25,10 @@ from collections.abc import Callable
 import numpy as np
 
 from shared.tasks.tetherball.court import Court
-from shared.tasks.tetherball.dmp import DMPParams
 from shared.tasks.tetherball.players import (
     AnalyticalPlayer,
     AnalyticalSettings,
-    DMPPlayer,
+    DMPStroke,
     TurnPlayer,
 )
 from shared.tasks.tetherball.rope import free_length
@@ -66,7 +65,8 @@ def mirror_context(context: np.ndarray) -> np.ndarray:
 
 def mirror_theta(theta: np.ndarray, n_basis: int) -> np.ndarray:
     """A stroke of player 0 made by player 1: the yaw joint's weights negated (the rest
-    posture's yaw is 0, so the DMP's yaw trajectory is negated with them)."""
+    posture's yaw is 0, so the DMP's yaw trajectory is negated with them); a tempo, theta's
+    last entry, is the same on both sides."""
     mirrored = np.array(theta, np.float64, copy=True)
     mirrored[:n_basis] *= -1.0
     return mirrored
@@ -93,17 +93,17 @@ class AnalyticalSide(Side):
 
 
 class LearnedSide(Side):
-    def __init__(self, name: str, policy: ThetaPolicy, dmp: DMPParams,
+    def __init__(self, name: str, policy: ThetaPolicy, dmp_stroke: DMPStroke,
                  context_delay_s: float = 0.0) -> None:  # fmt: skip
-        self.name, self.policy, self.dmp = name, policy, dmp
+        self.name, self.policy, self.dmp_stroke = name, policy, dmp_stroke
         self.context_delay_s = float(context_delay_s)
 
     def stroke(self, court: Court, player: int, context: np.ndarray) -> TurnPlayer:
         seen = context if player == 0 else mirror_context(context)
         theta = np.asarray(self.policy(seen), np.float64)
         if player == 1:
-            theta = mirror_theta(theta, self.dmp.n_basis)
-        return DMPPlayer(court.world, self.dmp, theta)
+            theta = mirror_theta(theta, self.dmp_stroke.dmp.n_basis)
+        return self.dmp_stroke.player(court.world, theta)
 
 
 def match_over(court: Court, rules: MatchRules) -> str | None:

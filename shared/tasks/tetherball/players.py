@@ -12,7 +12,8 @@ series-elastic drive then try to follow it.
   its hitting direction, then returns to rest with another quintic. It replans from fresh
   estimates every ``replan_s`` until the stroke is committed.
 - :class:`DMPPlayer` (Section IV): one DMP per joint (eq. 7) from the rest posture back to it,
-  shaped by the action theta that the learned policy drew for this turn's context.
+  shaped by the action theta that the learned policy drew for this turn's context;
+  :class:`DMPStroke` says how theta maps to it (the weights, and optionally the tempo).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from typing import Protocol
 import numpy as np
 
 from shared.tasks.tetherball import dmp
+from shared.tasks.tetherball.dmp import DMPParams
 from shared.tasks.tetherball.model import predict, state_from_ball, winding_sense
 from shared.tasks.tetherball.params import N_JOINTS, TetherballParams
 from shared.tasks.tetherball.world import base_position, base_yaw
@@ -193,7 +195,7 @@ class AnalyticalPlayer:
 class DMPPlayer:
     """Follows the DMP rollout of ``theta`` from rest to rest; rests after its stroke."""
 
-    def __init__(self, world: TetherballParams, params: dmp.DMPParams, theta: np.ndarray) -> None:
+    def __init__(self, world: TetherballParams, params: DMPParams, theta: np.ndarray) -> None:
         self.rest = np.asarray(world.rest_posture, float)
         self.dt = world.time_step
         q, qd, _ = dmp.rollout(params, np.asarray(theta, float), self.rest, self.rest, self.dt)
@@ -204,3 +206,64 @@ class DMPPlayer:
         if k >= len(self.q):
             return self.q[-1].copy(), np.zeros(N_JOINTS)  # the DMP's module note: hold the end
         return self.q[k], self.qd[k]
+
+
+TEMPO_REFERENCE_S = 0.7
+"""With a learned tempo, a demonstration is time-scaled so that its hit falls this long into
+the canonical stroke: the mean of the analytical player's interception times on the env's
+turns with a 0.1 s context delay (0.69 s), and where :class:`~.dmp.DMPParams`' 1.5 s stroke
+puts its swing out."""
+TEMPO_LIMIT = math.log(2.0)
+"""|log tau| bound: a stroke runs between half and twice its canonical speed."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DMPStroke:
+    """How the learned player's action theta becomes a stroke.
+
+    Without ``tempo`` theta is the DMPs' weights, joint after joint, at the paper's tau = 1.
+    With it, one last entry is log tau: the policy then picks the stroke's execution speed
+    from the context as well as its shape (Section IV-B: the robot "needs to adapt shape and
+    execution speed of the DMPs according to new contexts"). When the ball arrives depends on
+    the context far more simply than the weights that would move a swing earlier or later:
+    shifting a bump in time is not linear in the weights of fixed bases, so a linear policy
+    over weights alone averages two demonstrated timings into a blurred stroke, while a
+    linear policy over log tau moves the hit.
+    """
+
+    dmp: DMPParams
+    tempo: bool = False
+
+    @property
+    def size(self) -> int:
+        """Length of theta."""
+        return N_JOINTS * self.dmp.n_basis + int(self.tempo)
+
+    def params(self, theta: np.ndarray) -> DMPParams:
+        """The DMP that ``theta`` runs: its tempo's tau (clipped to the bound), else 1."""
+        if not self.tempo:
+            return self.dmp
+        log_tau = min(max(float(theta[-1]), -TEMPO_LIMIT), TEMPO_LIMIT)
+        return dataclasses.replace(self.dmp, tau=math.exp(log_tau))
+
+    def player(self, world: TetherballParams, theta: np.ndarray) -> DMPPlayer:
+        theta = np.asarray(theta, float).reshape(-1)
+        if theta.size != self.size:
+            raise ValueError(f"theta must have {self.size} entries, got {theta.size}")
+        return DMPPlayer(world, self.params(theta), theta[: N_JOINTS * self.dmp.n_basis])
+
+    def demonstrated_params(self, hit_time: float | None) -> DMPParams:
+        """The DMP a demonstration whose hit came ``hit_time`` s into the turn is imitated
+        with: scaled so that the hit falls at :data:`TEMPO_REFERENCE_S` of canonical time (tau
+        = 1 without a tempo, or when the demonstration planned no hit)."""
+        if not self.tempo or hit_time is None or hit_time <= 0.0:
+            return self.dmp
+        log_tau = math.log(TEMPO_REFERENCE_S / hit_time)
+        return dataclasses.replace(
+            self.dmp, tau=math.exp(min(max(log_tau, -TEMPO_LIMIT), TEMPO_LIMIT))
+        )
+
+    def action(self, weights: np.ndarray, params: DMPParams) -> np.ndarray:
+        """theta of a stroke with DMP ``weights`` run as ``params`` (its tau, with a tempo)."""
+        flat = np.asarray(weights, float).reshape(-1)
+        return np.append(flat, math.log(params.tau)) if self.tempo else flat
