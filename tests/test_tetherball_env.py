@@ -261,6 +261,35 @@ def test_a_match_opening_starts_the_turn_inside_a_match():
         env.close()
 
 
+def test_a_rally_continues_the_match_its_own_strokes_play():
+    env = TetherballEnv(opening="rally")
+    try:
+        rest = np.zeros(env.action_space.shape, np.float32)
+        dt = env.world.time_step
+        # A throw, its settling and at most the opponent's first turn: a new match's start.
+        new_match_ticks = round((0.2 + env.court.rules.turn_limit_s) / dt) + 1
+        env.reset(seed=3)
+        env.reset(seed=3)  # no stroke since the last reset: a new match, not a continuation
+        assert env.court.tick <= new_match_ticks
+        continued, contexts = 0, []
+        for _ in range(6):
+            env.step(rest)
+            before = env.court.tick
+            obs, _ = env.reset()
+            contexts.append(obs)
+            continued += env.court.tick > before  # no new throw: the match went on
+        assert continued >= 1
+        env.reset(seed=3)
+        env.reset(seed=3)
+        again = []
+        for _ in range(6):
+            env.step(rest)
+            again.append(env.reset()[0])
+        np.testing.assert_array_equal(np.stack(contexts), np.stack(again))  # seeded, in order
+    finally:
+        env.close()
+
+
 def test_a_learned_side_with_a_delay_reads_its_context_later_in_a_match():
     from shared.tasks.tetherball.court import Court
     from shared.tasks.tetherball.dmp import DMPParams

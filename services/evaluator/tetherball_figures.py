@@ -82,14 +82,18 @@ def greedy_hit_rate(env: Any, policy: Any, seeds: Sequence[int]) -> float:
 
 def reps_run(
     config: Mapping[str, Any], task_args: Mapping[str, Any], seed: int, episodes: int,
-    eval_every: int = 0, eval_episodes: int = 20,
+    eval_every: int = 0, eval_episodes: int = 20, eval_task_args: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """One REPS learning run in process: per iteration, the exploring rollouts' mean return
-    and hit rate, and (every ``eval_every`` iterations) the greedy hit rate on fixed throws."""
+    and hit rate, and (every ``eval_every`` iterations) the greedy hit rate on fixed throws,
+    played on an env of ``eval_task_args`` where they differ from ``task_args`` (a rally's
+    turns depend on the turns before them, so they cannot be fixed)."""
     from shared.tasks.tetherball.env import TetherballEnv
 
     task = get_task(TASK)
     env = TetherballEnv(**dict(task_args))
+    separate = eval_task_args is not None and dict(eval_task_args) != dict(task_args)
+    eval_env = TetherballEnv(**dict(eval_task_args or {})) if separate else env
     try:
         learner = build_learner(task, task_args, "reps", config, seed, env.observation_space,
                                 env.action_space)  # fmt: skip
@@ -100,7 +104,7 @@ def reps_run(
         while played < episodes:
             policy = policy_from_weights(*learner.get_variables())
             if eval_every and iteration % eval_every == 0:
-                greedy = greedy_hit_rate(env, policy, eval_seeds)
+                greedy = greedy_hit_rate(eval_env, policy, eval_seeds)
             else:
                 greedy = float("nan")
             returns, hits = [], []
@@ -122,6 +126,8 @@ def reps_run(
         return {"rows": rows, "params": params, "meta": meta}
     finally:
         env.close()
+        if separate:
+            eval_env.close()
 
 
 def _setting(experiment: Any, path: str, value: Any) -> tuple[dict, dict]:
@@ -207,9 +213,10 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
 
     experiment = load_experiment(args.experiment)
     config, task_args = dict(experiment.algorithm.config), dict(experiment.task_args)
+    eval_args = dict(experiment.evaluation_task_args)
     run = reps_run(config, task_args, args.seed, args.episodes, args.eval_every,
-                   args.eval_episodes)  # fmt: skip
-    env = TetherballEnv(**task_args)
+                   args.eval_episodes, eval_args)  # fmt: skip
+    env = TetherballEnv(**eval_args)
     try:
         env.use_analytical_player()
         analytical = greedy_hit_rate(env, None, [EVAL_SEEDS + i for i in range(args.eval_episodes)])

@@ -29,7 +29,7 @@ from shared.tasks.tetherball.players import (
 )
 
 ENV_ID = "zenrl/Tetherball-v0"
-OPENINGS = ("opponent", "throw", "match")  # how a turn is set up (the env's Starting State)
+OPENINGS = ("opponent", "throw", "match", "rally")  # how a turn is set up (Starting State)
 MATCH_PREFIX_TURNS = 6  # opening="match": up to this many turns are played before the env's
 MATCH_RETHROWS = 50  # ... and a match that ends first is thrown again, this many times at most
 THETA_LIMIT = 200.0  # |theta| bound of the action box: forcing terms of up to 200 rad/s^2
@@ -108,7 +108,11 @@ class TetherballEnv(gym.Env):
     player on an unwound rope, the analytical player plays both sides for up to
     ``MATCH_PREFIX_TURNS`` turns (a random number, ending with player 1's), and this turn
     starts where the last one ended (``windings`` is ignored; a match that ends first is
-    thrown again).
+    thrown again). ``opening="rally"``: the turns of matches this env's own strokes play:
+    each reset after a step continues the match that step played in (player 1, the analytical
+    player, returns the ball), and a match that is over starts a new one as Table I's do. The
+    contexts then come from the matches the learned player itself plays, but a turn depends on
+    the steps before it, not on the reset's seed alone: evaluate on another opening.
 
     ## Episode End
     Terminated after the one step (the turn); never truncated.
@@ -116,8 +120,8 @@ class TetherballEnv(gym.Env):
     ## Arguments
     ``world`` (:class:`~.params.TetherballParams` or a dict of its fields), ``n_basis`` (4),
     ``stroke_s`` (1.5), ``windings`` (None: random; a number fixes the throw's winding),
-    ``opening`` ("opponent", "throw" or "match"), ``reward`` (a dict of :class:`RewardWeights`
-    fields),
+    ``opening`` ("opponent", "throw", "match" or "rally"), ``reward`` (a dict of
+    :class:`RewardWeights` fields),
     ``context_delay_s`` (0.0): how long after its turn starts the learned player reads its
     context and starts its stroke, the arm at rest until then. Right after a hit the filter's
     velocity is far off (it has seen at most one frame of the new flight); a few frames later
@@ -166,6 +170,8 @@ class TetherballEnv(gym.Env):
         self.court = Court(self.world)
         self._analytical: AnalyticalSettings | None = None
         self._opponent_settings = AnalyticalSettings()
+        self._rally_turns = 0  # opening="rally": turns of the current match; 0 = start one
+        self._rally_stepped = False  # ... and whether this turn was played
         self._context: np.ndarray | None = None
 
     def use_analytical_player(self, settings: AnalyticalSettings | None = None) -> None:
@@ -184,6 +190,11 @@ class TetherballEnv(gym.Env):
             self.court.play_turn(1, AnalyticalPlayer(self.world, 1, self._opponent_settings))
         elif self.opening == "match":
             self._match_prefix()
+        elif self.opening == "rally":
+            if not self._rally_stepped:  # reset twice: the turn was never played
+                self._rally_turns = 0
+            self._rally()
+            self._rally_stepped = False
         else:
             self.court.throw(self.np_random, toward=0, windings=windings)
         if self._analytical is None:  # the learned player reads its context this much later
@@ -209,6 +220,29 @@ class TetherballEnv(gym.Env):
                 return
         raise RuntimeError(f"no match lasted to player 0's turn in {MATCH_RETHROWS} throws")
 
+    def _rally(self) -> None:
+        """The next turn of the match this env's own strokes play: after a step, player 1
+        returns the ball that stroke hit or missed, and this turn starts where that one ended;
+        a match that is over, or no step since the last reset, starts a new one (a throw on an
+        unwound rope at a random player, player 1's turn first if it was thrown at)."""
+        rules, court = MatchRules(), self.court
+        if self._rally_turns and match_over(court, rules) is None:
+            court.play_turn(1, AnalyticalPlayer(self.world, 1, self._opponent_settings))
+            self._rally_turns += 1
+            if self._rally_turns < rules.max_turns and match_over(court, rules) is None:
+                return
+        rng = self.np_random
+        for _ in range(MATCH_RETHROWS):
+            toward = int(rng.integers(2))
+            court.throw(rng, toward=toward, windings=0.0)
+            self._rally_turns = 0
+            if toward == 1:
+                court.play_turn(1, AnalyticalPlayer(self.world, 1, self._opponent_settings))
+                self._rally_turns = 1
+            if match_over(court, rules) is None:
+                return
+        raise RuntimeError(f"no match lasted to player 0's turn in {MATCH_RETHROWS} throws")
+
     def _observation(self) -> np.ndarray:
         context = self.court.context()
         return np.clip(context, CONTEXT_LOW, CONTEXT_HIGH).astype(np.float32)
@@ -225,7 +259,8 @@ class TetherballEnv(gym.Env):
             stroke: Any = AnalyticalPlayer(self.world, 0, self._analytical)
         else:
             stroke = self.stroke.player(self.world, theta)
-            self.court.tracking = False  # an open-loop stroke: the turn needs no estimates
+            # An open-loop stroke needs no estimates, unless the rally's next turn does.
+            self.court.tracking = self.opening == "rally"
         result = self.play_turn(stroke)
         reward, terms = turn_return(result, self.reward_weights)
         obs = self._observation()  # the filter's last estimate; the episode is over
@@ -241,6 +276,9 @@ class TetherballEnv(gym.Env):
         if self._context is None:
             raise RuntimeError("a turn before reset()")
         self._context = None
+        if self.opening == "rally":  # the next reset continues this match
+            self._rally_turns += 1
+            self._rally_stepped = True
         return self.court.play_turn(0, stroke)
 
     def close(self) -> None:
