@@ -54,6 +54,12 @@ class MatchResult:
     winner: int | None  # None: a draw
     windings: float
     ended_by: str  # "wound_up", "stopped" or "max_turns"
+    turn_log: tuple[tuple[int, bool, float], ...] = ()
+    """Per turn: the player, whether it hit, and the ball's speed when it read its context."""
+
+
+SPEED_BANDS = (0.0, 2.0, 3.0, math.inf)
+"""m/s: where :func:`match_table` splits each player's hit rate by the ball's speed."""
 
 
 def mirror_context(context: np.ndarray) -> np.ndarray:
@@ -122,6 +128,7 @@ def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
     active = int(rng.integers(2))
     court.throw(rng, toward=active, windings=0.0)
     hits, turns, score = [0, 0], [0, 0], [0, 0]
+    log: list[tuple[int, bool, float]] = []
     ended_by = "max_turns"
     for _ in range(rules.max_turns):
         over = match_over(court, rules)
@@ -130,8 +137,10 @@ def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
             break
         court.wait(sides[active].context_delay_s)
         context = court.context()
+        speed = float(np.linalg.norm(court.sim.ball_state()[1]))
         result = court.play_turn(active, sides[active].stroke(court, active, context))
         turns[active] += 1
+        log.append((active, result.outcome == "hit", speed))
         if result.outcome == "hit":
             hits[active] += 1
         else:
@@ -145,25 +154,40 @@ def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
     else:
         winner = None
     return MatchResult((hits[0], hits[1]), (turns[0], turns[1]), (score[0], score[1]), winner,
-                       windings, ended_by)  # fmt: skip
+                       windings, ended_by, tuple(log))  # fmt: skip
+
+
+def _band_label(low: float, high: float) -> str:
+    if math.isinf(high):
+        return f">= {low:g} m/s"
+    return f"< {high:g} m/s" if low == 0.0 else f"{low:g}-{high:g} m/s"
 
 
 def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]]
                 ) -> list[dict]:  # fmt: skip
-    """Table I's rows, one per side: hit rate, matches won, total score. ``results`` pairs
-    each match with whether the sides were swapped (sides[0] played as player 1)."""
+    """Table I's rows, one per side: hit rate, matches won, total score, and the hit rate by
+    the ball's speed at the turn's context (``by_speed``: band -> [hits, turns], the bands of
+    :data:`SPEED_BANDS`). ``results`` pairs each match with whether the sides were swapped
+    (sides[0] played as player 1)."""
     rows = []
+    bands = list(zip(SPEED_BANDS[:-1], SPEED_BANDS[1:], strict=True))
     for index, side in enumerate(sides):
         hits = turns = won = score = 0
+        by_speed = {_band_label(lo, hi): [0, 0] for lo, hi in bands}
         for result, swapped in results:
             player = index ^ int(swapped)
             hits += result.hits[player]
             turns += result.turns[player]
             score += result.score[player]
             won += result.winner == player
+            for who, hit, speed in result.turn_log:
+                if who == player:
+                    lo, hi = next(band for band in bands if band[0] <= speed < band[1])
+                    by_speed[_band_label(lo, hi)][0] += int(hit)
+                    by_speed[_band_label(lo, hi)][1] += 1
         rows.append({"policy": side.name, "hit_rate": hits / turns if turns else math.nan,
                      "matches_won": won, "score": score, "matches": len(results),
-                     "turns": turns, "hits": hits})  # fmt: skip
+                     "turns": turns, "hits": hits, "by_speed": by_speed})  # fmt: skip
     return rows
 
 
