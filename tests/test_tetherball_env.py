@@ -293,6 +293,26 @@ def test_a_rally_continues_the_match_its_own_strokes_play():
         env.close()
 
 
+def test_a_cylindrical_context_measures_the_orbit_about_the_pole():
+    from shared.tasks.tetherball.env import cylindrical_context
+
+    # At azimuth 0 moving counter-clockwise: half a turn still to go to player 0's plane.
+    ball = cylindrical_context(np.array([1.0, 0.0, 0.5, 0.0, 2.0, -0.1, 1.2, 0.3]))
+    np.testing.assert_allclose(ball, [np.pi, 1.0, 0.5, 0.0, 2.0, -0.1, 1.2, 0.3], atol=1e-12)
+    # At azimuth -90 deg, flying outwards: three quarters of a turn to go.
+    ball = cylindrical_context(np.array([0.0, -0.8, 0.4, 0.0, -1.0, 0.0, 1.2, 0.0]))
+    np.testing.assert_allclose(ball[:5], [1.5 * np.pi, 0.8, 0.4, 1.0, 0.0], atol=1e-12)
+    with pytest.raises(ValueError, match="context_frame"):
+        TetherballEnv(context_frame="polar")
+    env = TetherballEnv(context_frame="cylindrical")
+    try:
+        obs, _ = env.reset(seed=2)
+        assert env.observation_space.contains(obs)
+        np.testing.assert_allclose(obs, cylindrical_context(env.court.context()), rtol=1e-5)
+    finally:
+        env.close()
+
+
 def test_a_learned_side_with_a_delay_reads_its_context_later_in_a_match():
     from shared.tasks.tetherball.court import Court
     from shared.tasks.tetherball.dmp import DMPParams

@@ -71,7 +71,7 @@ def match_side(name: str, factory: Any, env: TetherballEnv, rng: np.random.Gener
     def theta(context: np.ndarray) -> np.ndarray:
         return np.asarray(controller.act(np.asarray(context, np.float32), rng))
 
-    return LearnedSide(name, theta, env.stroke, env.context_delay_s)
+    return LearnedSide(name, theta, env.stroke, env.context_delay_s, env.observe)
 
 
 def tetherball_matches(

@@ -36,6 +36,25 @@ THETA_LIMIT = 200.0  # |theta| bound of the action box: forcing terms of up to 2
 
 CONTEXT_LOW = np.array([-2.0, -2.0, -1.0, -15.0, -15.0, -15.0, -1.0, -10.0], np.float32)
 CONTEXT_HIGH = np.array([2.0, 2.0, 3.0, 15.0, 15.0, 15.0, 3.0, 10.0], np.float32)
+# context_frame="cylindrical": the angle still to go to player 0's half-plane, radius, height,
+# radial, tangential and vertical velocity, pivot height, windings (cylindrical_context).
+CYLINDRICAL_LOW = np.array([0.0, 0.0, -1.0, -15.0, -15.0, -15.0, -1.0, -10.0], np.float32)
+CYLINDRICAL_HIGH = np.array([math.tau, 2.0, 3.0, 15.0, 15.0, 15.0, 3.0, 10.0], np.float32)
+CONTEXT_FRAMES = ("cartesian", "cylindrical")
+
+
+def cylindrical_context(context: np.ndarray) -> np.ndarray:
+    """Player 0's context in cylindrical coordinates about the pole: the same numbers, in the
+    frame the ball's orbit is simple in. The angle is counter-clockwise from the ball to player
+    0's half-plane (azimuth pi), the way the other player's hits send it; the tangential
+    velocity is counter-clockwise positive. Where and when the ball meets the half-plane is
+    far closer to linear in these than in x, y and their rates."""
+    x, y, z, vx, vy, vz, h, windings = (float(v) for v in context)
+    r = math.hypot(x, y)
+    azimuth = math.atan2(y, x)
+    to_go = (math.pi - azimuth) % math.tau
+    c, s = (x / r, y / r) if r > 1e-9 else (1.0, 0.0)
+    return np.array([to_go, r, z, c * vx + s * vy, c * vy - s * vx, vz, h, windings])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,6 +146,9 @@ class TetherballEnv(gym.Env):
     velocity is far off (it has seen at most one frame of the new flight); a few frames later
     it is not. The analytical player, which replans throughout, starts at once.
     ``tempo`` (False): the action's last entry is the stroke's log tau (see Action Space).
+    ``context_frame`` ("cartesian"): "cylindrical" gives the same context about the pole
+    (:func:`cylindrical_context`): the angle still to go to player 0's half-plane, radius,
+    height, radial, tangential and vertical velocity, then h and the windings.
 
     The analytical player plays through the same env after :meth:`use_analytical_player`: it
     then ignores the action and strokes closed-loop from the camera's estimates.
@@ -147,6 +169,7 @@ class TetherballEnv(gym.Env):
         reward: Mapping[str, float] | None = None,
         context_delay_s: float = 0.0,
         tempo: bool = False,
+        context_frame: str = "cartesian",
         render_mode: str | None = None,
     ) -> None:
         self.world = tetherball_params(world)
@@ -166,7 +189,13 @@ class TetherballEnv(gym.Env):
             high[-1] = TEMPO_LIMIT
         self._theta_high = high.astype(np.float64)
         self.action_space = spaces.Box(-high, high, dtype=np.float32)
-        self.observation_space = spaces.Box(CONTEXT_LOW, CONTEXT_HIGH, (CONTEXT_DIM,), np.float32)
+        if context_frame not in CONTEXT_FRAMES:
+            raise ValueError(f"context_frame must be one of {CONTEXT_FRAMES}, got "
+                             f"{context_frame!r}")  # fmt: skip
+        self.context_frame = context_frame
+        low, high = ((CONTEXT_LOW, CONTEXT_HIGH) if context_frame == "cartesian"
+                     else (CYLINDRICAL_LOW, CYLINDRICAL_HIGH))  # fmt: skip
+        self.observation_space = spaces.Box(low, high, (CONTEXT_DIM,), np.float32)
         self.court = Court(self.world)
         self._analytical: AnalyticalSettings | None = None
         self._opponent_settings = AnalyticalSettings()
@@ -244,8 +273,17 @@ class TetherballEnv(gym.Env):
         raise RuntimeError(f"no match lasted to player 0's turn in {MATCH_RETHROWS} throws")
 
     def _observation(self) -> np.ndarray:
-        context = self.court.context()
-        return np.clip(context, CONTEXT_LOW, CONTEXT_HIGH).astype(np.float32)
+        return self.observe(self.court.context())
+
+    def observe(self, context: np.ndarray) -> np.ndarray:
+        """Player 0's observation of a court context (:meth:`Court.context`, Cartesian): in
+        the env's ``context_frame``, clipped to the observation space. Matches call it too, so
+        that the learned player sees a match turn as it saw its training turns."""
+        if self.context_frame == "cylindrical":
+            context = cylindrical_context(context)
+        space = self.observation_space
+        assert isinstance(space, spaces.Box)
+        return np.clip(context, space.low, space.high).astype(np.float32)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._context is None:

@@ -99,13 +99,20 @@ class AnalyticalSide(Side):
 
 
 class LearnedSide(Side):
+    """``observe`` maps player 0's court context to what the policy was trained on (the env's
+    :meth:`~.env.TetherballEnv.observe`); None passes it on as it is."""
+
     def __init__(self, name: str, policy: ThetaPolicy, dmp_stroke: DMPStroke,
-                 context_delay_s: float = 0.0) -> None:  # fmt: skip
+                 context_delay_s: float = 0.0,
+                 observe: Callable[[np.ndarray], np.ndarray] | None = None) -> None:  # fmt: skip
         self.name, self.policy, self.dmp_stroke = name, policy, dmp_stroke
         self.context_delay_s = float(context_delay_s)
+        self.observe = observe
 
     def stroke(self, court: Court, player: int, context: np.ndarray) -> TurnPlayer:
         seen = context if player == 0 else mirror_context(context)
+        if self.observe is not None:
+            seen = self.observe(seen)
         theta = np.asarray(self.policy(seen), np.float64)
         if player == 1:
             theta = mirror_theta(theta, self.dmp_stroke.dmp.n_basis)
