@@ -223,9 +223,10 @@ def test_matches_are_scored_by_the_opponents_misses():
         assert rows[0]["hit_rate"] < rows[1]["hit_rate"]
         assert rows[0]["score"] == rows[1]["turns"] - rows[1]["hits"]
         assert rows[0]["matches_won"] + rows[1]["matches_won"] <= 4
-        for row in rows:  # every turn falls in one speed band
-            by_speed = np.array(list(row["by_speed"].values()))
-            assert by_speed.sum(axis=0).tolist() == [row["hits"], row["turns"]]
+        for row in rows:  # every turn falls in one speed band and comes one way
+            for key in ("by_speed", "by_incoming"):
+                cells = np.array(list(row[key].values()))
+                assert cells.sum(axis=0).tolist() == [row["hits"], row["turns"]]
         again = play_matches(court, (resting, AnalyticalSide()), 4, 5, rules)
         assert again == rows  # seeded
     finally:

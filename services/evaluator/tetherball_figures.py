@@ -271,12 +271,14 @@ def table1(args: argparse.Namespace) -> list[dict]:
     lines = ["| player | hit rate | matches won | total score |", "|---|---:|---:|---:|"]
     lines += [f"| {r['policy']} | {r['hit_rate']:.0%} | {r['matches_won']}/{r['matches']} | "
               f"{r['score']} |" for r in rows]  # fmt: skip
-    bands = list(rows[0]["by_speed"]) if rows else []
-    lines += ["", "| player | " + " | ".join(f"hit rate, ball at {b}" for b in bands) + " |",
-              "|---|" + "---:|" * len(bands)]  # fmt: skip
-    lines += ["| " + r["policy"] + " | " + " | ".join(
-        f"{h / n:.0%} ({h} of {n})" if n else "-" for h, n in r["by_speed"].values()) + " |"
-        for r in rows]  # fmt: skip
+    for key, label in (("by_speed", "ball at {}"), ("by_incoming", "ball coming {}")):
+        columns = list(rows[0][key]) if rows else []
+        lines += ["", "| player | " + " | ".join("hit rate, " + label.format(c)
+                                                 for c in columns) + " |",
+                  "|---|" + "---:|" * len(columns)]  # fmt: skip
+        lines += ["| " + r["policy"] + " | " + " | ".join(
+            f"{h / n:.0%} ({h} of {n})" if n else "-" for h, n in r[key].values()) + " |"
+            for r in rows]  # fmt: skip
     (out / f"{args.tag}_table1.md").write_text("\n".join(lines) + "\n")
     (out / f"{args.tag}_table1.json").write_text(json.dumps(
         {"matches": args.matches, "seed": args.seed, "policy": args.policy, "rows": rows},

@@ -32,6 +32,7 @@ from shared.tasks.tetherball.players import (
     TurnPlayer,
 )
 from shared.tasks.tetherball.rope import free_length
+from shared.tasks.tetherball.world import HIT_DIRECTION, angular_momentum_sign
 
 # obs/context -> theta, for the side it was trained on (player 0)
 ThetaPolicy = Callable[[np.ndarray], np.ndarray]
@@ -54,8 +55,10 @@ class MatchResult:
     winner: int | None  # None: a draw
     windings: float
     ended_by: str  # "wound_up", "stopped" or "max_turns"
-    turn_log: tuple[tuple[int, bool, float], ...] = ()
-    """Per turn: the player, whether it hit, and the ball's speed when it read its context."""
+    turn_log: tuple[tuple[int, bool, float, bool], ...] = ()
+    """Per turn: the player, whether it hit, the ball's speed when it read its context, and
+    whether the ball was then going round the pole the player's own hitting way (it comes
+    round after the other player missed) rather than against it (the other player's return)."""
 
 
 SPEED_BANDS = (0.0, 2.0, 3.0, math.inf)
@@ -135,7 +138,7 @@ def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
     active = int(rng.integers(2))
     court.throw(rng, toward=active, windings=0.0)
     hits, turns, score = [0, 0], [0, 0], [0, 0]
-    log: list[tuple[int, bool, float]] = []
+    log: list[tuple[int, bool, float, bool]] = []
     ended_by = "max_turns"
     for _ in range(rules.max_turns):
         over = match_over(court, rules)
@@ -144,10 +147,12 @@ def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
             break
         court.wait(sides[active].context_delay_s)
         context = court.context()
-        speed = float(np.linalg.norm(court.sim.ball_state()[1]))
+        position, velocity = court.sim.ball_state()
+        speed = float(np.linalg.norm(velocity))
+        along = angular_momentum_sign(position, velocity) * HIT_DIRECTION[active] > 0
         result = court.play_turn(active, sides[active].stroke(court, active, context))
         turns[active] += 1
-        log.append((active, result.outcome == "hit", speed))
+        log.append((active, result.outcome == "hit", speed, along))
         if result.outcome == "hit":
             hits[active] += 1
         else:
@@ -174,27 +179,34 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
                 ) -> list[dict]:  # fmt: skip
     """Table I's rows, one per side: hit rate, matches won, total score, and the hit rate by
     the ball's speed at the turn's context (``by_speed``: band -> [hits, turns], the bands of
-    :data:`SPEED_BANDS`). ``results`` pairs each match with whether the sides were swapped
-    (sides[0] played as player 1)."""
+    :data:`SPEED_BANDS`) and by the way it came (``by_incoming``: against the player's hitting
+    way, or along it after the other player missed). ``results`` pairs each match with whether
+    the sides were swapped (sides[0] played as player 1)."""
     rows = []
     bands = list(zip(SPEED_BANDS[:-1], SPEED_BANDS[1:], strict=True))
     for index, side in enumerate(sides):
         hits = turns = won = score = 0
         by_speed = {_band_label(lo, hi): [0, 0] for lo, hi in bands}
+        by_incoming = {"against the hitting way": [0, 0], "along it": [0, 0]}
         for result, swapped in results:
             player = index ^ int(swapped)
             hits += result.hits[player]
             turns += result.turns[player]
             score += result.score[player]
             won += result.winner == player
-            for who, hit, speed in result.turn_log:
+            for who, hit, speed, along in result.turn_log:
                 if who == player:
                     lo, hi = next(band for band in bands if band[0] <= speed < band[1])
-                    by_speed[_band_label(lo, hi)][0] += int(hit)
-                    by_speed[_band_label(lo, hi)][1] += 1
+                    for cell in (
+                        by_speed[_band_label(lo, hi)],
+                        by_incoming["along it" if along else "against the hitting way"],
+                    ):
+                        cell[0] += int(hit)
+                        cell[1] += 1
         rows.append({"policy": side.name, "hit_rate": hits / turns if turns else math.nan,
                      "matches_won": won, "score": score, "matches": len(results),
-                     "turns": turns, "hits": hits, "by_speed": by_speed})  # fmt: skip
+                     "turns": turns, "hits": hits, "by_speed": by_speed,
+                     "by_incoming": by_incoming})  # fmt: skip
     return rows
 
 

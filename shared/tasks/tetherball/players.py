@@ -210,9 +210,9 @@ class DMPPlayer:
 
 TEMPO_REFERENCE_S = 0.7
 """With a learned tempo, a demonstration is time-scaled so that its hit falls this long into
-the canonical stroke: the mean of the analytical player's interception times on the env's
-turns with a 0.1 s context delay (0.69 s), and where :class:`~.dmp.DMPParams`' 1.5 s stroke
-puts its swing out."""
+the canonical stroke: about the analytical player's typical interception time on the env's
+turns with a 0.1 s context delay, and where :class:`~.dmp.DMPParams`' 1.5 s stroke puts its
+swing out."""
 TEMPO_LIMIT = math.log(2.0)
 """|log tau| bound: a stroke runs between half and twice its canonical speed."""
 
