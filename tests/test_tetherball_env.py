@@ -136,7 +136,8 @@ def test_demonstrations_with_a_tempo_put_their_hit_at_the_reference_time():
             np.testing.assert_allclose(obs, contexts[i], rtol=1e-6)
             _, _, _, _, info = env.step(thetas[i].astype(np.float32))
             approaches.append(info["min_distance"])
-        assert np.median(approaches) < 0.15  # the time-scaled imitation still reaches the ball
+        # The time-scaled imitation comes to the ball (played at tau = 1 it passes ~12 cm off).
+        assert np.median(approaches) < 0.05
     finally:
         env.close()
 
@@ -282,6 +283,10 @@ def test_a_rally_continues_the_match_its_own_strokes_play():
             obs, _ = env.reset()
             contexts.append(obs)
             continued += env.court.tick > before  # no new throw: the match went on
+            # The camera's filter kept tracking through both turns: the context is at most a
+            # frame old (a ball at 3 m/s moves 10 cm a frame), not a turn old (metres).
+            position, _ = env.court.sim.ball_state()
+            assert np.linalg.norm(env.court.context()[:3] - position) < 0.3
         assert continued >= 1
         env.reset(seed=3)
         env.reset(seed=3)

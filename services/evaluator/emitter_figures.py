@@ -41,15 +41,17 @@ def steering_mismatch_study(
     episodes: int = 1000,
     seed: int = 0,
     task_args: Mapping[str, Any] | None = None,
-    true_limit_deg: float = 20.0,
 ) -> list[dict[str, Any]]:
     """One row per believed limit U: mean steps to localization, its 95% CI, success rate.
 
     Every U plays the same episodes, so each row also gives the paired difference of its steps
-    from those of the true limit ``true_limit_deg`` (when that limit is among ``limits_deg``):
-    a far tighter test of which U is best than the overlap of the rows' own intervals.
+    from those of the platform's true limit (``steering_upper_deg`` of ``task_args``, 20 deg
+    by default) when that limit is among ``limits_deg``: a far tighter test of which U is best
+    than the overlap of the rows' own intervals.
     """
-    env = EMITTER.make_env(**dict(task_args or {}))
+    args = dict(task_args or {})
+    true_limit_deg = float(args.get("steering_upper_deg", 20.0))
+    env = EMITTER.make_env(**args)
     rows = []
     lengths_by_limit: list[np.ndarray] = []
     try:
@@ -74,10 +76,10 @@ def steering_mismatch_study(
     true_index = next(
         (i for i, limit in enumerate(limits_deg) if float(limit) == true_limit_deg), None
     )
-    for row, lengths in zip(rows, lengths_by_limit, strict=True):
-        if true_index is None:
-            continue
-        difference = lengths - lengths_by_limit[true_index]
+    if true_index is None:
+        return rows
+    for row, steps in zip(rows, lengths_by_limit, strict=True):
+        difference = steps - lengths_by_limit[true_index]
         row["paired_diff_steps"] = float(np.mean(difference))
         row["paired_diff_ci95"] = ci95_half_width(difference.tolist())
     return rows

@@ -131,7 +131,9 @@ class TetherballEnv(gym.Env):
     each reset after a step continues the match that step played in (player 1, the analytical
     player, returns the ball), and a match that is over starts a new one as Table I's do. The
     contexts then come from the matches the learned player itself plays, but a turn depends on
-    the steps before it, not on the reset's seed alone: evaluate on another opening.
+    the steps before it, not on the reset's seed alone (gymnasium's check_env, which expects
+    that, fails on this opening; the camera's noise keeps the generator of the match's
+    throw): evaluate on another opening. ``windings`` is ignored.
 
     ## Episode End
     Terminated after the one step (the turn); never truncated.

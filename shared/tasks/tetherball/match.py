@@ -58,7 +58,8 @@ class MatchResult:
     turn_log: tuple[tuple[int, bool, float, bool], ...] = ()
     """Per turn: the player, whether it hit, the ball's speed when it read its context, and
     whether the ball was then going round the pole the player's own hitting way (it comes
-    round after the other player missed) rather than against it (the other player's return)."""
+    round after the other player missed, or the referee threw it that way, as it does 30% of
+    the time) rather than against it (the other player's return, most throws)."""
 
 
 SPEED_BANDS = (0.0, 2.0, 3.0, math.inf)
@@ -103,7 +104,8 @@ class AnalyticalSide(Side):
 
 class LearnedSide(Side):
     """``observe`` maps player 0's court context to what the policy was trained on (the env's
-    :meth:`~.env.TetherballEnv.observe`); None passes it on as it is."""
+    :meth:`~.env.TetherballEnv.observe`: its frame, clipped to its observation box, as in
+    training); None passes it on as it is."""
 
     def __init__(self, name: str, policy: ThetaPolicy, dmp_stroke: DMPStroke,
                  context_delay_s: float = 0.0,

@@ -255,7 +255,10 @@ class DMPStroke:
     def demonstrated_params(self, hit_time: float | None) -> DMPParams:
         """The DMP a demonstration whose hit came ``hit_time`` s into the turn is imitated
         with: scaled so that the hit falls at :data:`TEMPO_REFERENCE_S` of canonical time (tau
-        = 1 without a tempo, or when the demonstration planned no hit)."""
+        = 1 without a tempo, or when the demonstration planned no hit). A hit earlier than
+        about 0.53 s (tau above 1.33) leaves the analytical player's 0.6 s return less than
+        the stroke's remaining 0.8 s of canonical time, so its imitation ends before the arm
+        is back at rest."""
         if not self.tempo or hit_time is None or hit_time <= 0.0:
             return self.dmp
         log_tau = math.log(TEMPO_REFERENCE_S / hit_time)
