@@ -47,8 +47,9 @@ def cylindrical_context(context: np.ndarray) -> np.ndarray:
     """Player 0's context in cylindrical coordinates about the pole: the same numbers, in the
     frame the ball's orbit is simple in. The angle is counter-clockwise from the ball to player
     0's half-plane (azimuth pi), the way the other player's hits send it; the tangential
-    velocity is counter-clockwise positive. Where and when the ball meets the half-plane is
-    far closer to linear in these than in x, y and their rates."""
+    velocity is counter-clockwise positive. The hope was that where and when the ball meets
+    the half-plane is closer to linear in these than in x, y and their rates; in our studies a
+    linear policy over them does no better (docs/results/tetherball.md, "Studies")."""
     x, y, z, vx, vy, vz, h, windings = (float(v) for v in context)
     r = math.hypot(x, y)
     azimuth = math.atan2(y, x)
