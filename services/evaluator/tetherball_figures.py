@@ -92,11 +92,10 @@ def reps_run(
 
     task = get_task(TASK)
     env = TetherballEnv(**dict(task_args))
-    separate = eval_task_args is not None and dict(eval_task_args) != dict(task_args)
     eval_env = env
     try:
-        if separate:
-            eval_env = TetherballEnv(**dict(eval_task_args or {}))
+        if eval_task_args is not None and dict(eval_task_args) != dict(task_args):
+            eval_env = TetherballEnv(**dict(eval_task_args))
         learner = build_learner(task, task_args, "reps", config, seed, env.observation_space,
                                 env.action_space)  # fmt: skip
         rng = np.random.default_rng([seed, 0x7E7B])

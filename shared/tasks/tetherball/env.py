@@ -203,7 +203,6 @@ class TetherballEnv(gym.Env):
         self._analytical: AnalyticalSettings | None = None
         self._opponent_settings = AnalyticalSettings()
         self._rally_turns = 0  # opening="rally": turns of the current match; 0 = start one
-        self._rally_stepped = False  # ... and whether this turn was played
         self._context: np.ndarray | None = None
 
     def use_analytical_player(self, settings: AnalyticalSettings | None = None) -> None:
@@ -219,20 +218,23 @@ class TetherballEnv(gym.Env):
             # As in a match: the referee throws to the other player, whose turn (hit or miss)
             # hands the ball over; this turn starts where that one ended.
             self.court.throw(self.np_random, toward=1, windings=windings)
-            self.court.play_turn(1, AnalyticalPlayer(self.world, 1, self._opponent_settings))
+            self._opponent_turn(1)
         elif self.opening == "match":
             self._match_prefix()
         elif self.opening == "rally":
-            if not self._rally_stepped:  # reset twice: the turn was never played
+            if self._context is not None:  # reset twice: the last turn was never played
                 self._rally_turns = 0
             self._rally()
-            self._rally_stepped = False
         else:
             self.court.throw(self.np_random, toward=0, windings=windings)
         if self._analytical is None:  # the learned player reads its context this much later
             self.court.wait(self.context_delay_s)
         self._context = self._observation()
         return self._context.copy(), {"windings": self.court.sim.rope.windings}
+
+    def _opponent_turn(self, player: int) -> None:
+        """A turn of the analytical player, on ``player``'s side, that sets up this env's."""
+        self.court.play_turn(player, AnalyticalPlayer(self.world, player, self._opponent_settings))
 
     def _match_prefix(self) -> None:
         """The start of a match on an unwound rope, the analytical player on both sides, for a
@@ -245,8 +247,7 @@ class TetherballEnv(gym.Env):
             before = int(rng.integers(MATCH_PREFIX_TURNS + 1))
             played = 0
             while (played < before or active != 0) and match_over(self.court, rules) is None:
-                stroke = AnalyticalPlayer(self.world, active, self._opponent_settings)
-                self.court.play_turn(active, stroke)
+                self._opponent_turn(active)
                 active, played = 1 - active, played + 1
             if active == 0 and match_over(self.court, rules) is None:
                 return
@@ -259,7 +260,7 @@ class TetherballEnv(gym.Env):
         unwound rope at a random player, player 1's turn first if it was thrown at)."""
         rules, court = MatchRules(), self.court
         if self._rally_turns and match_over(court, rules) is None:
-            court.play_turn(1, AnalyticalPlayer(self.world, 1, self._opponent_settings))
+            self._opponent_turn(1)
             self._rally_turns += 1
             if self._rally_turns < rules.max_turns and match_over(court, rules) is None:
                 return
@@ -269,7 +270,7 @@ class TetherballEnv(gym.Env):
             court.throw(rng, toward=toward, windings=0.0)
             self._rally_turns = 0
             if toward == 1:
-                court.play_turn(1, AnalyticalPlayer(self.world, 1, self._opponent_settings))
+                self._opponent_turn(1)
                 self._rally_turns = 1
             if match_over(court, rules) is None:
                 return
@@ -319,7 +320,6 @@ class TetherballEnv(gym.Env):
         self._context = None
         if self.opening == "rally":  # the next reset continues this match
             self._rally_turns += 1
-            self._rally_stepped = True
         return self.court.play_turn(0, stroke)
 
     def close(self) -> None:

@@ -182,13 +182,14 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
     """Table I's rows, one per side: hit rate, matches won, total score, and the hit rate by
     the ball's speed at the turn's context (``by_speed``: band -> [hits, turns], the bands of
     :data:`SPEED_BANDS`) and by the way it came (``by_incoming``: against the player's hitting
-    way, or along it after the other player missed). ``results`` pairs each match with whether
-    the sides were swapped (sides[0] played as player 1)."""
+    way, or along it, as :attr:`MatchResult.turn_log` says). ``results`` pairs each match
+    with whether the sides were swapped (sides[0] played as player 1)."""
     rows = []
-    bands = list(zip(SPEED_BANDS[:-1], SPEED_BANDS[1:], strict=True))
+    bands = [(lo, hi, _band_label(lo, hi))
+             for lo, hi in zip(SPEED_BANDS[:-1], SPEED_BANDS[1:], strict=True)]  # fmt: skip
     for index, side in enumerate(sides):
         hits = turns = won = score = 0
-        by_speed = {_band_label(lo, hi): [0, 0] for lo, hi in bands}
+        by_speed = {label: [0, 0] for _, _, label in bands}
         by_incoming = {"against the hitting way": [0, 0], "along it": [0, 0]}
         for result, swapped in results:
             player = index ^ int(swapped)
@@ -198,9 +199,9 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
             won += result.winner == player
             for who, hit, speed, along in result.turn_log:
                 if who == player:
-                    lo, hi = next(band for band in bands if band[0] <= speed < band[1])
+                    band = next(label for lo, hi, label in bands if lo <= speed < hi)
                     for cell in (
-                        by_speed[_band_label(lo, hi)],
+                        by_speed[band],
                         by_incoming["along it" if along else "against the hitting way"],
                     ):
                         cell[0] += int(hit)

@@ -241,12 +241,14 @@ class DMPStroke:
 
     def params(self, theta: np.ndarray) -> DMPParams:
         """The DMP that ``theta`` runs: its tempo's tau (clipped to the bound), else 1."""
-        if not self.tempo:
-            return self.dmp
-        log_tau = min(max(float(theta[-1]), -TEMPO_LIMIT), TEMPO_LIMIT)
+        return self._at_log_tau(float(theta[-1])) if self.tempo else self.dmp
+
+    def _at_log_tau(self, log_tau: float) -> DMPParams:
+        log_tau = min(max(log_tau, -TEMPO_LIMIT), TEMPO_LIMIT)
         return dataclasses.replace(self.dmp, tau=math.exp(log_tau))
 
     def player(self, world: TetherballParams, theta: np.ndarray) -> DMPPlayer:
+        """The stroke ``theta`` describes, on ``world``'s arm."""
         theta = np.asarray(theta, float).reshape(-1)
         if theta.size != self.size:
             raise ValueError(f"theta must have {self.size} entries, got {theta.size}")
@@ -255,16 +257,13 @@ class DMPStroke:
     def demonstrated_params(self, hit_time: float | None) -> DMPParams:
         """The DMP a demonstration whose hit came ``hit_time`` s into the turn is imitated
         with: scaled so that the hit falls at :data:`TEMPO_REFERENCE_S` of canonical time (tau
-        = 1 without a tempo, or when the demonstration planned no hit). A hit earlier than
-        about 0.53 s (tau above 1.33) leaves the analytical player's 0.6 s return less than
-        the stroke's remaining 0.8 s of canonical time, so its imitation ends before the arm
-        is back at rest."""
+        = 1 without a tempo, or when the demonstration planned no hit). For a hit earlier than
+        about 0.53 s (tau above 1.33) the analytical player's 0.6 s return takes more than the
+        stroke's remaining 0.8 s of canonical time, so its imitation ends before the arm is
+        back at rest."""
         if not self.tempo or hit_time is None or hit_time <= 0.0:
             return self.dmp
-        log_tau = math.log(TEMPO_REFERENCE_S / hit_time)
-        return dataclasses.replace(
-            self.dmp, tau=math.exp(min(max(log_tau, -TEMPO_LIMIT), TEMPO_LIMIT))
-        )
+        return self._at_log_tau(math.log(TEMPO_REFERENCE_S / hit_time))
 
     def action(self, weights: np.ndarray, params: DMPParams) -> np.ndarray:
         """theta of a stroke with DMP ``weights`` run as ``params`` (its tau, with a tempo)."""
