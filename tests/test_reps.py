@@ -5,12 +5,15 @@ policy family."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import scipy.stats
 
 from services.learner.algorithms.reps import (
+    LinearGaussian,
     REPSConfig,
     REPSLearner,
     Rollouts,
@@ -20,6 +23,7 @@ from services.learner.algorithms.reps import (
     reps_update,
     solve_dual,
     value_features,
+    weighted_ml,
     weights_kl,
 )
 from services.learner.registry import ALGORITHMS, TaskContext, validate_algorithm
@@ -227,6 +231,44 @@ def test_noiseless_demonstrations_give_the_linear_relation_and_cov_theta():
     np.testing.assert_allclose(learner.policy.A, A_TRUE, atol=1e-4)
     _, thetas = linear_demonstrations(12, 7, {})  # the job's seed reaches the task
     np.testing.assert_allclose(learner.policy.Sigma, np.cov(thetas.T) + 1e-6 * np.eye(3))
+
+
+def test_the_ridge_pulls_toward_zero_or_toward_the_current_policy():
+    """Samples that say nothing new about the slopes (their thetas follow the current policy):
+    a ridge toward zero shrinks the slopes, a ridge toward the policy keeps them."""
+    rng = np.random.default_rng(0)
+    contexts = rng.normal(size=(50, 2)) * [1.0, 4.0] + [0.5, -2.0]
+    current = LinearGaussian(a_TRUE, A_TRUE, np.eye(3))
+    thetas = a_TRUE + contexts @ A_TRUE.T + 0.01 * rng.normal(size=(50, 3))
+    p = np.full(50, 1.0 / 50)
+    toward_zero = weighted_ml(contexts, thetas, p, ridge=1.0, min_variance=1e-6)
+    toward_policy = weighted_ml(contexts, thetas, p, ridge=1.0, min_variance=1e-6,
+                                     prior=current)  # fmt: skip
+    assert np.linalg.norm(toward_zero.A) < 0.7 * np.linalg.norm(A_TRUE)
+    np.testing.assert_allclose(toward_policy.A, A_TRUE, atol=0.01)
+    np.testing.assert_allclose(toward_policy.a, a_TRUE, atol=0.02)
+    # Unlike slopes the data contradict, which the data still move however hard the pull.
+    flipped = a_TRUE + contexts @ (-A_TRUE).T
+    moved = weighted_ml(contexts, flipped, p, ridge=0.1, min_variance=1e-6, prior=current)
+    assert np.linalg.norm(moved.A + A_TRUE) < 0.2 * np.linalg.norm(A_TRUE)
+
+
+def test_demonstration_rounds_reach_the_task_with_an_eq9_imitation():
+    calls = []
+
+    def rounds_hook(count, seed, task_args, rounds=0, imitate_policy=None):
+        contexts, thetas = linear_demonstrations(count * (rounds + 1), seed, task_args)
+        stroke = imitate_policy(contexts[:count], thetas[:count])
+        calls.append((count, rounds, stroke(contexts[count])))
+        return contexts, thetas
+
+    task = dataclasses.replace(DEMO_TASK, demonstrations=rounds_hook)
+    learner = make_learner(task, DEMO_OBS, DEMO_ACT, demonstrations=6, demonstration_rounds=2)
+    ((count, rounds, theta),) = calls
+    assert (count, rounds) == (6, 2)
+    contexts, _ = linear_demonstrations(18, 7, {})
+    np.testing.assert_allclose(theta, a_TRUE + A_TRUE @ contexts[6], atol=1e-3)  # eq. 9's mean
+    np.testing.assert_allclose(learner.policy.A, A_TRUE, atol=1e-4)  # fitted to all 18
 
 
 def test_one_demonstration_sets_the_mean_and_an_isotropic_sigma():

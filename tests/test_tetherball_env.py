@@ -11,7 +11,11 @@ import pytest
 from services.evaluator.contenders import resolve_policy
 from shared.tasks import get_task
 from shared.tasks.tetherball import ENV_ID, TETHERBALL
-from shared.tasks.tetherball.demonstrations import DEMONSTRATION_SEEDS, record_demonstrations
+from shared.tasks.tetherball.demonstrations import (
+    DEMONSTRATION_SEEDS,
+    demonstrate_turn,
+    record_demonstrations,
+)
 from shared.tasks.tetherball.env import RewardWeights, TetherballEnv, turn_return
 from tests.fakes import check_env_without_warnings
 from tests.test_pipeline_memory import run_job
@@ -299,6 +303,58 @@ def test_a_rally_continues_the_match_its_own_strokes_play():
         env.close()
 
 
+def test_rewinding_undoes_a_turn_exactly():
+    """A demonstration played inside ``rewinding()`` leaves the rally as it found it: the next
+    turns are bit for bit those of a rally where it was never played (and, as a control, not
+    those of one where it was played without rewinding)."""
+    theta = np.random.default_rng(1).normal(0.0, 20.0, 16).astype(np.float32)
+
+    def rally(demonstrate: str) -> list[tuple[float, np.ndarray]]:
+        env = TetherballEnv(opening="rally", context_delay_s=0.1)
+        try:
+            context, _ = env.reset(seed=5)
+            played = []
+            for _ in range(3):
+                if demonstrate == "rewound":
+                    with env.rewinding():
+                        demonstrate_turn(env, context)
+                elif demonstrate == "kept":
+                    demonstrate_turn(env, context)
+                    env.reset()  # the rally's next turn: the analytical player returns it
+                reward = env.step(theta)[1]
+                context, _ = env.reset()
+                played.append((reward, context))
+            return played
+        finally:
+            env.close()
+
+    plain, rewound, kept = rally("none"), rally("rewound"), rally("kept")
+    for (r0, c0), (r1, c1) in zip(plain, rewound, strict=True):
+        assert r0 == r1
+        np.testing.assert_array_equal(c0, c1)
+    assert any(not np.array_equal(c0, c2) for (_, c0), (_, c2) in zip(plain, kept, strict=True))
+
+
+def test_demonstration_rounds_are_recorded_in_the_imitating_policys_own_matches():
+    task_args = {"opening": "match", "context_delay_s": 0.1}
+    fitted_to = []
+
+    def imitate_policy(contexts: np.ndarray, thetas: np.ndarray):
+        fitted_to.append(len(contexts))
+        mean = thetas.mean(axis=0)
+        return lambda context: mean
+
+    contexts, thetas = record_demonstrations(2, 0, task_args, rounds=2,
+                                             imitate_policy=imitate_policy)  # fmt: skip
+    assert contexts.shape == (6, 8) and thetas.shape == (6, 16)
+    assert fitted_to == [2, 4]  # each round imitates everything recorded before it
+    first, _ = record_demonstrations(2, 0, task_args)
+    np.testing.assert_array_equal(contexts[:2], first)  # the first round is the plain one
+    assert np.all(np.isfinite(thetas))
+    with pytest.raises(ValueError, match="need a policy"):
+        record_demonstrations(2, 0, task_args, rounds=1)
+
+
 def test_a_cylindrical_context_measures_the_orbit_about_the_pole():
     from shared.tasks.tetherball.env import cylindrical_context
 
@@ -351,6 +407,7 @@ def test_a_learned_side_with_a_delay_reads_its_context_later_in_a_match():
 
 def test_a_figures_learning_run_reports_each_iteration():
     from services.evaluator.tetherball_figures import _blocks, reps_run
+    from services.learner.algorithms.reps import from_demonstrations
 
     config = {"rollouts_per_iteration": 10, "demonstrations": 3, "value_features": "linear"}
     run = reps_run(config, {}, 0, 30, eval_every=1, eval_episodes=2)
@@ -359,6 +416,12 @@ def test_a_figures_learning_run_reports_each_iteration():
     assert all(0.0 <= r["hit_rate"] <= 1.0 and r["mean_return"] <= 0.0 for r in rows)
     assert all(r["greedy_hit_rate"] in (0.0, 0.5, 1.0) for r in rows)
     assert run["meta"]["family"] == "linear_gaussian" and run["meta"]["updates"] == 3
+    # The first policy is eq. 9's fit to the same demonstrations; three updates moved it.
+    fit = from_demonstrations(*record_demonstrations(3, 0, {}), 1.0, 1e-6, 1e-6)
+    start = run["start_params"]
+    np.testing.assert_allclose(start["a"], fit.a)
+    np.testing.assert_allclose(start["A"], fit.A)
+    assert not np.allclose(start["a"], run["params"]["a"])
     blocks = _blocks(rows, 15, 30)
     assert len(blocks) == 2
 

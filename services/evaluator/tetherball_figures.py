@@ -10,7 +10,8 @@
 ``zenrl figures tetherball fig7 [--episodes 2500] [--eval-every 10] [--eval-episodes 20]``
     single-player hit rate of the learned player (greedy, on fixed throws) every
     ``--eval-every`` iterations against the analytical player's on the same throws; also
-    writes the final policy (``<tag>_policy.msgpack``).
+    writes the final policy (``<tag>_policy.msgpack``) and the first, before any REPS update
+    (``<tag>_start_policy.msgpack``: eq. 9's fit to the demonstrations).
 ``zenrl figures tetherball table1 --policy PATH [--matches 25]``
     Table I: full matches of the learned player against the analytical one
     (``zenrl match --task tetherball`` under the hood); ``<tag>_table1.json`` / ``.md``.
@@ -102,6 +103,7 @@ def reps_run(
         eval_seeds = [EVAL_SEEDS + i for i in range(eval_episodes)]
         rows: list[dict[str, float]] = []
         played = iteration = 0
+        start_params = learner.get_variables()[0]
         while played < episodes:
             policy = policy_from_weights(*learner.get_variables())
             if eval_every and iteration % eval_every == 0:
@@ -124,7 +126,7 @@ def reps_run(
                          "hit_rate": float(np.mean(hits)), "greedy_hit_rate": greedy})  # fmt: skip
             iteration += 1
         params, meta = learner.get_variables()
-        return {"rows": rows, "params": params, "meta": meta}
+        return {"rows": rows, "params": params, "start_params": start_params, "meta": meta}
     finally:
         env.close()
         if eval_env is not env:
@@ -231,10 +233,13 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
     write_csv(rows, out / f"{args.tag}_fig7.csv")
     meta = dict(run["meta"], experiment=Path(args.experiment).name, seed=args.seed,
                 episodes=args.episodes)  # fmt: skip
-    weights = Weights(job_id=f"figures-{args.tag}", learner_id="figures", seq=0,
-                      version=int(meta.get("updates", 0)), params=run["params"],
-                      meta=meta)  # fmt: skip
-    (out / f"{args.tag}_policy.msgpack").write_bytes(encode_message(weights))
+    start = dict(meta, updates=0, episodes=0)
+    for name, params, its_meta in (("policy", run["params"], meta),
+                                   ("start_policy", run["start_params"], start)):  # fmt: skip
+        weights = Weights(job_id=f"figures-{args.tag}", learner_id="figures", seq=0,
+                          version=int(its_meta.get("updates", 0)), params=params,
+                          meta=its_meta)  # fmt: skip
+        (out / f"{args.tag}_{name}.msgpack").write_bytes(encode_message(weights))
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.0, 3.6))
     ax.plot([r["iteration"] for r in rows], [r["learned_hit_rate"] for r in rows], "k-o", ms=3,

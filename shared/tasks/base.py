@@ -94,10 +94,10 @@ class TaskSpec:
     # For linear-Q learners (LSPI): the task's feature sets by name (e.g. "eq6").
     linear_features: Mapping[str, LinearFeatures] = field(default_factory=dict)
     # For contextual policy search (REPS): (M, seed, task_args) -> M (context, theta) pairs,
-    # float [M, d_s] and [M, d_theta], recorded from the task's hand-crafted player.
-    demonstrations: (
-        Callable[[int, int, Mapping[str, Any]], tuple[np.ndarray, np.ndarray]] | None
-    ) = None
+    # float [M, d_s] and [M, d_theta], recorded from the task's hand-crafted player; a hook
+    # that records DAgger rounds also takes ``rounds=`` and ``imitate_policy=`` (a function
+    # (contexts, thetas) -> (context -> theta)), and returns M (rounds + 1) pairs.
+    demonstrations: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None
     # For two-player tasks: (contenders by name, matches, seed, task_args) -> one row per
     # contender (policy, hit_rate, matches_won, score, ...): what ``zenrl match`` prints.
     two_player_matches: (

@@ -40,7 +40,7 @@ Choices the paper leaves open (documented on the functions):
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -80,8 +80,17 @@ class REPSConfig:
     """Added to Sigma's diagonal after every fit: keeps it positive definite."""
     ridge: Annotated[float, Field(ge=0)] = 1e-6
     """On the slopes (not the offset) of the weighted least squares, in standardised contexts."""
+    ridge_toward: Literal["zero", "policy"] = "zero"
+    """What the ridge pulls an update's slopes toward: zero, or the current policy's slopes.
+    The weights p sum to one, so a ridge of 0.1 toward zero shrinks the slopes by about a tenth
+    at every update that the returns do not push back: over a hundred updates the policy loses
+    most of its dependence on the context. Toward the policy, the ridge only damps each step."""
     demonstrations: Annotated[int, Field(ge=0)] = 0
     """M > 0: start from M (context, theta) pairs of the task's player by eq. 9."""
+    demonstration_rounds: Annotated[int, Field(ge=0)] = 0
+    """Ours (DAgger): this many more rounds of M demonstrations, each recorded by the task in
+    the episodes that the eq. 9 fit to all the earlier ones plays (its mean); the first policy
+    is the eq. 9 fit to all (M (rounds + 1) pairs)."""
     init_policy: str | None = None
     """A policy file (encoded Weights, family linear_gaussian) to start from."""
     seed: int = 0
@@ -245,18 +254,22 @@ def weights_kl(p: np.ndarray) -> float:
 
 
 def weighted_ml(
-    contexts: np.ndarray, thetas: np.ndarray, p: np.ndarray, ridge: float, min_variance: float
-) -> LinearGaussian:
+    contexts: np.ndarray, thetas: np.ndarray, p: np.ndarray, ridge: float, min_variance: float,
+    prior: LinearGaussian | None = None,
+) -> LinearGaussian:  # fmt: skip
     """The weighted maximum-likelihood linear Gaussian (eq. 13's update): [a, A] by weighted least
-    squares of theta on [1, z] (z the standardised contexts; ``ridge`` on the slopes only), then
-    mapped back to raw contexts; Sigma = sum p_i r_i r_i^T / (1 - sum p_i^2) + min_variance I
-    over the residuals r_i (the unbiased weighted covariance; plain sum where one sample holds
-    nearly all the weight)."""
+    squares of theta on [1, z] (z the standardised contexts; ``ridge`` on the slopes only, toward
+    ``prior``'s slopes if given, else toward zero), then mapped back to raw contexts;
+    Sigma = sum p_i r_i r_i^T / (1 - sum p_i^2) + min_variance I over the residuals r_i (the
+    unbiased weighted covariance; plain sum where one sample holds nearly all the weight)."""
     z, mean, sd = standardise(contexts)
     X = np.hstack([np.ones((len(z), 1)), z])
     penalty = ridge * np.diag(np.r_[0.0, np.ones(z.shape[1])])
-    beta = np.linalg.lstsq(X.T @ (p[:, None] * X) + penalty, X.T @ (p[:, None] * thetas),
-                           rcond=None)[0]  # fmt: skip
+    target = X.T @ (p[:, None] * thetas)
+    if prior is not None:  # prior's slopes in standardised contexts: A_prior sd, as rows of beta
+        target = target + penalty @ np.vstack([np.zeros((1, thetas.shape[1])),
+                                               (prior.A * sd).T])  # fmt: skip
+    beta = np.linalg.lstsq(X.T @ (p[:, None] * X) + penalty, target, rcond=None)[0]
     residuals = thetas - X @ beta
     A = beta[1:].T / sd  # theta = b0 + B (s - mean) / sd = (b0 - A mean) + A s
     a = beta[0] - A @ mean
@@ -295,8 +308,12 @@ class REPSStep:
     dual_converged: bool
 
 
-def reps_update(samples: Rollouts, config: REPSConfig, rng: np.random.Generator) -> REPSStep:
-    """Weigh ``samples`` by the dual's solution and fit the new policy to them."""
+def reps_update(
+    samples: Rollouts, config: REPSConfig, rng: np.random.Generator,
+    current: LinearGaussian | None = None,
+) -> REPSStep:  # fmt: skip
+    """Weigh ``samples`` by the dual's solution and fit the new policy to them (the ridge
+    toward ``current``'s slopes where ``config.ridge_toward`` says so)."""
     z, _, _ = standardise(samples.contexts)
     centres, bandwidth = None, 1.0
     if config.value_features == "kernel":
@@ -306,7 +323,9 @@ def reps_update(samples: Rollouts, config: REPSConfig, rng: np.random.Generator)
     R, r_mean, r_sd = R[:, 0], float(r_mean[0]), float(r_sd[0])
     eta, gamma, result = solve_dual(R, Phi, config.epsilon)
     p = reps_weights(R, Phi, eta, gamma)
-    policy = weighted_ml(samples.contexts, samples.thetas, p, config.ridge, config.min_variance)
+    prior = current if config.ridge_toward == "policy" else None
+    policy = weighted_ml(samples.contexts, samples.thetas, p, config.ridge, config.min_variance,
+                         prior)  # fmt: skip
     # g scales with the returns (the constant feature absorbs their shift): back to their units.
     return REPSStep(policy, p, eta * r_sd, gamma, float(result.fun) * r_sd + r_mean,
                     weights_kl(p), bool(result.success))  # fmt: skip
@@ -397,7 +416,9 @@ class REPSLearner:
         )
         self._pending, self.episodes = [], self.episodes + self.pending_rollouts
         self.pending_rollouts = 0
-        step = reps_update(self.samples, config, np.random.default_rng([config.seed, self.updates]))
+        step = reps_update(
+            self.samples, config, np.random.default_rng([config.seed, self.updates]), self.policy
+        )
         self.policy, self.updates = step.policy, self.updates + 1
         p = step.weights
         return {
@@ -502,8 +523,16 @@ def build_reps(
         if task.demonstrations is None:
             raise ValueError(f"reps: demonstrations = {config.demonstrations}, but task "
                              f"{task.name!r} records none (TaskSpec.demonstrations)")  # fmt: skip
+        rounds: dict[str, Any] = {}
+        if config.demonstration_rounds:  # a hook without rounds takes three arguments
+
+            def imitate_policy(C: np.ndarray, T: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+                fit = from_demonstrations(C, T, config.init_sd, config.ridge, config.min_variance)
+                return lambda s: fit.a + fit.A @ np.asarray(s, np.float64).reshape(-1)
+
+            rounds = {"rounds": config.demonstration_rounds, "imitate_policy": imitate_policy}
         contexts, thetas = task.demonstrations(config.demonstrations, context.seed,
-                                               context.task_args)  # fmt: skip
+                                               context.task_args, **rounds)  # fmt: skip
         contexts = np.asarray(contexts, np.float64)
         if contexts.ndim > 2:  # [M, *obs_shape]: contexts are flattened observations
             contexts = contexts.reshape(contexts.shape[0], -1)

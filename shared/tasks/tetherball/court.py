@@ -15,9 +15,11 @@ Randomness (the referee's throw, the camera's noise) comes from the generator pa
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -50,6 +52,18 @@ class TurnResult:
     jerk: float  # sum over joints of the integral of the desired jerk squared
     hit_own_base: bool
     duration_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class CourtSnapshot:
+    """A court's state at one moment (:meth:`Court.snapshot`), to restore once."""
+
+    physics: int  # pybullet's saved state, in the court's client
+    python: tuple[dict[str, Any], dict[str, Any], Any]  # the court's, the sim's, the caller's
+
+
+_COURT_STATE = ("players", "tick", "started", "ukf", "tracking", "_rng")
+_SIM_STATE = ("rope", "drives")  # what TetherballWorld keeps beside pybullet
 
 
 class FinishingStroke:
@@ -130,6 +144,26 @@ class Court:
 
     def close(self) -> None:
         self.sim.close()
+
+    # -- rewinding -----------------------------------------------------------------------------
+    def snapshot(self, extra: Any = None) -> CourtSnapshot:
+        """Everything playing on changes: the bodies (pybullet's own state), the rope, the
+        motors, the strokes in play, the clock, the filter and the camera's generator. ``extra``
+        (a caller's own state) is copied in the same pass, so that a generator it shares with
+        the court stays one generator after :meth:`restore`."""
+        python = copy.deepcopy(({k: getattr(self, k) for k in _COURT_STATE},
+                                {k: getattr(self.sim, k) for k in _SIM_STATE}, extra))  # fmt: skip
+        return CourtSnapshot(self.sim.save_physics(), python)
+
+    def restore(self, snapshot: CourtSnapshot) -> Any:
+        """Back to ``snapshot`` (once: its pybullet state is freed); returns its ``extra``."""
+        self.sim.restore_physics(snapshot.physics)
+        court, sim, extra = snapshot.python
+        for key, value in court.items():
+            setattr(self, key, value)
+        for key, value in sim.items():
+            setattr(self.sim, key, value)
+        return extra
 
     # -- setting a scene -----------------------------------------------------------------------
     def throw(self, rng: np.random.Generator, toward: int, windings: float | None = None,

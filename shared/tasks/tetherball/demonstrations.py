@@ -6,12 +6,18 @@ Here each demonstration is one referee throw played by the analytical player: it
 trajectory over the DMP's stroke (including every replan, and the return to rest) is imitated
 by eq. 8, and paired with the turn's context. Eq. 9 itself is the REPS learner's
 (:func:`services.learner.algorithms.reps.from_demonstrations`).
+
+Ours, beyond the paper: further rounds of demonstrations in the turns of the learned player's
+own matches (DAgger, Ross, Gordon and Bagnell 2011). A policy imitated from the first
+demonstrations meets, in a match, balls that the analytical player returned from the imitated
+strokes, not from its own; each round records what the analytical player would have done in
+exactly those turns.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -20,6 +26,10 @@ from shared.tasks.tetherball.dmp import imitate, stroke_steps
 from shared.tasks.tetherball.players import AnalyticalPlayer, BallEstimate, TurnPlayer
 
 DEMONSTRATION_SEEDS = 1_000_000  # demonstrations' throws are seeded apart from learning's
+ROUND_SEEDS = 2_000_000  # ... and the matches of the later rounds apart from both
+
+# (contexts [M, d_s], thetas [M, d_theta]) -> the stroke a policy fitted to them plays in a context
+Imitation = Callable[[np.ndarray, np.ndarray], Callable[[np.ndarray], np.ndarray]]
 
 
 class RecordingPlayer:
@@ -70,15 +80,50 @@ def demonstrate_turn(env: Any, context: np.ndarray) -> Demonstration:
 
 
 def record_demonstrations(
-    count: int, seed: int, task_args: Mapping[str, Any]
-) -> tuple[np.ndarray, np.ndarray]:
+    count: int, seed: int, task_args: Mapping[str, Any], rounds: int = 0,
+    imitate_policy: Imitation | None = None,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The task's ``demonstrations`` hook: ``count`` (context, theta) pairs, [M, 8] and
-    [M, dtheta], from throws seeded by ``seed``."""
+    [M, dtheta], from throws seeded by ``seed``; then ``rounds`` more rounds of ``count``
+    each (:func:`own_match_round`), each with the policy ``imitate_policy`` fits to all the
+    pairs so far."""
     from shared.tasks.tetherball.env import TetherballEnv
 
+    if rounds and imitate_policy is None:
+        raise ValueError("demonstration rounds need a policy to imitate the demonstrations with")
     env = TetherballEnv(**dict(task_args))
     try:
         shown = [demonstrate(env, DEMONSTRATION_SEEDS + 1000 * seed + i) for i in range(count)]
     finally:
         env.close()
+    if rounds:
+        assert imitate_policy is not None
+        rally = TetherballEnv(**{**dict(task_args), "opening": "rally"})
+        try:
+            for number in range(rounds):
+                stroke = imitate_policy(np.stack([d.context for d in shown]),
+                                        np.stack([d.theta for d in shown]))  # fmt: skip
+                shown += own_match_round(rally, stroke, count,
+                                         ROUND_SEEDS + 1000 * seed + number)  # fmt: skip
+        finally:
+            rally.close()
     return np.stack([d.context for d in shown]), np.stack([d.theta for d in shown])
+
+
+def own_match_round(
+    rally: Any, stroke: Callable[[np.ndarray], np.ndarray], turns: int, seed: int
+) -> list[Demonstration]:
+    """``turns`` turns of the matches that ``stroke`` (context -> theta) plays against the
+    analytical player on ``rally`` (an env with ``opening="rally"``, whose matches start from
+    ``seed``): in each, the analytical player's stroke is recorded, the court rewound, and
+    ``stroke``'s theta played, so the next turn is the one the imitating policy's own match
+    gives."""
+    low, high = rally.action_space.low, rally.action_space.high
+    context, _ = rally.reset(seed=seed)
+    shown = []
+    for _ in range(turns):
+        with rally.rewinding():
+            shown.append(demonstrate_turn(rally, context))
+        rally.step(np.clip(stroke(np.asarray(context, np.float64)), low, high))
+        context, _ = rally.reset()
+    return shown

@@ -8,9 +8,10 @@ reward the turn's return R(tau, s) = p1 + p2 + p3 + p4. The env is a thin shell 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -321,6 +322,17 @@ class TetherballEnv(gym.Env):
         if self.opening == "rally":  # the next reset continues this match
             self._rally_turns += 1
         return self.court.play_turn(0, stroke)
+
+    @contextlib.contextmanager
+    def rewinding(self) -> Iterator[None]:
+        """What is played inside ``with env.rewinding():`` is undone at its end: the court, the
+        generator and the rally's turn are as they were (a demonstration in the turn the
+        learned player is about to play, say)."""
+        snapshot = self.court.snapshot((self._np_random, self._rally_turns, self._context))
+        try:
+            yield
+        finally:
+            self._np_random, self._rally_turns, self._context = self.court.restore(snapshot)
 
     def close(self) -> None:
         self.court.close()

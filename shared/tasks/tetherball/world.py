@@ -170,6 +170,16 @@ class TetherballWorld:
             pybullet.disconnect(self.client)
             self.client = None  # type: ignore[assignment]
 
+    # -- rewinding -----------------------------------------------------------------------------
+    def save_physics(self) -> int:
+        """pybullet's state of every body, kept in the client until :meth:`restore_physics`."""
+        return int(pybullet.saveState(physicsClientId=self.client))
+
+    def restore_physics(self, state: int) -> None:
+        """Back to a :meth:`save_physics` state, which is then freed (restore once)."""
+        pybullet.restoreState(stateId=state, physicsClientId=self.client)
+        pybullet.removeState(state, physicsClientId=self.client)
+
     # -- state ---------------------------------------------------------------------------------
     def hanging_ball(self) -> list[float]:
         w = self.world
