@@ -16,7 +16,8 @@ from shared.tasks.tetherball.demonstrations import (
     demonstrate_turn,
     record_demonstrations,
 )
-from shared.tasks.tetherball.env import RewardWeights, TetherballEnv, turn_return
+from shared.tasks.tetherball.env import RewardWeights, TetherballEnv, kind_of_turn, turn_return
+from shared.tasks.tetherball.match import mirror_context
 from tests.fakes import check_env_without_warnings
 from tests.test_pipeline_memory import run_job
 
@@ -353,6 +354,34 @@ def test_demonstration_rounds_are_recorded_in_the_imitating_policys_own_matches(
     assert np.all(np.isfinite(thetas))
     with pytest.raises(ValueError, match="need a policy"):
         record_demonstrations(2, 0, task_args, rounds=1)
+
+
+def test_a_context_by_kind_of_turn_is_one_block_per_kind():
+    along = np.array([1.0, 0.0, 0.5, 0.0, -2.0, 0.0, 1.4, 0.0])  # clockwise: player 0's way
+    slow_return, fast_return = along.copy(), along.copy()
+    slow_return[4], fast_return[4] = 2.0, 4.0
+    assert [kind_of_turn(c) for c in (along, slow_return, fast_return)] == [0, 1, 2]
+    assert kind_of_turn(mirror_context(slow_return)) == 0  # the mirror turns the sense round
+    plain = TetherballEnv(opening="match", context_delay_s=0.1)
+    by_kind = TetherballEnv(opening="match", context_delay_s=0.1, context_features="by_kind")
+    try:
+        assert by_kind.observation_space.shape == (27,)
+        seen = set()
+        for seed in range(6):
+            context, _ = plain.reset(seed=seed)
+            features, _ = by_kind.reset(seed=seed)
+            assert by_kind.observation_space.contains(features)
+            kind = kind_of_turn(plain.court.context())
+            seen.add(kind)
+            blocks = features.reshape(3, 9)
+            np.testing.assert_array_equal(blocks[kind], np.r_[context, 1.0].astype(np.float32))
+            assert not np.any(np.delete(blocks, kind, axis=0))
+        assert len(seen) >= 2
+    finally:
+        plain.close()
+        by_kind.close()
+    with pytest.raises(ValueError, match="context_features"):
+        TetherballEnv(context_features="nonlinear")
 
 
 def test_a_cylindrical_context_measures_the_orbit_about_the_pole():

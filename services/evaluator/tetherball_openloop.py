@@ -85,9 +85,11 @@ def opening_row(task_args: dict[str, Any], turns: int, demos: int, seed: int, ri
                 commits: tuple[float, ...] = ()) -> dict[str, Any]:  # fmt: skip
     """One opening's row: hit rates of the strokes on ``turns`` turns, velocity errors."""
     seeds = [EVAL_SEEDS + i for i in range(turns)]
-    if task_args.get("context_frame", "cartesian") != "cartesian":
+    if (task_args.get("context_frame", "cartesian") != "cartesian"
+            or task_args.get("context_features", "plain") != "plain"):  # fmt: skip
         # true_context and the velocity error read x, y, z and their rates from the context.
-        raise ValueError("the open-loop diagnostic needs context_frame = 'cartesian'")
+        raise ValueError("the open-loop diagnostic needs context_frame = 'cartesian' and "
+                         "context_features = 'plain'")  # fmt: skip
     env = TetherballEnv(**task_args)
     try:
         shown, truths = [], []

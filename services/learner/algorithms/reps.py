@@ -34,7 +34,12 @@ Choices the paper leaves open (documented on the functions):
   (seed, update), then Lloyd steps) with the median pairwise distance as bandwidth, plus a
   constant; every feature set has the constant, which V needs for the baseline;
 - Sigma carries the unbiased weighted-covariance correction 1 / (1 - sum p_i^2) and a floor
-  ``min_variance`` I, so it stays positive definite when the weights concentrate.
+  ``min_variance`` I, so it stays positive definite when the weights concentrate;
+- an optional ridge on the slopes, toward zero or toward the current policy's
+  (``ridge_toward``); the weights sum to one, so a ridge toward zero is felt at every update.
+
+Beyond the paper: ``demonstration_rounds`` records the demonstrations in rounds (DAgger), each
+in the episodes that the eq. 9 fit to the earlier ones plays, where the task's hook can.
 """
 
 from __future__ import annotations

@@ -28,6 +28,7 @@ from shared.tasks.tetherball.players import (
     AnalyticalSettings,
     DMPStroke,
 )
+from shared.tasks.tetherball.world import HIT_DIRECTION, angular_momentum_sign
 
 ENV_ID = "zenrl/Tetherball-v0"
 OPENINGS = ("opponent", "throw", "match", "rally")  # how a turn is set up (Starting State)
@@ -42,6 +43,30 @@ CONTEXT_HIGH = np.array([2.0, 2.0, 3.0, 15.0, 15.0, 15.0, 3.0, 10.0], np.float32
 CYLINDRICAL_LOW = np.array([0.0, 0.0, -1.0, -15.0, -15.0, -15.0, -1.0, -10.0], np.float32)
 CYLINDRICAL_HIGH = np.array([math.tau, 2.0, 3.0, 15.0, 15.0, 15.0, 3.0, 10.0], np.float32)
 CONTEXT_FRAMES = ("cartesian", "cylindrical")
+# context_features="by_kind": the context once per kind of turn, zero for the other kinds, with
+# each kind's indicator: a linear policy over them is one linear map per kind (kind_of_turn).
+TURN_KINDS = ("along", "against, < 3 m/s", "against, >= 3 m/s")
+FAST_BALL = 3.0  # m/s, where match tables split their speed bands too
+CONTEXT_FEATURES = ("plain", "by_kind")
+
+
+def kind_of_turn(context: np.ndarray) -> int:
+    """Which of :data:`TURN_KINDS` player 0's turn is, from its Cartesian context: the ball
+    comes round along player 0's hitting way (after the other player missed: the stroke must
+    push it on), or against it (a return: the stroke turns it back), slow or fast. The strokes
+    these need differ more than a linear map of the context can bend."""
+    along = angular_momentum_sign(context[:3], context[3:6]) * HIT_DIRECTION[0] > 0
+    if along:
+        return 0
+    return 1 if float(np.linalg.norm(context[3:6])) < FAST_BALL else 2
+
+
+def context_by_kind(context: np.ndarray, kind: int) -> np.ndarray:
+    """[s 1] in the block of ``kind``, zeros in the others: 9 entries per kind of turn."""
+    block = np.concatenate([np.asarray(context, np.float64), [1.0]])
+    out = np.zeros(len(TURN_KINDS) * len(block))
+    out[kind * len(block) : (kind + 1) * len(block)] = block
+    return out
 
 
 def cylindrical_context(context: np.ndarray) -> np.ndarray:
@@ -153,6 +178,9 @@ class TetherballEnv(gym.Env):
     ``context_frame`` ("cartesian"): "cylindrical" gives the same context about the pole
     (:func:`cylindrical_context`): the angle still to go to player 0's half-plane, radius,
     height, radial, tangential and vertical velocity, then h and the windings.
+    ``context_features`` ("plain"): "by_kind" gives the context (in its frame) and a constant
+    once per kind of turn (:data:`TURN_KINDS`, :func:`kind_of_turn`), zero in the other kinds'
+    blocks: 27 entries, and a linear policy over them is a separate linear map per kind.
 
     The analytical player plays through the same env after :meth:`use_analytical_player`: it
     then ignores the action and strokes closed-loop from the camera's estimates.
@@ -174,6 +202,7 @@ class TetherballEnv(gym.Env):
         context_delay_s: float = 0.0,
         tempo: bool = False,
         context_frame: str = "cartesian",
+        context_features: str = "plain",
         render_mode: str | None = None,
     ) -> None:
         self.world = tetherball_params(world)
@@ -197,9 +226,18 @@ class TetherballEnv(gym.Env):
             raise ValueError(f"context_frame must be one of {CONTEXT_FRAMES}, got "
                              f"{context_frame!r}")  # fmt: skip
         self.context_frame = context_frame
+        if context_features not in CONTEXT_FEATURES:
+            raise ValueError(f"context_features must be one of {CONTEXT_FEATURES}, got "
+                             f"{context_features!r}")  # fmt: skip
+        self.context_features = context_features
         low, high = ((CONTEXT_LOW, CONTEXT_HIGH) if context_frame == "cartesian"
                      else (CYLINDRICAL_LOW, CYLINDRICAL_HIGH))  # fmt: skip
-        self.observation_space = spaces.Box(low, high, (CONTEXT_DIM,), np.float32)
+        self._context_box = spaces.Box(low, high, (CONTEXT_DIM,), np.float32)
+        if context_features == "by_kind":
+            kinds = len(TURN_KINDS)
+            low = np.tile(np.r_[np.minimum(low, 0.0), 0.0], kinds).astype(np.float32)
+            high = np.tile(np.r_[np.maximum(high, 0.0), 1.0], kinds).astype(np.float32)
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self.court = Court(self.world)
         self._analytical: AnalyticalSettings | None = None
         self._opponent_settings = AnalyticalSettings()
@@ -284,11 +322,14 @@ class TetherballEnv(gym.Env):
         """Player 0's observation of a court context (:meth:`Court.context`, Cartesian): in
         the env's ``context_frame``, clipped to the observation space. Matches call it too, so
         that the learned player sees a match turn as it saw its training turns."""
+        kind = kind_of_turn(context)
         if self.context_frame == "cylindrical":
             context = cylindrical_context(context)
-        space = self.observation_space
-        assert isinstance(space, spaces.Box)
-        return np.clip(context, space.low, space.high).astype(np.float32)
+        box = self._context_box
+        context = np.clip(context, box.low, box.high)
+        if self.context_features == "by_kind":
+            context = context_by_kind(context, kind)
+        return np.asarray(context, np.float32)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._context is None:
