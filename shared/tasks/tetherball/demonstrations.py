@@ -52,7 +52,7 @@ class RecordingPlayer:
 
 @dataclasses.dataclass(frozen=True)
 class Demonstration:
-    context: np.ndarray  # [8]
+    context: np.ndarray  # the env's observation of the turn: [8], or [27] by kind of turn
     theta: np.ndarray  # [n_joints * n_basis]
     outcome: str
 
@@ -83,7 +83,7 @@ def record_demonstrations(
     count: int, seed: int, task_args: Mapping[str, Any], rounds: int = 0,
     imitate_policy: Imitation | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """The task's ``demonstrations`` hook: ``count`` (context, theta) pairs, [M, 8] and
+    """The task's ``demonstrations`` hook: ``count`` (context, theta) pairs, [M, d_s] and
     [M, dtheta], from throws seeded by ``seed``; then ``rounds`` more rounds of ``count``
     each (:func:`own_match_round`), each with the policy ``imitate_policy`` fits to all the
     pairs so far."""
