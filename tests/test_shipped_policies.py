@@ -10,10 +10,21 @@ import pytest
 
 from services.evaluator.contenders import CHECKPOINT_PREFIX, resolve_policy
 from shared.evaluation import evaluate
+from shared.experiment import load_experiment
+from shared.policies.loading import decode_policy_file
 from shared.tasks import get_task
 
-POLICIES = Path(__file__).resolve().parents[1] / "policies"
+ROOT = Path(__file__).resolve().parents[1]
+POLICIES = ROOT / "policies"
 SHIPPED = sorted(POLICIES.glob("*/*.msgpack"))
+
+
+def evaluation_task_args(path: Path) -> dict:
+    """The env arguments its experiment evaluates with, for a file a ``zenrl train`` job wrote
+    (the job id is the experiment's name and a suffix); none for any other file."""
+    job_id = decode_policy_file(path.read_bytes()).job_id
+    experiment = ROOT / "experiments" / f"{job_id.rsplit('-', 1)[0]}.toml"
+    return dict(load_experiment(experiment).evaluation_task_args) if experiment.exists() else {}
 
 
 def test_policies_are_shipped_for_the_paper_tasks():
@@ -26,5 +37,6 @@ def test_policies_are_shipped_for_the_paper_tasks():
 def test_a_shipped_policy_plays_an_episode_of_its_task(path: Path):
     task = get_task(path.parent.name)
     name = CHECKPOINT_PREFIX + str(path)
-    row = evaluate(task, name, resolve_policy(task, name), episodes=1, seed=0)
+    row = evaluate(task, name, resolve_policy(task, name), episodes=1, seed=0,
+                   task_args=evaluation_task_args(path))  # fmt: skip
     assert row.episodes == 1 and row.mean_length >= 1

@@ -26,7 +26,10 @@ from shared.tasks.tetherball.dmp import imitate, stroke_steps
 from shared.tasks.tetherball.players import AnalyticalPlayer, BallEstimate, TurnPlayer
 
 DEMONSTRATION_SEEDS = 1_000_000  # demonstrations' throws are seeded apart from learning's
-ROUND_SEEDS = 2_000_000  # ... and the matches of the later rounds apart from both
+# The later rounds' matches start from these seeds (apart from the first round's). The figures'
+# learning runs reset from the same base (LEARN_SEEDS), so a run's first match may open with
+# the same throw as round 0's; the turns after it differ with the strokes.
+ROUND_SEEDS = 2_000_000
 
 # (contexts [M, d_s], thetas [M, d_theta]) -> the stroke a policy fitted to them plays in a context
 Imitation = Callable[[np.ndarray, np.ndarray], Callable[[np.ndarray], np.ndarray]]

@@ -137,6 +137,8 @@ class TetherballEnv(gym.Env):
     UKF: the ball's estimated position (m) and velocity (m/s), the estimated pivot height h
     (the paper's s = (b0, b0', h0)), and the estimated windings (signed turns, > 0
     counter-clockwise; ours: the sense of winding matters to where the ball goes).
+    ``context_features="by_kind"`` makes it ``Box(27)``: the same eight and a constant, once
+    per kind of turn (see Arguments).
 
     ## Rewards
     One step, R = p1 + p2 + p3 + p4 (:class:`RewardWeights`): the paddle's closest approach to
