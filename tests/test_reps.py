@@ -271,6 +271,20 @@ def test_demonstration_rounds_reach_the_task_with_an_eq9_imitation():
     np.testing.assert_allclose(learner.policy.A, A_TRUE, atol=1e-4)  # fitted to all 18
 
 
+def test_a_residual_sigma_explores_by_what_the_context_does_not_explain():
+    def noisy(m, seed, task_args):
+        s, theta = linear_demonstrations(m, seed, task_args)
+        return s, theta + 0.1 * np.random.default_rng(seed + 1).standard_normal(theta.shape)
+
+    task = dataclasses.replace(DEMO_TASK, demonstrations=noisy)
+    cov = make_learner(task, DEMO_OBS, DEMO_ACT, demonstrations=400).policy
+    residual = make_learner(task, DEMO_OBS, DEMO_ACT, demonstrations=400,
+                            demonstration_sigma="residual").policy  # fmt: skip
+    np.testing.assert_allclose(residual.A, cov.A)  # the same mean
+    np.testing.assert_allclose(np.diag(residual.Sigma), 0.01, rtol=0.2)  # the noise's variance
+    assert np.all(np.diag(cov.Sigma) > 5 * np.diag(residual.Sigma))  # + what s explains
+
+
 def test_one_demonstration_sets_the_mean_and_an_isotropic_sigma():
     learner = make_learner(DEMO_TASK, DEMO_OBS, DEMO_ACT, demonstrations=1, init_sd=3.0)
     s, theta = linear_demonstrations(1, 7, {})

@@ -92,6 +92,10 @@ class REPSConfig:
     most of its dependence on the context. Toward the policy, the ridge only damps each step."""
     demonstrations: Annotated[int, Field(ge=0)] = 0
     """M > 0: start from M (context, theta) pairs of the task's player by eq. 9."""
+    demonstration_sigma: Literal["cov", "residual"] = "cov"
+    """The first Sigma from M > 1 demonstrations: eq. 9's Cov(Theta), or the covariance of the
+    fit's residuals (ours): exploration around the fitted mean by what the context does not
+    explain. Cov(Theta) also holds the spread the context does explain."""
     demonstration_rounds: Annotated[int, Field(ge=0)] = 0
     """Ours (DAgger): this many more rounds of M demonstrations, each recorded by the task in
     the episodes that the eq. 9 fit to all the earlier ones plays (its mean); the first policy
@@ -285,15 +289,19 @@ def weighted_ml(
 
 
 def from_demonstrations(
-    contexts: np.ndarray, thetas: np.ndarray, init_sd: float, ridge: float, min_variance: float
-) -> LinearGaussian:
+    contexts: np.ndarray, thetas: np.ndarray, init_sd: float, ridge: float, min_variance: float,
+    sigma: str = "cov",
+) -> LinearGaussian:  # fmt: skip
     """Eq. 9: [A, a] by least squares of theta on [s, 1] (``ridge`` on the slopes, so M < d_s + 1
-    demonstrations still fit), Sigma = Cov(Theta) + min_variance I; one demonstration gives
-    Sigma = init_sd^2 I (the paper sets it by hand then)."""
+    demonstrations still fit), Sigma = Cov(Theta) + min_variance I (``sigma="residual"``: the
+    residuals' covariance instead); one demonstration gives Sigma = init_sd^2 I (the paper sets
+    it by hand then)."""
     M = len(thetas)
     fit = weighted_ml(contexts, thetas, np.full(M, 1.0 / M), ridge, min_variance)
     if M == 1:
         Sigma = init_sd**2 * np.eye(thetas.shape[1])
+    elif sigma == "residual":
+        Sigma = fit.Sigma
     else:
         Sigma = np.cov(thetas, rowvar=False).reshape(thetas.shape[1], -1)
         Sigma = Sigma + min_variance * np.eye(thetas.shape[1])
@@ -549,7 +557,7 @@ def build_reps(
                              f"{contexts.shape} and thetas {thetas.shape}; expected finite "
                              f"[M, {d_s}] and [M, {d_theta}] with M > 0")  # fmt: skip
         initial = from_demonstrations(contexts, thetas, config.init_sd, config.ridge,
-                                      config.min_variance)  # fmt: skip
+                                      config.min_variance, config.demonstration_sigma)  # fmt: skip
     else:
         initial = LinearGaussian(_box_centre(action_space), np.zeros((d_theta, d_s)),
                                  config.init_sd**2 * np.eye(d_theta))  # fmt: skip
