@@ -28,9 +28,8 @@ from shared.tasks.tetherball.params import TetherballParams
 from shared.tasks.tetherball.players import BallEstimate, TurnPlayer
 from shared.tasks.tetherball.rope import RopeState, free_length, pivot_point, unwound_rope
 from shared.tasks.tetherball.world import (
-    HIT_DIRECTION,
     TetherballWorld,
-    angular_momentum_sign,
+    goes_players_way,
 )
 
 CONTEXT_DIM = 8  # ball position [3], velocity [3], estimated pivot height, estimated windings
@@ -288,8 +287,8 @@ class Court:
             if touched:
                 released += 1
                 if released >= rules.release_steps:
-                    sense = angular_momentum_sign(position, velocity)
-                    outcome = "hit" if sense * HIT_DIRECTION[player] > 0 else "wrong_direction"
+                    way = goes_players_way(position, velocity, player)
+                    outcome = "hit" if way else "wrong_direction"
                     break
                 continue
             # Untouched: has the ball gone past the player's half-plane by miss_angle?

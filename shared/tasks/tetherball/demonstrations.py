@@ -121,12 +121,11 @@ def own_match_round(
     ``seed``): in each, the analytical player's stroke is recorded, the court rewound, and
     ``stroke``'s theta played, so the next turn is the one the imitating policy's own match
     gives."""
-    low, high = rally.action_space.low, rally.action_space.high
     context, _ = rally.reset(seed=seed)
     shown = []
     for _ in range(turns):
         with rally.rewinding():
             shown.append(demonstrate_turn(rally, context))
-        rally.step(np.clip(stroke(np.asarray(context, np.float64)), low, high))
+        rally.step(stroke(np.asarray(context, np.float64)))  # step clips it to the action box
         context, _ = rally.reset()
     return shown

@@ -20,7 +20,7 @@ from gymnasium import spaces
 
 from shared.tasks.tetherball.court import CONTEXT_DIM, Court, TurnResult
 from shared.tasks.tetherball.dmp import DMPParams
-from shared.tasks.tetherball.match import MatchRules, match_over
+from shared.tasks.tetherball.match import SPEED_BANDS, MatchRules, match_over
 from shared.tasks.tetherball.params import TetherballParams, tetherball_params
 from shared.tasks.tetherball.players import (
     TEMPO_LIMIT,
@@ -28,7 +28,7 @@ from shared.tasks.tetherball.players import (
     AnalyticalSettings,
     DMPStroke,
 )
-from shared.tasks.tetherball.world import HIT_DIRECTION, angular_momentum_sign
+from shared.tasks.tetherball.world import goes_players_way
 
 ENV_ID = "zenrl/Tetherball-v0"
 OPENINGS = ("opponent", "throw", "match", "rally")  # how a turn is set up (Starting State)
@@ -46,7 +46,7 @@ CONTEXT_FRAMES = ("cartesian", "cylindrical")
 # context_features="by_kind": the context once per kind of turn, zero for the other kinds, with
 # each kind's indicator: a linear policy over them is one linear map per kind (kind_of_turn).
 TURN_KINDS = ("along", "against, < 3 m/s", "against, >= 3 m/s")
-FAST_BALL = 3.0  # m/s, where match tables split their speed bands too
+FAST_BALL = SPEED_BANDS[-2]  # m/s: 3, where match tables split their speed bands too
 CONTEXT_FEATURES = ("plain", "by_kind")
 
 
@@ -55,8 +55,7 @@ def kind_of_turn(context: np.ndarray) -> int:
     comes round along player 0's hitting way (after the other player missed: the stroke must
     push it on), or against it (a return: the stroke turns it back), slow or fast. The strokes
     these need differ more than a linear map of the context can bend."""
-    along = angular_momentum_sign(context[:3], context[3:6]) * HIT_DIRECTION[0] > 0
-    if along:
+    if goes_players_way(context[:3], context[3:6], 0):
         return 0
     return 1 if float(np.linalg.norm(context[3:6])) < FAST_BALL else 2
 

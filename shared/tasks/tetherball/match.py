@@ -32,7 +32,7 @@ from shared.tasks.tetherball.players import (
     TurnPlayer,
 )
 from shared.tasks.tetherball.rope import free_length
-from shared.tasks.tetherball.world import HIT_DIRECTION, angular_momentum_sign
+from shared.tasks.tetherball.world import goes_players_way
 
 # obs/context -> theta, for the side it was trained on (player 0)
 ThetaPolicy = Callable[[np.ndarray], np.ndarray]
@@ -151,7 +151,7 @@ def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
         context = court.context()
         position, velocity = court.sim.ball_state()
         speed = float(np.linalg.norm(velocity))
-        along = angular_momentum_sign(position, velocity) * HIT_DIRECTION[active] > 0
+        along = goes_players_way(position, velocity, active)
         result = court.play_turn(active, sides[active].stroke(court, active, context))
         turns[active] += 1
         log.append((active, result.outcome == "hit", speed, along))

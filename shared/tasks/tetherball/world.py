@@ -291,3 +291,8 @@ class TetherballWorld:
 def angular_momentum_sign(position: np.ndarray, velocity: np.ndarray) -> float:
     """The ball's sense of rotation about the pole: > 0 counter-clockwise seen from above."""
     return float(position[0] * velocity[1] - position[1] * velocity[0])
+
+
+def goes_players_way(position: np.ndarray, velocity: np.ndarray, player: int) -> bool:
+    """Whether the ball goes round the pole the way ``player`` hits it (winds it)."""
+    return angular_momentum_sign(position, velocity) * HIT_DIRECTION[player] > 0
