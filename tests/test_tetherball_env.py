@@ -16,7 +16,14 @@ from shared.tasks.tetherball.demonstrations import (
     demonstrate_turn,
     record_demonstrations,
 )
-from shared.tasks.tetherball.env import RewardWeights, TetherballEnv, kind_of_turn, turn_return
+from shared.tasks.tetherball.env import (
+    KIND_SPEED_EDGES,
+    TURN_KINDS,
+    RewardWeights,
+    TetherballEnv,
+    kind_of_turn,
+    turn_return,
+)
 from shared.tasks.tetherball.match import mirror_context
 from tests.fakes import check_env_without_warnings
 from tests.test_pipeline_memory import run_job
@@ -229,6 +236,11 @@ def test_matches_are_scored_by_the_opponents_misses():
         assert rows[0]["hit_rate"] < rows[1]["hit_rate"]
         assert rows[0]["score"] == rows[1]["turns"] - rows[1]["hits"]
         assert rows[0]["matches_won"] + rows[1]["matches_won"] <= 4
+        assert rows[0]["matches_won"] + rows[1]["matches_won"] + rows[0]["matches_drawn"] == 4
+        assert rows[0]["ended_by"] == rows[1]["ended_by"]
+        assert sum(rows[0]["ended_by"].values()) == 4
+        assert sum(r["stopped_after_own_hit"] for r in rows) <= rows[0]["ended_by"]["stopped"]
+        assert rows[1]["hit_speed_median"] > 0.0  # the analytical player's hits send the ball on
         for row in rows:  # every turn falls in one speed band and comes one way
             for key in ("by_speed", "by_incoming"):
                 cells = np.array(list(row[key].values()))
@@ -362,24 +374,39 @@ def test_a_context_by_kind_of_turn_is_one_block_per_kind():
     slow_return[4], fast_return[4] = 2.0, 4.0
     assert [kind_of_turn(c) for c in (along, slow_return, fast_return)] == [0, 1, 2]
     assert kind_of_turn(mirror_context(slow_return)) == 0  # the mirror turns the sense round
+    slower = slow_return.copy()
+    slower[4] = 1.5
+    fine = KIND_SPEED_EDGES["by_kind_fine"]
+    assert [kind_of_turn(c, fine) for c in (along, slower, slow_return, fast_return)] == [
+        0,
+        1,
+        2,
+        3,
+    ]
     plain = TetherballEnv(opening="match", context_delay_s=0.1)
-    by_kind = TetherballEnv(opening="match", context_delay_s=0.1, context_features="by_kind")
     try:
-        assert by_kind.observation_space.shape == (27,)
-        seen = set()
-        for seed in range(6):
-            context, _ = plain.reset(seed=seed)
-            features, _ = by_kind.reset(seed=seed)
-            assert by_kind.observation_space.contains(features)
-            kind = kind_of_turn(plain.court.context())
-            seen.add(kind)
-            blocks = features.reshape(3, 9)
-            np.testing.assert_array_equal(blocks[kind], np.r_[context, 1.0].astype(np.float32))
-            assert not np.any(np.delete(blocks, kind, axis=0))
-        assert len(seen) >= 2
+        for features_name, edges in KIND_SPEED_EDGES.items():
+            kinds = len(TURN_KINDS[features_name])
+            by_kind = TetherballEnv(opening="match", context_delay_s=0.1,
+                                    context_features=features_name)  # fmt: skip
+            try:
+                assert by_kind.observation_space.shape == (9 * kinds,)
+                seen = set()
+                for seed in range(6):
+                    context, _ = plain.reset(seed=seed)
+                    features, _ = by_kind.reset(seed=seed)
+                    assert by_kind.observation_space.contains(features)
+                    kind = kind_of_turn(plain.court.context(), edges)
+                    seen.add(kind)
+                    blocks = features.reshape(kinds, 9)
+                    block = np.r_[context, 1.0].astype(np.float32)
+                    np.testing.assert_array_equal(blocks[kind], block)
+                    assert not np.any(np.delete(blocks, kind, axis=0))
+                assert len(seen) >= 2
+            finally:
+                by_kind.close()
     finally:
         plain.close()
-        by_kind.close()
     with pytest.raises(ValueError, match="context_features"):
         TetherballEnv(context_features="nonlinear")
 
@@ -453,6 +480,21 @@ def test_a_figures_learning_run_reports_each_iteration():
     assert not np.allclose(start["a"], run["params"]["a"])
     blocks = _blocks(rows, 15, 30)
     assert len(blocks) == 2
+
+
+def test_a_learning_run_can_also_play_its_greedy_player_in_its_own_matches():
+    from services.evaluator.tetherball_figures import own_match_hit_rate, reps_run
+
+    config = {"rollouts_per_iteration": 5, "demonstrations": 3, "value_features": "linear"}
+    run = reps_run(config, {}, 0, 10, eval_every=1, eval_episodes=1, own_match_turns=3)
+    assert all(r["own_match_hit_rate"] in (0.0, 1 / 3, 2 / 3, 1.0) for r in run["rows"])
+    env = TetherballEnv(opening="rally")
+    try:
+        env.use_analytical_player()
+        first = own_match_hit_rate(env, None, 4)
+        assert own_match_hit_rate(env, None, 4) == first  # each call starts the same matches
+    finally:
+        env.close()
 
 
 def test_the_open_loop_diagnostic_plays_both_openings(tmp_path):

@@ -11,10 +11,13 @@
     single-player hit rate of the learned player (greedy, on fixed throws) every
     ``--eval-every`` iterations against the analytical player's on the same throws; also
     writes the final policy (``<tag>_policy.msgpack``) and the first, before any REPS update
-    (``<tag>_start_policy.msgpack``: eq. 9's fit to the demonstrations).
-``zenrl figures tetherball table1 --policy PATH [--matches 25]``
+    (``<tag>_start_policy.msgpack``: eq. 9's fit to the demonstrations). ``--own-match-turns
+    N`` also plays the greedy player N turns of its own matches at each evaluation, and the
+    analytical player N turns of its own.
+``zenrl figures tetherball table1 --policy PATH [--matches 25] [--max-turns N]``
     Table I: full matches of the learned player against the analytical one
-    (``zenrl match --task tetherball`` under the hood); ``<tag>_table1.json`` / ``.md``.
+    (``zenrl match --task tetherball`` under the hood; ``--max-turns`` overrides the rules'
+    turn limit of 40); ``<tag>_table1.json`` / ``.md``.
 ``zenrl figures tetherball rally --policy PATH [--frames 16] [--stride 3]``
     a sequence of frames (side and top views) of one match's first turns; ``<tag>_rally.png``.
 ``zenrl figures tetherball openloop [--turns 60] [--demos 20] [--commit-s 0.5,0.75]``
@@ -47,6 +50,7 @@ TASK = "tetherball"
 EXPERIMENT = "experiments/tetherball_reps.toml"
 LEARN_SEEDS = 2_000_000  # learning throws are seeded apart from evaluations and demonstrations
 EVAL_SEEDS = 3_000_000
+OWN_MATCH_SEED = 4_000_000  # fig7 --own-match-turns: the greedy player's own matches start here
 
 # Each figure: the setting it varies, where it lives, and the values (the paper's).
 SWEEPS: dict[str, tuple[str, str, tuple[Any, ...]]] = {
@@ -81,22 +85,44 @@ def greedy_hit_rate(env: Any, policy: Any, seeds: Sequence[int]) -> float:
     return hits / max(1, len(seeds))
 
 
+def own_match_hit_rate(env: Any, policy: Any, turns: int) -> float:
+    """Hit rate of a policy's mean stroke (or, with ``policy=None``, of the analytical player
+    already set on ``env``) over ``turns`` turns of its own matches against the analytical
+    player: ``env`` has ``opening="rally"``, and its matches start from :data:`OWN_MATCH_SEED`.
+    Unlike fixed throws, these turns follow the player's own strokes, as in Table I."""
+    rest = np.zeros(env.action_space.shape, np.float32)
+    controller = None if policy is None else LearnedController(policy)  # greedy, clipped
+    obs, _ = env.reset(seed=OWN_MATCH_SEED)
+    hits = 0
+    for _ in range(turns):
+        theta = rest if controller is None else controller.act(obs, np.random.default_rng(0))
+        hits += env.step(theta)[4]["outcome"] == "hit"
+        obs, _ = env.reset()
+    return hits / max(1, turns)
+
+
 def reps_run(
     config: Mapping[str, Any], task_args: Mapping[str, Any], seed: int, episodes: int,
     eval_every: int = 0, eval_episodes: int = 20, eval_task_args: Mapping[str, Any] | None = None,
+    own_match_turns: int = 0,
 ) -> dict[str, Any]:  # fmt: skip
     """One REPS learning run in process: per iteration, the exploring rollouts' mean return
     and hit rate, and (every ``eval_every`` iterations) the greedy hit rate on fixed throws,
     played on an env of ``eval_task_args`` where they differ from ``task_args`` (a rally's
-    turns depend on the turns before them, so they cannot be fixed)."""
+    turns depend on the turns before them, so they cannot be fixed); with
+    ``own_match_turns``, also the greedy hit rate in that many turns of its own matches
+    (:func:`own_match_hit_rate`, on ``eval_task_args`` with ``opening="rally"``)."""
     from shared.tasks.tetherball.env import TetherballEnv
 
     task = get_task(TASK)
     env = TetherballEnv(**dict(task_args))
     eval_env = env
+    own_env = None
     try:
         if eval_task_args is not None and dict(eval_task_args) != dict(task_args):
             eval_env = TetherballEnv(**dict(eval_task_args))
+        if own_match_turns:
+            own_env = TetherballEnv(**{**dict(eval_task_args or task_args), "opening": "rally"})
         learner = build_learner(task, task_args, "reps", config, seed, env.observation_space,
                                 env.action_space)  # fmt: skip
         rng = np.random.default_rng([seed, 0x7E7B])
@@ -106,10 +132,11 @@ def reps_run(
         start_params = learner.get_variables()[0]
         while played < episodes:
             policy = policy_from_weights(*learner.get_variables())
+            greedy = own = float("nan")
             if eval_every and iteration % eval_every == 0:
                 greedy = greedy_hit_rate(eval_env, policy, eval_seeds)
-            else:
-                greedy = float("nan")
+                if own_env is not None:
+                    own = own_match_hit_rate(own_env, policy, own_match_turns)
             returns, hits = [], []
             while not learner.ready() and played < episodes:
                 obs, _ = env.reset(seed=LEARN_SEEDS + 10_000 * seed + played)
@@ -123,7 +150,8 @@ def reps_run(
                 learner.update()
             rows.append({"iteration": float(iteration), "episodes": float(played),
                          "mean_return": float(np.mean(returns)),
-                         "hit_rate": float(np.mean(hits)), "greedy_hit_rate": greedy})  # fmt: skip
+                         "hit_rate": float(np.mean(hits)), "greedy_hit_rate": greedy,
+                         "own_match_hit_rate": own})  # fmt: skip
             iteration += 1
         params, meta = learner.get_variables()
         return {"rows": rows, "params": params, "start_params": start_params, "meta": meta}
@@ -218,16 +246,27 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
     config, task_args = dict(experiment.algorithm.config), dict(experiment.task_args)
     eval_args = dict(experiment.evaluation_task_args)
     run = reps_run(config, task_args, args.seed, args.episodes, args.eval_every,
-                   args.eval_episodes, eval_args)  # fmt: skip
+                   args.eval_episodes, eval_args, args.own_match_turns)  # fmt: skip
     env = TetherballEnv(**eval_args)
+    own_env = TetherballEnv(**{**eval_args, "opening": "rally"})
     try:
         env.use_analytical_player()
         analytical = greedy_hit_rate(env, None, [EVAL_SEEDS + i for i in range(args.eval_episodes)])
+        own_analytical = float("nan")
+        if args.own_match_turns:
+            own_env.use_analytical_player()
+            own_analytical = own_match_hit_rate(own_env, None, args.own_match_turns)
     finally:
         env.close()
+        own_env.close()
     rows = [{"iteration": r["iteration"], "episodes": r["episodes"],
              "learned_hit_rate": r["greedy_hit_rate"], "analytical_hit_rate": analytical}
             for r in run["rows"] if r["greedy_hit_rate"] == r["greedy_hit_rate"]]  # fmt: skip
+    if args.own_match_turns:
+        own_rows = [r for r in run["rows"] if r["greedy_hit_rate"] == r["greedy_hit_rate"]]
+        for row, r in zip(rows, own_rows, strict=True):
+            row["learned_own_match_hit_rate"] = r["own_match_hit_rate"]
+            row["analytical_own_match_hit_rate"] = own_analytical
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(rows, out / f"{args.tag}_fig7.csv")
@@ -243,10 +282,19 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.0, 3.6))
     ax.plot([r["iteration"] for r in rows], [r["learned_hit_rate"] for r in rows], "k-o", ms=3,
-            label="learned (greedy)")  # fmt: skip
-    ax.axhline(analytical, ls="--", label="analytical")
+            label=f"learned (greedy), {args.eval_episodes} fixed turns")  # fmt: skip
+    ax.axhline(analytical, ls="--", label="analytical, the same turns")
+    if args.own_match_turns:
+        ax.plot(
+            [r["iteration"] for r in rows],
+            [r["learned_own_match_hit_rate"] for r in rows],
+            "b-s",
+            ms=3,
+            label=f"learned (greedy), {args.own_match_turns} own-match turns",
+        )
+        ax.axhline(own_analytical, ls=":", color="b", label="analytical, its own matches")
     ax.set_xlabel("iteration")
-    ax.set_ylabel(f"hit rate ({args.eval_episodes} throws)")
+    ax.set_ylabel("hit rate")
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -256,6 +304,11 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
     summary = {"episodes": args.episodes, "seed": args.seed,
                "eval_episodes": args.eval_episodes, "analytical_hit_rate": analytical,
                "learned_hit_rate": [r["learned_hit_rate"] for r in rows]}  # fmt: skip
+    if args.own_match_turns:
+        summary.update(own_match_turns=args.own_match_turns,
+                       analytical_own_match_hit_rate=own_analytical,
+                       learned_own_match_hit_rate=[r["learned_own_match_hit_rate"]
+                                                   for r in rows])  # fmt: skip
     (out / f"{args.tag}_fig7.json").write_text(json.dumps(summary, indent=2))
     print(f"fig7: analytical {analytical:.0%}; learned from {rows[0]['learned_hit_rate']:.0%} "
           f"to {rows[-1]['learned_hit_rate']:.0%}", file=sys.stderr)  # fmt: skip
@@ -271,7 +324,9 @@ def table1(args: argparse.Namespace) -> list[dict]:
     contenders = {"analytical": resolve_policy(task, "analytical"),
                   "learned": resolve_policy(task, learned)}  # fmt: skip
     experiment = load_experiment(args.experiment)
-    rows = task.two_player_matches(contenders, args.matches, args.seed, experiment.task_args)
+    rules = {} if args.max_turns is None else {"max_turns": args.max_turns}
+    rows = task.two_player_matches(contenders, args.matches, args.seed, experiment.task_args,
+                                   rules)  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     lines = ["| player | hit rate | matches won | total score |", "|---|---:|---:|---:|"]
@@ -285,9 +340,19 @@ def table1(args: argparse.Namespace) -> list[dict]:
         lines += ["| " + r["policy"] + " | " + " | ".join(
             f"{h / n:.0%} ({h} of {n})" if n else "-" for h, n in r[key].values()) + " |"
             for r in rows]  # fmt: skip
+    if rows:
+        ended = rows[0]["ended_by"]
+        lines += ["", f"{rows[0]['matches_drawn']} of {rows[0]['matches']} matches drawn. "
+                  f"Ended: wound up {ended['wound_up']}, ball stopped {ended['stopped']} ("
+                  + ", ".join(f"after a hit of {r['policy']} {r['stopped_after_own_hit']}"
+                              for r in rows)
+                  + f"), at the turn limit {ended['max_turns']}. The ball left the hits at "
+                  + ", ".join(f"{r['hit_speed_median']:.2f} m/s ({r['policy']})" for r in rows)
+                  + " (median)."]  # fmt: skip
     (out / f"{args.tag}_table1.md").write_text("\n".join(lines) + "\n")
     (out / f"{args.tag}_table1.json").write_text(json.dumps(
-        {"matches": args.matches, "seed": args.seed, "policy": args.policy, "rows": rows},
+        {"matches": args.matches, "seed": args.seed, "policy": args.policy, "rules": rules,
+         "rows": rows},
         indent=2))  # fmt: skip
     print("\n".join(lines))
     return rows
@@ -385,9 +450,14 @@ def main(argv: Sequence[str]) -> int:
             p.add_argument("--episodes", type=int, default=2500)
             p.add_argument("--eval-every", type=int, default=10)
             p.add_argument("--eval-episodes", type=int, default=30)
+            p.add_argument("--own-match-turns", type=int, default=0,
+                           help="also play the greedy player this many turns of its own "
+                                "matches at every evaluation")  # fmt: skip
         elif name == "table1":
             p.add_argument("--policy", required=True)
             p.add_argument("--matches", type=int, default=25)
+            p.add_argument("--max-turns", type=int, default=None,
+                           help="end a match after this many turns (MatchRules: 40)")  # fmt: skip
         elif name == "openloop":
             p.add_argument("--turns", type=int, default=60)
             p.add_argument("--demos", type=int, default=20)

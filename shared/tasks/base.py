@@ -98,11 +98,10 @@ class TaskSpec:
     # that records DAgger rounds also takes ``rounds=`` and ``imitate_policy=`` (a function
     # (contexts, thetas) -> (context -> theta)), and returns M (rounds + 1) pairs.
     demonstrations: Callable[..., tuple[np.ndarray, np.ndarray]] | None = None
-    # For two-player tasks: (contenders by name, matches, seed, task_args) -> one row per
-    # contender (policy, hit_rate, matches_won, score, ...): what ``zenrl match`` prints.
-    two_player_matches: (
-        Callable[[Mapping[str, ControllerFactory], int, int, Mapping[str, Any]], list[dict]] | None
-    ) = None
+    # For two-player tasks: (contenders by name, matches, seed, task_args, rules=None) -> one
+    # row per contender (policy, hit_rate, matches_won, score, ...): what ``zenrl match``
+    # prints; ``rules`` (a mapping) overrides the task's match rules where it can.
+    two_player_matches: Callable[..., list[dict]] | None = None
 
     def outcome(
         self, terminated: bool, truncated: bool, info: Mapping[str, Any], episode_return: float

@@ -75,11 +75,13 @@ def match_side(name: str, factory: Any, env: TetherballEnv, rng: np.random.Gener
 
 
 def tetherball_matches(
-    contenders: Mapping[str, Any], matches: int, seed: int, task_args: Mapping[str, Any]
-) -> list[dict]:
+    contenders: Mapping[str, Any], matches: int, seed: int, task_args: Mapping[str, Any],
+    rules: Mapping[str, Any] | None = None,
+) -> list[dict]:  # fmt: skip
     """Table I: ``matches`` full matches between two contenders (the ``analytical`` controller
-    or learned policies), swapping court sides every match."""
-    from shared.tasks.tetherball.match import play_matches
+    or learned policies), swapping court sides every match; ``rules``: fields of
+    :class:`~.match.MatchRules` that differ from its defaults."""
+    from shared.tasks.tetherball.match import MatchRules, play_matches
 
     if len(contenders) != 2:
         raise ValueError(f"a tetherball match needs two players, got {len(contenders)}")
@@ -87,7 +89,8 @@ def tetherball_matches(
     rng = np.random.default_rng(seed)
     try:
         first, second = (match_side(name, f, env, rng) for name, f in contenders.items())
-        return play_matches(env.court, (first, second), matches, seed)
+        return play_matches(env.court, (first, second), matches, seed,
+                            MatchRules(**dict(rules or {})))  # fmt: skip
     finally:
         env.close()
 

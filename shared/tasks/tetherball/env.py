@@ -43,27 +43,36 @@ CONTEXT_HIGH = np.array([2.0, 2.0, 3.0, 15.0, 15.0, 15.0, 3.0, 10.0], np.float32
 CYLINDRICAL_LOW = np.array([0.0, 0.0, -1.0, -15.0, -15.0, -15.0, -1.0, -10.0], np.float32)
 CYLINDRICAL_HIGH = np.array([math.tau, 2.0, 3.0, 15.0, 15.0, 15.0, 3.0, 10.0], np.float32)
 CONTEXT_FRAMES = ("cartesian", "cylindrical")
-# context_features="by_kind": the context once per kind of turn, zero for the other kinds, with
-# each kind's indicator: a linear policy over them is one linear map per kind (kind_of_turn).
-TURN_KINDS = ("along", "against, < 3 m/s", "against, >= 3 m/s")
-FAST_BALL = SPEED_BANDS[-2]  # m/s: 3, where match tables split their speed bands too
-CONTEXT_FEATURES = ("plain", "by_kind")
+# context_features="by_kind" (or "by_kind_fine"): the context once per kind of turn, zero for
+# the other kinds, with each kind's indicator: a linear policy over them is one linear map per
+# kind (kind_of_turn). A kind is the ball coming round along the player's hitting way, or
+# against it in one speed band; the bands' edges are those of the match tables.
+FAST_BALL = SPEED_BANDS[-2]  # m/s: 3
+SLOW_BALL = SPEED_BANDS[-3]  # m/s: 2
+KIND_SPEED_EDGES = {"by_kind": (FAST_BALL,), "by_kind_fine": (SLOW_BALL, FAST_BALL)}
+TURN_KINDS = {
+    "by_kind": ("along", "against, < 3 m/s", "against, >= 3 m/s"),
+    "by_kind_fine": ("along", "against, < 2 m/s", "against, 2-3 m/s", "against, >= 3 m/s"),
+}
+CONTEXT_FEATURES = ("plain", *KIND_SPEED_EDGES)
 
 
-def kind_of_turn(context: np.ndarray) -> int:
-    """Which of :data:`TURN_KINDS` player 0's turn is, from its Cartesian context: the ball
-    comes round along player 0's hitting way (after the other player missed: the stroke must
-    push it on), or against it (a return: the stroke turns it back), slow or fast. The strokes
-    these need differ more than a linear map of the context can bend."""
+def kind_of_turn(context: np.ndarray, speed_edges: tuple[float, ...] = (FAST_BALL,)) -> int:
+    """Which kind of turn player 0's is, from its Cartesian context (the index into
+    :data:`TURN_KINDS`): the ball comes round along player 0's hitting way (after the other
+    player missed: the stroke must push it on), or against it (a return: the stroke turns it
+    back), in the speed band between ``speed_edges``. The strokes these need differ more than
+    a linear map of the context can bend."""
     if goes_players_way(context[:3], context[3:6], 0):
         return 0
-    return 1 if float(np.linalg.norm(context[3:6])) < FAST_BALL else 2
+    speed = float(np.linalg.norm(context[3:6]))
+    return 1 + sum(speed >= edge for edge in speed_edges)
 
 
-def context_by_kind(context: np.ndarray, kind: int) -> np.ndarray:
-    """[s 1] in the block of ``kind``, zeros in the others: 9 entries per kind of turn."""
+def context_by_kind(context: np.ndarray, kind: int, kinds: int) -> np.ndarray:
+    """[s 1] in the block of ``kind``, zeros in the other ``kinds - 1``: 9 entries per kind."""
     block = np.concatenate([np.asarray(context, np.float64), [1.0]])
-    out = np.zeros(len(TURN_KINDS) * len(block))
+    out = np.zeros(kinds * len(block))
     out[kind * len(block) : (kind + 1) * len(block)] = block
     return out
 
@@ -136,8 +145,8 @@ class TetherballEnv(gym.Env):
     UKF: the ball's estimated position (m) and velocity (m/s), the estimated pivot height h
     (the paper's s = (b0, b0', h0)), and the estimated windings (signed turns, > 0
     counter-clockwise; ours: the sense of winding matters to where the ball goes).
-    ``context_features="by_kind"`` makes it ``Box(27)``: the same eight and a constant, once
-    per kind of turn (see Arguments).
+    ``context_features="by_kind"`` makes it ``Box(27)``, and "by_kind_fine" ``Box(36)``: the
+    same eight and a constant, once per kind of turn (see Arguments).
 
     ## Rewards
     One step, R = p1 + p2 + p3 + p4 (:class:`RewardWeights`): the paddle's closest approach to
@@ -182,6 +191,7 @@ class TetherballEnv(gym.Env):
     ``context_features`` ("plain"): "by_kind" gives the context (in its frame) and a constant
     once per kind of turn (:data:`TURN_KINDS`, :func:`kind_of_turn`), zero in the other kinds'
     blocks: 27 entries, and a linear policy over them is a separate linear map per kind.
+    "by_kind_fine" splits the returns slower than 3 m/s at 2 m/s: four kinds, 36 entries.
 
     The analytical player plays through the same env after :meth:`use_analytical_player`: it
     then ignores the action and strokes closed-loop from the camera's estimates.
@@ -234,8 +244,8 @@ class TetherballEnv(gym.Env):
         low, high = ((CONTEXT_LOW, CONTEXT_HIGH) if context_frame == "cartesian"
                      else (CYLINDRICAL_LOW, CYLINDRICAL_HIGH))  # fmt: skip
         self._context_box = spaces.Box(low, high, (CONTEXT_DIM,), np.float32)
-        if context_features == "by_kind":
-            kinds = len(TURN_KINDS)
+        if context_features != "plain":
+            kinds = len(TURN_KINDS[context_features])
             low = np.tile(np.r_[np.minimum(low, 0.0), 0.0], kinds).astype(np.float32)
             high = np.tile(np.r_[np.maximum(high, 0.0), 1.0], kinds).astype(np.float32)
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
@@ -323,13 +333,14 @@ class TetherballEnv(gym.Env):
         """Player 0's observation of a court context (:meth:`Court.context`, Cartesian): in
         the env's ``context_frame``, clipped to the observation space. Matches call it too, so
         that the learned player sees a match turn as it saw its training turns."""
-        kind = kind_of_turn(context)
+        edges = KIND_SPEED_EDGES.get(self.context_features)
+        kind = kind_of_turn(context, edges) if edges is not None else 0
         if self.context_frame == "cylindrical":
             context = cylindrical_context(context)
         box = self._context_box
         context = np.clip(context, box.low, box.high)
-        if self.context_features == "by_kind":
-            context = context_by_kind(context, kind)
+        if edges is not None:
+            context = context_by_kind(context, kind, len(TURN_KINDS[self.context_features]))
         return np.asarray(context, np.float32)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:

@@ -55,11 +55,12 @@ class MatchResult:
     winner: int | None  # None: a draw
     windings: float
     ended_by: str  # "wound_up", "stopped" or "max_turns"
-    turn_log: tuple[tuple[int, bool, float, bool], ...] = ()
-    """Per turn: the player, whether it hit, the ball's speed when it read its context, and
+    turn_log: tuple[tuple[int, bool, float, bool, float], ...] = ()
+    """Per turn: the player, whether it hit, the ball's speed when it read its context,
     whether the ball was then going round the pole the player's own hitting way (it comes
     round after the other player missed, or the referee threw it that way, as it does 30% of
-    the time) rather than against it (the other player's return, most throws)."""
+    the time) rather than against it (the other player's return, most throws), and the
+    ball's speed when the turn was judged (for a hit: as it left the paddle)."""
 
 
 SPEED_BANDS = (0.0, 2.0, 3.0, math.inf)
@@ -140,7 +141,7 @@ def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
     active = int(rng.integers(2))
     court.throw(rng, toward=active, windings=0.0)
     hits, turns, score = [0, 0], [0, 0], [0, 0]
-    log: list[tuple[int, bool, float, bool]] = []
+    log: list[tuple[int, bool, float, bool, float]] = []
     ended_by = "max_turns"
     for _ in range(rules.max_turns):
         over = match_over(court, rules)
@@ -154,7 +155,8 @@ def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
         along = goes_players_way(position, velocity, active)
         result = court.play_turn(active, sides[active].stroke(court, active, context))
         turns[active] += 1
-        log.append((active, result.outcome == "hit", speed, along))
+        leaving = float(np.linalg.norm(court.sim.ball_state()[1]))
+        log.append((active, result.outcome == "hit", speed, along, leaving))
         if result.outcome == "hit":
             hits[active] += 1
         else:
@@ -183,12 +185,21 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
     the ball's speed at the turn's context (``by_speed``: band -> [hits, turns], the bands of
     :data:`SPEED_BANDS`) and by the way it came (``by_incoming``: against the player's hitting
     way, or along it, as :attr:`MatchResult.turn_log` says). ``results`` pairs each match
-    with whether the sides were swapped (sides[0] played as player 1)."""
+    with whether the sides were swapped (sides[0] played as player 1). Every row also has the
+    matches' endings, the same in both (``matches_drawn``, ``ended_by``: how many ended
+    ``wound_up``, ``stopped`` or at ``max_turns``), and ``stopped_after_own_hit``: in how many
+    the side's own hit left the ball too slow to go on (the match's last turn was its hit);
+    ``hit_speed_median``: the median speed of the ball as it left the side's hits (m/s)."""
     rows = []
+    ended_by = {why: 0 for why in ("wound_up", "stopped", "max_turns")}
+    for result, _ in results:
+        ended_by[result.ended_by] += 1
+    drawn = sum(result.winner is None for result, _ in results)
     bands = [(lo, hi, _band_label(lo, hi))
              for lo, hi in zip(SPEED_BANDS[:-1], SPEED_BANDS[1:], strict=True)]  # fmt: skip
     for index, side in enumerate(sides):
-        hits = turns = won = score = 0
+        hits = turns = won = score = stopped_after_own_hit = 0
+        hit_speeds: list[float] = []
         by_speed = {label: [0, 0] for _, _, label in bands}
         by_incoming = {"against the hitting way": [0, 0], "along it": [0, 0]}
         for result, swapped in results:
@@ -197,7 +208,12 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
             turns += result.turns[player]
             score += result.score[player]
             won += result.winner == player
-            for who, hit, speed, along in result.turn_log:
+            last = result.turn_log[-1] if result.turn_log else None
+            stopped_after_own_hit += (result.ended_by == "stopped" and last is not None
+                                      and last[0] == player and last[1])  # fmt: skip
+            for who, hit, speed, along, leaving in result.turn_log:
+                if who == player and hit:
+                    hit_speeds.append(leaving)
                 if who == player:
                     band = next(label for lo, hi, label in bands if lo <= speed < hi)
                     for cell in (
@@ -209,7 +225,11 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
         rows.append({"policy": side.name, "hit_rate": hits / turns if turns else math.nan,
                      "matches_won": won, "score": score, "matches": len(results),
                      "turns": turns, "hits": hits, "by_speed": by_speed,
-                     "by_incoming": by_incoming})  # fmt: skip
+                     "by_incoming": by_incoming, "matches_drawn": drawn,
+                     "ended_by": dict(ended_by),
+                     "stopped_after_own_hit": stopped_after_own_hit,
+                     "hit_speed_median": (float(np.median(hit_speeds)) if hit_speeds
+                                          else math.nan)})  # fmt: skip
     return rows
 
 
