@@ -247,6 +247,8 @@ def test_matches_are_scored_by_the_opponents_misses():
                 assert cells.sum(axis=0).tolist() == [row["hits"], row["turns"]]
         again = play_matches(court, (resting, AnalyticalSide()), 4, 5, rules)
         assert again == rows  # seeded
+        with pytest.raises(ValueError, match="unknown tetherball match rule"):
+            TETHERBALL.two_player_matches({}, 1, 0, {}, {"max_turn": 3})
     finally:
         court.close()
 

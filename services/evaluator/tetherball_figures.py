@@ -248,17 +248,19 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
     run = reps_run(config, task_args, args.seed, args.episodes, args.eval_every,
                    args.eval_episodes, eval_args, args.own_match_turns)  # fmt: skip
     env = TetherballEnv(**eval_args)
-    own_env = TetherballEnv(**{**eval_args, "opening": "rally"})
     try:
         env.use_analytical_player()
         analytical = greedy_hit_rate(env, None, [EVAL_SEEDS + i for i in range(args.eval_episodes)])
-        own_analytical = float("nan")
-        if args.own_match_turns:
-            own_env.use_analytical_player()
-            own_analytical = own_match_hit_rate(own_env, None, args.own_match_turns)
     finally:
         env.close()
-        own_env.close()
+    own_analytical = float("nan")
+    if args.own_match_turns:
+        own_env = TetherballEnv(**{**eval_args, "opening": "rally"})
+        try:
+            own_env.use_analytical_player()
+            own_analytical = own_match_hit_rate(own_env, None, args.own_match_turns)
+        finally:
+            own_env.close()
     rows = [{"iteration": r["iteration"], "episodes": r["episodes"],
              "learned_hit_rate": r["greedy_hit_rate"], "analytical_hit_rate": analytical}
             for r in run["rows"] if r["greedy_hit_rate"] == r["greedy_hit_rate"]]  # fmt: skip
@@ -324,6 +326,8 @@ def table1(args: argparse.Namespace) -> list[dict]:
     contenders = {"analytical": resolve_policy(task, "analytical"),
                   "learned": resolve_policy(task, learned)}  # fmt: skip
     experiment = load_experiment(args.experiment)
+    if args.max_turns is not None and args.max_turns < 1:
+        raise SystemExit(f"zenrl: --max-turns must be at least 1, got {args.max_turns}")
     rules = {} if args.max_turns is None else {"max_turns": args.max_turns}
     rows = task.two_player_matches(contenders, args.matches, args.seed, experiment.task_args,
                                    rules)  # fmt: skip

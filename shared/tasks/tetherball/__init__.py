@@ -83,14 +83,17 @@ def tetherball_matches(
     :class:`~.match.MatchRules` that differ from its defaults."""
     from shared.tasks.tetherball.match import MatchRules, play_matches
 
+    try:
+        match_rules = MatchRules(**dict(rules or {}))
+    except TypeError as exc:
+        raise ValueError(f"unknown tetherball match rule in {dict(rules or {})}: {exc}") from None
     if len(contenders) != 2:
         raise ValueError(f"a tetherball match needs two players, got {len(contenders)}")
     env = TetherballEnv(**dict(task_args))
     rng = np.random.default_rng(seed)
     try:
         first, second = (match_side(name, f, env, rng) for name, f in contenders.items())
-        return play_matches(env.court, (first, second), matches, seed,
-                            MatchRules(**dict(rules or {})))  # fmt: skip
+        return play_matches(env.court, (first, second), matches, seed, match_rules)
     finally:
         env.close()
 
