@@ -32,7 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -72,16 +72,24 @@ def _batch(obs: np.ndarray, theta: np.ndarray, reward: float, episode: int) -> T
     )  # fmt: skip
 
 
+def _greedy_stroke(env: Any, policy: Any) -> Callable[[np.ndarray], np.ndarray]:
+    """obs -> theta: a policy's mean stroke, clipped; with ``policy=None`` the analytical
+    player already set on ``env`` strokes, and theta is ignored (at rest)."""
+    if policy is None:
+        rest = np.zeros(env.action_space.shape, np.float32)
+        return lambda obs: rest
+    controller = LearnedController(policy)
+    return lambda obs: controller.act(obs, np.random.default_rng(0))
+
+
 def greedy_hit_rate(env: Any, policy: Any, seeds: Sequence[int]) -> float:
     """Hit rate of a policy's mean stroke (or, with ``policy=None``, of the analytical
     player already set on ``env``) on the throws of ``seeds``."""
-    rest = np.zeros(env.action_space.shape, np.float32)
-    controller = None if policy is None else LearnedController(policy)  # greedy, clipped
+    stroke = _greedy_stroke(env, policy)
     hits = 0
     for seed in seeds:
         obs, _ = env.reset(seed=int(seed))
-        theta = rest if controller is None else controller.act(obs, np.random.default_rng(0))
-        hits += env.step(theta)[4]["outcome"] == "hit"
+        hits += env.step(stroke(obs))[4]["outcome"] == "hit"
     return hits / max(1, len(seeds))
 
 
@@ -90,13 +98,11 @@ def own_match_hit_rate(env: Any, policy: Any, turns: int) -> float:
     already set on ``env``) over ``turns`` turns of its own matches against the analytical
     player: ``env`` has ``opening="rally"``, and its matches start from :data:`OWN_MATCH_SEED`.
     Unlike fixed throws, these turns follow the player's own strokes, as in Table I."""
-    rest = np.zeros(env.action_space.shape, np.float32)
-    controller = None if policy is None else LearnedController(policy)  # greedy, clipped
+    stroke = _greedy_stroke(env, policy)
     obs, _ = env.reset(seed=OWN_MATCH_SEED)
     hits = 0
     for _ in range(turns):
-        theta = rest if controller is None else controller.act(obs, np.random.default_rng(0))
-        hits += env.step(theta)[4]["outcome"] == "hit"
+        hits += env.step(stroke(obs))[4]["outcome"] == "hit"
         obs, _ = env.reset()
     return hits / max(1, turns)
 
@@ -261,14 +267,20 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
             own_analytical = own_match_hit_rate(own_env, None, args.own_match_turns)
         finally:
             own_env.close()
-    rows = [{"iteration": r["iteration"], "episodes": r["episodes"],
-             "learned_hit_rate": r["greedy_hit_rate"], "analytical_hit_rate": analytical}
-            for r in run["rows"] if r["greedy_hit_rate"] == r["greedy_hit_rate"]]  # fmt: skip
-    if args.own_match_turns:
-        own_rows = [r for r in run["rows"] if r["greedy_hit_rate"] == r["greedy_hit_rate"]]
-        for row, r in zip(rows, own_rows, strict=True):
-            row["learned_own_match_hit_rate"] = r["own_match_hit_rate"]
-            row["analytical_own_match_hit_rate"] = own_analytical
+    rows = []
+    for r in run["rows"]:
+        if r["greedy_hit_rate"] != r["greedy_hit_rate"]:
+            continue  # not an evaluation
+        row = {
+            "iteration": r["iteration"],
+            "episodes": r["episodes"],
+            "learned_hit_rate": r["greedy_hit_rate"],
+            "analytical_hit_rate": analytical,
+        }
+        if args.own_match_turns:
+            row.update(learned_own_match_hit_rate=r["own_match_hit_rate"],
+                       analytical_own_match_hit_rate=own_analytical)  # fmt: skip
+        rows.append(row)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(rows, out / f"{args.tag}_fig7.csv")

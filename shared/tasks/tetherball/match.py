@@ -212,16 +212,17 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
             stopped_after_own_hit += (result.ended_by == "stopped" and last is not None
                                       and last[0] == player and last[1])  # fmt: skip
             for who, hit, speed, along, leaving in result.turn_log:
-                if who == player and hit:
+                if who != player:
+                    continue
+                if hit:
                     hit_speeds.append(leaving)
-                if who == player:
-                    band = next(label for lo, hi, label in bands if lo <= speed < hi)
-                    for cell in (
-                        by_speed[band],
-                        by_incoming["along it" if along else "against the hitting way"],
-                    ):
-                        cell[0] += int(hit)
-                        cell[1] += 1
+                band = next(label for lo, hi, label in bands if lo <= speed < hi)
+                for cell in (
+                    by_speed[band],
+                    by_incoming["along it" if along else "against the hitting way"],
+                ):
+                    cell[0] += int(hit)
+                    cell[1] += 1
         rows.append({"policy": side.name, "hit_rate": hits / turns if turns else math.nan,
                      "matches_won": won, "score": score, "matches": len(results),
                      "turns": turns, "hits": hits, "by_speed": by_speed,
