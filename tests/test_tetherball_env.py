@@ -24,7 +24,7 @@ from shared.tasks.tetherball.env import (
     kind_of_turn,
     turn_return,
 )
-from shared.tasks.tetherball.match import mirror_context
+from shared.tasks.tetherball.match import MatchRules, match_over, mirror_context
 from tests.fakes import check_env_without_warnings
 from tests.test_pipeline_memory import run_job
 
@@ -68,6 +68,41 @@ def test_the_reward_terms():
     assert terms["p2_jerk"] == pytest.approx(-0.2)
     assert terms["p3_miss"] == -1.0 and terms["p4_own_base"] == -0.5
     assert miss == pytest.approx(sum(terms.values()))
+    assert "p5_opponent_miss" not in terms  # the paper's reward has four terms
+
+
+def test_the_opponent_miss_term_scores_a_point_only_after_a_hit():
+    from shared.tasks.tetherball.court import TurnResult
+
+    weights = RewardWeights(opponent_miss=0.8)
+    hit, missed = TurnResult("hit", 0.0, 0.0, False, 0.5), TurnResult("miss", 0.2, 0.0, False, 1)
+    wrong = TurnResult("wrong_direction", 0.0, 0.0, False, 1.0)
+    assert turn_return(hit, weights, missed) == (0.8, pytest.approx({
+        "p1_distance": 0.0, "p2_jerk": 0.0, "p3_miss": 0.0, "p4_own_base": 0.0,
+        "p5_opponent_miss": 0.8}))  # fmt: skip
+    assert turn_return(hit, weights, wrong)[1]["p5_opponent_miss"] == 0.8
+    assert turn_return(hit, weights, hit)[1]["p5_opponent_miss"] == 0.0
+    assert turn_return(hit, weights, None)[1]["p5_opponent_miss"] == 0.0  # the match was over
+    assert turn_return(missed, weights, missed)[1]["p5_opponent_miss"] == 0.0  # our miss
+
+    # Outside a rally the step plays player 1's return only for p5, and reports it.
+    env = TetherballEnv(opening="throw", reward={"opponent_miss": 0.8})
+    plain = TetherballEnv(opening="throw")
+    try:
+        env.use_analytical_player()
+        plain.use_analytical_player()
+        for seed in range(3):
+            env.reset(seed=seed)
+            plain.reset(seed=seed)
+            _, reward, _, _, info = env.step(np.zeros(env.action_space.shape, np.float32))
+            _, plain_reward, _, _, plain_info = plain.step(np.zeros(16, np.float32))
+            assert "opponent_outcome" not in plain_info
+            point = info["outcome"] == "hit" and info["opponent_outcome"] != "hit"
+            assert info["p5_opponent_miss"] == (0.8 if point else 0.0)
+            assert reward == pytest.approx(plain_reward + info["p5_opponent_miss"])
+    finally:
+        env.close()
+        plain.close()
 
 
 def test_the_analytical_controller_plays_through_the_env():
@@ -297,11 +332,14 @@ def test_a_rally_continues_the_match_its_own_strokes_play():
         assert env.court.tick <= new_match_ticks
         continued, contexts = 0, []
         for _ in range(6):
-            env.step(rest)
             before = env.court.tick
+            info = env.step(rest)[4]
+            # The step played the turn and player 1's return; the reset goes on from there.
+            assert "opponent_outcome" in info or match_over(env.court, MatchRules())
+            after_return = env.court.tick
             obs, _ = env.reset()
             contexts.append(obs)
-            continued += env.court.tick > before  # no new throw: the match went on
+            continued += env.court.tick == after_return > before  # no new throw: it went on
             # The camera's filter kept tracking through both turns: the context is at most a
             # frame old (a ball at 3 m/s moves 10 cm a frame), not a turn old (metres).
             position, _ = env.court.sim.ball_state()
@@ -490,11 +528,15 @@ def test_a_learning_run_can_also_play_its_greedy_player_in_its_own_matches():
     config = {"rollouts_per_iteration": 5, "demonstrations": 3, "value_features": "linear"}
     run = reps_run(config, {}, 0, 10, eval_every=1, eval_episodes=1, own_match_turns=3)
     assert all(r["own_match_hit_rate"] in (0.0, 1 / 3, 2 / 3, 1.0) for r in run["rows"])
+    # the analytical player's returns of those turns: up to 3 (a turn may end the match)
+    assert all(r["opponent_own_match_hit_rate"] in (0.0, 1 / 3, 0.5, 2 / 3, 1.0)
+               for r in run["rows"])  # fmt: skip
     env = TetherballEnv(opening="rally")
     try:
         env.use_analytical_player()
         first = own_match_hit_rate(env, None, 4)
         assert own_match_hit_rate(env, None, 4) == first  # each call starts the same matches
+        assert 0.0 <= first[1] <= 1.0
     finally:
         env.close()
 
@@ -522,3 +564,27 @@ def test_the_open_loop_diagnostic_plays_both_openings(tmp_path):
     assert all(set(r["analytical_committed"]) == {"0.5"} for r in rows)
     assert all(r["velocity_error_p90"] >= r["velocity_error_median"] >= 0.0 for r in rows)
     assert (tmp_path / "openloop_openloop.md").read_text().count("\n") == 4
+
+
+def test_fig7_with_own_matches_writes_both_players_rates_in_them(tmp_path):
+    from services.evaluator.tetherball_figures import main as figures
+
+    experiment = tmp_path / "tiny.toml"
+    experiment.write_text(
+        'name = "tiny"\ntask = "tetherball"\n'
+        "[task_args]\nreward = { opponent_miss = 1.0 }\n"
+        '[algorithm]\nname = "reps"\n'
+        "[algorithm.config]\nrollouts_per_iteration = 5\ndemonstrations = 2\n"
+        'value_features = "linear"\n'
+        "[budget]\nenv_steps = 10\n"
+    )
+    figures(["fig7", "--experiment", str(experiment), "--episodes", "10", "--eval-every", "1",
+             "--eval-episodes", "1", "--own-match-turns", "2", "--tag", "tiny",
+             "--out", str(tmp_path)])  # fmt: skip
+    summary = json.loads((tmp_path / "tiny_fig7.json").read_text())
+    assert len(summary["learned_own_match_hit_rate"]) == 2  # iterations 0 and 1
+    assert all(rate in (0.0, 0.5, 1.0) for rate in summary["learned_own_match_hit_rate"])
+    assert all(rate in (0.0, 0.5, 1.0) for rate in summary["analytical_returns_hit_rate"])
+    header = (tmp_path / "tiny_fig7.csv").read_text().splitlines()[0]
+    assert header.endswith("analytical_own_match_hit_rate,analytical_returns_hit_rate")
+    assert (tmp_path / "tiny_fig7.png").stat().st_size > 0

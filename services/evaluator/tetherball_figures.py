@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -93,18 +94,23 @@ def greedy_hit_rate(env: Any, policy: Any, seeds: Sequence[int]) -> float:
     return hits / max(1, len(seeds))
 
 
-def own_match_hit_rate(env: Any, policy: Any, turns: int) -> float:
+def own_match_hit_rate(env: Any, policy: Any, turns: int) -> tuple[float, float]:
     """Hit rate of a policy's mean stroke (or, with ``policy=None``, of the analytical player
     already set on ``env``) over ``turns`` turns of its own matches against the analytical
-    player: ``env`` has ``opening="rally"``, and its matches start from :data:`OWN_MATCH_SEED`.
-    Unlike fixed throws, these turns follow the player's own strokes, as in Table I."""
+    player, and the analytical player's hit rate in its returns of them: ``env`` has
+    ``opening="rally"``, and its matches start from :data:`OWN_MATCH_SEED`. Unlike fixed
+    throws, these turns follow the player's own strokes, as in Table I."""
     stroke = _greedy_stroke(env, policy)
     obs, _ = env.reset(seed=OWN_MATCH_SEED)
-    hits = 0
+    hits = returns = returned = 0
     for _ in range(turns):
-        hits += env.step(stroke(obs))[4]["outcome"] == "hit"
+        info = env.step(stroke(obs))[4]
+        hits += info["outcome"] == "hit"
+        if "opponent_outcome" in info:  # absent where the turn ended the match
+            returns += 1
+            returned += info["opponent_outcome"] == "hit"
         obs, _ = env.reset()
-    return hits / max(1, turns)
+    return hits / max(1, turns), returned / returns if returns else math.nan
 
 
 def reps_run(
@@ -138,11 +144,11 @@ def reps_run(
         start_params = learner.get_variables()[0]
         while played < episodes:
             policy = policy_from_weights(*learner.get_variables())
-            greedy = own = float("nan")
+            greedy = own = opponent = float("nan")
             if eval_every and iteration % eval_every == 0:
                 greedy = greedy_hit_rate(eval_env, policy, eval_seeds)
                 if own_env is not None:
-                    own = own_match_hit_rate(own_env, policy, own_match_turns)
+                    own, opponent = own_match_hit_rate(own_env, policy, own_match_turns)
             returns, hits = [], []
             while not learner.ready() and played < episodes:
                 obs, _ = env.reset(seed=LEARN_SEEDS + 10_000 * seed + played)
@@ -157,7 +163,8 @@ def reps_run(
             rows.append({"iteration": float(iteration), "episodes": float(played),
                          "mean_return": float(np.mean(returns)),
                          "hit_rate": float(np.mean(hits)), "greedy_hit_rate": greedy,
-                         "own_match_hit_rate": own})  # fmt: skip
+                         "own_match_hit_rate": own,
+                         "opponent_own_match_hit_rate": opponent})  # fmt: skip
             iteration += 1
         params, meta = learner.get_variables()
         return {"rows": rows, "params": params, "start_params": start_params, "meta": meta}
@@ -264,7 +271,7 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
         own_env = TetherballEnv(**{**eval_args, "opening": "rally"})
         try:
             own_env.use_analytical_player()
-            own_analytical = own_match_hit_rate(own_env, None, args.own_match_turns)
+            own_analytical = own_match_hit_rate(own_env, None, args.own_match_turns)[0]
         finally:
             own_env.close()
     rows = []
@@ -279,7 +286,8 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
         }
         if args.own_match_turns:
             row.update(learned_own_match_hit_rate=r["own_match_hit_rate"],
-                       analytical_own_match_hit_rate=own_analytical)  # fmt: skip
+                       analytical_own_match_hit_rate=own_analytical,
+                       analytical_returns_hit_rate=r["opponent_own_match_hit_rate"])  # fmt: skip
         rows.append(row)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -307,6 +315,8 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
             label=f"learned (greedy), {args.own_match_turns} own-match turns",
         )
         ax.axhline(own_analytical, ls=":", color="b", label="analytical, its own matches")
+        ax.plot([r["iteration"] for r in rows], [r["analytical_returns_hit_rate"] for r in rows],
+                "r-^", ms=3, label="analytical, returning the learned player's")  # fmt: skip
     ax.set_xlabel("iteration")
     ax.set_ylabel("hit rate")
     ax.set_ylim(0, 1)
@@ -322,7 +332,9 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
         summary.update(own_match_turns=args.own_match_turns,
                        analytical_own_match_hit_rate=own_analytical,
                        learned_own_match_hit_rate=[r["learned_own_match_hit_rate"]
-                                                   for r in rows])  # fmt: skip
+                                                   for r in rows],
+                       analytical_returns_hit_rate=[r["analytical_returns_hit_rate"]
+                                                    for r in rows])  # fmt: skip
     (out / f"{args.tag}_fig7.json").write_text(json.dumps(summary, indent=2))
     print(f"fig7: analytical {analytical:.0%}; learned from {rows[0]['learned_hit_rate']:.0%} "
           f"to {rows[-1]['learned_hit_rate']:.0%}", file=sys.stderr)  # fmt: skip

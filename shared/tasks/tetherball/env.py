@@ -108,10 +108,17 @@ class RewardWeights:
     """k3: p3 = -k3 for a miss or a hit in the wrong direction."""
     own_base: float = 0.5
     """k4: p4 = -k4 when the arm strikes its own pedestal."""
+    opponent_miss: float = 0.0
+    """k5 (ours, beyond the paper): p5 = +k5 when this turn hit and the other player then
+    missed the return (a point in the match: its score is the opponent's misses). The step
+    plays that return to know it. 0, the default, is the paper's reward."""
 
 
-def turn_return(result: TurnResult, weights: RewardWeights) -> tuple[float, dict[str, float]]:
-    """R(tau, s) = p1 + p2 + p3 + p4 of one turn, and its terms."""
+def turn_return(result: TurnResult, weights: RewardWeights, returned: TurnResult | None = None
+                ) -> tuple[float, dict[str, float]]:  # fmt: skip
+    """R(tau, s) = p1 + p2 + p3 + p4 of one turn, and its terms; with ``weights.opponent_miss``
+    also p5, from ``returned``, the other player's turn after it (None: not played, as when
+    the match was over)."""
     terms = {
         "p1_distance": -weights.distance
         * (1.0 - math.exp(-((result.min_distance / weights.distance_scale) ** 2))),
@@ -119,6 +126,10 @@ def turn_return(result: TurnResult, weights: RewardWeights) -> tuple[float, dict
         "p3_miss": -weights.miss if result.outcome != "hit" else 0.0,
         "p4_own_base": -weights.own_base if result.hit_own_base else 0.0,
     }
+    if weights.opponent_miss:
+        point = (result.outcome == "hit" and returned is not None
+                 and returned.outcome != "hit")  # fmt: skip
+        terms["p5_opponent_miss"] = weights.opponent_miss if point else 0.0
     return float(sum(terms.values())), terms
 
 
@@ -151,7 +162,9 @@ class TetherballEnv(gym.Env):
     ## Rewards
     One step, R = p1 + p2 + p3 + p4 (:class:`RewardWeights`): the paddle's closest approach to
     the ball, the desired trajectory's jerk, -1 for a miss or the wrong direction, -0.5 for
-    striking the own pedestal. ``info`` has each term.
+    striking the own pedestal. ``info`` has each term. Ours, beyond the paper, off by default:
+    ``reward={"opponent_miss": k5}`` adds p5 = +k5 when the turn hit and player 1 then
+    missed the return, which the step then plays (``info["opponent_outcome"]``).
 
     ## Starting State
     As in a match (``opening="opponent"``): the referee throws the ball to the other player
@@ -165,8 +178,9 @@ class TetherballEnv(gym.Env):
     ``MATCH_PREFIX_TURNS`` turns (a random number, ending with player 1's), and this turn
     starts where the last one ended (``windings`` is ignored; a match that ends first is
     thrown again). ``opening="rally"``: the turns of matches this env's own strokes play:
-    each reset after a step continues the match that step played in (player 1, the analytical
-    player, returns the ball), and a match that is over starts a new one as Table I's do. The
+    each step also plays player 1's return (the analytical player's turn;
+    ``info["opponent_outcome"]``), the next reset continues the match from there, and a match
+    that is over starts a new one as Table I's do. The
     contexts then come from the matches the learned player itself plays, but a turn depends on
     the steps before it, not on the reset's seed alone (gymnasium's check_env, which expects
     that, fails on this opening; the camera's noise keeps the generator of the match's
@@ -254,6 +268,7 @@ class TetherballEnv(gym.Env):
         self._opponent_settings = AnalyticalSettings()
         self._rally_turns = 0  # opening="rally": turns of the current match; 0 = start one
         self._context: np.ndarray | None = None
+        self._returned: TurnResult | None = None  # player 1's return of the last turn
 
     def use_analytical_player(self, settings: AnalyticalSettings | None = None) -> None:
         """From now on the analytical player takes player 0's turns (the action is ignored)."""
@@ -282,9 +297,11 @@ class TetherballEnv(gym.Env):
         self._context = self._observation()
         return self._context.copy(), {"windings": self.court.sim.rope.windings}
 
-    def _opponent_turn(self, player: int) -> None:
+    def _opponent_turn(self, player: int) -> TurnResult:
         """A turn of the analytical player, on ``player``'s side, that sets up this env's."""
-        self.court.play_turn(player, AnalyticalPlayer(self.world, player, self._opponent_settings))
+        return self.court.play_turn(
+            player, AnalyticalPlayer(self.world, player, self._opponent_settings)
+        )
 
     def _match_prefix(self) -> None:
         """The start of a match on an unwound rope, the analytical player on both sides, for a
@@ -304,16 +321,14 @@ class TetherballEnv(gym.Env):
         raise RuntimeError(f"no match lasted to player 0's turn in {MATCH_RETHROWS} throws")
 
     def _rally(self) -> None:
-        """The next turn of the match this env's own strokes play: after a step, player 1
-        returns the ball that stroke hit or missed, and this turn starts where that one ended;
-        a match that is over, or no step since the last reset, starts a new one (a throw on an
-        unwound rope at a random player, player 1's turn first if it was thrown at)."""
+        """The next turn of the match this env's own strokes play: it starts where player 1's
+        return of the last step's ball ended (:meth:`play_turn` played it); a match that is
+        over, or no step since the last reset, starts a new one (a throw on an unwound rope at
+        a random player, player 1's turn first if it was thrown at)."""
         rules, court = MatchRules(), self.court
-        if self._rally_turns and match_over(court, rules) is None:
-            self._opponent_turn(1)
-            self._rally_turns += 1
-            if self._rally_turns < rules.max_turns and match_over(court, rules) is None:
-                return
+        if (self._rally_turns and self._rally_turns < rules.max_turns
+                and match_over(court, rules) is None):  # fmt: skip
+            return
         rng = self.np_random
         for _ in range(MATCH_RETHROWS):
             toward = int(rng.integers(2))
@@ -355,26 +370,40 @@ class TetherballEnv(gym.Env):
             stroke: Any = AnalyticalPlayer(self.world, 0, self._analytical)
         else:
             stroke = self.stroke.player(self.world, theta)
-            # An open-loop stroke needs no estimates, unless the rally's next turn does.
-            self.court.tracking = self.opening == "rally"
+            # An open-loop stroke needs no estimates, unless the return after it does.
+            self.court.tracking = self._plays_return
         result = self.play_turn(stroke)
-        reward, terms = turn_return(result, self.reward_weights)
+        reward, terms = turn_return(result, self.reward_weights, self._returned)
         obs = self._observation()  # the filter's last estimate; the episode is over
         info = {"outcome": result.outcome, "min_distance": result.min_distance,
                 "jerk": result.jerk, "hit_own_base": result.hit_own_base,
                 "turn_s": result.duration_s, "windings": self.court.sim.rope.windings,
                 **terms}  # fmt: skip
+        if self._returned is not None:
+            info["opponent_outcome"] = self._returned.outcome
         return obs, reward, True, False, info
+
+    @property
+    def _plays_return(self) -> bool:
+        """Whether a turn is followed by player 1's return: in a rally (the match's next
+        turn, which the next reset starts from) and wherever the reward's p5 needs it."""
+        return self.opening == "rally" or bool(self.reward_weights.opponent_miss)
 
     def play_turn(self, stroke: Any) -> TurnResult:
         """Player 0's turn with any stroke (``step`` plays the DMP or the analytical player's;
-        demonstrations record the analytical player's). The episode is then over."""
+        demonstrations record the analytical player's), then player 1's return where
+        :attr:`_plays_return` (unless the turn ended the match). The episode is then over."""
         if self._context is None:
             raise RuntimeError("a turn before reset()")
         self._context = None
+        result = self.court.play_turn(0, stroke)
+        self._returned = None
         if self.opening == "rally":  # the next reset continues this match
             self._rally_turns += 1
-        return self.court.play_turn(0, stroke)
+        if self._plays_return and match_over(self.court, MatchRules()) is None:
+            self._returned = self._opponent_turn(1)
+            self._rally_turns += self.opening == "rally"
+        return result
 
     @contextlib.contextmanager
     def rewinding(self) -> Iterator[None]:
