@@ -266,6 +266,7 @@ class TetherballEnv(gym.Env):
         self.court = Court(self.world)
         self._analytical: AnalyticalSettings | None = None
         self._opponent_settings = AnalyticalSettings()
+        self._rules = MatchRules()  # when the matches of the "match" and "rally" openings end
         self._rally_turns = 0  # opening="rally": turns of the current match; 0 = start one
         self._context: np.ndarray | None = None
         self._returned: TurnResult | None = None  # player 1's return of the last turn
@@ -307,7 +308,7 @@ class TetherballEnv(gym.Env):
         """The start of a match on an unwound rope, the analytical player on both sides, for a
         random number of turns up to one of player 0's; a match that ends first is thrown
         again."""
-        rng, rules = self.np_random, MatchRules()
+        rng, rules = self.np_random, self._rules
         for _ in range(MATCH_RETHROWS):
             active = int(rng.integers(2))
             self.court.throw(rng, toward=active, windings=0.0)
@@ -325,7 +326,7 @@ class TetherballEnv(gym.Env):
         return of the last step's ball ended (:meth:`play_turn` played it); a match that is
         over, or no step since the last reset, starts a new one (a throw on an unwound rope at
         a random player, player 1's turn first if it was thrown at)."""
-        rules, court = MatchRules(), self.court
+        rules, court = self._rules, self.court
         if (self._rally_turns and self._rally_turns < rules.max_turns
                 and match_over(court, rules) is None):  # fmt: skip
             return
@@ -397,12 +398,12 @@ class TetherballEnv(gym.Env):
             raise RuntimeError("a turn before reset()")
         self._context = None
         result = self.court.play_turn(0, stroke)
+        rally = self.opening == "rally"  # the next reset continues this match
+        self._rally_turns += rally
         self._returned = None
-        if self.opening == "rally":  # the next reset continues this match
-            self._rally_turns += 1
-        if self._plays_return and match_over(self.court, MatchRules()) is None:
+        if self._plays_return and match_over(self.court, self._rules) is None:
             self._returned = self._opponent_turn(1)
-            self._rally_turns += self.opening == "rally"
+            self._rally_turns += rally
         return result
 
     @contextlib.contextmanager
