@@ -19,9 +19,11 @@ from services.learner.algorithms.reps import (
     Rollouts,
     build_reps,
     kernel_basis,
+    policy_kl,
     reps_dual,
     reps_update,
     solve_dual,
+    trust_region_ml,
     value_features,
     weighted_ml,
     weights_kl,
@@ -181,6 +183,16 @@ def test_reps_learns_the_optimal_linear_policy_of_a_contextual_quadratic(kind):
     assert stats[-1]["charts/episodes"] == 25 * 25
 
 
+def test_reps_within_a_policy_trust_region_still_learns_the_quadratic_and_keeps_its_bound():
+    learner = make_learner(policy_kl_bound=0.5)
+    stats = train(learner, updates=40)
+    policy = policy_from_weights(*learner.get_variables())
+    assert policy.a[0] == pytest.approx(C, abs=0.05)
+    assert policy.A[0, 0] == pytest.approx(K, abs=0.05)
+    assert all(s["charts/policy_kl"] <= 0.5 * (1 + 1e-3) for s in stats)
+    assert any(s["charts/policy_pull"] > 0 for s in stats)  # the bound was felt
+
+
 def test_the_learner_publishes_one_version_per_iteration_and_its_spaces():
     learner = make_learner(obs=gym.spaces.Box(-1, 1, (3,), np.float32),
                            act=gym.spaces.Box(np.float32([0, -2]), np.float32([4, 2])),
@@ -251,6 +263,39 @@ def test_the_ridge_pulls_toward_zero_or_toward_the_current_policy():
     flipped = a_TRUE + contexts @ (-A_TRUE).T
     moved = weighted_ml(contexts, flipped, p, ridge=0.1, min_variance=1e-6, prior=current)
     assert np.linalg.norm(moved.A + A_TRUE) < 0.2 * np.linalg.norm(A_TRUE)
+
+
+def test_policy_kl_is_the_closed_form_gaussian_kl_averaged_over_contexts():
+    old = LinearGaussian(np.array([0.5]), np.array([[2.0]]), np.array([[0.04]]))
+    new = LinearGaussian(np.array([0.3]), np.array([[1.0]]), np.array([[0.09]]))
+    contexts = np.array([[-1.0], [0.0], [2.0]])
+    gaps = (0.5 + 2.0 * contexts[:, 0]) - (0.3 + 1.0 * contexts[:, 0])
+    closed = np.log(0.3 / 0.2) + (0.04 + gaps**2) / (2 * 0.09) - 0.5  # KL of 1-D Gaussians
+    assert policy_kl(old, new, contexts) == pytest.approx(closed.mean())
+    assert policy_kl(old, old, contexts) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_the_trust_region_keeps_the_fit_within_its_kl_of_the_current_policy():
+    """Samples whose thetas follow slopes opposite to the current policy's: the plain fit jumps
+    there; within a bound it moves only that far, toward the samples; a loose bound changes
+    nothing."""
+    rng = np.random.default_rng(1)
+    contexts = rng.normal(size=(200, 2))
+    current = LinearGaussian(a_TRUE, A_TRUE, 0.25 * np.eye(3))
+    thetas = a_TRUE + contexts @ (-A_TRUE).T + 0.1 * rng.normal(size=(200, 3))
+    p = rng.dirichlet(np.ones(200))
+    plain = weighted_ml(contexts, thetas, p, 1e-6, 1e-6)
+    jump = policy_kl(current, plain, contexts)
+    assert jump > 100
+    bounded, pull = trust_region_ml(contexts, thetas, p, 1e-6, 1e-6, None, current, 0.5)
+    assert pull > 0
+    assert policy_kl(current, bounded, contexts) == pytest.approx(0.5, rel=1e-3)
+    assert 0 < np.linalg.norm(bounded.A - A_TRUE) < np.linalg.norm(plain.A - A_TRUE)
+    assert np.sum((bounded.A - plain.A) * (A_TRUE - plain.A)) > 0  # on the way back to current
+    loose, no_pull = trust_region_ml(contexts, thetas, p, 1e-6, 1e-6, None, current, 2 * jump)
+    assert no_pull == 0.0
+    np.testing.assert_array_equal(loose.A, plain.A)
+    np.testing.assert_array_equal(loose.Sigma, plain.Sigma)
 
 
 def test_demonstration_rounds_reach_the_task_with_an_eq9_imitation():

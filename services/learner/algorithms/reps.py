@@ -38,8 +38,10 @@ Choices the paper leaves open (documented on the functions):
 - an optional ridge on the slopes, toward zero or toward the current policy's
   (``ridge_toward``); the weights sum to one, so a ridge toward zero is felt at every update.
 
-Beyond the paper: ``demonstration_rounds`` records the demonstrations in rounds (DAgger), each
-in the episodes that the eq. 9 fit to the earlier ones plays, where the task's hook can.
+Beyond the paper: ``policy_kl_bound`` bounds the KL from the current policy to the fitted one
+(:func:`trust_region_ml`); ``demonstration_rounds`` records the demonstrations in rounds
+(DAgger), each in the episodes that the eq. 9 fit to the earlier ones plays, where the task's
+hook can.
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ from typing import Annotated, Any, Literal
 
 import gymnasium
 import numpy as np
+import scipy.linalg
 import scipy.optimize
 import scipy.spatial.distance
 from pydantic import ConfigDict, Field
@@ -63,6 +66,7 @@ STATE_FORMAT = "zenrl.reps/1"
 ETA_MIN = 1e-4  # lower bound on eta over standardised returns: the dual's optimum may be eta -> 0
 BANDWIDTH_ROWS = 1000  # the median pairwise distance is taken over at most this many contexts
 LLOYD_STEPS = 10
+TRUST_REGION_BISECTIONS = 40  # on log10(pull) over [-6, 8]: the pull to within 0.02%
 
 
 @dataclass(frozen=True, config=ConfigDict(extra="forbid"))
@@ -90,6 +94,12 @@ class REPSConfig:
     The weights p sum to one, so a ridge of 0.1 toward zero shrinks the slopes by about a tenth
     at every update that the returns do not push back: over a hundred updates the policy loses
     most of its dependence on the context. Toward the policy, the ridge only damps each step."""
+    policy_kl_bound: Annotated[float, Field(gt=0)] | None = None
+    """Ours, beyond the paper: a trust region on the fitted policy itself. REPS bounds the KL
+    of the sample weights, not of the weighted-ML fit, which with few effective samples per
+    context dimension can jump far from the current policy. With a bound, the fit maximises
+    the weighted likelihood subject to mean_s KL(pi_current(.|s) || pi_new(.|s)) <= bound over
+    the samples' contexts (as MPO's M-step does); None (the paper) fits without it."""
     demonstrations: Annotated[int, Field(ge=0)] = 0
     """M > 0: start from M (context, theta) pairs of the task's player by eq. 9."""
     demonstration_sigma: Literal["cov", "residual"] = "cov"
@@ -264,28 +274,80 @@ def weights_kl(p: np.ndarray) -> float:
 
 def weighted_ml(
     contexts: np.ndarray, thetas: np.ndarray, p: np.ndarray, ridge: float, min_variance: float,
-    prior: LinearGaussian | None = None,
+    prior: LinearGaussian | None = None, anchor: LinearGaussian | None = None, pull: float = 0.0,
 ) -> LinearGaussian:  # fmt: skip
     """The weighted maximum-likelihood linear Gaussian (eq. 13's update): [a, A] by weighted least
     squares of theta on [1, z] (z the standardised contexts; ``ridge`` on the slopes only, toward
     ``prior``'s slopes if given, else toward zero), then mapped back to raw contexts;
     Sigma = sum p_i r_i r_i^T / (1 - sum p_i^2) + min_variance I over the residuals r_i (the
-    unbiased weighted covariance; plain sum where one sample holds nearly all the weight)."""
+    unbiased weighted covariance; plain sum where one sample holds nearly all the weight).
+
+    ``pull`` > 0 with an ``anchor`` maximises the weighted log likelihood minus ``pull`` times
+    mean_s KL(anchor(.|s) || new(.|s)) over the contexts instead (:func:`trust_region_ml`). The
+    KL's mean term and the likelihood share Sigma's metric, so the mean is the least squares fit
+    with the anchor's means at every context as extra rows of total weight ``pull``, and Sigma
+    = (weighted residual covariance + pull (anchor Sigma + mean_s d d^T)) / (1 + pull), d the
+    new mean less the anchor's."""
     z, mean, sd = standardise(contexts)
     X = np.hstack([np.ones((len(z), 1)), z])
     penalty = ridge * np.diag(np.r_[0.0, np.ones(z.shape[1])])
-    target = X.T @ (p[:, None] * thetas)
+    gram, target = X.T @ (p[:, None] * X) + penalty, X.T @ (p[:, None] * thetas)
     if prior is not None:  # prior's slopes in standardised contexts: A_prior sd, as rows of beta
         target = target + penalty @ np.vstack([np.zeros((1, thetas.shape[1])),
                                                (prior.A * sd).T])  # fmt: skip
-    beta = np.linalg.lstsq(X.T @ (p[:, None] * X) + penalty, target, rcond=None)[0]
+    pulled = anchor is not None and pull > 0
+    if pulled:
+        anchor_means = anchor.a + contexts @ anchor.A.T
+        gram = gram + (pull / len(X)) * X.T @ X
+        target = target + (pull / len(X)) * X.T @ anchor_means
+    beta = np.linalg.lstsq(gram, target, rcond=None)[0]
     residuals = thetas - X @ beta
     A = beta[1:].T / sd  # theta = b0 + B (s - mean) / sd = (b0 - A mean) + A s
     a = beta[0] - A @ mean
     correction = 1.0 - float(p @ p)
     Sigma = (residuals.T * p) @ residuals / (correction if correction > 1e-8 else 1.0)
+    if pulled:
+        d = X @ beta - anchor_means
+        Sigma = (Sigma + pull * (anchor.Sigma + d.T @ d / len(d))) / (1.0 + pull)
     Sigma = 0.5 * (Sigma + Sigma.T) + min_variance * np.eye(thetas.shape[1])
     return LinearGaussian(a, A, Sigma)
+
+
+def policy_kl(old: LinearGaussian, new: LinearGaussian, contexts: np.ndarray) -> float:
+    """mean over the contexts of KL(old(.|s) || new(.|s)) between the two linear Gaussians."""
+    chol = np.linalg.cholesky(new.Sigma)
+    d = (old.a - new.a) + contexts @ (old.A - new.A).T  # [n, d_theta]
+    mahalanobis = np.sum(scipy.linalg.solve_triangular(chol, d.T, lower=True) ** 2) / len(d)
+    trace = np.trace(scipy.linalg.cho_solve((chol, True), old.Sigma))
+    logdets = 2 * np.sum(np.log(np.diag(chol))) - np.linalg.slogdet(old.Sigma)[1]
+    return float(0.5 * (trace + mahalanobis - len(old.a) + logdets))
+
+
+def trust_region_ml(
+    contexts: np.ndarray, thetas: np.ndarray, p: np.ndarray, ridge: float, min_variance: float,
+    prior: LinearGaussian | None, current: LinearGaussian, bound: float,
+) -> tuple[LinearGaussian, float]:  # fmt: skip
+    """The weighted-ML fit (``prior`` for the ridge) within mean_s KL(current || new) <= bound over
+    the contexts, and the pull that kept it there: 0 where the plain fit is inside; else the
+    smallest pull of :func:`weighted_ml` toward ``current`` that meets the bound, by bisection
+    on log(pull) (the KL falls as the pull grows; the fit is current's as the pull -> inf)."""
+
+    def fit(pull: float) -> LinearGaussian:
+        return weighted_ml(contexts, thetas, p, ridge, min_variance, prior, current, pull)
+
+    plain = fit(0.0)
+    if policy_kl(current, plain, contexts) <= bound:
+        return plain, 0.0
+    low, high = -6.0, 8.0  # log10 of the pull
+    if policy_kl(current, fit(10.0**high), contexts) > bound:  # min_variance alone exceeds it
+        return fit(10.0**high), 10.0**high
+    for _ in range(TRUST_REGION_BISECTIONS):
+        middle = 0.5 * (low + high)
+        if policy_kl(current, fit(10.0**middle), contexts) > bound:
+            low = middle
+        else:
+            high = middle
+    return fit(10.0**high), 10.0**high
 
 
 def from_demonstrations(
@@ -317,8 +379,10 @@ class REPSStep:
     eta: float  # in return units
     gamma: np.ndarray  # over standardised returns
     dual: float  # in return units
-    kl: float
+    kl: float  # of the weights p to the samples (eq. 11's bound)
     dual_converged: bool
+    policy_kl: float  # mean_s KL(current || new) over the samples' contexts; NaN without current
+    pull: float  # toward current that the policy_kl_bound took (0: none)
 
 
 def reps_update(
@@ -326,7 +390,8 @@ def reps_update(
     current: LinearGaussian | None = None,
 ) -> REPSStep:  # fmt: skip
     """Weigh ``samples`` by the dual's solution and fit the new policy to them (the ridge
-    toward ``current``'s slopes where ``config.ridge_toward`` says so)."""
+    toward ``current``'s slopes where ``config.ridge_toward`` says so; within
+    ``config.policy_kl_bound`` of ``current`` where that is set)."""
     z, _, _ = standardise(samples.contexts)
     centres, bandwidth = None, 1.0
     if config.value_features == "kernel":
@@ -337,11 +402,18 @@ def reps_update(
     eta, gamma, result = solve_dual(R, Phi, config.epsilon)
     p = reps_weights(R, Phi, eta, gamma)
     prior = current if config.ridge_toward == "policy" else None
-    policy = weighted_ml(samples.contexts, samples.thetas, p, config.ridge, config.min_variance,
-                         prior)  # fmt: skip
+    pull = 0.0
+    if config.policy_kl_bound is not None and current is not None:
+        policy, pull = trust_region_ml(samples.contexts, samples.thetas, p, config.ridge,
+                                       config.min_variance, prior, current,
+                                       config.policy_kl_bound)  # fmt: skip
+    else:
+        policy = weighted_ml(samples.contexts, samples.thetas, p, config.ridge,
+                             config.min_variance, prior)  # fmt: skip
+    moved = policy_kl(current, policy, samples.contexts) if current is not None else float("nan")
     # g scales with the returns (the constant feature absorbs their shift): back to their units.
     return REPSStep(policy, p, eta * r_sd, gamma, float(result.fun) * r_sd + r_mean,
-                    weights_kl(p), bool(result.success))  # fmt: skip
+                    weights_kl(p), bool(result.success), moved, pull)  # fmt: skip
 
 
 # -- the learner-facing shell ------------------------------------------------------------------
@@ -440,6 +512,8 @@ class REPSLearner:
             "charts/episodes": float(self.episodes),
             "charts/eta": step.eta,
             "charts/kl": step.kl,
+            "charts/policy_kl": step.policy_kl,
+            "charts/policy_pull": step.pull,
             "charts/effective_samples": float(1.0 / (p @ p)),
             "charts/entropy": self.policy.entropy(),
             "charts/mean_sd": float(np.sqrt(np.mean(np.diag(self.policy.Sigma)))),
