@@ -292,6 +292,11 @@ def test_the_trust_region_keeps_the_fit_within_its_kl_of_the_current_policy():
     assert policy_kl(current, bounded, contexts) == pytest.approx(0.5, rel=1e-3)
     assert 0 < np.linalg.norm(bounded.A - A_TRUE) < np.linalg.norm(plain.A - A_TRUE)
     assert np.sum((bounded.A - plain.A) * (A_TRUE - plain.A)) > 0  # on the way back to current
+    # Pulled all the way, the fit is the current policy, Sigma too (even with a floor that the
+    # current Sigma already holds).
+    held = weighted_ml(contexts, thetas, p, 1e-6, 0.1, None, current, 1e12)
+    np.testing.assert_allclose(held.A, A_TRUE, atol=1e-6)
+    np.testing.assert_allclose(held.Sigma, current.Sigma, atol=1e-6)
     loose, no_pull = trust_region_ml(contexts, thetas, p, 1e-6, 1e-6, None, current, 2 * jump)
     assert no_pull == 0.0
     np.testing.assert_array_equal(loose.A, plain.A)
@@ -328,6 +333,15 @@ def test_a_residual_sigma_explores_by_what_the_context_does_not_explain():
     np.testing.assert_allclose(residual.A, cov.A)  # the same mean
     np.testing.assert_allclose(np.diag(residual.Sigma), 0.01, rtol=0.2)  # the noise's variance
     assert np.all(np.diag(cov.Sigma) > 5 * np.diag(residual.Sigma))  # + what s explains
+
+
+def test_initial_sd_scale_scales_the_first_sigma_however_it_was_made():
+    for start in ({"demonstrations": 12}, {}):
+        plain = make_learner(DEMO_TASK, DEMO_OBS, DEMO_ACT, **start).policy
+        scaled = make_learner(DEMO_TASK, DEMO_OBS, DEMO_ACT, initial_sd_scale=0.5, **start).policy
+        np.testing.assert_array_equal(scaled.a, plain.a)
+        np.testing.assert_array_equal(scaled.A, plain.A)
+        np.testing.assert_allclose(scaled.Sigma, 0.25 * plain.Sigma)
 
 
 def test_one_demonstration_sets_the_mean_and_an_isotropic_sigma():

@@ -588,3 +588,29 @@ def test_fig7_with_own_matches_writes_both_players_rates_in_them(tmp_path):
     header = (tmp_path / "tiny_fig7.csv").read_text().splitlines()[0]
     assert header.endswith("analytical_own_match_hit_rate,analytical_returns_hit_rate")
     assert (tmp_path / "tiny_fig7.png").stat().st_size > 0
+
+
+def test_fig7_can_start_reps_from_a_saved_start_policy(tmp_path):
+    """--start-policy: REPS starts from the file (not the demonstrations), its Sigma scaled by
+    initial_sd_scale, so the start written back is the file's mean with that Sigma."""
+    from services.evaluator.tetherball_figures import main as figures
+    from shared.policies.loading import decode_policy_file
+
+    experiment = tmp_path / "tiny.toml"
+    experiment.write_text(
+        'name = "tiny"\ntask = "tetherball"\n[algorithm]\nname = "reps"\n'
+        "[algorithm.config]\nrollouts_per_iteration = 2\ndemonstrations = 2\n"
+        'value_features = "linear"\n[budget]\nenv_steps = 2\n'
+    )
+    short = ["fig7", "--experiment", str(experiment), "--episodes", "2", "--eval-every", "1",
+             "--eval-episodes", "1", "--out", str(tmp_path)]  # fmt: skip
+    figures([*short, "--tag", "first"])
+    first = decode_policy_file((tmp_path / "first_start_policy.msgpack").read_bytes())
+    experiment.write_text(experiment.read_text().replace("demonstrations = 2",
+                                                         "initial_sd_scale = 0.5"))  # fmt: skip
+    figures([*short, "--start-policy", str(tmp_path / "first_start_policy.msgpack"),
+             "--tag", "again"])  # fmt: skip
+    again = decode_policy_file((tmp_path / "again_start_policy.msgpack").read_bytes())
+    np.testing.assert_array_equal(again.params["a"], first.params["a"])
+    np.testing.assert_array_equal(again.params["A"], first.params["A"])
+    np.testing.assert_allclose(again.params["Sigma"], 0.25 * np.asarray(first.params["Sigma"]))

@@ -13,7 +13,9 @@
     writes the final policy (``<tag>_policy.msgpack``) and the first, before any REPS update
     (``<tag>_start_policy.msgpack``: eq. 9's fit to the demonstrations). ``--own-match-turns
     N`` also plays the greedy player N turns of its own matches at each evaluation, and the
-    analytical player N turns of its own.
+    analytical player N turns of its own. ``--start-policy PATH`` starts REPS from a policy
+    file instead of the experiment's demonstrations (its Sigma still scaled by the
+    experiment's ``initial_sd_scale``): the same start under other REPS settings.
 ``zenrl figures tetherball table1 --policy PATH [--matches 25] [--max-turns N]``
     Table I: full matches of the learned player against the analytical one
     (``zenrl match --task tetherball`` under the hood; ``--max-turns`` overrides the rules'
@@ -257,6 +259,8 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
 
     experiment = load_experiment(args.experiment)
     config, task_args = dict(experiment.algorithm.config), dict(experiment.task_args)
+    if args.start_policy is not None:  # the experiment's REPS from a saved start instead
+        config.update(init_policy=args.start_policy, demonstrations=0, demonstration_rounds=0)
     eval_args = dict(experiment.evaluation_task_args)
     run = reps_run(config, task_args, args.seed, args.episodes, args.eval_every,
                    args.eval_episodes, eval_args, args.own_match_turns)  # fmt: skip
@@ -275,14 +279,19 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
         finally:
             own_env.close()
     rows = []
-    for r in run["rows"]:
+    for k, r in enumerate(run["rows"]):
         if r["greedy_hit_rate"] != r["greedy_hit_rate"]:
             continue  # not an evaluation
+        until = next((j for j in range(k + 1, len(run["rows"]))
+                      if run["rows"][j]["greedy_hit_rate"] == run["rows"][j]["greedy_hit_rate"]),
+                     len(run["rows"]))  # fmt: skip
         row = {
             "iteration": r["iteration"],
             "episodes": r["episodes"],
             "learned_hit_rate": r["greedy_hit_rate"],
             "analytical_hit_rate": analytical,
+            # the exploring strokes' hit rate from this evaluation to the next
+            "exploring_hit_rate": float(np.mean([q["hit_rate"] for q in run["rows"][k:until]])),
         }
         if args.own_match_turns:
             row.update(learned_own_match_hit_rate=r["own_match_hit_rate"],
@@ -481,6 +490,9 @@ def main(argv: Sequence[str]) -> int:
             p.add_argument("--own-match-turns", type=int, default=0,
                            help="also play the greedy player this many turns of its own "
                                 "matches at every evaluation")  # fmt: skip
+            p.add_argument("--start-policy", default=None,
+                           help="start REPS from this policy file (a <tag>_start_policy.msgpack, "
+                                "say) instead of the experiment's demonstrations")  # fmt: skip
         elif name == "table1":
             p.add_argument("--policy", required=True)
             p.add_argument("--matches", type=int, default=25)

@@ -112,6 +112,10 @@ class REPSConfig:
     is the eq. 9 fit to all (M (rounds + 1) pairs)."""
     init_policy: str | None = None
     """A policy file (encoded Weights, family linear_gaussian) to start from."""
+    initial_sd_scale: Annotated[float, Field(gt=0)] = 1.0
+    """Ours: the first policy's Sigma, however it was made, times this squared (its sd times
+    this). Eq. 9's Cov(Theta) of many demonstrations holds their whole spread over the
+    contexts, and exploring by all of it can miss most turns."""
     seed: int = 0
     """Seeds the choice of kernel centres (with the update number); the rest is deterministic."""
 
@@ -286,8 +290,10 @@ def weighted_ml(
     mean_s KL(anchor(.|s) || new(.|s)) over the contexts instead (:func:`trust_region_ml`). The
     KL's mean term and the likelihood share Sigma's metric, so the mean is the least squares fit
     with the anchor's means at every context as extra rows of total weight ``pull``, and Sigma
-    = (weighted residual covariance + pull (anchor Sigma + mean_s d d^T)) / (1 + pull), d the
-    new mean less the anchor's."""
+    = (the Sigma above + pull (anchor Sigma + mean_s d d^T)) / (1 + pull), d the new mean less
+    the anchor's. (The floor goes in before the blend: after it, a dimension that the anchor
+    explores only at the floor would double its variance, and cost KL, however hard the
+    pull.)"""
     z, mean, sd = standardise(contexts)
     X = np.hstack([np.ones((len(z), 1)), z])
     penalty = ridge * np.diag(np.r_[0.0, np.ones(z.shape[1])])
@@ -306,10 +312,10 @@ def weighted_ml(
     a = beta[0] - A @ mean
     correction = 1.0 - float(p @ p)
     Sigma = (residuals.T * p) @ residuals / (correction if correction > 1e-8 else 1.0)
-    if pulled:
+    Sigma = 0.5 * (Sigma + Sigma.T) + min_variance * np.eye(thetas.shape[1])
+    if pulled:  # the floor before the blend: a full pull gives the anchor's Sigma itself
         d = X @ beta - anchor_means
         Sigma = (Sigma + pull * (anchor.Sigma + d.T @ d / len(d))) / (1.0 + pull)
-    Sigma = 0.5 * (Sigma + Sigma.T) + min_variance * np.eye(thetas.shape[1])
     return LinearGaussian(a, A, Sigma)
 
 
@@ -635,6 +641,8 @@ def build_reps(
     else:
         initial = LinearGaussian(_box_centre(action_space), np.zeros((d_theta, d_s)),
                                  config.init_sd**2 * np.eye(d_theta))  # fmt: skip
+    if config.initial_sd_scale != 1.0:
+        initial = dataclasses.replace(initial, Sigma=config.initial_sd_scale**2 * initial.Sigma)
     low, high = np.asarray(action_space.low), np.asarray(action_space.high)
     bounds = (low, high) if np.all(np.isfinite(low)) and np.all(np.isfinite(high)) else None
     return REPSLearner(config, obs_shape, d_theta, task.name, initial, bounds)
