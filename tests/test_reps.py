@@ -273,6 +273,8 @@ def test_policy_kl_is_the_closed_form_gaussian_kl_averaged_over_contexts():
     closed = np.log(0.3 / 0.2) + (0.04 + gaps**2) / (2 * 0.09) - 0.5  # KL of 1-D Gaussians
     assert policy_kl(old, new, contexts) == pytest.approx(closed.mean())
     assert policy_kl(old, old, contexts) == pytest.approx(0.0, abs=1e-12)
+    singular = LinearGaussian(new.a, new.A, np.zeros((1, 1)))
+    assert policy_kl(old, singular, contexts) == float("inf")
 
 
 def test_the_trust_region_keeps_the_fit_within_its_kl_of_the_current_policy():

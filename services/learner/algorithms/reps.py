@@ -320,8 +320,12 @@ def weighted_ml(
 
 
 def policy_kl(old: LinearGaussian, new: LinearGaussian, contexts: np.ndarray) -> float:
-    """mean over the contexts of KL(old(.|s) || new(.|s)) between the two linear Gaussians."""
-    chol = np.linalg.cholesky(new.Sigma)
+    """mean over the contexts of KL(old(.|s) || new(.|s)) between the two linear Gaussians;
+    inf where new's Sigma is not numerically positive definite (no Cholesky factor)."""
+    try:
+        chol = np.linalg.cholesky(new.Sigma)
+    except np.linalg.LinAlgError:
+        return float("inf")
     d = (old.a - new.a) + contexts @ (old.A - new.A).T  # [n, d_theta]
     mahalanobis = np.sum(scipy.linalg.solve_triangular(chol, d.T, lower=True) ** 2) / len(d)
     trace = np.trace(scipy.linalg.cho_solve((chol, True), old.Sigma))
