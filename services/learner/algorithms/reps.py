@@ -349,7 +349,7 @@ def trust_region_ml(
     if policy_kl(current, plain, contexts) <= bound:
         return plain, 0.0
     low, high = -6.0, 8.0  # log10 of the pull
-    if policy_kl(current, fit(10.0**high), contexts) > bound:  # min_variance alone exceeds it
+    if policy_kl(current, fit(10.0**high), contexts) > bound:  # below what rounding reaches
         return fit(10.0**high), 10.0**high
     for _ in range(TRUST_REGION_BISECTIONS):
         middle = 0.5 * (low + high)
