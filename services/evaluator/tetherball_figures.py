@@ -281,17 +281,16 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
     rows = []
     for k, r in enumerate(run["rows"]):
         if r["greedy_hit_rate"] != r["greedy_hit_rate"]:
-            continue  # not an evaluation
-        until = next((j for j in range(k + 1, len(run["rows"]))
-                      if run["rows"][j]["greedy_hit_rate"] == run["rows"][j]["greedy_hit_rate"]),
-                     len(run["rows"]))  # fmt: skip
+            continue  # not an evaluation: reps_run evaluates every eval_every iterations
         row = {
             "iteration": r["iteration"],
             "episodes": r["episodes"],
             "learned_hit_rate": r["greedy_hit_rate"],
             "analytical_hit_rate": analytical,
             # the exploring strokes' hit rate from this evaluation to the next
-            "exploring_hit_rate": float(np.mean([q["hit_rate"] for q in run["rows"][k:until]])),
+            "exploring_hit_rate": float(
+                np.mean([q["hit_rate"] for q in run["rows"][k : k + args.eval_every]])
+            ),
         }
         if args.own_match_turns:
             row.update(learned_own_match_hit_rate=r["own_match_hit_rate"],

@@ -349,15 +349,17 @@ def trust_region_ml(
     if policy_kl(current, plain, contexts) <= bound:
         return plain, 0.0
     low, high = -6.0, 8.0  # log10 of the pull
-    if policy_kl(current, fit(10.0**high), contexts) > bound:  # below what rounding reaches
-        return fit(10.0**high), 10.0**high
+    inside = fit(10.0**high)  # the fit at ``high``, which always meets the bound from here on
+    if policy_kl(current, inside, contexts) > bound:  # below what rounding reaches
+        return inside, 10.0**high
     for _ in range(TRUST_REGION_BISECTIONS):
         middle = 0.5 * (low + high)
-        if policy_kl(current, fit(10.0**middle), contexts) > bound:
+        candidate = fit(10.0**middle)
+        if policy_kl(current, candidate, contexts) > bound:
             low = middle
         else:
-            high = middle
-    return fit(10.0**high), 10.0**high
+            high, inside = middle, candidate
+    return inside, 10.0**high
 
 
 def from_demonstrations(
