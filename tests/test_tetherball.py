@@ -132,6 +132,21 @@ def test_winding_follows_the_nonholonomic_constraints():
     assert state.qd[2] < 0 and state.qd[3] < 0  # winding on: shorter rope, lower pivot
 
 
+def test_a_prediction_that_leaves_the_models_domain_stops_there():
+    # A state the analytical player planned from (a ball estimated just above a pivot
+    # estimated at the floor, spinning at 270 rad/s): a Runge-Kutta stage sends phi to
+    # infinity, where math.sin raises. The prediction ends before it instead.
+    state = model.ModelState(np.array([2.9116250268628203, 0.16031694364659316,
+                                       0.4251609854719105, 0.0]),
+                             np.array([3.2109330267988914, -268.64187654004354, 0.0, 0.0]),
+                             0.0)  # fmt: skip
+    with np.errstate(all="ignore"):
+        positions, velocities = model.predict(state, WORLD.pole_radius, 1.6, 1.0 / 60.0,
+                                              winding_angle=-1.4104793831483033)  # fmt: skip
+    assert len(positions) < round(1.6 * 60)
+    assert np.all(np.isfinite(positions)) and np.all(np.isfinite(velocities))
+
+
 def test_the_model_predicts_the_pybullet_ball(sim):
     orbit(sim)
     for _ in range(240):

@@ -128,10 +128,15 @@ def predict(state: ModelState, r: float, duration: float, dt: float = 1.0 / 240.
     previous = cartesian(y[:4])
     sigma = state.sigma if winding_angle is None else winding_sense(winding_angle)
     for i in range(n):
-        k1 = _derivative(y, sigma, r)
-        k2 = _derivative(y + 0.5 * dt * k1, sigma, r)
-        k3 = _derivative(y + 0.5 * dt * k2, sigma, r)
-        k4 = _derivative(y + dt * k3, sigma, r)
+        try:
+            k1 = _derivative(y, sigma, r)
+            k2 = _derivative(y + 0.5 * dt * k1, sigma, r)
+            k3 = _derivative(y + 0.5 * dt * k2, sigma, r)
+            k4 = _derivative(y + dt * k3, sigma, r)
+        except (ValueError, np.linalg.LinAlgError):
+            # A stage left the domain within the step (math.sin of an infinite angle raises,
+            # a singular constraint system does not solve): the model cannot go on from here.
+            return positions[:i], velocities[:i]
         phi_before = y[1]
         y = y + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
         if winding_angle is not None:
