@@ -249,6 +249,7 @@ def test_matches_are_scored_by_the_opponents_misses():
         MatchRules,
         play_match,
         play_matches,
+        scores_for_opponent,
     )
     from shared.tasks.tetherball.params import TetherballParams
     from shared.tasks.tetherball.players import DMPStroke
@@ -261,15 +262,27 @@ def test_matches_are_scored_by_the_opponents_misses():
         )  # never swings
         rules = MatchRules(max_turns=6)
         result = play_match(court, (resting, AnalyticalSide()), np.random.default_rng(1), rules)
-        # Every turn that is not a hit scores for the other player.
-        assert result.score[1] == result.turns[0] - result.hits[0]
-        assert result.score[0] == result.turns[1] - result.hits[1]
+        # Every turn that is not a hit scores for the other player, but a ball that comes round
+        # along the player's own way and goes past it untouched, which winds on its way.
+        for player in (0, 1):
+            own = [(outcome, along) for who, outcome, _, along, _ in result.turn_log
+                   if who == player]  # fmt: skip
+            assert len(own) == result.turns[player]
+            assert sum(outcome == "hit" for outcome, _ in own) == result.hits[player]
+            scored = sum(scores_for_opponent(outcome, along) for outcome, along in own)
+            assert result.score[1 - player] == scored
+        assert scores_for_opponent("miss", False) and scores_for_opponent("wrong_direction", True)
+        assert not scores_for_opponent("miss", True) and not scores_for_opponent("hit", False)
         assert sum(result.turns) == rules.max_turns or result.ended_by != "max_turns"
         rows = play_matches(court, (resting, AnalyticalSide()), 4, 5, rules)
         assert [r["policy"] for r in rows] == ["resting", "analytical"]
         # A resting paddle is only struck by a ball that flies into it.
         assert rows[0]["hit_rate"] < rows[1]["hit_rate"]
-        assert rows[0]["score"] == rows[1]["turns"] - rows[1]["hits"]
+        # The resting player's misses send the ball round to the analytical player along its
+        # way: those it lets pass score for nobody.
+        assert rows[1]["along_passed_untouched"] > 0
+        assert rows[0]["score"] == (rows[1]["turns"] - rows[1]["hits"]
+                                    - rows[1]["along_passed_untouched"])  # fmt: skip
         assert rows[0]["matches_won"] + rows[1]["matches_won"] <= 4
         assert rows[0]["matches_won"] + rows[1]["matches_won"] + rows[0]["matches_drawn"] == 4
         assert rows[0]["ended_by"] == rows[1]["ended_by"]

@@ -384,7 +384,10 @@ def table1(args: argparse.Namespace) -> list[dict]:
                               for r in rows)
                   + f"), at the turn limit {ended['max_turns']}. The ball left the hits at "
                   + ", ".join(f"{r['hit_speed_median']:.2f} m/s ({r['policy']})" for r in rows)
-                  + " (median)."]  # fmt: skip
+                  + " (median). Balls coming along a player's way that went past it untouched "
+                  "(scoring for nobody): "
+                  + ", ".join(f"{r['along_passed_untouched']} ({r['policy']})" for r in rows)
+                  + "."]  # fmt: skip
     (out / f"{args.tag}_table1.md").write_text("\n".join(lines) + "\n")
     (out / f"{args.tag}_table1.json").write_text(json.dumps(
         {"matches": args.matches, "seed": args.seed, "policy": args.policy, "rules": rules,

@@ -5,7 +5,10 @@ players then take turns: every turn, hit or not, hands the ball to the other pla
 winds it in the hitter's direction. A miss (or a hit the wrong way) lets it wind once more in
 the direction the opponent sent it, which scores a point for the opponent: the paper's score is
 "how often the ball winds around the pole for each player, i.e., the number of misses of the
-opponent". The match ends when neither player can hit the ball any more: the rope is wound so
+opponent". After a point the ball comes round to the player who scored it, along that player's
+own way: if it passes that player untouched it goes on winding the player's own way, as a hit
+would send it, and scores for nobody; touched and turned back, it scores for the opponent. The
+match ends when neither player can hit the ball any more: the rope is wound so
 short that the ball's orbit is out of reach, the ball has all but stopped, or after
 ``max_turns``. The winner has the higher score; a tie goes to the player in whose direction the
 rope is wound, as in tetherball; otherwise it is a draw.
@@ -55,12 +58,13 @@ class MatchResult:
     winner: int | None  # None: a draw
     windings: float
     ended_by: str  # "wound_up", "stopped" or "max_turns"
-    turn_log: tuple[tuple[int, bool, float, bool, float], ...] = ()
-    """Per turn: the player, whether it hit, the ball's speed when it read its context,
-    whether the ball was then going round the pole the player's own hitting way (it comes
-    round after the other player missed, or the referee threw it that way, as it does 30% of
-    the time) rather than against it (the other player's return, most throws), and the
-    ball's speed when the turn was judged (for a hit: as it left the paddle)."""
+    turn_log: tuple[tuple[int, str, float, bool, float], ...] = ()
+    """Per turn: the player, the turn's outcome (``hit``, ``wrong_direction`` or ``miss``), the
+    ball's speed when it read its context, whether the ball was then going round the pole the
+    player's own hitting way (it comes round after the other player missed, or the referee
+    threw it that way, as it does 30% of the time) rather than against it (the other player's
+    return, most throws), and the ball's speed when the turn was judged (for a hit: as it left
+    the paddle)."""
 
 
 SPEED_BANDS = (0.0, 2.0, 3.0, math.inf)
@@ -125,6 +129,14 @@ class LearnedSide(Side):
         return self.dmp_stroke.player(court.world, theta)
 
 
+def scores_for_opponent(outcome: str, along: bool) -> bool:
+    """Whether a turn that did not hit scores for the other player: not where the ball came
+    round along the player's own way (after the other player's miss) and went past untouched,
+    winding on the player's way. (Before 2026-12-22 every such turn scored for the other
+    player, so a miss of one player was mostly paid back by the other's next turn.)"""
+    return outcome != "hit" and not (along and outcome == "miss")
+
+
 def match_over(court: Court, rules: MatchRules) -> str | None:
     """Why a match on ``court`` cannot go on (``wound_up`` or ``stopped``), or None."""
     if free_length(court.world, court.sim.rope) < rules.min_free_length:
@@ -141,7 +153,7 @@ def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
     active = int(rng.integers(2))
     court.throw(rng, toward=active, windings=0.0)
     hits, turns, score = [0, 0], [0, 0], [0, 0]
-    log: list[tuple[int, bool, float, bool, float]] = []
+    log: list[tuple[int, str, float, bool, float]] = []
     ended_by = "max_turns"
     for _ in range(rules.max_turns):
         over = match_over(court, rules)
@@ -156,10 +168,10 @@ def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
         result = court.play_turn(active, sides[active].stroke(court, active, context))
         turns[active] += 1
         leaving = float(np.linalg.norm(court.sim.ball_state()[1]))
-        log.append((active, result.outcome == "hit", speed, along, leaving))
+        log.append((active, result.outcome, speed, along, leaving))
         if result.outcome == "hit":
             hits[active] += 1
-        else:
+        elif scores_for_opponent(result.outcome, along):
             score[1 - active] += 1
         active = 1 - active
     windings = court.sim.rope.windings
@@ -189,7 +201,9 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
     matches' endings, the same in both (``matches_drawn``, ``ended_by``: how many ended
     ``wound_up``, ``stopped`` or at ``max_turns``), and ``stopped_after_own_hit``: in how many
     the side's own hit left the ball too slow to go on (the match's last turn was its hit);
-    ``hit_speed_median``: the median speed of the ball as it left the side's hits (m/s)."""
+    ``hit_speed_median``: the median speed of the ball as it left the side's hits (m/s);
+    ``along_passed_untouched``: how many balls coming along its way went past it untouched,
+    scoring for nobody (:func:`scores_for_opponent`)."""
     rows = []
     ended_by = {why: 0 for why in ("wound_up", "stopped", "max_turns")}
     for result, _ in results:
@@ -198,7 +212,7 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
     bands = [(lo, hi, _band_label(lo, hi))
              for lo, hi in zip(SPEED_BANDS[:-1], SPEED_BANDS[1:], strict=True)]  # fmt: skip
     for index, side in enumerate(sides):
-        hits = turns = won = score = stopped_after_own_hit = 0
+        hits = turns = won = score = stopped_after_own_hit = passed = 0
         hit_speeds: list[float] = []
         by_speed = {label: [0, 0] for _, _, label in bands}
         by_incoming = {"against the hitting way": [0, 0], "along it": [0, 0]}
@@ -210,10 +224,12 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
             won += result.winner == player
             last = result.turn_log[-1] if result.turn_log else None
             stopped_after_own_hit += (result.ended_by == "stopped" and last is not None
-                                      and last[0] == player and last[1])  # fmt: skip
-            for who, hit, speed, along, leaving in result.turn_log:
+                                      and last[0] == player and last[1] == "hit")  # fmt: skip
+            for who, outcome, speed, along, leaving in result.turn_log:
                 if who != player:
                     continue
+                hit = outcome == "hit"
+                passed += along and not hit and not scores_for_opponent(outcome, along)
                 if hit:
                     hit_speeds.append(leaving)
                 band = next(label for lo, hi, label in bands if lo <= speed < hi)
@@ -229,6 +245,7 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
                      "by_incoming": by_incoming, "matches_drawn": drawn,
                      "ended_by": dict(ended_by),
                      "stopped_after_own_hit": stopped_after_own_hit,
+                     "along_passed_untouched": passed,
                      "hit_speed_median": (float(np.median(hit_speeds)) if hit_speeds
                                           else math.nan)})  # fmt: skip
     return rows
