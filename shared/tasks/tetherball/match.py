@@ -7,11 +7,12 @@ the direction the opponent sent it, which scores a point for the opponent: the p
 "how often the ball winds around the pole for each player, i.e., the number of misses of the
 opponent". After a point the ball comes round to the player who scored it, along that player's
 own way: if it passes that player untouched it goes on winding the player's own way, as a hit
-would send it, and scores for nobody; touched and turned back, it scores for the opponent. The
-match ends when neither player can hit the ball any more: the rope is wound so
-short that the ball's orbit is out of reach, the ball has all but stopped, or after
-``max_turns``. The winner has the higher score; a tie goes to the player in whose direction the
-rope is wound, as in tetherball; otherwise it is a draw.
+would send it, and scores for nobody; touched and turned back, it scores for the opponent.
+
+The match ends when neither player can hit the ball any more: the rope is wound so short that
+the ball's orbit is out of reach, the ball has all but stopped, or after ``max_turns``. The
+winner has the higher score; a tie goes to the player in whose direction the rope is wound, as
+in tetherball; otherwise it is a draw.
 
 A player is a :class:`Side`: how it makes a stroke for a turn from that turn's context. The
 learned player was trained as player 0 (at x < 0, winding clockwise); on player 1's side it
