@@ -230,7 +230,7 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
                 if who != player:
                     continue
                 hit = outcome == "hit"
-                passed += along and not hit and not scores_for_opponent(outcome, along)
+                passed += not hit and not scores_for_opponent(outcome, along)
                 if hit:
                     hit_speeds.append(leaving)
                 band = next(label for lo, hi, label in bands if lo <= speed < hi)
