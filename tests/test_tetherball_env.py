@@ -627,3 +627,50 @@ def test_fig7_can_start_reps_from_a_saved_start_policy(tmp_path):
     np.testing.assert_array_equal(again.params["a"], first.params["a"])
     np.testing.assert_array_equal(again.params["A"], first.params["A"])
     np.testing.assert_allclose(again.params["Sigma"], 0.25 * np.asarray(first.params["Sigma"]))
+
+
+def test_fig7_keeps_each_evaluated_policy_and_select_chooses_by_held_out_matches(tmp_path):
+    from services.evaluator.tetherball_figures import best_candidate
+    from services.evaluator.tetherball_figures import main as figures
+    from shared.policies.loading import decode_policy_file
+
+    experiment = tmp_path / "tiny.toml"
+    experiment.write_text(
+        'name = "tiny"\ntask = "tetherball"\n[algorithm]\nname = "reps"\n'
+        "[algorithm.config]\nrollouts_per_iteration = 2\ndemonstrations = 2\n"
+        'value_features = "linear"\n[budget]\nenv_steps = 4\n'
+    )
+    figures(["fig7", "--experiment", str(experiment), "--episodes", "4", "--eval-every", "1",
+             "--eval-episodes", "1", "--keep-evaluated", "--tag", "tiny",
+             "--out", str(tmp_path)])  # fmt: skip
+    # iterations 0 (the start, already start_policy) and 1 were evaluated
+    assert sorted(p.name for p in tmp_path.glob("tiny_policy_iter*")) == [
+        "tiny_policy_iter001.msgpack"
+    ]
+    kept = decode_policy_file((tmp_path / "tiny_policy_iter001.msgpack").read_bytes())
+    assert kept.meta["updates"] == 1
+    final = decode_policy_file((tmp_path / "tiny_policy.msgpack").read_bytes())
+    assert final.meta["updates"] == 2
+    assert not np.array_equal(kept.params["a"], final.params["a"])
+
+    candidates = [str(tmp_path / "tiny_start_policy.msgpack"),
+                  str(tmp_path / "tiny_policy_iter001.msgpack")]  # fmt: skip
+    summary = figures(["select", "--experiment", str(experiment), "--policies", *candidates,
+                       "--matches", "2", "--max-turns", "2", "--workers", "1", "--tag", "tiny",
+                       "--out", str(tmp_path)])  # fmt: skip
+    assert summary == 0
+    chosen = json.loads((tmp_path / "tiny_select.json").read_text())
+    assert [c["policy"] for c in chosen["candidates"]] == candidates
+    assert all(c["won"] + c["lost"] + c["drawn"] == 2 for c in chosen["candidates"])
+    assert chosen["chosen"] == candidates[best_candidate(chosen["candidates"])]
+    assert chosen["seed"] == 5000 and chosen["rules"] == {"max_turns": 2}
+
+    def candidate(won, lost, hit, analytical):
+        return {"won": won, "lost": lost, "hit_rate": hit, "analytical_hit_rate": analytical}
+
+    # net wins first, then the hit-rate lead, then the later candidate
+    assert best_candidate([candidate(5, 1, 0.7, 0.9), candidate(6, 3, 0.9, 0.8)]) == 0
+    assert best_candidate([candidate(5, 1, 0.8, 0.9), candidate(6, 2, 0.9, 0.8)]) == 1
+    assert best_candidate([candidate(5, 1, 0.9, 0.9), candidate(4, 0, 0.9, 0.9)]) == 1
+    with pytest.raises(ValueError, match="no candidate"):
+        best_candidate([])

@@ -20,6 +20,10 @@
     Table I: full matches of the learned player against the analytical one
     (``zenrl match --task tetherball`` under the hood; ``--max-turns`` overrides the rules'
     turn limit of 40); ``<tag>_table1.json`` / ``.md``.
+``zenrl figures tetherball select --policies PATH... [--matches 25] [--seed 5000]``
+    model selection: each policy (``fig7 --keep-evaluated`` writes one per evaluation) plays
+    its own matches, apart from Table I's, and the one with the most wins net of losses is
+    chosen; ``<tag>_select.json`` / ``.md``.
 ``zenrl figures tetherball rally --policy PATH [--frames 16] [--stride 3]``
     a sequence of frames (side and top views) of one match's first turns; ``<tag>_rally.png``.
 ``zenrl figures tetherball openloop [--turns 60] [--demos 20] [--commit-s 0.5,0.75]``
@@ -125,7 +129,8 @@ def reps_run(
     played on an env of ``eval_task_args`` where they differ from ``task_args`` (a rally's
     turns depend on the turns before them, so they cannot be fixed); with
     ``own_match_turns``, also the greedy hit rate in that many turns of its own matches
-    (:func:`own_match_hit_rate`, on ``eval_task_args`` with ``opening="rally"``)."""
+    (:func:`own_match_hit_rate`, on ``eval_task_args`` with ``opening="rally"``). Besides
+    the final policy it returns each evaluated one (``evaluated``: iteration, params, meta)."""
     from shared.tasks.tetherball.env import TetherballEnv
 
     task = get_task(TASK)
@@ -144,10 +149,13 @@ def reps_run(
         rows: list[dict[str, float]] = []
         played = iteration = 0
         start_params = learner.get_variables()[0]
+        evaluated: list[tuple[int, dict[str, np.ndarray], dict]] = []
         while played < episodes:
             policy = policy_from_weights(*learner.get_variables())
             greedy = own = opponent = float("nan")
             if eval_every and iteration % eval_every == 0:
+                params, meta = learner.get_variables()
+                evaluated.append((iteration, params, meta))
                 greedy = greedy_hit_rate(eval_env, policy, eval_seeds)
                 if own_env is not None:
                     own, opponent = own_match_hit_rate(own_env, policy, own_match_turns)
@@ -169,7 +177,13 @@ def reps_run(
                          "opponent_own_match_hit_rate": opponent})  # fmt: skip
             iteration += 1
         params, meta = learner.get_variables()
-        return {"rows": rows, "params": params, "start_params": start_params, "meta": meta}
+        return {
+            "rows": rows,
+            "params": params,
+            "start_params": start_params,
+            "meta": meta,
+            "evaluated": evaluated,
+        }
     finally:
         env.close()
         if eval_env is not env:
@@ -303,8 +317,11 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
     meta = dict(run["meta"], experiment=Path(args.experiment).name, seed=args.seed,
                 episodes=args.episodes)  # fmt: skip
     start = dict(meta, updates=0, episodes=0)
-    for name, params, its_meta in (("policy", run["params"], meta),
-                                   ("start_policy", run["start_params"], start)):  # fmt: skip
+    saved = [("policy", run["params"], meta), ("start_policy", run["start_params"], start)]
+    if args.keep_evaluated:  # the start is iteration 0's, already saved as start_policy
+        saved += [(f"policy_iter{i:03d}", params, dict(meta, **its_meta))
+                  for i, params, its_meta in run["evaluated"] if i > 0]  # fmt: skip
+    for name, params, its_meta in saved:
         weights = Weights(job_id=f"figures-{args.tag}", learner_id="figures", seq=0,
                           version=int(its_meta.get("updates", 0)), params=params,
                           meta=its_meta)  # fmt: skip
@@ -358,9 +375,7 @@ def table1(args: argparse.Namespace) -> list[dict]:
     contenders = {"analytical": resolve_policy(task, "analytical"),
                   "learned": resolve_policy(task, learned)}  # fmt: skip
     experiment = load_experiment(args.experiment)
-    if args.max_turns is not None and args.max_turns < 1:
-        raise SystemExit(f"zenrl: --max-turns must be at least 1, got {args.max_turns}")
-    rules = {} if args.max_turns is None else {"max_turns": args.max_turns}
+    rules = _rules(args)
     rows = task.two_player_matches(contenders, args.matches, args.seed, experiment.task_args,
                                    rules)  # fmt: skip
     out = Path(args.out)
@@ -395,6 +410,69 @@ def table1(args: argparse.Namespace) -> list[dict]:
         indent=2))  # fmt: skip
     print("\n".join(lines))
     return rows
+
+
+def _validation_matches(job: tuple[str, int, int, dict, dict]) -> list[dict]:
+    from services.evaluator.contenders import resolve_policy
+
+    path, matches, seed, task_args, rules = job
+    task = get_task(TASK)
+    assert task.two_player_matches is not None
+    contenders = {"analytical": resolve_policy(task, "analytical"),
+                  "learned": resolve_policy(task, f"checkpoint:{path}")}  # fmt: skip
+    return task.two_player_matches(contenders, matches, seed, task_args, rules)
+
+
+def best_candidate(candidates: Sequence[Mapping[str, Any]]) -> int:
+    """The candidate that wins the most matches net of those it loses; ties go to the larger
+    hit-rate lead over the analytical player, then to the later candidate (more updates)."""
+    if not candidates:
+        raise ValueError("select: no candidate policies")
+    return max(range(len(candidates)), key=lambda k: (
+        candidates[k]["won"] - candidates[k]["lost"],
+        candidates[k]["hit_rate"] - candidates[k]["analytical_hit_rate"], k))  # fmt: skip
+
+
+def select(args: argparse.Namespace) -> dict[str, Any]:
+    """Model selection on matches of their own: each of ``--policies`` plays ``--matches``
+    matches from ``--seed`` (by default 5000, apart from Table I's 0-24 and the 50 more from
+    1000) and :func:`best_candidate` is chosen. Table I then plays the chosen one on matches it
+    was not chosen on."""
+    experiment = load_experiment(args.experiment)
+    rules = _rules(args)
+    jobs = [(path, args.matches, args.seed, dict(experiment.task_args), rules)
+            for path in args.policies]  # fmt: skip
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        tables = list(pool.map(_validation_matches, jobs))
+    candidates = []
+    for path, table in zip(args.policies, tables, strict=True):
+        rows = {r["policy"]: r for r in table}
+        learned, analytical = rows["learned"], rows["analytical"]
+        candidates.append({
+            "policy": path, "won": learned["matches_won"], "lost": analytical["matches_won"],
+            "drawn": learned["matches_drawn"], "hit_rate": learned["hit_rate"],
+            "analytical_hit_rate": analytical["hit_rate"]})  # fmt: skip
+    best = best_candidate(candidates)
+    lines = ["| policy | hit rate, learned / analytical | won / lost / drawn |", "|---|---|---|"]
+    for k, c in enumerate(candidates):
+        name = f"**{Path(c['policy']).name}**" if k == best else Path(c["policy"]).name
+        lines.append(f"| {name} | {c['hit_rate']:.0%} / {c['analytical_hit_rate']:.0%} "
+                     f"| {c['won']} / {c['lost']} / {c['drawn']} |")  # fmt: skip
+    summary = {"matches": args.matches, "seed": args.seed, "experiment": args.experiment,
+               "rules": rules, "candidates": candidates,
+               "chosen": candidates[best]["policy"]}  # fmt: skip
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{args.tag}_select.md").write_text("\n".join(lines) + "\n")
+    (out / f"{args.tag}_select.json").write_text(json.dumps(summary, indent=2))
+    print("\n".join(lines) + f"\nchosen: {summary['chosen']}")
+    return summary
+
+
+def _rules(args: argparse.Namespace) -> dict[str, int]:
+    if args.max_turns is not None and args.max_turns < 1:
+        raise SystemExit(f"zenrl: --max-turns must be at least 1, got {args.max_turns}")
+    return {} if args.max_turns is None else {"max_turns": args.max_turns}
 
 
 def rally(args: argparse.Namespace) -> dict[str, Any]:
@@ -474,7 +552,7 @@ def rally(args: argparse.Namespace) -> dict[str, Any]:
 def main(argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(prog="zenrl figures tetherball")
     sub = parser.add_subparsers(dest="figure", required=True)
-    for name in (*SWEEPS, "fig7", "table1", "rally", "openloop"):
+    for name in (*SWEEPS, "fig7", "table1", "select", "rally", "openloop"):
         p = sub.add_parser(name)
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--experiment", default=EXPERIMENT)
@@ -495,6 +573,17 @@ def main(argv: Sequence[str]) -> int:
             p.add_argument("--start-policy", default=None,
                            help="start REPS from this policy file (a <tag>_start_policy.msgpack, "
                                 "say) instead of the experiment's demonstrations")  # fmt: skip
+            p.add_argument(
+                "--keep-evaluated",
+                action="store_true",
+                help="also write each evaluated policy, <tag>_policy_iterNNN.msgpack",
+            )
+        elif name == "select":
+            p.set_defaults(seed=5000)
+            p.add_argument("--policies", nargs="+", required=True)
+            p.add_argument("--matches", type=int, default=25)
+            p.add_argument("--max-turns", type=int, default=None)
+            p.add_argument("--workers", type=int, default=2)
         elif name == "table1":
             p.add_argument("--policy", required=True)
             p.add_argument("--matches", type=int, default=25)
@@ -520,6 +609,8 @@ def main(argv: Sequence[str]) -> int:
         fig7(args)
     elif args.figure == "table1":
         table1(args)
+    elif args.figure == "select":
+        select(args)
     elif args.figure == "openloop":
         from services.evaluator.tetherball_openloop import openloop
 
