@@ -664,6 +664,15 @@ def test_fig7_keeps_each_evaluated_policy_and_select_chooses_by_held_out_matches
     assert all(c["won"] + c["lost"] + c["drawn"] == 2 for c in chosen["candidates"])
     assert chosen["chosen"] == candidates[best_candidate(chosen["candidates"])]
     assert chosen["seed"] == 5000 and chosen["rules"] == {"max_turns": 2}
+    table = ["table1", "--experiment", str(experiment), "--policy", chosen["chosen"],
+             "--matches", "1", "--tag", "tiny", "--out", str(tmp_path)]  # fmt: skip
+    figures([*table, "--max-turns", "2"])
+    rows = json.loads((tmp_path / "tiny_table1.json").read_text())["rows"]
+    assert [r["policy"] for r in rows] == ["analytical", "learned"]
+    assert sum(r["turns"] for r in rows) <= 2
+    assert "matches drawn" in (tmp_path / "tiny_table1.md").read_text()
+    with pytest.raises(SystemExit, match="at least 1"):
+        figures([*table, "--max-turns", "0"])
 
     def candidate(won, lost, hit, analytical):
         return {"won": won, "lost": lost, "hit_rate": hit, "analytical_hit_rate": analytical}

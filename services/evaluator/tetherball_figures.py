@@ -367,17 +367,10 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def table1(args: argparse.Namespace) -> list[dict]:
-    from services.evaluator.contenders import resolve_policy
-
-    task = get_task(TASK)
-    assert task.two_player_matches is not None
-    learned = f"checkpoint:{args.policy.removeprefix('checkpoint:')}"
-    contenders = {"analytical": resolve_policy(task, "analytical"),
-                  "learned": resolve_policy(task, learned)}  # fmt: skip
     experiment = load_experiment(args.experiment)
     rules = _rules(args)
-    rows = task.two_player_matches(contenders, args.matches, args.seed, experiment.task_args,
-                                   rules)  # fmt: skip
+    rows = _against_analytical((args.policy, args.matches, args.seed,
+                                dict(experiment.task_args), rules))  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     lines = ["| player | hit rate | matches won | total score |", "|---|---:|---:|---:|"]
@@ -412,14 +405,17 @@ def table1(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
-def _validation_matches(job: tuple[str, int, int, dict, dict]) -> list[dict]:
+def _against_analytical(job: tuple[str, int, int, dict, dict]) -> list[dict]:
+    """The rows of ``matches`` matches from ``seed`` between the policy file and the
+    analytical player (``job``: path, matches, seed, task_args, rules)."""
     from services.evaluator.contenders import resolve_policy
 
     path, matches, seed, task_args, rules = job
     task = get_task(TASK)
     assert task.two_player_matches is not None
+    learned = f"checkpoint:{path.removeprefix('checkpoint:')}"
     contenders = {"analytical": resolve_policy(task, "analytical"),
-                  "learned": resolve_policy(task, f"checkpoint:{path}")}  # fmt: skip
+                  "learned": resolve_policy(task, learned)}  # fmt: skip
     return task.two_player_matches(contenders, matches, seed, task_args, rules)
 
 
@@ -443,7 +439,7 @@ def select(args: argparse.Namespace) -> dict[str, Any]:
     jobs = [(path, args.matches, args.seed, dict(experiment.task_args), rules)
             for path in args.policies]  # fmt: skip
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        tables = list(pool.map(_validation_matches, jobs))
+        tables = list(pool.map(_against_analytical, jobs))
     candidates = []
     for path, table in zip(args.policies, tables, strict=True):
         rows = {r["policy"]: r for r in table}
