@@ -673,6 +673,10 @@ def test_fig7_keeps_each_evaluated_policy_and_select_chooses_by_held_out_matches
     assert "matches drawn" in (tmp_path / "tiny_table1.md").read_text()
     with pytest.raises(SystemExit, match="at least 1"):
         figures([*table, "--max-turns", "0"])
+    absent = str(tmp_path / "absent.msgpack")
+    with pytest.raises(SystemExit, match="no policy file at .*absent.msgpack"):
+        figures(["select", "--experiment", str(experiment), "--policies", candidates[0], absent,
+                 "--out", str(tmp_path)])  # fmt: skip
 
     def candidate(won, lost, hit, analytical):
         return {"won": won, "lost": lost, "hit_rate": hit, "analytical_hit_rate": analytical}

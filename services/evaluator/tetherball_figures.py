@@ -151,10 +151,10 @@ def reps_run(
         start_params = learner.get_variables()[0]
         evaluated: list[tuple[int, dict[str, np.ndarray], dict]] = []
         while played < episodes:
-            policy = policy_from_weights(*learner.get_variables())
+            params, meta = learner.get_variables()
+            policy = policy_from_weights(params, meta)
             greedy = own = opponent = float("nan")
             if eval_every and iteration % eval_every == 0:
-                params, meta = learner.get_variables()
                 evaluated.append((iteration, params, meta))
                 greedy = greedy_hit_rate(eval_env, policy, eval_seeds)
                 if own_env is not None:
@@ -369,6 +369,7 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
 def table1(args: argparse.Namespace) -> list[dict]:
     experiment = load_experiment(args.experiment)
     rules = _rules(args)
+    _require_files([args.policy])
     rows = _against_analytical((args.policy, args.matches, args.seed,
                                 dict(experiment.task_args), rules))  # fmt: skip
     out = Path(args.out)
@@ -436,6 +437,7 @@ def select(args: argparse.Namespace) -> dict[str, Any]:
     was not chosen on."""
     experiment = load_experiment(args.experiment)
     rules = _rules(args)
+    _require_files(args.policies)
     jobs = [(path, args.matches, args.seed, dict(experiment.task_args), rules)
             for path in args.policies]  # fmt: skip
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
@@ -463,6 +465,13 @@ def select(args: argparse.Namespace) -> dict[str, Any]:
     (out / f"{args.tag}_select.json").write_text(json.dumps(summary, indent=2))
     print("\n".join(lines) + f"\nchosen: {summary['chosen']}")
     return summary
+
+
+def _require_files(policies: Sequence[str]) -> None:
+    """Fail before any match is played, naming every policy file that is not there."""
+    missing = [p for p in policies if not Path(p.removeprefix("checkpoint:")).is_file()]
+    if missing:
+        raise SystemExit(f"zenrl: no policy file at {', '.join(missing)}")
 
 
 def _rules(args: argparse.Namespace) -> dict[str, int]:
