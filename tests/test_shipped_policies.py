@@ -20,10 +20,12 @@ SHIPPED = sorted(POLICIES.glob("*/*.msgpack"))
 
 
 def evaluation_task_args(path: Path) -> dict:
-    """The env arguments its experiment evaluates with, for a file a ``zenrl train`` job wrote
-    (the job id is the experiment's name and a suffix); none for any other file."""
-    job_id = decode_policy_file(path.read_bytes()).job_id
-    experiment = ROOT / "experiments" / f"{job_id.rsplit('-', 1)[0]}.toml"
+    """The env arguments its experiment evaluates with: the experiment a ``figures`` run named
+    in the file's meta, or for a file a ``zenrl train`` job wrote the job id's (the experiment's
+    name and a suffix); none for any other file."""
+    policy = decode_policy_file(path.read_bytes())
+    named = policy.meta.get("experiment")
+    experiment = ROOT / "experiments" / (named or f"{policy.job_id.rsplit('-', 1)[0]}.toml")
     return dict(load_experiment(experiment).evaluation_task_args) if experiment.exists() else {}
 
 
