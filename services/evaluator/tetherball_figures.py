@@ -414,9 +414,8 @@ def _against_analytical(job: tuple[str, int, int, dict, dict]) -> list[dict]:
     path, matches, seed, task_args, rules = job
     task = get_task(TASK)
     assert task.two_player_matches is not None
-    learned = f"checkpoint:{path.removeprefix('checkpoint:')}"
     contenders = {"analytical": resolve_policy(task, "analytical"),
-                  "learned": resolve_policy(task, learned)}  # fmt: skip
+                  "learned": resolve_policy(task, _checkpoint(path))}  # fmt: skip
     return task.two_player_matches(contenders, matches, seed, task_args, rules)
 
 
@@ -467,9 +466,25 @@ def select(args: argparse.Namespace) -> dict[str, Any]:
     return summary
 
 
+def _checkpoint(path: str) -> str:
+    """A policy file's name for :func:`resolve_policy`, with or without its prefix."""
+    from services.evaluator.contenders import CHECKPOINT_PREFIX
+
+    return CHECKPOINT_PREFIX + path.removeprefix(CHECKPOINT_PREFIX)
+
+
 def _require_files(policies: Sequence[str]) -> None:
-    """Fail before any match is played, naming every policy file that is not there."""
-    missing = [p for p in policies if not Path(p.removeprefix("checkpoint:")).is_file()]
+    """Fail before any match is played, naming every policy that :func:`resolve_policy` cannot
+    read (a missing file, or one that is not a policy file) and why."""
+    from services.evaluator.contenders import PolicyNotFound, resolve_policy
+
+    task = get_task(TASK)
+    missing = []
+    for path in policies:
+        try:
+            resolve_policy(task, _checkpoint(path))
+        except PolicyNotFound as exc:
+            missing.append(f"{path} ({exc})")
     if missing:
         raise SystemExit(f"zenrl: no policy file at {', '.join(missing)}")
 
