@@ -23,6 +23,11 @@ from services.cli_offline import cmd_eval, cmd_figures, cmd_match, cmd_tune, par
 from services.common.jobs import new_instance_id, stop_on_signals
 from services.common.settings import Settings, load_settings
 
+PLAY_TASK_ARG_HELP = (
+    "KEY=VALUE env argument (TOML value), over those a checkpoint's policy "
+    "file records from its experiment"
+)
+
 
 def _configure_logging(settings: Settings) -> None:
     logging.basicConfig(
@@ -316,7 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="controller name or checkpoint:PATH")
     p.add_argument("--episodes", type=int, default=25)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--task-arg", action="append", default=[], help="KEY=VALUE env argument")
+    p.add_argument("--task-arg", action="append", default=[], help=PLAY_TASK_ARG_HELP)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
     p = sub.add_parser("match", help="play policies on the same seeded episodes")
@@ -325,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectories", metavar="PNG", help="emitter: also plot Figs. 8-9 paths")
     p.add_argument("--episodes", type=int, default=25)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--task-arg", action="append", default=[], help="KEY=VALUE env argument")
+    p.add_argument("--task-arg", action="append", default=[], help=PLAY_TASK_ARG_HELP)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_match)
     return parser

@@ -26,6 +26,23 @@ def parse_set(items: list[str]) -> dict[str, Any]:
         raise SystemExit(f"zenrl: {exc}") from None
 
 
+def _play_args(policies: list[str], task_args: list[str]) -> dict[str, Any]:
+    """The env arguments to play on: those the policy files record, under the ``--task-arg``
+    items; says on stderr which came from a file, so the user sees what was played."""
+    from services.evaluator.contenders import PolicyNotFound, play_task_args
+
+    given = parse_set(task_args)
+    try:
+        env_args = play_task_args(policies, given)
+    except (PolicyNotFound, ValueError) as exc:
+        raise SystemExit(f"zenrl: {exc.args[0]}") from None
+    recorded = {key: value for key, value in env_args.items() if key not in given}
+    if recorded:
+        print(f"zenrl: task args from the policy file: {recorded} (--task-arg KEY=VALUE "
+              f"overrides)", file=sys.stderr)  # fmt: skip
+    return env_args
+
+
 def _evaluate_rows(
     task_name: str, policies: list[str], episodes: int, seed: int, task_args: list[str]
 ) -> list[Any]:
@@ -38,7 +55,7 @@ def _evaluate_rows(
         contenders = {name: resolve_policy(task, name) for name in policies}
     except (KeyError, PolicyNotFound) as exc:
         raise SystemExit(f"zenrl: {exc.args[0]}") from None
-    env_args = parse_set(task_args)
+    env_args = _play_args(policies, task_args)
     try:  # a wrong --task-arg fails here, named, and not as a traceback from inside the env
         task.make_env(**env_args).close()
     except (TypeError, ValueError) as exc:
@@ -112,7 +129,7 @@ def _match_two_players(args: argparse.Namespace, names: list[str]) -> int:
             label: resolve_policy(task, name) for label, name in zip(labels, names, strict=True)
         }
         rows = task.two_player_matches(contenders, args.episodes, args.seed,
-                                       parse_set(args.task_arg))  # fmt: skip
+                                       _play_args(names, args.task_arg))  # fmt: skip
     except (PolicyNotFound, ValueError) as exc:
         raise SystemExit(f"zenrl: {exc.args[0]}") from None
     header = f"{'policy':<40} {'matches':>7} {'won':>5} {'score':>6} {'hit rate':>9} {'turns':>6}"

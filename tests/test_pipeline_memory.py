@@ -16,6 +16,7 @@ from shared.bus import keys
 from shared.bus.memory import InMemoryBus
 from shared.bus.messages import Evaluation, LearnerStatus, decode_message, encode_message
 from shared.bus.qos import EXPERIENCE
+from shared.policies.loading import TASK_ARGS_META, decode_policy_file
 from tests.fakes import FakeJobSource, tiny_cartpole_experiment
 from tests.test_messages import transition_batch
 
@@ -64,6 +65,7 @@ def run_job(
 
 def test_job_runs_to_final_match(tmp_path):
     experiment = tiny_cartpole_experiment(budget={"env_steps": 2500})
+    experiment["evaluation"]["task_args"] = {"max_episode_steps": 200}
     statuses, evaluations = run_job(tmp_path, experiment)
     assert statuses[-1].state == "done"
     assert statuses[-1].env_steps >= 2500
@@ -75,7 +77,9 @@ def test_job_runs_to_final_match(tmp_path):
     assert len(final) == 1
     assert [row.policy for row in final[0].rows] == ["learned", "pole_angle", "random"]
     assert all(np.isfinite(row.mean_return) for row in final[0].rows)
-    assert (tmp_path / "job-1" / "policy-final.msgpack").exists()
+    final_policy = decode_policy_file((tmp_path / "job-1" / "policy-final.msgpack").read_bytes())
+    # the job's evaluation task args travel with its policy files, for `zenrl eval` to play on
+    assert final_policy.meta[TASK_ARGS_META] == {"max_episode_steps": 200}
 
 
 def test_bad_messages_are_counted_and_the_job_goes_on(tmp_path):

@@ -8,7 +8,12 @@ from pathlib import Path
 
 import pytest
 
-from services.evaluator.contenders import CHECKPOINT_PREFIX, resolve_policy
+from services.evaluator.contenders import (
+    CHECKPOINT_PREFIX,
+    play_task_args,
+    recorded_task_args,
+    resolve_policy,
+)
 from shared.evaluation import evaluate
 from shared.experiment import load_experiment
 from shared.policies.loading import decode_policy_file
@@ -22,11 +27,13 @@ SHIPPED = sorted(POLICIES.glob("*/*.msgpack"))
 def evaluation_task_args(path: Path) -> dict:
     """The env arguments its experiment evaluates with: the experiment a ``figures`` run named
     in the file's meta, or for a file a ``zenrl train`` job wrote the job id's (the experiment's
-    name and a suffix); none for any other file."""
+    name and a suffix); for a tuned controller those it was tuned on."""
     policy = decode_policy_file(path.read_bytes())
+    if "tuning" in policy.meta:
+        return dict(policy.meta["tuning"]["task_args"])
     named = policy.meta.get("experiment")
     experiment = ROOT / "experiments" / (named or f"{policy.job_id.rsplit('-', 1)[0]}.toml")
-    return dict(load_experiment(experiment).evaluation_task_args) if experiment.exists() else {}
+    return dict(load_experiment(experiment).evaluation_task_args)
 
 
 def test_policies_are_shipped_for_the_paper_tasks():
@@ -40,5 +47,12 @@ def test_a_shipped_policy_plays_an_episode_of_its_task(path: Path):
     task = get_task(path.parent.name)
     name = CHECKPOINT_PREFIX + str(path)
     row = evaluate(task, name, resolve_policy(task, name), episodes=1, seed=0,
-                   task_args=evaluation_task_args(path))  # fmt: skip
+                   task_args=play_task_args([name], {}))  # fmt: skip
     assert row.episodes == 1 and row.mean_length >= 1
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_a_shipped_policy_records_the_task_args_it_was_made_on(path: Path):
+    """What `zenrl eval` plays a file on when given no --task-arg: its experiment's evaluation
+    args, as the learner records them, not a copy that drifted from the experiment."""
+    assert recorded_task_args(CHECKPOINT_PREFIX + str(path)) == evaluation_task_args(path)

@@ -50,6 +50,7 @@ from services.evaluator.trials import greedy_controller, learning_trials
 from shared.bus.messages import Weights, encode_message
 from shared.evaluation import evaluate
 from shared.experiment import load_experiment
+from shared.policies.loading import TASK_ARGS_META
 from shared.tasks import get_task
 from shared.tasks.active_sensing.env import OBS_BEARINGS
 
@@ -100,7 +101,13 @@ def fig3(args: argparse.Namespace) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     write_csv(rows, out / f"{args.tag}_fig3.csv")
     params, meta = learner.get_variables()
-    meta = dict(meta, experiment=Path(args.experiment).name, seed=seed, episodes=args.episodes)
+    meta = dict(
+        meta,
+        experiment=Path(args.experiment).name,
+        seed=seed,
+        episodes=args.episodes,
+        **{TASK_ARGS_META: dict(experiment.task_args)},
+    )  # what `learned` played on
     version = max(1, int(meta.get("updates", 1)))
     policy = Weights(job_id=f"figures-{experiment.name}", learner_id="figures", seq=0,
                      version=version, params=params, meta=meta)  # fmt: skip

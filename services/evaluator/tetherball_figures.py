@@ -50,7 +50,7 @@ from services.evaluator.figure_files import pyplot, write_csv
 from services.evaluator.phases import build_learner
 from shared.bus.messages import TransitionBatch, Weights, encode_message
 from shared.experiment import load_experiment
-from shared.policies.loading import LearnedController, policy_from_weights
+from shared.policies.loading import TASK_ARGS_META, LearnedController, policy_from_weights
 from shared.tasks import get_task
 
 TASK = "tetherball"
@@ -315,7 +315,7 @@ def fig7(args: argparse.Namespace) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     write_csv(rows, out / f"{args.tag}_fig7.csv")
     meta = dict(run["meta"], experiment=Path(args.experiment).name, seed=args.seed,
-                episodes=args.episodes)  # fmt: skip
+                episodes=args.episodes, **{TASK_ARGS_META: eval_args})  # fmt: skip
     start = dict(meta, updates=0, episodes=0)
     saved = [("policy", run["params"], meta), ("start_policy", run["start_params"], start)]
     if args.keep_evaluated:  # the start is iteration 0's, already saved as start_policy

@@ -15,6 +15,7 @@ from typing import Any
 from shared.bus.messages import Weights
 from shared.evaluation import EvaluationRow, evaluate
 from shared.policies.controller import build_controller
+from shared.policies.loading import TASK_ARGS_META
 from shared.tasks import TaskSpec
 
 OBJECTIVES = ("return", "success")
@@ -66,6 +67,7 @@ def tuned_weights(task: TaskSpec, controller: str, params: Mapping[str, float],
                   rows: list[dict[str, Any]], tuning: Mapping[str, Any]) -> Weights:  # fmt: skip
     """The tuned controller as a policy file's Weights message."""
     meta = {"family": "controller", "task": task.name, "controller": controller,
-            "params": dict(params), "tuning": {**dict(tuning), "grid_results": rows}}  # fmt: skip
+            "params": dict(params), "tuning": {**dict(tuning), "grid_results": rows},
+            TASK_ARGS_META: dict(tuning.get("task_args", {}))}  # fmt: skip
     return Weights(job_id=f"tune-{task.name}-{controller}", learner_id="zenrl-tune", seq=0,
                    version=1, params={}, meta=meta)  # fmt: skip

@@ -38,6 +38,7 @@ from shared.bus.messages import (
 )
 from shared.experience import select_rows
 from shared.experiment import Experiment, parse_experiment
+from shared.policies.loading import TASK_ARGS_META
 from shared.tasks import get_task
 
 log = logging.getLogger(__name__)
@@ -136,6 +137,9 @@ class JobLearner:
     def _make_weights(self) -> Weights:
         params, meta = self.algorithm.get_variables()
         meta = dict(meta, updates=self.updates, env_steps=self.env_steps)
+        # What the job's own evaluations play on, so that `zenrl eval --policy checkpoint:FILE`
+        # does too without the user retyping the experiment's task args.
+        meta[TASK_ARGS_META] = self.experiment.evaluation_task_args
         rows = getattr(self.algorithm.config, "n_steps", None)
         if getattr(self.algorithm, "on_policy", False) and rows is not None:
             # Step-based on-policy learners (PPO) count rows; episodic ones (REPS) publish

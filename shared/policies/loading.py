@@ -59,6 +59,9 @@ def policy_from_weights(params: Mapping[str, np.ndarray], meta: Mapping[str, Any
     return builder(params, meta)
 
 
+TASK_ARGS_META = "task_args"  # in a policy file's meta: the env arguments it plays on
+
+
 def decode_policy_file(payload: bytes) -> Weights:
     """Decode a policy file (an encoded Weights message); raises DecodeError if it is not one."""
     weights: Weights = decode_message(payload, expected=Weights)
