@@ -213,7 +213,7 @@ def _stack_client(settings: Settings, actors: int) -> Iterator[Any]:
 def cmd_train(args: argparse.Namespace, settings: Settings) -> int:
     from tqdm import tqdm
 
-    from services.common.report import format_table
+    from services.common.report import format_match_table, format_table
 
     data = _load_toml(args.experiment)
     experiment = _validate_experiment(data, args.experiment)
@@ -242,6 +242,13 @@ def cmd_train(args: argparse.Namespace, settings: Settings) -> int:
           f"{job['updates']} updates; {job.get('message', '')}", file=sys.stderr)  # fmt: skip
     if final:
         print(format_table(final), file=sys.stderr if args.json else sys.stdout)
+    matches = (job.get("final_evaluation") or {}).get("matches") or []
+    if matches:
+        print(
+            f"\n{matches[0]['matches']} full matches against each baseline:\n"
+            f"{format_match_table(matches)}",
+            file=sys.stderr if args.json else sys.stdout,
+        )
     if args.json:
         print(json.dumps(job, sort_keys=True))
     return 0 if job["state"] == "done" else 1

@@ -115,6 +115,7 @@ def _two_player(task_name: str) -> bool:
 
 def _match_two_players(args: argparse.Namespace, names: list[str]) -> int:
     """A two-player task: ``--episodes`` full matches between the two policies."""
+    from services.common.report import format_match_table
     from services.evaluator.contenders import PolicyNotFound, resolve_policy
     from shared.tasks import get_task
 
@@ -132,14 +133,7 @@ def _match_two_players(args: argparse.Namespace, names: list[str]) -> int:
                                        _play_args(names, args.task_arg))  # fmt: skip
     except (PolicyNotFound, ValueError) as exc:
         raise SystemExit(f"zenrl: {exc.args[0]}") from None
-    header = f"{'policy':<40} {'matches':>7} {'won':>5} {'score':>6} {'hit rate':>9} {'turns':>6}"
-    lines = [header, "-" * len(header)]
-    for row in rows:
-        lines.append(
-            f"{row['policy']:<40} {row['matches']:>7d} {row['matches_won']:>5d} "
-            f"{row['score']:>6d} {100 * row['hit_rate']:>8.0f}% {row['turns']:>6d}"
-        )
-    print("\n".join(lines), file=sys.stderr if args.json else sys.stdout)
+    print(format_match_table(rows), file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(json.dumps({"task": args.task, "matches": args.episodes, "seed": args.seed,
                           "results": rows}, sort_keys=True))  # fmt: skip

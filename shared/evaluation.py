@@ -15,7 +15,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from shared.bus.messages import EvaluationRow
+from shared.bus.messages import EvaluationRow, MatchRow
 from shared.tasks.base import Controller, TaskSpec
 
 # Two-sided 95% Student-t quantiles for 1..30 degrees of freedom; 1.96 beyond.
@@ -104,3 +104,31 @@ def match(
         evaluate(task, name, factory, episodes, seed, task_args)
         for name, factory in contenders.items()
     ]
+
+
+def matches_against(
+    task: TaskSpec,
+    player: tuple[str, Callable[[gym.Env], Controller]],
+    opponents: dict[str, Callable[[gym.Env], Controller]],
+    matches: int,
+    seed: int,
+    task_args: dict[str, Any] | None = None,
+) -> list[MatchRow]:
+    """A two-player task's full matches of ``player`` against each opponent in turn, on the
+    same seeds: two rows per opponent (its side first, as Table I lists the hand-crafted
+    player first, then the player's). ``ValueError`` for a task without two-player matches."""
+    if task.two_player_matches is None:
+        raise ValueError(f"task {task.name!r} has no two-player matches")
+    name, factory = player
+    rows: list[MatchRow] = []
+    for opponent, opponent_factory in opponents.items():
+        table = task.two_player_matches({opponent: opponent_factory, name: factory}, matches,
+                                        seed, dict(task_args or {}))  # fmt: skip
+        for side, other in ((table[0], table[1]), (table[1], table[0])):
+            rows.append(MatchRow(
+                policy=str(side["policy"]), opponent=str(other["policy"]),
+                matches=int(side["matches"]), matches_won=int(side["matches_won"]),
+                score=int(side["score"]), hit_rate=float(side["hit_rate"]),
+                turns=int(side["turns"]),
+            ))  # fmt: skip
+    return rows

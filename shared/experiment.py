@@ -69,6 +69,11 @@ class EvaluationSection(_Strict):
         description="task arguments for evaluation episodes, over the experiment's task_args "
         "(e.g. score with the paper's reward while training on a shaped one)",
     )
+    final_matches: int = Field(
+        default=0, ge=0, le=1000,
+        description="a two-player task's full matches the final weights play against each "
+        "baseline after the final episodes (tetherball: Table I's matches), from seed",
+    )  # fmt: skip
 
 
 class CheckpointSection(_Strict):
@@ -99,6 +104,15 @@ class Experiment(_Strict):
         if value not in TASKS:
             raise ValueError(f"unknown task {value!r}; known: {sorted(TASKS)}")
         return value
+
+    @model_validator(mode="after")
+    def _matches_need_a_two_player_task(self) -> Experiment:
+        from shared.tasks import TASKS
+
+        if self.evaluation.final_matches and TASKS[self.task].two_player_matches is None:
+            raise ValueError(f"evaluation.final_matches: task {self.task!r} has no two-player "
+                             f"matches; only single-player episodes")  # fmt: skip
+        return self
 
 
 def parse_experiment(data: dict[str, Any]) -> Experiment:

@@ -39,6 +39,7 @@ from shared.bus.messages import (
     EvaluationRow,
     JobSpec,
     LearnerStatus,
+    MatchRow,
     Message,
     decode_message,
     encode_message,
@@ -149,9 +150,12 @@ def episode(
 
 def evaluation(job_id: str, phase: str, seq: int, env_steps: int) -> Evaluation:
     rows = [EvaluationRow("ppo", 10, 450.0, 12.5, 450.0, 0.9, {"timeout": 9, "pole_fell": 1})]
+    matches: tuple[MatchRow, ...] = ()
     if phase == "final":
         rows.append(EvaluationRow("random", 10, 22.0, 3.0, 22.0, 0.0, {"pole_fell": 10}))
-    return Evaluation(job_id, "eval-1", seq, phase, 7, env_steps, tuple(rows))
+        matches = (MatchRow("random", "ppo", 5, 1, 2, 0.5, 20),
+                   MatchRow("ppo", "random", 5, 4, 9, 0.8, 20))  # fmt: skip
+    return Evaluation(job_id, "eval-1", seq, phase, 7, env_steps, tuple(rows), matches)
 
 
 # -- auth and validation ------------------------------------------------------------------------
@@ -267,6 +271,10 @@ def test_queued_running_done_with_curve(api: Api) -> None:
     job = api.job(job_id)
     assert (job["state"], job["phase"]) == ("done", None)
     assert [row["policy"] for row in job["final_evaluation"]["rows"]] == ["ppo", "random"]
+    assert [
+        (m["policy"], m["opponent"], m["matches_won"]) for m in job["final_evaluation"]["matches"]
+    ] == [("random", "ppo", 1), ("ppo", "random", 4)]
+    assert job["last_evaluation"]["matches"] == job["final_evaluation"]["matches"]
     assert job["dropped"] == {}
 
     curve = api.client.get(f"/jobs/{job_id}/curve").json()

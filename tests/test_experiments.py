@@ -52,3 +52,20 @@ def test_zenrl_eval_names_a_bad_task_argument(task_arg: str, named: str) -> None
         cli_main(["eval", "--task", "active_sensing", "--policy", "pointing", "--episodes", "1",
                   "--task-arg", task_arg])  # fmt: skip
     assert str(raised.value).startswith("zenrl: --task-arg") and named in str(raised.value)
+
+
+def test_final_matches_need_a_two_player_task():
+    from pydantic import ValidationError
+
+    from shared.experiment import parse_experiment
+    from tests.fakes import tiny_cartpole_experiment
+
+    single = tiny_cartpole_experiment()
+    single["evaluation"]["final_matches"] = 5
+    with pytest.raises(ValidationError, match="task 'cartpole' has no two-player matches"):
+        parse_experiment(single)
+    single["evaluation"]["final_matches"] = 0
+    parse_experiment(single)
+    two_player = load_experiment(EXPERIMENTS[0].parent / "tetherball_reps.toml").model_dump()
+    two_player["evaluation"]["final_matches"] = 5
+    assert parse_experiment(two_player).evaluation.final_matches == 5

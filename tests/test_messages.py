@@ -17,6 +17,7 @@ from shared.bus.messages import (
     EvaluationRow,
     JobSpec,
     LearnerStatus,
+    MatchRow,
     RolloutBatch,
     TransitionBatch,
     Weights,
@@ -78,6 +79,19 @@ MESSAGES = [
     Control("job-1", "stop", "user"),
     LearnerStatus("job-1", "l1", 3, "running", 100, 4, 2, 2, {"stale": 3}, {"losses/v": 0.5}),
     Evaluation("job-1", "e1", 0, "final", 4, 1000, (ROW,)),
+    Evaluation(
+        "job-1",
+        "e1",
+        1,
+        "final",
+        4,
+        1000,
+        (ROW,),
+        (
+            MatchRow("analytical", "learned", 25, 8, 16, 0.848, 178),
+            MatchRow("learned", "analytical", 25, 16, 21, 0.868, 174),
+        ),
+    ),  # fmt: skip
 ]
 
 
@@ -110,6 +124,22 @@ def mutate(message, **changes) -> bytes:
     body = {"v": SCHEMA_VERSION, "kind": message.kind, **message.to_map()}
     body.update(changes)
     return pack(body)
+
+
+def test_an_evaluation_without_matches_decodes_and_bad_match_rows_are_dropped():
+    final = MESSAGES[-1]
+    body = final.to_map()
+    del body["matches"]  # a sender from before the field: no matches
+    assert decode_message(pack({"v": SCHEMA_VERSION, "kind": "evaluation", **body})).matches == ()
+    good = final.matches[1].to_map()
+    for bad, reason in [
+        ({**good, "matches_won": 26}, "schema"),  # more wins than matches
+        ({**good, "hit_rate": 1.5}, "schema"),
+        ({**good, "hit_rate": float("nan")}, "nonfinite"),
+        ({k: v for k, v in good.items() if k != "opponent"}, "schema"),
+    ]:
+        assert reason_of(mutate(final, matches=[bad])) == reason, bad
+    assert reason_of(mutate(final, matches={"a": 1})) == "schema"
 
 
 def test_garbage_bytes():

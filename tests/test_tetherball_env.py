@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from services.evaluator.contenders import resolve_policy
+from shared.evaluation import matches_against
 from shared.tasks import get_task
 from shared.tasks.tetherball import ENV_ID, TETHERBALL
 from shared.tasks.tetherball.demonstrations import (
@@ -213,6 +214,7 @@ def test_a_reps_job_runs_on_the_bus(tmp_path):
             "every_updates": 10,
             "episodes": 2,
             "final_episodes": 4,
+            "final_matches": 2,
             "baselines": ["analytical"],
         },
         "checkpoint": {"every_updates": 10},
@@ -222,6 +224,16 @@ def test_a_reps_job_runs_on_the_bus(tmp_path):
     assert statuses[-1].weights_version >= 2  # REPS updated from the actors' turns
     final = [e for e in evaluations if e.phase == "final"]
     assert final and [r.policy for r in final[0].rows] == ["learned", "analytical"]
+    # ... and full matches against the baseline: the ones `zenrl match` plays with its file
+    matches = final[0].matches
+    assert [(m.policy, m.opponent, m.matches) for m in matches] == [
+        ("analytical", "learned", 2), ("learned", "analytical", 2)
+    ]  # fmt: skip
+    task = get_task("tetherball")
+    policy = f"checkpoint:{tmp_path / 'job-1' / 'policy-final.msgpack'}"
+    opponents = {"analytical": resolve_policy(task, "analytical")}
+    again = matches_against(task, ("learned", resolve_policy(task, policy)), opponents, 2, 10_000)
+    assert again == list(matches)
 
 
 # -- matches and the figures' learning runs ----------------------------------------------------

@@ -41,11 +41,25 @@ class EvaluationRowPublic(BaseModel):
     outcomes: dict[str, int]
 
 
+class MatchRowPublic(BaseModel):
+    policy: str
+    opponent: str
+    matches: int
+    matches_won: int
+    score: int
+    hit_rate: float
+    turns: int
+
+
 class EvaluationPublic(BaseModel):
     phase: Literal["periodic", "final"]
     weights_version: int
     env_steps: int
     rows: list[EvaluationRowPublic]
+    matches: list[MatchRowPublic] = Field(
+        default_factory=list,
+        description="a two-player task's final matches against each baseline, a row per side",
+    )
 
 
 class JobPublic(BaseModel):

@@ -249,6 +249,7 @@ class Store:
             "weights_version": evaluation.weights_version,
             "env_steps": evaluation.env_steps,
             "rows": rows,
+            "matches": [row.to_map() for row in evaluation.matches],
         }
         with self._lock:
             job = self._get(evaluation.job_id)

@@ -26,3 +26,17 @@ def format_table(rows: Iterable[Mapping[str, Any]]) -> str:
             f"{row['mean_length']:>8.1f} {100 * row['success_rate']:>7.0f}%  {outcomes}"
         )
     return "\n".join(lines)
+
+
+def format_match_table(rows: Iterable[Mapping[str, Any]]) -> str:
+    """Two-player match rows: policy (and opponent, if named), matches, matches_won, score,
+    hit_rate and turns."""
+    header = f"{'policy':<40} {'matches':>7} {'won':>5} {'score':>6} {'hit rate':>9} {'turns':>6}"
+    lines = [header, "-" * len(header)]
+    for row in rows:
+        label = f"{row['policy']} vs {row['opponent']}" if "opponent" in row else row["policy"]
+        lines.append(
+            f"{label:<40} {row['matches']:>7d} {row['matches_won']:>5d} "
+            f"{row['score']:>6d} {100 * row['hit_rate']:>8.0f}% {row['turns']:>6d}"
+        )
+    return "\n".join(lines)

@@ -2,7 +2,8 @@
 
 Periodic evaluations give the evaluation curve and the learner's stop signal. When the learner
 reports the job done, the final match plays the final weights against the experiment's
-hand-crafted baselines on the same seeded episodes; its table closes the job.
+hand-crafted baselines on the same seeded episodes (and, for a two-player task with
+``evaluation.final_matches``, full matches against each of them); its table closes the job.
 """
 
 from __future__ import annotations
@@ -22,11 +23,12 @@ from shared.bus.messages import (
     Evaluation,
     EvaluationRow,
     JobSpec,
+    MatchRow,
     Weights,
     decode_message,
     encode_message,
 )
-from shared.evaluation import evaluate
+from shared.evaluation import evaluate, matches_against
 from shared.experiment import Experiment, parse_experiment
 from shared.policies.loading import learned_controller_factory
 from shared.tasks import get_task
@@ -70,7 +72,8 @@ class JobEvaluator:
         self.last_evaluated = -1
         self.last_block = 0
 
-    def _publish(self, phase: str, weights: Weights, rows: list[EvaluationRow]) -> None:
+    def _publish(self, phase: str, weights: Weights, rows: list[EvaluationRow],
+                 matches: list[MatchRow] | None = None) -> None:  # fmt: skip
         evaluation = Evaluation(
             job_id=self.job_id,
             evaluator_id=self.options.evaluator_id,
@@ -79,6 +82,7 @@ class JobEvaluator:
             weights_version=weights.version,
             env_steps=int(weights.meta.get("env_steps", 0)),
             rows=tuple(rows),
+            matches=tuple(matches or ()),
         )
         self.seq += 1
         self.publisher.put(encode_message(evaluation))
@@ -136,7 +140,16 @@ class JobEvaluator:
                      self.experiment.evaluation_task_args)
             for name, factory in contenders.items()
         ]  # fmt: skip
-        self._publish("final", final, rows)
+        matches: list[MatchRow] = []
+        if section.final_matches:
+            learned = contenders.pop("learned")
+            try:
+                matches = matches_against(self.task, ("learned", learned), contenders,
+                                          section.final_matches, section.seed,
+                                          self.experiment.evaluation_task_args)  # fmt: skip
+            except ValueError as exc:  # the job still closes, with its episode table
+                log.error("job %s: final matches not played: %s", self.job_id, exc)
+        self._publish("final", final, rows, matches)
 
     def run(self, stop: threading.Event) -> None:
         job = self.job_id

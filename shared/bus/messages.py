@@ -523,6 +523,47 @@ class EvaluationRow:
         )
 
 
+@dataclass(frozen=True)
+class MatchRow:
+    """One side of full matches between two players (a two-player task's final match)."""
+
+    policy: str
+    opponent: str
+    matches: int
+    matches_won: int
+    score: int  # the task's match score over all matches (tetherball: the rope's windings)
+    hit_rate: float  # the side's turns that it played well (tetherball: hits), 0..1
+    turns: int
+
+    def to_map(self) -> dict[str, Any]:
+        return {
+            "policy": self.policy,
+            "opponent": self.opponent,
+            "matches": self.matches,
+            "matches_won": self.matches_won,
+            "score": self.score,
+            "hit_rate": self.hit_rate,
+            "turns": self.turns,
+        }
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> MatchRow:
+        row = cls(
+            policy=_require(obj, "policy", str),
+            opponent=_require(obj, "opponent", str),
+            matches=_require(obj, "matches", int),
+            matches_won=_require(obj, "matches_won", int),
+            score=_require(obj, "score", int),
+            hit_rate=_finite("hit_rate", _require(obj, "hit_rate", (int, float))),
+            turns=_require(obj, "turns", int),
+        )
+        if not 0 <= row.matches_won <= row.matches or row.turns < 0 or row.score < 0:
+            raise DecodeError("schema", f"match row {obj} counts are inconsistent")
+        if not 0.0 <= row.hit_rate <= 1.0:
+            raise DecodeError("schema", f"match row hit_rate {row.hit_rate} is not in [0, 1]")
+        return row
+
+
 EVALUATION_PHASES = ("periodic", "final")
 
 
@@ -538,6 +579,9 @@ class Evaluation:
     weights_version: int
     env_steps: int  # learner env steps when the evaluated weights were published
     rows: tuple[EvaluationRow, ...]
+    # Final phase of a two-player task with evaluation.final_matches: full matches of the
+    # learned policy against each baseline, a row per side. Optional on the wire (absent: none).
+    matches: tuple[MatchRow, ...] = ()
 
     def to_map(self) -> dict[str, Any]:
         return {
@@ -548,6 +592,7 @@ class Evaluation:
             "weights_version": self.weights_version,
             "env_steps": self.env_steps,
             "rows": [row.to_map() for row in self.rows],
+            "matches": [row.to_map() for row in self.matches],
         }
 
     @classmethod
@@ -556,8 +601,10 @@ class Evaluation:
         if phase not in EVALUATION_PHASES:
             raise DecodeError("schema", f"unknown evaluation phase {phase!r}")
         rows_raw = _require(obj, "rows", list)
-        if not all(isinstance(r, dict) for r in rows_raw):
-            raise DecodeError("schema", "rows must be maps")
+        matches_raw = obj.get("matches", [])
+        for name, raw in (("rows", rows_raw), ("matches", matches_raw)):
+            if not isinstance(raw, list) or not all(isinstance(r, dict) for r in raw):
+                raise DecodeError("schema", f"{name} must be a list of maps")
         return cls(
             job_id=_require(obj, "job_id", str),
             evaluator_id=_require(obj, "evaluator_id", str),
@@ -566,6 +613,7 @@ class Evaluation:
             weights_version=_require(obj, "weights_version", int),
             env_steps=_require(obj, "env_steps", int),
             rows=tuple(EvaluationRow.from_map(r) for r in rows_raw),
+            matches=tuple(MatchRow.from_map(r) for r in matches_raw),
         )
 
 
