@@ -17,8 +17,10 @@ from services.learner.algorithms.reps import (
     REPSConfig,
     REPSLearner,
     Rollouts,
+    bounded_kl,
     build_reps,
     kernel_basis,
+    kinds_of,
     policy_kl,
     reps_dual,
     reps_update,
@@ -303,6 +305,35 @@ def test_the_trust_region_keeps_the_fit_within_its_kl_of_the_current_policy():
     assert no_pull == 0.0
     np.testing.assert_array_equal(loose.A, plain.A)
     np.testing.assert_array_equal(loose.Sigma, plain.Sigma)
+
+
+def test_a_trust_region_by_kind_holds_a_rare_kind_to_the_bound_too():
+    """Contexts in two blocks, one per kind, 80% of the first kind: the samples of the rare
+    kind ask for the opposite slopes. Under the mean over all contexts the rare kind moves past
+    the bound; with policy_kl_kinds = 2 each kind stays within it."""
+    rng = np.random.default_rng(3)
+    n, rare = 250, rng.random(250) < 0.2
+    block = np.hstack([rng.normal(size=(n, 2)), np.ones((n, 1))])
+    contexts = np.zeros((n, 6))
+    contexts[~rare, :3], contexts[rare, 3:] = block[~rare], block[rare]
+    A = np.hstack([A_TRUE, np.zeros((3, 1)), -A_TRUE, np.zeros((3, 1))])
+    current = LinearGaussian(a_TRUE, A, 0.25 * np.eye(3))
+    flipped = A * np.r_[1, 1, 1, -1, -1, 1]  # the rare kind's slopes turned round
+    thetas = np.where(rare[:, None], a_TRUE + contexts @ flipped.T, a_TRUE + contexts @ A.T)
+    thetas = thetas + 0.5 * rng.normal(size=thetas.shape)  # Sigma's own: the means must move
+    p = rng.dirichlet(np.ones(n))
+    np.testing.assert_array_equal(kinds_of(contexts, 2), rare.astype(int))
+    by_mean, _ = trust_region_ml(contexts, thetas, p, 1e-6, 1e-6, None, current, 0.2)
+    by_kind, pull = trust_region_ml(contexts, thetas, p, 1e-6, 1e-6, None, current, 0.2, 2)
+    assert policy_kl(current, by_mean, contexts) == pytest.approx(0.2, rel=1e-3)
+    # the mean lets it go further (and the shared Sigma, blown up by the rare kind's jump,
+    # spends much of the common kind's share too)
+    assert policy_kl(current, by_mean, contexts[rare]) > 0.26
+    assert policy_kl(current, by_kind, contexts[rare]) == pytest.approx(0.2, rel=1e-3)
+    assert policy_kl(current, by_kind, contexts[~rare]) < 0.2
+    assert bounded_kl(current, by_kind, contexts, 2) == pytest.approx(0.2, rel=1e-3) and pull > 0
+    with pytest.raises(ValueError, match="policy_kl_kinds = 4 does not split a context of 6"):
+        kinds_of(contexts, 4)
 
 
 def test_demonstration_rounds_reach_the_task_with_an_eq9_imitation():

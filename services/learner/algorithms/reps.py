@@ -100,6 +100,12 @@ class REPSConfig:
     context dimension can jump far from the current policy. With a bound, the fit maximises
     the weighted likelihood subject to mean_s KL(pi_current(.|s) || pi_new(.|s)) <= bound over
     the samples' contexts (as MPO's M-step does); None (the paper) fits without it."""
+    policy_kl_kinds: Annotated[int, Field(ge=1)] = 1
+    """Ours: with ``policy_kl_bound``, the context is this many equal blocks, one per kind of
+    turn and zero outside its own (tetherball's ``context_features = "by_kind*"``), and the
+    bound holds for the mean KL over each kind's contexts, not only over all of them. Under
+    the mean over all, a rare kind's turns may move further in one update than the bound
+    says, on the fewest effective samples (:func:`kinds_of`)."""
     demonstrations: Annotated[int, Field(ge=0)] = 0
     """M > 0: start from M (context, theta) pairs of the task's player by eq. 9."""
     demonstration_sigma: Literal["cov", "residual"] = "cov"
@@ -333,29 +339,53 @@ def policy_kl(old: LinearGaussian, new: LinearGaussian, contexts: np.ndarray) ->
     return float(0.5 * (trace + mahalanobis - len(old.a) + logdets))
 
 
+def kinds_of(contexts: np.ndarray, kinds: int) -> np.ndarray:
+    """Each context's kind when the context is ``kinds`` equal blocks, one per kind and zero
+    outside its own: the block that holds the most (by absolute sum). ``ValueError`` if the
+    context does not split into that many blocks."""
+    n, d_s = contexts.shape
+    if d_s % kinds:
+        raise ValueError(f"reps: policy_kl_kinds = {kinds} does not split a context of {d_s}")
+    return np.argmax(np.abs(contexts.reshape(n, kinds, d_s // kinds)).sum(axis=2), axis=1)
+
+
+def bounded_kl(old: LinearGaussian, new: LinearGaussian, contexts: np.ndarray,
+               kinds: int = 1) -> float:  # fmt: skip
+    """What ``policy_kl_bound`` bounds: :func:`policy_kl` over the contexts, or with
+    ``kinds`` > 1 its largest value over the contexts of one kind (:func:`kinds_of`)."""
+    if kinds == 1:
+        return policy_kl(old, new, contexts)
+    labels = kinds_of(contexts, kinds)
+    return max(policy_kl(old, new, contexts[labels == k]) for k in np.unique(labels))
+
+
 def trust_region_ml(
     contexts: np.ndarray, thetas: np.ndarray, p: np.ndarray, ridge: float, min_variance: float,
-    prior: LinearGaussian | None, current: LinearGaussian, bound: float,
+    prior: LinearGaussian | None, current: LinearGaussian, bound: float, kinds: int = 1,
 ) -> tuple[LinearGaussian, float]:  # fmt: skip
     """The weighted-ML fit (``prior`` for the ridge) within mean_s KL(current || new) <= bound over
-    the contexts, and the pull that kept it there: 0 where the plain fit is inside; else the
-    smallest pull of :func:`weighted_ml` toward ``current`` that meets the bound, by bisection
-    on log(pull) (the KL falls as the pull grows; the fit is current's as the pull -> inf)."""
+    the contexts (with ``kinds`` > 1: over each kind's, :func:`bounded_kl`), and the pull that
+    kept it there: 0 where the plain fit is inside; else the smallest pull of
+    :func:`weighted_ml` toward ``current`` that meets the bound, by bisection on log(pull) (the
+    KL falls as the pull grows; the fit is current's as the pull -> inf)."""
 
     def fit(pull: float) -> LinearGaussian:
         return weighted_ml(contexts, thetas, p, ridge, min_variance, prior, current, pull)
 
+    def outside(candidate: LinearGaussian) -> bool:
+        return bounded_kl(current, candidate, contexts, kinds) > bound
+
     plain = fit(0.0)
-    if policy_kl(current, plain, contexts) <= bound:
+    if not outside(plain):
         return plain, 0.0
     low, high = -6.0, 8.0  # log10 of the pull
     inside = fit(10.0**high)  # the fit at ``high``, which always meets the bound from here on
-    if policy_kl(current, inside, contexts) > bound:  # below what rounding reaches
+    if outside(inside):  # below what rounding reaches
         return inside, 10.0**high
     for _ in range(TRUST_REGION_BISECTIONS):
         middle = 0.5 * (low + high)
         candidate = fit(10.0**middle)
-        if policy_kl(current, candidate, contexts) > bound:
+        if outside(candidate):
             low = middle
         else:
             high, inside = middle, candidate
@@ -393,7 +423,8 @@ class REPSStep:
     dual: float  # in return units
     kl: float  # of the weights p to the samples (eq. 11's bound)
     dual_converged: bool
-    policy_kl: float  # mean_s KL(current || new) over the samples' contexts; NaN without current
+    policy_kl: float  # mean_s KL(current || new) over the samples' contexts (the largest kind's
+    # with policy_kl_kinds > 1); NaN without current
     pull: float  # toward current that the policy_kl_bound took (0: none)
 
 
@@ -418,11 +449,12 @@ def reps_update(
     if config.policy_kl_bound is not None and current is not None:
         policy, pull = trust_region_ml(samples.contexts, samples.thetas, p, config.ridge,
                                        config.min_variance, prior, current,
-                                       config.policy_kl_bound)  # fmt: skip
+                                       config.policy_kl_bound, config.policy_kl_kinds)  # fmt: skip
     else:
         policy = weighted_ml(samples.contexts, samples.thetas, p, config.ridge,
                              config.min_variance, prior)  # fmt: skip
-    moved = policy_kl(current, policy, samples.contexts) if current is not None else float("nan")
+    moved = (bounded_kl(current, policy, samples.contexts, config.policy_kl_kinds)
+             if current is not None else float("nan"))  # fmt: skip
     # g scales with the returns (the constant feature absorbs their shift): back to their units.
     return REPSStep(policy, p, eta * r_sd, gamma, float(result.fun) * r_sd + r_mean,
                     weights_kl(p), bool(result.success), moved, pull)  # fmt: skip
@@ -614,6 +646,9 @@ def build_reps(
         raise ValueError(f"reps: theta (the action) must be a 1-D Box, got {action_space}")
     obs_shape, d_theta = obs_space.shape, int(action_space.shape[0])
     d_s = int(np.prod(obs_shape))
+    if d_s % config.policy_kl_kinds:
+        raise ValueError(f"reps: policy_kl_kinds = {config.policy_kl_kinds} does not split "
+                         f"the {d_s} context entries into equal blocks")  # fmt: skip
     if config.init_policy is not None and config.demonstrations > 0:
         raise ValueError("reps: set init_policy or demonstrations, not both")
     if config.init_policy is not None:
