@@ -82,10 +82,11 @@
       ["created", new Date(job.created_at).toLocaleString()],
     ]);
     facts($("metrics"), Object.entries(job.metrics).map(([k, v]) => [k, fmt(v, 4)]));
-    renderFinal(job.final_evaluation && job.final_evaluation.rows);
+    renderFinal(job.final_evaluation && job.final_evaluation.rows,
+      job.final_evaluation && job.final_evaluation.matches);
   }
 
-  function renderFinal(rows) {
+  function renderFinal(rows, matches) {
     const table = $("final");
     table.replaceChildren();
     const line = (cells, tag) => {
@@ -101,6 +102,13 @@
     for (const row of rows) {
       line([row.policy, row.episodes, fmt(row.mean_return), fmt(row.ci95_return),
         `${fmt(row.success_rate * 100, 0)}%`, fmt(row.mean_length)], "td");
+    }
+    if (matches && matches.length) {  // a two-player task's full matches against each baseline
+      line(["policy", "against", "matches", "won", "score", "hit rate"], "th");
+      for (const m of matches) {
+        line([m.policy, m.opponent, m.matches, m.matches_won, m.score,
+          `${fmt(m.hit_rate * 100, 0)}%`], "td");
+      }
     }
   }
 
