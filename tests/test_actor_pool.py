@@ -12,8 +12,8 @@ from pydantic import ValidationError
 
 from services.evaluator.service import EvaluatorOptions, EvaluatorService
 from services.learner.service import LearnerOptions, LearnerService
-from services.sim_actor.actor import ActorOptions, SimActor
-from services.sim_actor.pool import actor_members, neediest_job, should_make_room
+from services.sim_actor.actor import ActorOptions, SimActor, _JobRun
+from services.sim_actor.pool import JobPeers, actor_members, neediest_job, should_make_room
 from shared.bus import keys
 from shared.bus.memory import InMemoryBus
 from shared.bus.messages import Evaluation, JobSpec, LearnerStatus, decode_message
@@ -174,6 +174,25 @@ def test_an_actor_moves_to_a_job_below_its_minimum(tmp_path):
 
 def _spec(job_id: str, minimum: int, count: int) -> JobSpec:
     return JobSpec(job_id=job_id, experiment={"actors": {"min": minimum, "count": count}})
+
+
+def test_an_actors_share_of_a_version_follows_the_peers_serving_now():
+    """The first version comes while peers are still joining. An actor that saw only itself
+    when the version came must stop at its share once a peer has joined, or it over-plays
+    that version and every later batch of a batch learner starts off its version."""
+    bus = InMemoryBus()
+    mine = bus.declare_alive(keys.job_member("job-1", "actor", "actor-a"))
+    run = object.__new__(_JobRun)  # only the share's state: no env, no follower
+    run.peers = JobPeers(bus, "job-1")
+    run.quota_amount, run.quota_in_episodes = 4, True
+    run.episodes_at_version, run.rows_at_version = 2, 0
+    assert not run._quota_reached()  # alone: the whole batch of 4 is its share
+    theirs = bus.declare_alive(keys.job_member("job-1", "actor", "actor-b"))
+    assert run._quota_reached()  # two serve now: 2 each
+    theirs.close()
+    assert not run._quota_reached()  # the peer left: its share is this actor's again
+    run.peers.close()
+    mine.close()
 
 
 def test_actors_min_is_at_most_count():

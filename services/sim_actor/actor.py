@@ -231,25 +231,22 @@ class _JobRun:
         if set_progress is not None:
             set_progress(int(weights.meta.get("env_steps", 0)), self.budget_steps)
         self.rows_at_version = self.episodes_at_version = 0
-        self._set_quota()
-
-    def _set_quota(self) -> None:
-        """This actor's share of a version's rows or episodes, over the actors serving now."""
-        weights = self.follower.current
-        assert weights is not None
-        self.quota: int | None = None
+        self.quota_amount: int | None = None  # rows or episodes per version, over all actors
         self.quota_in_episodes = False
         for key, in_episodes in (("rows_per_version", False), ("episodes_per_version", True)):
             amount = weights.meta.get(key)
             if isinstance(amount, int) and amount > 0:
-                self.quota = math.ceil(amount / max(1, self.peers.count()))
-                self.quota_in_episodes = in_episodes
+                self.quota_amount, self.quota_in_episodes = amount, in_episodes
 
     def _quota_reached(self) -> bool:
-        if self.quota is None:
+        """Has this actor played its share of the version? The share is taken over the actors
+        serving now, not when the version came: the first version comes while peers are still
+        joining, and a share set then (all of it, for an actor that saw only itself) would
+        over-play that version and shift every later batch off its version's episodes."""
+        if self.quota_amount is None:
             return False
         done = self.episodes_at_version if self.quota_in_episodes else self.rows_at_version
-        return done >= self.quota
+        return done >= math.ceil(self.quota_amount / max(1, self.peers.count()))
 
     def _ship(self) -> None:
         if len(self.writer):
@@ -271,7 +268,6 @@ class _JobRun:
                 newer = self.follower.fetch(0.5)
             if not newer:  # no update came: the learner still wants this version
                 self.rows_at_version = self.episodes_at_version = 0
-                self._set_quota()  # peers may have left or joined since the share was set
         if newer:
             self._ship()  # a batch never mixes versions across a switch it cannot see
             self._install_weights()
