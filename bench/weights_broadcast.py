@@ -109,6 +109,8 @@ def publisher_main(
     inbox: queue.SimpleQueue[tuple[int, bytes]] = queue.SimpleQueue()
     try:
         ack_handle = bus.subscribe(ack_key(), lambda key, p: inbox.put((time.monotonic_ns(), p)))
+        # Followers take weights only from a learner holding the job's token, as a real one does.
+        member = bus.declare_alive(keys.job_member(JOB_ID, "learner", "bench-learner"))
         pub = bus.publisher(keys.weights(JOB_ID), qos.WEIGHTS)
         meta = {"family": "mlp", "bench": True}
         ready.set()
@@ -175,6 +177,7 @@ def publisher_main(
                      "payload_bytes": payload_bytes,
                      "decode_verify_ms_p50": percentile(decode_ms, 50)})  # fmt: skip
         pub.close()
+        member.close()
         ack_handle.close()
     finally:
         bus.close()

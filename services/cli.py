@@ -145,6 +145,9 @@ def cmd_up(args: argparse.Namespace, settings: Settings) -> int:
         print(f"zenoh router: {stack.router_endpoint}; logs in {stack.log_dir}", flush=True)
         if security is not None:
             print(f"locked-down bus: credentials in {security.auth_dictionary.parent}", flush=True)
+        policy = stack.restart_policy
+        print(f"children supervised: one that exits is restarted after {policy.first_delay_s:g} s,"
+              f" doubling up to {policy.max_delay_s:g} s", flush=True)  # fmt: skip
         print("Ctrl-C to stop.", flush=True)
         stop.wait()
     return 0

@@ -5,10 +5,15 @@ the same ``ZENRL_*`` variables, so tests of this stack exercise what compose sta
 :class:`BusSecurity` the stack runs on the locked-down bus of docs/scale-out.md: the router
 carries ``deploy/zenoh/router-acl.json5``, each service signs in as its role, and with
 certificates every link is mutual TLS.
+
+Once up, the stack supervises its children: one that exits is reaped and started again, under
+the same name, command, environment and log file, after a backoff that grows while it keeps
+crashing (:class:`RestartPolicy`).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import secrets
 import shutil
@@ -16,6 +21,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -25,6 +31,8 @@ import httpx
 
 from services.common.acl import actor_username, check_host
 from services.launcher_commands import SERVICE_COMMANDS
+
+log = logging.getLogger("zenrl.launcher")
 
 
 def free_port() -> int:
@@ -138,6 +146,43 @@ def zenrl_command(service: str) -> list[str]:
     return head + SERVICE_COMMANDS[service][1:]
 
 
+SUPERVISE_PERIOD_S = 0.5
+"""How often the supervisor looks for dead children: a death is noticed within half a second,
+for a few ``waitpid`` calls a second."""
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    """How long the supervisor waits before starting a dead child again."""
+
+    first_delay_s: float = 0.5
+    """A one-off crash costs the role half a second, and a crash loop cannot spin the CPU."""
+    max_delay_s: float = 30.0
+    """A child that cannot start (bad settings, port taken) is still retried twice a minute,
+    without a log line and a process start every half second."""
+    reset_after_s: float = 60.0
+    """A child that stayed up this long did not die of the same cause that killed it last time;
+    its next restart is quick again."""
+
+    def delay_s(self, previous_delay_s: float | None, uptime_s: float) -> float:
+        """The wait before the next restart of a child that exited after ``uptime_s`` up, whose
+        last restart waited ``previous_delay_s`` (``None``: it never was restarted)."""
+        if previous_delay_s is None or uptime_s >= self.reset_after_s:
+            return self.first_delay_s
+        return min(self.max_delay_s, 2.0 * previous_delay_s)
+
+
+@dataclass
+class _Child:
+    """What the supervisor needs to start a child again, and where its backoff stands."""
+
+    service: str
+    environment: dict[str, str]
+    started_at: float = 0.0  # time.monotonic() at the last start
+    last_delay_s: float | None = None  # the wait before its last restart; None: none yet
+    restart_at: float | None = None  # set while it is dead and waiting out its delay
+
+
 @dataclass
 class Stack:
     var_dir: Path
@@ -147,7 +192,18 @@ class Stack:
     token: str = ""
     log_level: str = "INFO"
     security: BusSecurity | None = None  # None: an open bus on loopback
+    supervise: bool = True  # False: start() leaves dead children dead
+    restart_policy: RestartPolicy = field(default_factory=RestartPolicy)
     processes: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
+    restarts: dict[str, int] = field(default_factory=dict, init=False)
+    """How many times the supervisor has restarted each child."""
+    _children: dict[str, _Child] = field(default_factory=dict, init=False, repr=False)
+    # The supervisor thread, kill, spawn and stop all touch processes and _children.
+    _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
+    _supervisor: threading.Thread | None = field(default=None, init=False, repr=False)
+    _stop_supervising: threading.Event = field(
+        default_factory=threading.Event, init=False, repr=False
+    )
 
     def __post_init__(self) -> None:
         self.var_dir = Path(self.var_dir).resolve()
@@ -197,17 +253,33 @@ class Stack:
         return env
 
     def spawn(self, name: str, service: str) -> subprocess.Popen[bytes]:
+        """Start child ``name`` running ``service``, its output appended to ``logs/<name>.log``.
+        If it already runs, return it: a caller restarting a child by hand and the supervisor
+        must not leave two of it running, one of them unknown to :meth:`stop`."""
+        with self._lock:
+            running = self.processes.get(name)
+            if running is not None and running.poll() is None:
+                if self._children[name].service != service:
+                    raise ValueError(f"{name} already runs {self._children[name].service}")
+                return running
+            child = _Child(service, self.environment(service))
+            self._children[name] = child
+            self.restarts.setdefault(name, 0)
+            return self._launch(name, child, time.monotonic())
+
+    def _launch(self, name: str, child: _Child, now: float) -> subprocess.Popen[bytes]:
+        """Start the child's process; the caller holds the lock."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        log = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - owned by the child
-        process = subprocess.Popen(
-            zenrl_command(service),
-            env=self.environment(service),
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,  # Ctrl-C reaches the launcher, which stops children in order
-        )
-        log.close()
+        child.started_at, child.restart_at = now, None
+        with open(self.log_dir / f"{name}.log", "ab") as log:  # the child keeps its own copy
+            process = subprocess.Popen(
+                zenrl_command(child.service),
+                env=child.environment,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,  # Ctrl-C reaches the launcher, which stops children
+            )
         self.processes[name] = process
         return process
 
@@ -220,6 +292,67 @@ class Stack:
         for i in range(self.actors):
             self.spawn(f"actor-{i + 1}", "sim_actor")
         self.wait_ready(ready_timeout)
+        if self.supervise:
+            self.start_supervisor()
+
+    # -- supervision ---------------------------------------------------------------------------
+    def supervise_once(self, now: float | None = None) -> None:
+        """One pass: reap every dead child, and start again those whose backoff is over.
+
+        ``now`` is a ``time.monotonic()`` reading; tests pass their own to step the backoff
+        without sleeping through it."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            for name, process in list(self.processes.items()):
+                if process.poll() is None:  # poll() also reaps it, so no zombie is left
+                    continue
+                child = self._children[name]
+                if child.restart_at is None:
+                    uptime_s = now - child.started_at
+                    child.last_delay_s = self.restart_policy.delay_s(child.last_delay_s, uptime_s)
+                    child.restart_at = now + child.last_delay_s
+                    log.warning(
+                        "%s exited with %s after %.1f s up; restart %d in %.1f s",
+                        name, process.returncode, uptime_s, self.restarts[name] + 1,
+                        child.last_delay_s,
+                    )  # fmt: skip
+                if now >= child.restart_at:
+                    try:
+                        restarted = self._launch(name, child, now)
+                    except OSError:
+                        # Counted as one more crash: the next pass waits a longer delay.
+                        log.exception("could not restart %s", name)
+                        continue
+                    self.restarts[name] += 1
+                    log.info("restarted %s as pid %d", name, restarted.pid)
+
+    def start_supervisor(self, period_s: float = SUPERVISE_PERIOD_S) -> None:
+        """Run :meth:`supervise_once` every ``period_s`` on a thread of its own until
+        :meth:`stop_supervisor` (or :meth:`stop`)."""
+        if self.supervisor_running:
+            return
+        self._stop_supervising.clear()
+        self._supervisor = threading.Thread(
+            target=self._supervise, args=(period_s,), name="zenrl-supervisor", daemon=True
+        )
+        self._supervisor.start()
+
+    def stop_supervisor(self) -> None:
+        self._stop_supervising.set()
+        if self._supervisor is not None:
+            self._supervisor.join()
+            self._supervisor = None
+
+    @property
+    def supervisor_running(self) -> bool:
+        return self._supervisor is not None and self._supervisor.is_alive()
+
+    def _supervise(self, period_s: float) -> None:
+        while not self._stop_supervising.wait(period_s):
+            try:
+                self.supervise_once()
+            except Exception:  # a supervisor that dies quietly supervises nothing
+                log.exception("supervisor pass failed")
 
     def _wait_port(self, port: int, timeout: float) -> None:
         deadline = time.monotonic() + timeout
@@ -245,27 +378,35 @@ class Stack:
         raise TimeoutError(f"API not ready within {timeout:.0f} s; logs in {self.log_dir}")
 
     def _check_alive(self) -> None:
-        for name, process in self.processes.items():
+        """Start-up only: without router or API the stack cannot come up, so fail at once."""
+        with self._lock:
+            processes = list(self.processes.items())
+        for name, process in processes:
             if process.poll() is not None and name in ("router", "api"):
                 raise RuntimeError(
                     f"{name} exited with {process.returncode}; see {self.log_dir / name}.log"
                 )
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
-        process = self.processes[name]
+        """Signal child ``name`` and wait for it to exit; a running supervisor restarts it."""
+        with self._lock:
+            process = self.processes[name]
         process.send_signal(sig)
         process.wait(timeout=10)
 
     def stop(self, timeout: float = 15.0) -> None:
-        """SIGTERM in reverse start order (actors first, router last), then SIGKILL."""
-        for name in reversed(list(self.processes)):
-            process = self.processes[name]
-            if process.poll() is None:
-                process.send_signal(signal.SIGTERM)
-            if name in ("api", "router"):
+        """Stop the supervisor, so nothing is restarted behind us; then SIGTERM in reverse start
+        order (actors first, router last), then SIGKILL."""
+        self.stop_supervisor()
+        with self._lock:
+            for name in reversed(list(self.processes)):
+                process = self.processes[name]
+                if process.poll() is None:
+                    process.send_signal(signal.SIGTERM)
+                if name in ("api", "router"):
+                    self._reap(process, timeout)
+            for process in self.processes.values():
                 self._reap(process, timeout)
-        for process in self.processes.values():
-            self._reap(process, timeout)
 
     @staticmethod
     def _reap(process: subprocess.Popen[bytes], timeout: float) -> None:

@@ -65,6 +65,11 @@ class Api:
         return response.json()
 
     def publish(self, key: str, payload: Message | bytes) -> None:
+        if isinstance(payload, LearnerStatus):
+            # The API takes a job's status only from a learner that holds the job's token.
+            token = keys.job_member(payload.job_id, "learner", payload.learner_id)
+            if not self.bus.alive(token, 0.0):
+                self.bus.declare_alive(token)
         data = payload if isinstance(payload, bytes) else encode_message(payload)
         self.bus.publisher(key, qos.REPORTS).put(data)
         assert self.bridge.flush(timeout=5.0)

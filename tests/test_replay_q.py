@@ -248,6 +248,7 @@ def test_follower_applies_deltas_and_recovers_from_a_missed_one():
                                                                latest["payload"])])  # fmt: skip
     pub = bus.publisher(keys.weights("j"), qos.WEIGHTS)
     drops = DropCounter()
+    bus.declare_alive(keys.job_member("j", "learner", "l"))  # followers heed the job's learner
     follower = WeightsFollower(bus, "j", drops)
     follower.require(2.0)
     assert follower.current is not None and follower.current.version == 0

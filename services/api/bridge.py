@@ -10,6 +10,8 @@ from __future__ import annotations
 import collections
 import logging
 import threading
+import time
+from dataclasses import dataclass
 
 from services.api.store import Store
 from shared.bus import keys, qos
@@ -22,8 +24,10 @@ from shared.bus.messages import (
     Evaluation,
     JobSpec,
     LearnerStatus,
+    ServiceStats,
     decode_message,
     encode_message,
+    spec_problem,
 )
 
 log = logging.getLogger(__name__)
@@ -31,7 +35,26 @@ log = logging.getLogger(__name__)
 UNKNOWN_JOB = "_unknown"
 MEMBERS_KEY = "zenrl/v1/jobs/*/members/**"
 # Key segment after the job id -> the message type expected there.
-_EXPECTED = {"episodes": EpisodeSummary, "status": LearnerStatus, "evaluations": Evaluation}
+_EXPECTED = {
+    "episodes": EpisodeSummary,
+    "status": LearnerStatus,
+    "evaluations": Evaluation,
+    "stats": ServiceStats,
+}
+# The channels each role is the counting receiver of, in a job's drop total: a message that
+# several services receive is counted once, by one of them. The learner reports only its own
+# channels in its status; the API counts episodes, status, evaluations and stats itself.
+COUNTED_CHANNELS = {"evaluator": ("weights",), "actor": ()}
+
+
+@dataclass(frozen=True)
+class Deadlines:
+    """How long the API waits on the services before it ends a job itself (``Bridge.watch``)."""
+
+    stop_grace_s: float = 5.0  # POST /stop: the learner's confirmation, then stopped anyway
+    orphan_s: float = 30.0  # learner done and no evaluator on the job this long: done, missing
+    final_timeout_s: float = 3600.0  # learner done, an evaluator on it, still no final table
+    check_every_s: float = 1.0
 
 
 class Bridge:
@@ -43,17 +66,22 @@ class Bridge:
         store: Store,
         inbox_capacity: int = 10_000,
         control_wait_s: float = 0.5,
+        deadlines: Deadlines = Deadlines(),
     ) -> None:
         self.bus, self.store = bus, store
         self.control_wait_s = control_wait_s  # how long a control put waits for a subscriber
+        self.deadlines = deadlines
+        self._next_watch = 0.0
+        self._no_evaluator_since: dict[str, float] = {}
+        self._learners_seen: dict[str, set[str]] = collections.defaultdict(set)
+        self._pending_drops: dict[str, collections.Counter[str]] = collections.defaultdict(
+            collections.Counter
+        )  # counted here, not yet written to the store
         self._inbox = Inbox(inbox_capacity)
         self._lock = threading.Lock()
         self._progress = threading.Condition(self._lock)
         self._offered = 0  # samples queued, and samples handled, for flush()
         self._handled = 0
-        self._dropped: dict[str, collections.Counter[str]] = collections.defaultdict(
-            collections.Counter
-        )
         self._sequences: dict[str, SequenceTracker] = collections.defaultdict(SequenceTracker)
         self._members: dict[str, dict[str, set[str]]] = {}
         self._watched: set[str] = set()  # member keys the watcher has reported on
@@ -75,7 +103,7 @@ class Bridge:
             raise
 
     def _declare(self) -> None:
-        for key in (keys.episodes("*"), keys.status("*"), keys.evaluations("*")):
+        for key in (keys.episodes("*"), keys.status("*"), keys.evaluations("*"), keys.stats()):
             self._handles.append(self.bus.subscribe(key, self._on_sample))
         self._handles.append(self.bus.watch_alive(MEMBERS_KEY, self._on_member))
         # Tokens declared before the watcher may not be replayed by every bus: take a snapshot.
@@ -93,6 +121,7 @@ class Bridge:
         if self._worker is not None:
             self._worker.join(timeout)
             self._worker = None
+        self._flush_drops()
 
     @property
     def running(self) -> bool:
@@ -112,13 +141,10 @@ class Bridge:
             return {role: sorted(roles.get(role, ())) for role in keys.ROLES}
 
     def dropped(self, job_id: str) -> dict[str, int]:
-        """Drops counted here for ``job_id``: decode failures, overflow, sequence gaps/repeats."""
+        """Drops counted here for ``job_id`` and not yet in the store (``Store.dropped_total``
+        has the rest): decode failures, overflow, sequence gaps and repeats."""
         with self._lock:
-            counts = dict(self._dropped.get(job_id, {}))
-            tracker = self._sequences.get(job_id)
-        if tracker is not None:
-            counts.update({"gap": tracker.gaps, "duplicate": tracker.duplicates})
-        return {reason: n for reason, n in counts.items() if n}
+            return {r: n for r, n in self._pending_drops.get(job_id, {}).items() if n}
 
     def queue_depth(self) -> int:
         return len(self._inbox)
@@ -155,14 +181,33 @@ class Bridge:
             self._set_member(key, alive)
 
     def _answer_active(self, selector: str) -> list[tuple[str, bytes]]:
-        return [
-            (keys.jobs_active(), encode_message(JobSpec(job_id=job.id, experiment=job.spec)))
-            for job in self.store.active_jobs()
-        ]
+        """One reply per active job. A job whose spec cannot travel (stored before the API
+        checked specs, or by another writer) is left out, counted, and failed, so that it
+        never hides the other jobs from every service."""
+        replies = []
+        for job in self.store.active_jobs():
+            problem = spec_problem(job.spec, "experiment")
+            try:
+                if problem is None:
+                    replies.append((keys.jobs_active(), encode_message(JobSpec(job.id, job.spec))))
+                    continue
+            except (OverflowError, TypeError, ValueError) as exc:
+                problem = f"{type(exc).__name__}: {exc}"
+            self._count(job.id, "schema")
+            log.error("job %s cannot be listed on the bus, failing it: %s", job.id, problem)
+            self.store.end_job(job.id, "failed", f"its spec cannot travel on the bus: {problem}")
+        return replies
 
     # -- the worker ------------------------------------------------------------------------
     def _work(self) -> None:
         while True:
+            if time.monotonic() >= self._next_watch:
+                self._next_watch = time.monotonic() + self.deadlines.check_every_s
+                try:
+                    self.watch()
+                    self._flush_drops()
+                except Exception:  # the deadlines are retried at the next check
+                    log.exception("checking the jobs' deadlines failed")
             item = self._inbox.take(timeout=0.1)
             if item is None:
                 if self._stopping.is_set():
@@ -198,32 +243,109 @@ class Bridge:
                 raise DecodeError("sender", f"actor {message.actor_id!r} on {key}")
             sender = f"episodes/{message.actor_id}/{message.run_id}"
         elif isinstance(message, LearnerStatus):
+            if not self._is_learner_of(job_id, message.learner_id):
+                # A status decides a job's state: only the job's learner may send one.
+                raise DecodeError("sender", f"{message.learner_id!r} is not a learner of the job")
             sender = f"status/{message.learner_id}"
+        elif isinstance(message, ServiceStats):
+            if parts[-2:] != [message.role, message.instance_id]:
+                raise DecodeError("sender", f"{message.role} {message.instance_id!r} on {key}")
+            sender = f"stats/{message.role}/{message.instance_id}"
         else:
             sender = f"evaluations/{message.evaluator_id}"
         with self._lock:
-            fresh = self._sequences[job_id].observe(sender, message.seq)
-        if not fresh and isinstance(message, LearnerStatus):
-            # A learner restarted under the same id numbers from 0 again: its report still counts.
-            with self._lock:
-                self._sequences[job_id].forget(sender)
-                self._sequences[job_id].observe(sender, message.seq)
-            fresh = True
+            tracker = self._sequences[job_id]
+            before = (tracker.gaps, tracker.duplicates)
+            fresh = tracker.observe(sender, message.seq)
+            if not fresh and isinstance(message, LearnerStatus):
+                # A learner restarted under the same id numbers from 0 again: its report
+                # still counts.
+                tracker.duplicates = before[1]
+                tracker.forget(sender)
+                fresh = tracker.observe(sender, message.seq)
+            pending = self._pending_drops[job_id]
+            pending["gap"] += tracker.gaps - before[0]
+            pending["duplicate"] += tracker.duplicates - before[1]
         if not fresh:
             return
         if isinstance(message, EpisodeSummary):
             known = self.store.record_episode(message) or self.store.get_job(job_id) is not None
         elif isinstance(message, LearnerStatus):
             known = self.store.record_status(message)
+        elif isinstance(message, ServiceStats):
+            known = self.store.get_job(job_id) is not None
+            if known:
+                counted = collections.Counter()
+                for channel in COUNTED_CHANNELS[message.role]:
+                    counted.update(message.dropped.get(channel, {}))
+                self.store.record_service_stats(
+                    job_id, message.instance_id, message.role, message.dropped, dict(counted),
+                    message.episodes_sent,
+                )  # fmt: skip
         else:
             known = self.store.record_evaluation(message)
         if not known:
             raise DecodeError("foreign", f"job {job_id!r} is not known here")
 
+    def _is_learner_of(self, job_id: str, learner_id: str) -> bool:
+        """Has ``learner_id`` held the job's learner token (seen now or before)?"""
+        with self._lock:
+            if learner_id in self._learners_seen[job_id]:
+                return True
+        try:
+            key = keys.job_member(job_id, "learner", learner_id)
+        except ValueError:
+            return False
+        if self.bus.alive(key, timeout=0.5):
+            with self._lock:
+                self._learners_seen[job_id].add(learner_id)
+            return True
+        return False
+
+    # -- deadlines -------------------------------------------------------------------------
+    def watch(self, now: float | None = None) -> None:
+        """End the jobs that wait past a deadline (``Deadlines``): a stop no learner confirmed,
+        and a final evaluation that no evaluator is there to play or that never came. Each is
+        closed with a message that says why, and a ``control stop`` tells the services."""
+        wall = time.time() if now is None else now
+        clock = time.monotonic() if now is None else now
+        for job in self.store.overdue_stops(self.deadlines.stop_grace_s, wall):
+            self._close(job.id, "stopped", f"stopped by the API: the learner did not confirm "
+                        f"within {self.deadlines.stop_grace_s:.0f} s")  # fmt: skip
+        for job in self.store.awaiting_final():
+            if self.members(job.id)["evaluator"]:
+                self._no_evaluator_since.pop(job.id, None)
+            else:
+                self._no_evaluator_since.setdefault(job.id, clock)
+            orphaned = clock - self._no_evaluator_since.get(job.id, clock)
+            waited = wall - (job.learner_done_at or wall)
+            version = int(job.metrics.get("final/weights_version") or job.weights_version)
+            if orphaned >= self.deadlines.orphan_s:
+                why = f"no evaluator took the job within {self.deadlines.orphan_s:.0f} s"
+            elif waited >= self.deadlines.final_timeout_s:
+                why = f"none came within {self.deadlines.final_timeout_s:.0f} s"
+            else:
+                continue
+            self._close(job.id, "done", f"final evaluation missing: {why}; the final weights "
+                        f"(version {version}) are in the learner's checkpoints")  # fmt: skip
+            self._no_evaluator_since.pop(job.id, None)
+
+    def _close(self, job_id: str, state: str, message: str) -> None:
+        log.warning("job %s: %s", job_id, message)
+        self.store.end_job(job_id, state, message)
+        self.send_control(Control(job_id=job_id, command="stop", reason=message))
+
+    def _flush_drops(self) -> None:
+        with self._lock:
+            pending = {job: dict(c) for job, c in self._pending_drops.items() if any(c.values())}
+            self._pending_drops.clear()
+        if pending:
+            self.store.add_api_drops(pending)
+
     # -- helpers (call with self._lock held where noted) --------------------------------------
     def _count(self, job_id: str, reason: str) -> None:
         with self._lock:
-            self._dropped[job_id][reason] += 1
+            self._pending_drops[job_id][reason] += 1
 
     def _set_member(self, key: str, alive: bool) -> None:
         """Lock held."""
@@ -235,6 +357,8 @@ class Bridge:
         roles = self._members.setdefault(job_id, {})
         if alive:
             roles.setdefault(role, set()).add(instance)
+            if role == "learner":
+                self._learners_seen[job_id].add(instance)
         else:
             roles.get(role, set()).discard(instance)
 

@@ -11,6 +11,7 @@ a queued job is stopped. Terminal states never change again.
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import sqlite3
@@ -70,7 +71,30 @@ CREATE TABLE IF NOT EXISTS evaluations (
     received_at REAL NOT NULL
 );
 CREATE INDEX IF NOT EXISTS evaluations_by_job ON evaluations (job_id);
+CREATE TABLE IF NOT EXISTS api_drops (
+    job_id TEXT NOT NULL,
+    reason TEXT NOT NULL,
+    n INTEGER NOT NULL,
+    PRIMARY KEY (job_id, reason)
+);
+CREATE TABLE IF NOT EXISTS service_stats (
+    job_id TEXT NOT NULL,
+    instance_id TEXT NOT NULL,
+    role TEXT NOT NULL,
+    dropped TEXT NOT NULL,
+    counted TEXT NOT NULL,
+    episodes_sent INTEGER NOT NULL,
+    updated_at REAL NOT NULL,
+    PRIMARY KEY (job_id, instance_id)
+);
 """
+# Columns added after the first release: ALTER TABLE for databases made before them.
+_ADDED_COLUMNS = {
+    "jobs": (
+        ("stop_requested_at", "REAL"),  # when POST /stop came (the stop deadline runs from it)
+        ("learner_done_at", "REAL"),  # when the learner first said done (final evaluation due)
+    ),
+}
 
 
 @dataclass(frozen=True)
@@ -93,6 +117,8 @@ class JobRecord:
     message: str
     last_evaluation: dict[str, Any] | None  # {phase, weights_version, env_steps, rows}
     final_evaluation: dict[str, Any] | None  # the same for the final evaluation
+    stop_requested_at: float | None = None  # when POST /stop came for the live job
+    learner_done_at: float | None = None  # when the learner first reported done
 
     @property
     def phase(self) -> str | None:
@@ -129,6 +155,11 @@ class Store:
         self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.execute("PRAGMA busy_timeout=5000")
         self._db.executescript(_SCHEMA)
+        for table, columns in _ADDED_COLUMNS.items():
+            have = {row["name"] for row in self._db.execute(f"PRAGMA table_info({table})")}
+            for name, sql_type in columns:
+                if name not in have:
+                    self._db.execute(f"ALTER TABLE {table} ADD COLUMN {name} {sql_type}")
 
     def close(self) -> None:
         with self._lock:
@@ -168,7 +199,9 @@ class Store:
             return [_job(row) for row in rows.fetchall()]
 
     def request_stop(self, job_id: str) -> JobRecord | None:
-        """A queued job stops at once; a running one is marked until its learner confirms."""
+        """A queued job stops at once, and so does one whose learner is done (its final
+        evaluation is abandoned); a training one is marked until its learner confirms, or until
+        the API's stop deadline (``overdue_stops``) ends it."""
         now = time.time()
         with self._lock:
             self._db.execute(
@@ -177,15 +210,56 @@ class Store:
                 (now, job_id),
             )
             self._db.execute(
-                "UPDATE jobs SET message = 'stop requested', updated_at = ?"
-                " WHERE id = ? AND state = 'running'",
+                "UPDATE jobs SET state = 'stopped', message = 'stopped during the final"
+                " evaluation', updated_at = ? WHERE id = ? AND state = 'running'"
+                " AND learner_state = 'done'",
                 (now, job_id),
+            )
+            self._db.execute(
+                "UPDATE jobs SET message = 'stop requested', updated_at = ?,"
+                " stop_requested_at = COALESCE(stop_requested_at, ?)"
+                " WHERE id = ? AND state = 'running'",
+                (now, now, job_id),
+            )
+            return self._get(job_id)
+
+    def overdue_stops(self, grace_s: float, now: float | None = None) -> list[JobRecord]:
+        """Live jobs whose stop was asked for more than ``grace_s`` seconds ago."""
+        cutoff = (time.time() if now is None else now) - grace_s
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT * FROM jobs WHERE state IN ('queued', 'running')"
+                " AND stop_requested_at IS NOT NULL AND stop_requested_at <= ?",
+                (cutoff,),
+            )
+            return [_job(row) for row in rows.fetchall()]
+
+    def awaiting_final(self) -> list[JobRecord]:
+        """Running jobs whose learner is done: their final evaluation is due."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT * FROM jobs WHERE state = 'running' AND learner_state = 'done'"
+            )
+            return [_job(row) for row in rows.fetchall()]
+
+    def end_job(self, job_id: str, state: str, message: str) -> JobRecord | None:
+        """End a live job as ``state`` with ``message`` (the API's own decision: a spec no
+        service can read, a stop the learner never confirmed, a final evaluation that never
+        came); a job that has already ended keeps its state."""
+        if state not in TERMINAL_STATES:
+            raise ValueError(f"{state!r} is not a terminal state")
+        with self._lock:
+            self._db.execute(
+                "UPDATE jobs SET state = ?, message = ?, updated_at = ?"
+                " WHERE id = ? AND state IN ('queued', 'running')",
+                (state, message, time.time(), job_id),
             )
             return self._get(job_id)
 
     # -- what the bus reports ----------------------------------------------------------------
     def record_status(self, status: LearnerStatus) -> bool:
         """Apply a learner status report; False if the job is unknown."""
+        now = time.time()
         with self._lock:
             job = self._get(status.job_id)
             if job is None:
@@ -193,7 +267,7 @@ class Store:
             self._db.execute(
                 "UPDATE jobs SET state = ?, learner_state = ?, env_steps = ?, episodes = ?,"
                 " updates = ?, weights_version = ?, metrics = ?, dropped = ?, message = ?,"
-                " updated_at = ? WHERE id = ?",
+                " updated_at = ?, learner_done_at = COALESCE(learner_done_at, ?) WHERE id = ?",
                 (
                     state_after_status(job.state, status.state),
                     status.state,
@@ -204,11 +278,15 @@ class Store:
                     json.dumps(_finite_or_none(status.metrics)),
                     json.dumps(status.dropped),
                     status.message or job.message,
-                    time.time(),
+                    now,
+                    now if status.state == "done" else None,
                     status.job_id,
                 ),
             )
-            return True
+        # The learner is the counting receiver of every channel its status reports.
+        self.record_service_stats(status.job_id, status.learner_id, "learner",
+                                  {"learner": status.dropped}, status.dropped)  # fmt: skip
+        return True
 
     def record_episode(self, episode: EpisodeSummary) -> bool:
         """Append an episode to its job's curve; False if the job is unknown or it is a repeat."""
@@ -291,6 +369,62 @@ class Store:
             ),
         )
 
+    # -- drop counts and per-service stats ---------------------------------------------------
+    def add_api_drops(self, counts: dict[str, dict[str, int]]) -> None:
+        """Add the API's own drops, job id -> reason -> count (kept across API restarts)."""
+        with self._lock:
+            self._db.executemany(
+                "INSERT INTO api_drops (job_id, reason, n) VALUES (?, ?, ?)"
+                " ON CONFLICT (job_id, reason) DO UPDATE SET n = n + excluded.n",
+                [(job, reason, n) for job, by_reason in counts.items()
+                 for reason, n in by_reason.items()],  # fmt: skip
+            )
+
+    def api_drops(self, job_id: str) -> dict[str, int]:
+        with self._lock:
+            rows = self._db.execute("SELECT reason, n FROM api_drops WHERE job_id = ?", (job_id,))
+            return {row["reason"]: row["n"] for row in rows.fetchall()}
+
+    def record_service_stats(
+        self, job_id: str, instance_id: str, role: str, dropped: dict[str, Any],
+        counted: dict[str, int], episodes_sent: int = 0,
+    ) -> None:  # fmt: skip
+        """One service instance's latest counts on a job. ``counted`` is the part of its drops
+        that the job's total takes (the channels that role is the counting receiver of)."""
+        with self._lock:
+            self._db.execute(
+                "INSERT INTO service_stats (job_id, instance_id, role, dropped, counted,"
+                " episodes_sent, updated_at) VALUES (?, ?, ?, ?, ?, ?, ?)"
+                " ON CONFLICT (job_id, instance_id) DO UPDATE SET dropped = excluded.dropped,"
+                " counted = excluded.counted, episodes_sent = excluded.episodes_sent,"
+                " updated_at = excluded.updated_at",
+                (job_id, instance_id, role, json.dumps(dropped), json.dumps(counted),
+                 episodes_sent, time.time()),
+            )  # fmt: skip
+
+    def service_stats(self, job_id: str) -> list[dict[str, Any]]:
+        """Every instance that reported on the job, by role and id."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT instance_id, role, dropped, counted, episodes_sent, updated_at"
+                " FROM service_stats WHERE job_id = ? ORDER BY role, instance_id",
+                (job_id,),
+            )
+            return [
+                {**dict(row), "dropped": json.loads(row["dropped"]),
+                 "counted": json.loads(row["counted"])}
+                for row in rows.fetchall()
+            ]  # fmt: skip
+
+    def dropped_total(self, job_id: str) -> dict[str, int]:
+        """The job's drops, each message counted once: the API's own, plus what each service
+        instance counted on the channels it is the counting receiver of (every learner run
+        of the job, and every evaluator, restarts included: each instance counts from zero)."""
+        total = collections.Counter(self.api_drops(job_id))
+        for stats in self.service_stats(job_id):
+            total.update(stats["counted"])
+        return {reason: n for reason, n in sorted(total.items()) if n}
+
     # -- curves ----------------------------------------------------------------------------
     def episodes(self, job_id: str) -> list[dict[str, Any]]:
         """A job's episodes in the order they arrived, with ``cum_env_steps``."""
@@ -351,4 +485,6 @@ def _job(row: sqlite3.Row) -> JobRecord:
         message=row["message"],
         last_evaluation=decoded("last_evaluation"),
         final_evaluation=decoded("final_evaluation"),
+        stop_requested_at=row["stop_requested_at"],
+        learner_done_at=row["learner_done_at"],
     )

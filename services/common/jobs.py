@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import re
 import signal
 import socket
 import threading
+import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 from shared.bus import keys
 from shared.bus.codec import DecodeError
@@ -36,17 +37,95 @@ def fetch_active_jobs(bus: Bus, timeout: float = 1.0) -> list[JobSpec]:
     return specs
 
 
-@dataclass
 class DropCounter:
-    """Messages dropped per reason; shown in the job status."""
+    """Messages dropped, per channel (the key they came on: ``weights``, ``control``, ...) and
+    reason; shown in the job's status and in each service's ``stats``.
 
-    counts: collections.Counter[str] = field(default_factory=collections.Counter)
+    Each drop may carry a detail for the log, which is rate-limited: one WARNING line per
+    channel and reason every ``log_every_s`` at most, with how many were dropped since the last
+    one, so a flood of bad messages costs a few log lines instead of one per message.
+    """
 
-    def add(self, reason: str, n: int = 1) -> None:
-        self.counts[reason] += n
+    def __init__(self, log_every_s: float = 10.0, clock: Callable[[], float] = time.monotonic):
+        self.counts: collections.Counter[tuple[str, str]] = collections.Counter()
+        self._log_every_s = log_every_s
+        self._clock = clock
+        self._lock = threading.Lock()  # bus threads of one service may share a counter
+        self._logged_at: dict[tuple[str, str], float] = {}
+        self._unlogged: collections.Counter[tuple[str, str]] = collections.Counter()
 
-    def as_dict(self) -> dict[str, int]:
-        return dict(self.counts)
+    def add(self, reason: str, n: int = 1, channel: str = "", detail: str = "") -> None:
+        key = (channel, reason)
+        with self._lock:
+            self.counts[key] += n
+            self._unlogged[key] += n
+            now = self._clock()
+            last = self._logged_at.get(key)
+            if last is not None and now - last < self._log_every_s:
+                return
+            self._logged_at[key] = now
+            count, self._unlogged[key] = self._unlogged[key], 0
+        log.warning("dropped %d message(s) on %s as %s%s", count, channel or "?", reason,
+                    f", latest: {detail}" if detail else "")  # fmt: skip
+
+    def as_dict(self, channels: tuple[str, ...] | None = None) -> dict[str, int]:
+        """Counts per reason, over ``channels`` (all when None)."""
+        totals: collections.Counter[str] = collections.Counter()
+        with self._lock:
+            for (channel, reason), n in self.counts.items():
+                if channels is None or channel in channels:
+                    totals[reason] += n
+        return dict(totals)
+
+    def by_channel(self) -> dict[str, dict[str, int]]:
+        """Counts per channel, then reason (a service's ``stats`` message carries this)."""
+        out: dict[str, dict[str, int]] = {}
+        with self._lock:
+            for (channel, reason), n in self.counts.items():
+                out.setdefault(channel or "other", {})[reason] = n
+        return out
+
+
+class LearnerCheck:
+    """Is a learner id one of the job's learners (does it hold the job's learner token)?
+
+    ``status`` and ``weights`` decide a job's state and policy, so receivers take them only
+    from the job's learner. Ids found holding the token are kept; an id found without one is
+    asked again only after ``recheck_s``, and at most ``checks_per_s`` unknown ids are asked
+    about per second, so a flood of forged ids costs a few liveliness queries, not one each.
+    """
+
+    def __init__(self, bus: Bus, job_id: str, recheck_s: float = 2.0, checks_per_s: int = 5):
+        self._bus, self._job_id = bus, job_id
+        self._recheck_s, self._checks_per_s = recheck_s, checks_per_s
+        self._learners: set[str] = set()
+        self._refused: dict[str, float] = {}  # id -> when it was found without a token
+        self._window = (-math.inf, 0)  # (start of this second, queries in it)
+
+    def __call__(self, learner_id: str) -> bool:
+        if learner_id in self._learners:
+            return True
+        now = time.monotonic()
+        if now - self._refused.get(learner_id, -math.inf) < self._recheck_s:
+            return False
+        start, used = self._window
+        if now - start >= 1.0:
+            start, used = now, 0
+        if used >= self._checks_per_s:
+            return False
+        self._window = (start, used + 1)
+        try:
+            key = keys.job_member(self._job_id, "learner", learner_id)
+        except ValueError:
+            return False
+        if self._bus.alive(key, 0.5):
+            self._learners.add(learner_id)
+            self._refused.pop(learner_id, None)
+            return True
+        if len(self._refused) > 1000:  # bounded: forget the oldest refusals
+            self._refused.pop(next(iter(self._refused)))
+        self._refused[learner_id] = now
+        return False
 
 
 class JobEvents:
@@ -57,6 +136,7 @@ class JobEvents:
         self.stop_requested = threading.Event()
         self.learner_state = ""
         self.last_status: LearnerStatus | None = None
+        self._is_learner = LearnerCheck(bus, job_id)
         self._drops = drops
         self._inbox = Inbox(256)
         self._handles: list[Handle] = [
@@ -66,21 +146,26 @@ class JobEvents:
 
     def poll(self) -> None:
         """Apply every queued control/status message."""
-        for _, payload in self._inbox.drain():
+        for key, payload in self._inbox.drain():
+            channel = "status" if key.endswith("/status") else "control"
             try:
                 message = decode_message(payload, expected=(Control, LearnerStatus))
             except DecodeError as exc:
-                self._drops.add(exc.reason)
+                self._drops.add(exc.reason, channel=channel, detail=str(exc))
                 continue
             if message.job_id != self.job_id:
-                self._drops.add("foreign")
+                self._drops.add("foreign", channel=channel)
             elif isinstance(message, Control) and message.command == "stop":
                 self.stop_requested.set()
             elif isinstance(message, LearnerStatus):
+                if not self._is_learner(message.learner_id):
+                    # A status ends a job for its actors: only the job's learner may send one.
+                    self._drops.add("sender", channel=channel, detail=message.learner_id)
+                    continue
                 self.learner_state = message.state
                 self.last_status = message
         if self._inbox.overflow:
-            self._drops.add("overflow", self._inbox.overflow)
+            self._drops.add("overflow", self._inbox.overflow, channel="control")
             self._inbox.overflow = 0
 
     @property

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
+from typing import Any
 
-from services.common.jobs import DropCounter
+from services.common.jobs import DropCounter, LearnerCheck
 from shared.bus import keys
 from shared.bus.codec import DecodeError
 from shared.bus.inbox import Inbox
@@ -21,11 +23,26 @@ class WeightsFollower:
 
     A :class:`WeightsDelta` is applied when it starts from the version held; a delta from any
     other version means one was missed, and the follower queries the full latest version.
+
+    ``check`` turns a version into what its holder acts with (e.g. ``acting_policy``); a version
+    it refuses with ``ValueError`` is dropped as ``unusable`` and the version held stays
+    current, so one well-formed but unusable message never costs a job its actors. What it
+    returned for the current version is ``built``.
     """
 
-    def __init__(self, bus: Bus, job_id: str, drops: DropCounter, capacity: int = 8) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        job_id: str,
+        drops: DropCounter,
+        capacity: int = 8,
+        check: Callable[[Weights], Any] | None = None,
+    ) -> None:
         self.job_id = job_id
         self.current: Weights | None = None
+        self.built: Any = None
+        self._check = check
+        self._is_learner = LearnerCheck(bus, job_id)
         self._bus = bus
         self._drops = drops
         self._inbox = Inbox(capacity)
@@ -36,11 +53,14 @@ class WeightsFollower:
         try:
             message = decode_message(payload, expected=(Weights, WeightsDelta))
         except DecodeError as exc:
-            self._drops.add(exc.reason)
-            log.warning("dropped weights: %s", exc)
+            self._drops.add(exc.reason, channel="weights", detail=str(exc))
             return False
         if message.job_id != self.job_id:
-            self._drops.add("foreign")
+            self._drops.add("foreign", channel="weights", detail=f"job {message.job_id!r}")
+            return False
+        if not self._is_learner(message.learner_id):
+            # A forged version with a huge number would otherwise win over every real one.
+            self._drops.add("sender", channel="weights", detail=message.learner_id)
             return False
         if self.current is not None and message.version <= self.current.version:
             return False
@@ -50,7 +70,26 @@ class WeightsFollower:
                 return False
         else:
             weights = message
-        self.current = weights
+        return self._accept(weights)
+
+    def set_check(self, check: Callable[[Weights], Any]) -> None:
+        """Check versions from now on with ``check``, the current one too (it is dropped as
+        ``unusable`` if refused, and the caller waits for a usable one with ``require``)."""
+        self._check = check
+        current, self.current = self.current, None
+        if current is not None:
+            self._accept(current)
+
+    def _accept(self, weights: Weights) -> bool:
+        built = None
+        if self._check is not None:
+            try:
+                built = self._check(weights)
+            except ValueError as exc:
+                detail = f"version {weights.version}: {exc}"
+                self._drops.add("unusable", channel="weights", detail=detail)
+                return False
+        self.current, self.built = weights, built
         return True
 
     def _apply(self, delta: WeightsDelta) -> Weights | None:
@@ -64,8 +103,7 @@ class WeightsFollower:
                 raise ValueError(f"family {current.meta.get('family')!r} takes no deltas")
             params = applier(current.params, delta.params, delta.meta)
         except (ValueError, KeyError, TypeError) as exc:
-            self._drops.add("delta")
-            log.warning("dropped a weights delta: %s", exc)
+            self._drops.add("delta", channel="weights", detail=str(exc))
             self._missed_delta = True
             return None
         return Weights(
@@ -80,7 +118,7 @@ class WeightsFollower:
             newer = self._consider(payload) or newer
         if self._inbox.overflow:
             # Only the newest version matters: an overflowed older version is harmless.
-            self._drops.add("overflow", self._inbox.overflow)
+            self._drops.add("overflow", self._inbox.overflow, channel="weights")
             self._inbox.overflow = 0
         if self._missed_delta:
             self._missed_delta = False

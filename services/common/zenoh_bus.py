@@ -187,8 +187,12 @@ class ZenohBus:
         return _Declared(self._session.declare_queryable(key, on_query))
 
     def query(self, key: str, timeout: float) -> list[tuple[str, bytes]]:
+        # No consolidation: `jobs/active` answers every job under the same key, and zenoh's
+        # default (AUTO, which is LATEST here) would keep only the last reply per key.
         replies: list[tuple[str, bytes]] = []
-        for reply in self._session.get(key, timeout=timeout):
+        for reply in self._session.get(
+            key, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout
+        ):
             if reply.ok is not None:
                 replies.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
         return replies

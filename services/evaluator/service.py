@@ -24,13 +24,14 @@ from shared.bus.messages import (
     EvaluationRow,
     JobSpec,
     MatchRow,
+    ServiceStats,
     Weights,
     decode_message,
     encode_message,
 )
 from shared.evaluation import evaluate, matches_against
 from shared.experiment import Experiment, parse_experiment
-from shared.policies.loading import learned_controller_factory
+from shared.policies.loading import acting_policy, learned_controller_factory
 from shared.tasks import get_task
 
 log = logging.getLogger(__name__)
@@ -41,6 +42,11 @@ class EvaluatorOptions:
     evaluator_id: str
     idle_poll_s: float = 1.0
     final_weights_timeout_s: float = 30.0
+    # Leave a job whose learner has sent no status for this long and holds no token for it:
+    # without a learner no final evaluation can come, and waiting on would hold this evaluator
+    # from the next job (the API closes such a job, docs/protocol.md "Job life cycle").
+    learner_silence_s: float = 30.0
+    stats_period_s: float = 2.0  # how often it reports its counts on the job (``stats``)
 
 
 class EvaluatorService:
@@ -67,8 +73,11 @@ class JobEvaluator:
         self.bus, self.options, self.job_id = bus, options, spec.job_id
         self.experiment: Experiment = parse_experiment(spec.experiment)
         self.task = get_task(self.experiment.task)
+        env = self.task.make_env(**self.experiment.evaluation_task_args)
+        self.observation_space = env.observation_space
+        env.close()
         self.drops = DropCounter()
-        self.seq = 0
+        self.seq = self.stats_seq = 0
         self.last_evaluated = -1
         self.last_block = 0
 
@@ -116,8 +125,12 @@ class JobEvaluator:
             for _, payload in self.bus.query(keys.weights_latest(self.job_id), 1.0):
                 try:
                     candidate = decode_message(payload, expected=Weights)
+                    acting_policy(candidate, self.observation_space)
                 except DecodeError as exc:
-                    self.drops.add(exc.reason)
+                    self.drops.add(exc.reason, channel="weights", detail=str(exc))
+                    continue
+                except ValueError as exc:
+                    self.drops.add("unusable", channel="weights", detail=str(exc))
                     continue
                 if final_version < 0 or candidate.version == final_version:
                     final = candidate
@@ -151,22 +164,53 @@ class JobEvaluator:
                 log.error("job %s: final matches not played: %s", self.job_id, exc)
         self._publish("final", final, rows, matches)
 
+    def _report_stats(self) -> None:
+        self.next_stats = time.monotonic() + self.options.stats_period_s
+        report = ServiceStats(
+            job_id=self.job_id, role="evaluator", instance_id=self.options.evaluator_id,
+            seq=self.stats_seq, dropped=self.drops.by_channel(),
+        )  # fmt: skip
+        self.stats_publisher.put(encode_message(report))
+        self.stats_seq += 1
+
+    def _learner_gone(self, events: JobEvents) -> bool:
+        """No status for ``learner_silence_s`` and no learner token on the job."""
+        if events.last_status is not self._last_status:
+            self._last_status, self._heard_at = events.last_status, time.monotonic()
+            return False
+        if time.monotonic() - self._heard_at < self.options.learner_silence_s:
+            return False
+        self._heard_at = time.monotonic()  # ask the bus at most once per silence period
+        return not self.bus.alive(keys.job_member(self.job_id, "learner", "*"), 1.0)
+
     def run(self, stop: threading.Event) -> None:
         job = self.job_id
         member = self.bus.declare_alive(
             keys.job_member(job, "evaluator", self.options.evaluator_id)
         )
         self.publisher = self.bus.publisher(keys.evaluations(job), qos.REPORTS)
+        self.stats_publisher = self.bus.publisher(
+            keys.stats(job, "evaluator", self.options.evaluator_id), qos.REPORTS
+        )
         events = JobEvents(self.bus, job, self.drops)
-        follower = WeightsFollower(self.bus, job, self.drops, capacity=64)
+        space = self.observation_space
+        follower = WeightsFollower(self.bus, job, self.drops, capacity=64,
+                                   check=lambda weights: acting_policy(weights, space))  # fmt: skip
+        self._last_status, self._heard_at, self.next_stats = None, time.monotonic(), 0.0
         try:
             follower.fetch(1.0)
             while not stop.is_set():
                 events.poll()
+                if time.monotonic() >= self.next_stats:
+                    self._report_stats()
                 if events.stop_requested.is_set() or events.learner_state in ("failed", "stopped"):
                     return
                 if events.learner_state == "done":
                     self._final(follower, events)
+                    return
+                if self._learner_gone(events):
+                    log.warning("job %s: no learner for %.0f s, leaving it", job,
+                                self.options.learner_silence_s)  # fmt: skip
                     return
                 follower.poll()
                 if follower.current is not None and self._due(follower.current):
@@ -176,5 +220,6 @@ class JobEvaluator:
                     if follower.current is not None and self._due(follower.current):
                         self._periodic(follower.current)
         finally:
-            for handle in (follower, events, self.publisher, member):
+            self._report_stats()
+            for handle in (follower, events, self.publisher, self.stats_publisher, member):
                 handle.close()

@@ -43,6 +43,10 @@ from shared.tasks import get_task
 
 log = logging.getLogger(__name__)
 
+# The channels whose drops the learner's status reports: it is their only receiver. Bad
+# evaluations reach the API too, which counts them, so one message is never counted twice.
+OWNED_CHANNELS = ("transitions", "rollouts", "control")
+
 
 @dataclass(frozen=True)
 class LearnerOptions:
@@ -50,7 +54,10 @@ class LearnerOptions:
     checkpoint_root: Path
     status_period_s: float = 1.0
     inbox_capacity: int = 1024  # transition batches waiting to be ingested
-    linger_s: float = 120.0  # after training: keep serving final weights for the evaluator
+    # After training: keep serving the final weights until the final evaluation comes or the
+    # job ends (a stop; the API ends a job whose evaluation never comes). Long, so that an
+    # evaluator restarted meanwhile can still take the job over; bounded all the same.
+    linger_s: float = 1800.0
     idle_poll_s: float = 1.0
     weights_ring: int = 64  # recent versions kept, so the evaluated version can be final
 
@@ -64,9 +71,36 @@ class LearnerService:
     def run(self, stop: threading.Event, max_jobs: int | None = None) -> None:
         serve_jobs(
             self.bus, "learner", self.options.learner_id, stop,
-            lambda spec: JobLearner(self.bus, self.options, spec).run(stop),
+            lambda spec: self._run_job(spec, stop),
             max_jobs=max_jobs, idle_poll_s=self.options.idle_poll_s, accept=self._unclaimed,
         )  # fmt: skip
+
+    def _run_job(self, spec: JobSpec, stop: threading.Event) -> None:
+        try:
+            job = JobLearner(self.bus, self.options, spec)
+        except Exception as exc:
+            # A job no learner can start (an env or algorithm that refuses its settings) must
+            # end as failed with the reason, not sit queued for ever.
+            log.exception("job %s: the learner cannot start it", spec.job_id)
+            self._report_start_failure(spec.job_id, f"{type(exc).__name__}: {exc}")
+            return
+        job.run(stop)
+
+    def _report_start_failure(self, job_id: str, reason: str) -> None:
+        status = LearnerStatus(
+            job_id=job_id, learner_id=self.options.learner_id, seq=0, state="failed",
+            env_steps=0, episodes=0, updates=0, weights_version=0, dropped={}, metrics={},
+            message=f"the learner could not start the job: {reason}"[:2000],
+        )  # fmt: skip
+        # The token first, as for any job: receivers accept a status from a job's learner only.
+        member = self.bus.declare_alive(keys.job_member(job_id, "learner", self.options.learner_id))
+        publisher = self.bus.publisher(keys.status(job_id), qos.REPORTS)
+        try:
+            publisher.wait_for_subscribers(2.0)
+            publisher.put(encode_message(status))
+        finally:
+            publisher.close()
+            member.close()
 
     def _unclaimed(self, spec: JobSpec) -> bool:
         """One learner per job: skip a job whose learner is alive."""
@@ -182,7 +216,8 @@ class JobLearner:
         return encode_message(delta)
 
     def _publish_status(self, state: str, message: str = "") -> None:
-        dropped = self.drops.as_dict()
+        # Only the channels the learner owns the count of: the API counts bad evaluations itself.
+        dropped = self.drops.as_dict(OWNED_CHANNELS)
         if self.sequences.gaps:
             dropped["gap"] = self.sequences.gaps
         if self.sequences.duplicates:
@@ -210,18 +245,20 @@ class JobLearner:
 
     # -- ingesting --------------------------------------------------------------------------
     def _ingest(self, key: str, payload: bytes) -> None:
+        channel = "rollouts" if "/rollouts/" in key else "transitions"
         try:
             batch = decode_message(payload, expected=(TransitionBatch, RolloutBatch))
         except DecodeError as exc:
-            self.drops.add(exc.reason)
+            self.drops.add(exc.reason, channel=channel, detail=str(exc))
+            self._skip_sequence(key, exc)
             return
         if batch.job_id != self.job_id:
-            self.drops.add("foreign")
+            self.drops.add("foreign", channel=channel)
             return
         if key.rsplit("/", 1)[-1] != batch.actor_id:
             # The router vouches for the key (one identity per actor host); the payload must
             # name the same actor, or one host could feed batches as another's.
-            self.drops.add("sender")
+            self.drops.add("sender", channel=channel)
             return
         stream = f"{batch.actor_id}/{batch.run_id}"
         if not self.sequences.observe(stream, batch.seq):
@@ -242,24 +279,35 @@ class JobLearner:
             current = batch.policy_version == self.version
             stale = rows - int(np.count_nonzero(current))
             if stale:
-                self.drops.add("stale", stale)
+                self.drops.add("stale", stale, channel=channel)
                 if not current.any():
                     return
                 batch = select_rows(batch, current)
         try:
             self.algorithm.observe(batch)
         except ValueError as exc:
-            self.drops.add("shape")
-            log.warning("algorithm refused a batch from %s: %s", batch.actor_id, exc)
+            # A DecodeError names its reason (a missing column is `schema`); any other refusal
+            # of the data is `shape`.
+            reason = exc.reason if isinstance(exc, DecodeError) else "shape"
+            self.drops.add(reason, channel=channel, detail=f"from {batch.actor_id}: {exc}")
 
-    def _handle_side(self, payload: bytes) -> None:
+    def _skip_sequence(self, key: str, exc: DecodeError) -> None:
+        """A batch dropped as invalid still used up its sequence number, if it names its
+        sender and that number is the next one: else the next good batch counts as a gap."""
+        sender = exc.header or {}
+        actor_id, run_id, seq = sender.get("actor_id"), sender.get("run_id"), sender.get("seq")
+        if key.rsplit("/", 1)[-1] == actor_id and isinstance(run_id, str) and type(seq) is int:
+            self.sequences.skip(f"{actor_id}/{run_id}", seq)
+
+    def _handle_side(self, key: str, payload: bytes) -> None:
+        channel = "evaluations" if key.endswith("/evaluations") else "control"
         try:
             message = decode_message(payload, expected=(Control, Evaluation))
         except DecodeError as exc:
-            self.drops.add(exc.reason)
+            self.drops.add(exc.reason, channel=channel, detail=str(exc))
             return
         if message.job_id != self.job_id:
-            self.drops.add("foreign")
+            self.drops.add("foreign", channel=channel)
         elif isinstance(message, Control) and message.command == "stop":
             self.stop_reason = self.stop_reason or "stopped"
         elif isinstance(message, Evaluation) and message.phase == "periodic":
@@ -301,14 +349,20 @@ class JobLearner:
             for handle in handles:
                 handle.close()
 
+    def _take_side(self) -> None:
+        for key, payload in self.side.drain():
+            self._handle_side(key, payload)
+        if self.side.overflow:  # control and evaluations share the queue; control is counted
+            self.drops.add("overflow", self.side.overflow, channel="control")
+            self.side.overflow = 0
+
     def _serve_latest(self, selector: str) -> list[tuple[str, bytes]]:
         return [(keys.weights_latest(self.job_id), self.latest_payload)]
 
     def _train(self, stop: threading.Event) -> tuple[str, str]:
         budget = self.experiment.budget
         while True:
-            for _, payload in self.side.drain():
-                self._handle_side(payload)
+            self._take_side()
             if stop.is_set():
                 return "stopped", "learner shut down"
             if self.stop_reason == "stopped":
@@ -325,7 +379,7 @@ class JobLearner:
                 for key, payload in self.data.drain(64):
                     self._ingest(key, payload)
             if self.data.overflow:
-                self.drops.add("overflow", self.data.overflow)
+                self.drops.add("overflow", self.data.overflow, channel="transitions")
                 self.data.overflow = 0
             if self.algorithm.ready():
                 self.metrics = self.algorithm.update()
@@ -353,8 +407,7 @@ class JobLearner:
             return
         deadline = time.monotonic() + self.options.linger_s
         while not stop.is_set() and not self.final_evaluated and time.monotonic() < deadline:
-            for _, payload in self.side.drain():
-                self._handle_side(payload)
+            self._take_side()
             if self.stop_reason == "stopped":
                 break
             self.data.drain()  # late experience is no longer needed

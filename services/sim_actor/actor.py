@@ -25,7 +25,7 @@ import threading
 import time
 import uuid
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol, TypeVar
 
 import numpy as np
@@ -44,10 +44,10 @@ from services.sim_actor.pool import (
 from services.sim_actor.timing import TimeShares
 from shared.bus import keys, qos
 from shared.bus.interface import Bus, BusTimeout, Publisher
-from shared.bus.messages import EpisodeSummary, JobSpec, encode_message
+from shared.bus.messages import EpisodeSummary, JobSpec, ServiceStats, encode_message
 from shared.experience import TransitionWriter
 from shared.experiment import Experiment, parse_experiment
-from shared.policies.loading import Policy, policy_from_weights
+from shared.policies.loading import Policy, acting_policy
 from shared.tasks import get_task
 
 log = logging.getLogger(__name__)
@@ -61,6 +61,7 @@ class ActorOptions:
     subscriber_wait_s: float = 5.0  # wait for a learner to subscribe before streaming
     idle_poll_s: float = 1.0  # how often to ask for jobs while idle
     pool_check_s: float = 3.0  # how often an actor with spare peers looks for a needier job
+    stats_period_s: float = 2.0  # how often it reports its counts on the job (``stats``)
 
 
 class _Closes(Protocol):
@@ -78,6 +79,8 @@ class _Resume:
     episode_seq: int = 0
     episode_id: int = 0
     joins: int = 0
+    drops: DropCounter = field(default_factory=DropCounter)  # this job's, over every join
+    stats_seq: int = 0
 
 
 class SimActor:
@@ -86,7 +89,6 @@ class SimActor:
         self.bus = bus
         self.options = options
         self.run_id = uuid.uuid4().hex[:12]  # fresh per start: learners tell restarts apart
-        self.drops = DropCounter()
         self.env_steps = 0
         self.episodes = 0
         self.jobs = JobStates(bus)
@@ -148,21 +150,24 @@ class SimActor:
                 stop.wait(self._jitter.uniform(0.1, 1.0))
                 return True
 
-            events = opened(JobEvents(self.bus, job_id, self.drops))
-            follower = opened(WeightsFollower(self.bus, job_id, self.drops))
+            resume = self._resume.setdefault(job_id, _Resume())
+            events = opened(JobEvents(self.bus, job_id, resume.drops))
+            follower = opened(WeightsFollower(self.bus, job_id, resume.drops))
             transitions = opened(self.bus.publisher(
                 keys.transitions(job_id, self.options.actor_id), qos.EXPERIENCE
             ))  # fmt: skip
             episodes = opened(
                 self.bus.publisher(keys.episodes(job_id, self.options.actor_id), qos.REPORTS)
             )
-            resume = self._resume.setdefault(job_id, _Resume())
+            stats = opened(self.bus.publisher(
+                keys.stats(job_id, "actor", self.options.actor_id), qos.REPORTS
+            ))  # fmt: skip
             log.info("actor %s joins job %s", self.options.actor_id, job_id)
             follower.require(self.options.weights_timeout_s)
             if not transitions.wait_for_subscribers(self.options.subscriber_wait_s):
                 raise BusTimeout(f"no learner subscribed to job {job_id}")
             run = _JobRun(self, experiment, job_id, events, follower, peers, transitions, episodes,
-                          resume)  # fmt: skip
+                          stats, resume)  # fmt: skip
             before = self.timing.copy()
             try:
                 return run.loop(stop)
@@ -188,11 +193,13 @@ class _JobRun:
         peers: JobPeers,
         transitions: Publisher,
         episodes: Publisher,
+        stats: Publisher,
         resume: _Resume,
     ) -> None:
         self.actor, self.job_id, self.events, self.follower = actor, job_id, events, follower
         self.peers = peers
-        self.transitions, self.episodes = transitions, episodes
+        self.transitions, self.episodes, self.stats = transitions, episodes, stats
+        self.next_stats = 0.0  # the first report goes out at the first step
         self.limits = experiment.actors
         self.task = get_task(experiment.task)
         self.env = self.task.make_env(**experiment.task_args)
@@ -218,12 +225,18 @@ class _JobRun:
         self.seq = resume.seq
         self.episode_seq = resume.episode_seq
         self.next_pool_check = time.monotonic() + actor.options.pool_check_s
+        # From here on a version the actor cannot act with is dropped (`unusable`) and the one
+        # held stays: a well-formed but hostile weights message must not empty the job.
+        space = self.env.observation_space
+        follower.set_check(lambda weights: acting_policy(weights, space))
+        if follower.current is None:
+            follower.require(actor.options.weights_timeout_s)
         self._install_weights()
 
     def _install_weights(self) -> None:
         weights = self.follower.current
         assert weights is not None
-        self.policy: Policy = policy_from_weights(weights.params, weights.meta)
+        self.policy: Policy = self.follower.built
         self.version = weights.version
         # Curricula that depend on training progress (e.g. the emitter task's threshold
         # schedule) read the learner's global step count, not this actor's own.
@@ -328,6 +341,8 @@ class _JobRun:
                 left = True
                 break
             self._refresh_weights()
+            if time.monotonic() >= self.next_stats:
+                self._report_stats()
             polled = clock()
             # The bus's share of this stretch is what the wait for the next version did not take.
             timing.add("bus", polled - started - (timing.seconds["wait"] - waited))
@@ -368,11 +383,22 @@ class _JobRun:
                 timing.add("bus", clock() - recorded)
                 obs = next_obs
         self._ship()
+        self._report_stats()
         self.env.close()
         # A cut episode's id is not reused: a rejoin starts a new episode.
         self.resume.seq, self.resume.episode_seq = self.seq, self.episode_seq
         self.resume.episode_id = episode_id + 1 if step_index else episode_id
         return left
+
+    def _report_stats(self) -> None:
+        self.next_stats = time.monotonic() + self.actor.options.stats_period_s
+        report = ServiceStats(
+            job_id=self.job_id, role="actor", instance_id=self.actor.options.actor_id,
+            seq=self.resume.stats_seq, dropped=self.resume.drops.by_channel(),
+            episodes_sent=self.episode_seq,
+        )  # fmt: skip
+        self.stats.put(encode_message(report))
+        self.resume.stats_seq += 1
 
     def _report_episode(
         self, episode_id: int, episode_return: float, length: int,

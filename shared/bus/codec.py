@@ -29,6 +29,9 @@ class DecodeError(ValueError):
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
         self.detail = detail
+        # Who sent it, where the payload said so (``job_id``, ``actor_id``, ``run_id``, ``seq``
+        # ...): a receiver can then count the sequence number as used (no false gap later).
+        self.header: dict[str, Any] | None = None
 
 
 def encode_array(array: np.ndarray) -> dict[str, Any]:

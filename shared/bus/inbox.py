@@ -88,5 +88,14 @@ class SequenceTracker:
         self._last[sender] = seq
         return True
 
+    def skip(self, sender: str, seq: int) -> None:
+        """``seq`` was used by a message dropped as invalid: count it as seen if it is the next
+        one, so that the sender's next message is not a gap. Only the next one: a hostile
+        payload cannot push a sender's count ahead and make its real messages look like
+        duplicates (a first message needs nothing: counting starts at the first one seen)."""
+        last = self._last.get(sender)
+        if last is not None and seq == last + 1:
+            self._last[sender] = seq
+
     def forget(self, sender: str) -> None:
         self._last.pop(sender, None)

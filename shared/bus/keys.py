@@ -49,6 +49,13 @@ def evaluations(job_id: str = "*") -> str:
     return f"{PREFIX}/jobs/{_seg(job_id)}/evaluations"
 
 
+def stats(job_id: str = "*", role: str = "*", instance_id: str = "*") -> str:
+    """Where an actor or evaluator instance reports what it counted on a job."""
+    if role != "*" and role not in ROLES:
+        raise ValueError(f"unknown role {role!r}")
+    return f"{PREFIX}/jobs/{_seg(job_id)}/stats/{role}/{_seg(instance_id)}"
+
+
 def control(job_id: str = "*") -> str:
     return f"{PREFIX}/control/{_seg(job_id)}"
 

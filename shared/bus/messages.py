@@ -34,6 +34,9 @@ DROP_REASONS = (
     "stale",  # on-policy data from an older policy version
     "foreign",  # message for another job
     "sender",  # actor id in the payload is not the one in the key it came on
+    "unusable",  # decodes, but its receiver cannot use it (weights no actor can act with)
+    "delta",  # a weights delta that does not fit the weights held
+    "internal",  # the receiver failed on it (a bug); the message is dropped, the loop goes on
 )
 
 
@@ -64,9 +67,18 @@ def all_finite(arr: np.ndarray) -> bool:
     return bool(np.isfinite(arr).all())
 
 
+MAX_DEPTH = 8  # levels of nesting in a meta, metrics or experiment map
+# What a job spec may hold beyond being JSON-like: every client must be able to carry it in
+# msgpack and decode it into fixed-width numbers (a seed of 2**64 cannot be packed at all, so one
+# such job once made every jobs/active answer fail). Generous for any real experiment file.
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+MAX_SPEC_STRING = 4096  # characters in one string of a job spec
+MAX_SPEC_ITEMS = 4096  # entries in one list or map of a job spec
+
+
 def _check_json_like(value: Any, where: str, depth: int = 0) -> None:
     """Meta/metrics maps hold only JSON-like values so that any client can read them."""
-    if depth > 8:
+    if depth > MAX_DEPTH:
         raise DecodeError("schema", f"{where}: nested too deep")
     if value is None or isinstance(value, (str, int, float, bool)):
         return
@@ -81,6 +93,49 @@ def _check_json_like(value: Any, where: str, depth: int = 0) -> None:
             _check_json_like(item, where, depth + 1)
         return
     raise DecodeError("schema", f"{where}: value of type {type(value).__name__}")
+
+
+def spec_problem(value: Any, path: str = "", depth: int = 0) -> str | None:
+    """Why ``value`` (a job spec, or part of one) cannot travel in a ``job`` message, or None.
+
+    Stricter than :func:`_check_json_like`: integers within int64, finite floats, bounded
+    strings and lists. The API refuses such a spec with 422, and a receiver drops a ``job``
+    message that holds one (``schema``), so no job that some service cannot decode is listed.
+    """
+    where = path or "(top)"
+    if depth > MAX_DEPTH:
+        return f"{where}: nested deeper than {MAX_DEPTH} levels"
+    if value is None or isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        if not INT64_MIN <= value <= INT64_MAX:
+            return f"{where}: integer {value} is outside int64"
+        return None
+    if isinstance(value, float):
+        return None if math.isfinite(value) else f"{where}: {value} is not a finite number"
+    if isinstance(value, str):
+        if len(value) > MAX_SPEC_STRING:
+            return f"{where}: string of {len(value)} characters, over {MAX_SPEC_STRING}"
+        return None
+    if isinstance(value, (list, dict)) and len(value) > MAX_SPEC_ITEMS:
+        return f"{where}: {len(value)} entries, over {MAX_SPEC_ITEMS}"
+    if isinstance(value, list):
+        for i, item in enumerate(value):
+            problem = spec_problem(item, f"{path}[{i}]", depth + 1)
+            if problem:
+                return problem
+        return None
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                return f"{where}: key {key!r} is not a string"
+            if len(key) > MAX_SPEC_STRING:
+                return f"{where}: a key of {len(key)} characters, over {MAX_SPEC_STRING}"
+            problem = spec_problem(item, f"{path}.{key}" if path else key, depth + 1)
+            if problem:
+                return problem
+        return None
+    return f"{where}: value of type {type(value).__name__}"
 
 
 _SENDER_FIELDS = ("job_id", "actor_id", "run_id")
@@ -382,7 +437,9 @@ class JobSpec:
     @classmethod
     def from_map(cls, obj: Mapping[str, Any]) -> JobSpec:
         experiment = _require(obj, "experiment", dict)
-        _check_json_like(experiment, "experiment")
+        problem = spec_problem(experiment, "experiment")
+        if problem:
+            raise DecodeError("schema", problem)
         return cls(job_id=_require(obj, "job_id", str), experiment=experiment)
 
 
@@ -564,6 +621,57 @@ class MatchRow:
         return row
 
 
+STATS_ROLES = ("actor", "evaluator")
+
+
+@dataclass(frozen=True)
+class ServiceStats:
+    """What one actor or evaluator instance counted on one job: its drops, and for an actor
+    the episode summaries it sent (so the API can tell whether its curve is complete)."""
+
+    kind: ClassVar[str] = "stats"
+    job_id: str
+    role: str  # "actor" or "evaluator" (the learner reports in its status)
+    instance_id: str
+    seq: int
+    dropped: dict[str, dict[str, int]]  # channel (the key's kind) -> reason -> count
+    episodes_sent: int = 0  # actor: episode summaries sent on this job by this instance
+
+    def to_map(self) -> dict[str, Any]:
+        return {
+            "job_id": self.job_id,
+            "role": self.role,
+            "instance_id": self.instance_id,
+            "seq": self.seq,
+            "dropped": self.dropped,
+            "episodes_sent": self.episodes_sent,
+        }
+
+    @classmethod
+    def from_map(cls, obj: Mapping[str, Any]) -> ServiceStats:
+        role = _require(obj, "role", str)
+        if role not in STATS_ROLES:
+            raise DecodeError("schema", f"stats from role {role!r}")
+        dropped = _require(obj, "dropped", dict)
+        for channel, reasons in dropped.items():
+            if not isinstance(channel, str) or not isinstance(reasons, dict):
+                raise DecodeError("schema", "dropped must map channel to a map")
+            for reason, n in reasons.items():
+                if not isinstance(reason, str) or type(n) is not int or n < 0:
+                    raise DecodeError("schema", "dropped counts must map str to int >= 0")
+        episodes_sent = _require(obj, "episodes_sent", int)
+        if episodes_sent < 0:
+            raise DecodeError("schema", "episodes_sent is negative")
+        return cls(
+            job_id=_require(obj, "job_id", str),
+            role=role,
+            instance_id=_require(obj, "instance_id", str),
+            seq=_require(obj, "seq", int),
+            dropped={c: dict(r) for c, r in dropped.items()},
+            episodes_sent=episodes_sent,
+        )
+
+
 EVALUATION_PHASES = ("periodic", "final")
 
 
@@ -627,6 +735,7 @@ Message = (
     | Control
     | LearnerStatus
     | Evaluation
+    | ServiceStats
 )
 
 MESSAGE_TYPES: dict[str, Any] = {
@@ -641,6 +750,7 @@ MESSAGE_TYPES: dict[str, Any] = {
         Control,
         LearnerStatus,
         Evaluation,
+        ServiceStats,
     )
 }
 
@@ -671,7 +781,13 @@ def decode_message(
     body = {k: v for k, v in obj.items() if k not in ("v", "kind")}
     try:
         return cls.from_map(body)
-    except DecodeError:
+    except DecodeError as exc:
+        exc.header = {k: body[k] for k in _HEADER_FIELDS if k in body}
         raise
     except (TypeError, ValueError, KeyError, AttributeError) as exc:
-        raise DecodeError("schema", f"{kind}: {exc}") from None
+        error = DecodeError("schema", f"{kind}: {exc}")
+        error.header = {k: body[k] for k in _HEADER_FIELDS if k in body}
+        raise error from None
+
+
+_HEADER_FIELDS = ("job_id", "actor_id", "run_id", "seq")

@@ -59,6 +59,33 @@ def policy_from_weights(params: Mapping[str, np.ndarray], meta: Mapping[str, Any
     return builder(params, meta)
 
 
+def acting_policy(weights: Weights, observation_space: gym.Space) -> Policy:
+    """The policy of ``weights``, checked to act on ``observation_space``: it builds, and picks
+    a finite action for an all-zero observation, exploring and greedy.
+
+    Weights are checked by their sha256 on the way in, but a well-formed message can still
+    name a family no one can build or hold arrays that do not fit the env. Actors and the
+    evaluator ask this before they switch to a new version, and keep the one they hold if it
+    raises ``ValueError`` (so one such message cannot take a job's actors away).
+    """
+    try:
+        policy = policy_from_weights(weights.params, weights.meta)
+        if weights.meta.get("family") == "controller":
+            return policy  # a tuned controller acts through its env; it is built per env
+        obs = np.zeros(observation_space.shape or (), np.float32)
+        probe = np.random.default_rng(0)
+        for deterministic in (False, True):
+            action, _ = policy.select_action(obs, probe, deterministic=deterministic)
+            values = np.asarray(action)
+            if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
+                raise ValueError(f"it picks the action {action!r}")
+    except ValueError:
+        raise
+    except Exception as exc:  # any builder or forward-pass failure is the message's fault
+        raise ValueError(f"{type(exc).__name__}: {exc}") from None
+    return policy
+
+
 TASK_ARGS_META = "task_args"  # in a policy file's meta: the env arguments it plays on
 
 

@@ -25,6 +25,8 @@ from pydantic import ConfigDict, Field, model_validator
 from pydantic.dataclasses import dataclass
 from torch import nn
 
+from shared.bus.codec import DecodeError
+
 STATE_FORMAT = "zenrl.ppo/1"
 OBS_NORM_EPS = 1e-8  # added to the variance before the square root, as in the published meta
 
@@ -369,7 +371,10 @@ class PPO:
             "step_index": self._vector(batch.step_index, n, "step_index", np.int64),
         }
         if "logp" not in batch.extras:
-            raise ValueError("PPO needs extras['logp'], the behaviour policy's log-probabilities")
+            # A column PPO needs is missing: a schema fault, not data it refuses (shape).
+            raise DecodeError(
+                "schema", "PPO needs extras['logp'], the behaviour policy's log-probabilities"
+            )
         rows["old_logp"] = self._vector(batch.extras["logp"], n, "extras['logp']", np.float32)
         for name in ("obs", "next_obs", "reward", "old_logp"):
             if not np.all(np.isfinite(rows[name])):
