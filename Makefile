@@ -8,7 +8,7 @@ UPLOT_VERSION := 1.6.32
 VENDOR := services/api/static/vendor
 SEEDS ?= 0 1 2
 
-.PHONY: demo test lint bench reproduce-cartpole reproduce-sonar reproduce-khepera reproduce-active-sensing reproduce-tetherball up clean vendor tools
+.PHONY: demo test lint chaos bench reproduce-cartpole reproduce-sonar reproduce-khepera reproduce-active-sensing reproduce-tetherball up clean vendor tools
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -46,6 +46,13 @@ tools:
 
 test: $(STAMP) vendor tools lint
 	$(VENV)/bin/pytest -q
+
+# The chaos suite, longer than `make test`'s one run of each scenario: bus fuzz, hostile
+# messages, SIGKILL of every role, a stop with a frozen learner, poisoned requests; writes
+# docs/reliability.md (about 4 min a round).
+CHAOS_ROUNDS ?= 3
+chaos: $(STAMP) vendor
+	$(PY) -m tests.chaos.run --rounds $(CHAOS_ROUNDS) --out docs/reliability.md
 
 reproduce-cartpole: $(STAMP) vendor
 	$(PY) -m bench.reproduce_cartpole --seeds $(SEEDS)

@@ -78,7 +78,9 @@ def test_a_spec_the_bus_cannot_carry_is_refused_with_422(
         "/jobs", content=json.dumps(body), headers={**AUTH, "content-type": "application/json"}
     )
     assert response.status_code == 422, response.text
-    assert expected in response.json()["detail"]
+    detail = response.json()["detail"]
+    # 300 levels deep is refused already by the JSON parser, with its own words.
+    assert expected in detail or "recursion limit exceeded" in detail, detail
     assert api.client.get("/jobs").json() == []
 
 
@@ -305,3 +307,28 @@ def test_an_evaluator_leaves_a_job_whose_learner_is_gone() -> None:
     started = time.monotonic()
     JobEvaluator(bus, options, spec).run(threading.Event())  # no learner ever speaks
     assert time.monotonic() - started < 10
+
+
+def test_an_api_restarted_backfills_the_episodes_it_missed(tmp_path) -> None:
+    from services.sim_actor.actor import ActorOptions, SimActor, _Resume
+    from shared.bus.messages import EpisodeSummary
+
+    bus = InMemoryBus()
+    store = Store(tmp_path / "db")
+    store.create_job("j-1", "j", tiny_cartpole_experiment())
+    actor = SimActor(bus, ActorOptions("actor-1"))
+    # The log the actor's queryable answers from, as its episodes loop fills it.
+    resume = actor._resume.setdefault("j-1", _Resume())
+    handle = bus.serve(keys.episode_log("*", "actor-1"), actor._answer_episode_log)
+    for seq in range(5):
+        summary = EpisodeSummary("j-1", "actor-1", "run-1", seq, seq, 1.0, 10, "x", False,
+                                 True, 0, 10 * (seq + 1))  # fmt: skip
+        actor.log_episode(resume, encode_message(summary))
+        if seq < 2:  # the API was up for the first two
+            store.record_episode(summary)
+    bridge = Bridge(bus, store)
+    assert bridge.backfill() == 3
+    assert [e["episode_id"] for e in store.episodes("j-1")] == [0, 1, 2, 3, 4]
+    assert bridge.backfill() == 0  # repeats are ignored
+    handle.close()
+    store.close()

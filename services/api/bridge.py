@@ -73,6 +73,8 @@ class Bridge:
         self.deadlines = deadlines
         self._next_watch = 0.0
         self._no_evaluator_since: dict[str, float] = {}
+        self._gap_jobs: set[str] = set()  # jobs with a gap in an episode stream: backfill them
+        self._gap_seen = threading.Event()
         self._learners_seen: dict[str, set[str]] = collections.defaultdict(set)
         self._pending_drops: dict[str, collections.Counter[str]] = collections.defaultdict(
             collections.Counter
@@ -112,6 +114,7 @@ class Bridge:
                 if key not in self._watched:
                     self._set_member(key, True)
         self._handles.append(self.bus.serve(keys.jobs_active(), self._answer_active))
+        threading.Thread(target=self._backfiller, name="api-backfill", daemon=True).start()
 
     def stop(self, timeout: float = 5.0) -> None:
         for handle in reversed(self._handles):
@@ -264,6 +267,9 @@ class Bridge:
                 tracker.forget(sender)
                 fresh = tracker.observe(sender, message.seq)
             pending = self._pending_drops[job_id]
+            if tracker.gaps > before[0] and isinstance(message, EpisodeSummary):
+                self._gap_jobs.add(job_id)  # the missing summaries are in the actor's log
+                self._gap_seen.set()
             pending["gap"] += tracker.gaps - before[0]
             pending["duplicate"] += tracker.duplicates - before[1]
         if not fresh:
@@ -301,6 +307,55 @@ class Bridge:
                 self._learners_seen[job_id].add(learner_id)
             return True
         return False
+
+    # -- after a restart ---------------------------------------------------------------------
+    def _backfiller(self) -> None:
+        """Backfill every live job once at start (this API may have restarted), then each job
+        whose episode stream shows a gap (the router or a link was down), at most every
+        ``BACKFILL_EVERY_S`` per job."""
+        job_ids: list[str] | None = None  # None: every active job
+        while not self._stopping.is_set():
+            try:
+                self.backfill(job_ids=job_ids)
+            except Exception:  # e.g. the store closed under it at shutdown: nothing to lose
+                if not self._stopping.is_set():
+                    log.exception("backfilling the curves failed")
+            self._gap_seen.wait(1.0)
+            time.sleep(self.BACKFILL_EVERY_S if self._gap_seen.is_set() else 0.0)
+            with self._lock:
+                job_ids, self._gap_jobs = sorted(self._gap_jobs), set()
+                self._gap_seen.clear()
+            if not job_ids:
+                job_ids = []
+
+    BACKFILL_EVERY_S = 2.0  # a burst of gaps (a router restart) costs one query per job
+
+    def backfill(self, timeout: float = 5.0, job_ids: list[str] | None = None) -> int:
+        """Ask every actor for the episodes it sent on the live jobs and record those missing
+        (those sent while this API was down). Repeats are ignored by the store's key; the
+        replies bypass the sequence tracker, as old numbers would look like duplicates.
+        Returns how many episodes were added."""
+        added = 0
+        for job in self.store.active_jobs():
+            if job_ids is not None and job.id not in job_ids:
+                continue
+            try:
+                replies = self.bus.query(keys.episode_log(job.id, "*"), timeout)
+            except Exception:
+                log.exception("backfilling job %s failed", job.id)
+                continue
+            for key, payload in replies:
+                try:
+                    message = decode_message(payload, expected=EpisodeSummary)
+                    if message.job_id != job.id or key.rsplit("/", 1)[-1] != message.actor_id:
+                        raise DecodeError("sender", f"{message.actor_id!r} on {key}")
+                except DecodeError as exc:
+                    self._count(job.id, exc.reason)
+                    continue
+                added += int(self.store.record_episode(message))
+        if added:
+            log.info("backfilled %d episodes sent while the API was down", added)
+        return added
 
     # -- deadlines -------------------------------------------------------------------------
     def watch(self, now: float | None = None) -> None:

@@ -376,8 +376,11 @@ class Store:
             self._db.executemany(
                 "INSERT INTO api_drops (job_id, reason, n) VALUES (?, ?, ?)"
                 " ON CONFLICT (job_id, reason) DO UPDATE SET n = n + excluded.n",
-                [(job, reason, n) for job, by_reason in counts.items()
-                 for reason, n in by_reason.items()],  # fmt: skip
+                [
+                    (job, reason, n)
+                    for job, by_reason in counts.items()
+                    for reason, n in by_reason.items()
+                ],  # fmt: skip
             )
 
     def api_drops(self, job_id: str) -> dict[str, int]:

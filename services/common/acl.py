@@ -22,7 +22,7 @@ from typing import Any
 
 ACTOR = "actor"
 # The rules whose key expressions end in the actor's own id (the last chunk, a ``*``).
-OWN_ID_RULES = ("actor-publish", "actor-liveliness")
+OWN_ID_RULES = ("actor-publish", "actor-serve", "actor-liveliness")
 _HOST = re.compile(r"[A-Za-z0-9_]([A-Za-z0-9_.]{0,30}[A-Za-z0-9_])?")
 
 

@@ -16,7 +16,7 @@ from typing import Any
 
 _LIST_FIELDS = {"connect", "listen", "acl_actor_hosts"}
 _BOOL_FIELDS = {"shm", "multicast_scouting"}
-_INT_FIELDS = {"lease_ms", "api_port", "torch_threads"}
+_INT_FIELDS = {"lease_ms", "api_port", "torch_threads", "api_max_body_bytes"}
 
 
 @dataclass(frozen=True)
@@ -47,6 +47,8 @@ class Settings:
     api_tls_cert: str = ""
     api_tls_key: str = ""
     api_tls_ca: str = ""  # client side: the CA (PEM) that signed an https API's certificate
+    # Request bodies over this many bytes get 413 before they are read: an experiment is a few KB.
+    api_max_body_bytes: int = 1_048_576
     log_level: str = "INFO"
     host_label: str = ""  # names this machine in service ids; default: the host name
     # torch intra-op threads in a learner process. 0 keeps torch's own default; on a machine

@@ -17,6 +17,7 @@ its sequence numbers and episode ids on that job go on from where they stopped.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 import math
@@ -53,6 +54,9 @@ from shared.tasks import get_task
 log = logging.getLogger(__name__)
 
 
+EPISODE_LOG_LENGTH = 50_000  # summaries kept per job (about 10 MB at most)
+
+
 @dataclass(frozen=True)
 class ActorOptions:
     actor_id: str
@@ -81,6 +85,11 @@ class _Resume:
     joins: int = 0
     drops: DropCounter = field(default_factory=DropCounter)  # this job's, over every join
     stats_seq: int = 0
+    # The episode summaries sent on the job, newest kept: the API asks for them after its own
+    # restart (``keys.episode_log``), so a curve loses nothing sent while it was down.
+    episode_log: collections.deque[bytes] = field(
+        default_factory=lambda: collections.deque(maxlen=EPISODE_LOG_LENGTH)
+    )
 
 
 class SimActor:
@@ -96,9 +105,13 @@ class SimActor:
         self._resume: dict[str, _Resume] = {}
         self._jitter = random.Random(self.run_id)
         self.timing = TimeShares()  # over every job this actor served
+        self._log_lock = threading.Lock()  # the log is read on the bus's query thread
 
     def run(self, stop: threading.Event, max_jobs: int | None = None) -> None:
         """Serve jobs until ``stop`` is set (or ``max_jobs`` jobs are finished)."""
+        log_handle = self.bus.serve(
+            keys.episode_log("*", self.options.actor_id), self._answer_episode_log
+        )
         try:
             serve_jobs(
                 self.bus, "actor", self.options.actor_id, stop,
@@ -106,7 +119,23 @@ class SimActor:
                 max_jobs=max_jobs, idle_poll_s=self.options.idle_poll_s, choose=self.choose,
             )  # fmt: skip
         finally:
+            log_handle.close()
             self.jobs.close()
+
+    def _answer_episode_log(self, selector: str) -> list[tuple[str, bytes]]:
+        """Every summary kept for the job the query names (or for every job, on ``*``)."""
+        wanted = selector.split("/")[3] if selector.count("/") >= 3 else "*"
+        replies = []
+        with self._log_lock:
+            for job_id, resume in list(self._resume.items()):  # one atomic copy
+                if wanted in ("*", job_id):
+                    key = keys.episode_log(job_id, self.options.actor_id)
+                    replies.extend((key, payload) for payload in resume.episode_log)
+        return replies
+
+    def log_episode(self, resume: _Resume, payload: bytes) -> None:
+        with self._log_lock:
+            resume.episode_log.append(payload)
 
     def joinable(self, specs: list[JobSpec]) -> list[JobSpec]:
         """The active jobs this actor may serve: a learner reports on them, none has ended,
@@ -419,6 +448,8 @@ class _JobRun:
             policy_version=self.version,
             env_steps=self.actor.env_steps,
         )
-        self.episodes.put(encode_message(summary))
+        payload = encode_message(summary)
+        self.episodes.put(payload)
+        self.actor.log_episode(self.resume, payload)
         self.episode_seq += 1
         self.actor.episodes += 1

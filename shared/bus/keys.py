@@ -31,6 +31,12 @@ def episodes(job_id: str = "*", actor_id: str = "*") -> str:
     return f"{PREFIX}/jobs/{_seg(job_id)}/episodes/{_seg(actor_id)}"
 
 
+def episode_log(job_id: str = "*", actor_id: str = "*") -> str:
+    """An actor's queryable: the episode summaries it sent on a job (the API backfills its
+    curve from it after a restart)."""
+    return f"{PREFIX}/jobs/{_seg(job_id)}/episode_log/{_seg(actor_id)}"
+
+
 def weights(job_id: str) -> str:
     """Where each new weights version is published."""
     return f"{PREFIX}/jobs/{check_id(job_id, 'job id')}/weights"

@@ -10,7 +10,11 @@ from services.api.schemas import HealthPublic
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz", response_model=HealthPublic)
+@router.get(
+    "/healthz",
+    response_model=HealthPublic,
+    responses={503: {"model": HealthPublic, "description": "the bus bridge is not running"}},
+)
 def healthz(response: Response, store: StoreDep, bridge: BridgeDep) -> HealthPublic:
     running = bridge.running
     if not running:

@@ -28,9 +28,10 @@ from services.api.schemas import (
     JobCreate,
     JobPublic,
     describe_errors,
+    error_responses,
 )
 from services.api.store import TERMINAL_STATES, JobRecord, Store
-from shared.bus.messages import Control, JobSpec
+from shared.bus.messages import Control, JobSpec, spec_problem
 from shared.experiment import Experiment, parse_experiment
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
@@ -38,7 +39,13 @@ router = APIRouter(prefix="/jobs", tags=["jobs"])
 CSV_HEADER = ("series", "env_steps", "value", "ci95", "weights_version", "actor_id", "policy")
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=JobPublic)
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=JobPublic,
+    responses=error_responses(400, 401, 413, 422),
+    summary="Submit a job",
+)
 def create_job(
     _: Authorized, body: JobCreate, store: StoreDep, bridge: BridgeDep, check: AlgorithmCheckDep
 ) -> JobPublic:
@@ -51,18 +58,31 @@ def create_job(
     return to_public(job, bridge)
 
 
-@router.get("", response_model=list[JobPublic])
+@router.get("", response_model=list[JobPublic], summary="List jobs")
 def list_jobs(store: StoreDep, bridge: BridgeDep) -> list[JobPublic]:
     """All jobs, newest first."""
     return [to_public(job, bridge) for job in store.list_jobs()]
 
 
-@router.get("/{job_id}", response_model=JobPublic)
+@router.get(
+    "/{job_id}", response_model=JobPublic, responses=error_responses(404), summary="Get a job"
+)
 def get_job(job: JobDep, bridge: BridgeDep) -> JobPublic:
     return to_public(job, bridge)
 
 
-@router.get("/{job_id}/curve", response_model=CurvePublic)
+@router.get(
+    "/{job_id}/curve",
+    response_model=CurvePublic,
+    responses={
+        200: {
+            "description": "the curve as JSON, or as CSV with `format=csv`",
+            "content": {"text/csv": {"schema": {"type": "string"}}},
+        },
+        **error_responses(404, 422),
+    },
+    summary="Get a job's learning curve",
+)
 def get_curve(
     job: JobDep,
     store: StoreDep,
@@ -75,7 +95,12 @@ def get_curve(
     return Response(_csv(curve), media_type="text/csv", headers=headers)
 
 
-@router.post("/{job_id}/stop", response_model=JobPublic)
+@router.post(
+    "/{job_id}/stop",
+    response_model=JobPublic,
+    responses=error_responses(401, 404, 409, 413),
+    summary="Stop a job",
+)
 def stop_job(_: Authorized, job: JobDep, store: StoreDep, bridge: BridgeDep) -> JobPublic:
     """A queued job stops at once; a running one when its learner confirms."""
     if job.state in TERMINAL_STATES:
@@ -87,7 +112,7 @@ def stop_job(_: Authorized, job: JobDep, store: StoreDep, bridge: BridgeDep) -> 
 def to_public(job: JobRecord, bridge: Bridge) -> JobPublic:
     """A job as clients see it: the stored record plus what the bridge knows live."""
     members = bridge.members(job.id)
-    dropped = collections.Counter(job.dropped)
+    dropped = collections.Counter(bridge.store.dropped_total(job.id))
     dropped.update(bridge.dropped(job.id))
     budget = job.spec["budget"]["env_steps"]
     return JobPublic.model_validate(
@@ -107,6 +132,10 @@ def to_public(job: JobRecord, bridge: Bridge) -> JobPublic:
             learners_alive=members["learner"],
             evaluators_alive=members["evaluator"],
             dropped=dict(dropped),
+            services=[
+                {**row, "updated_at": datetime.fromtimestamp(row["updated_at"], UTC)}
+                for row in bridge.store.service_stats(job.id)
+            ],
             metrics=job.metrics,
             last_evaluation=job.last_evaluation,
             final_evaluation=job.final_evaluation,
@@ -119,11 +148,24 @@ def to_public(job: JobRecord, bridge: Bridge) -> JobPublic:
 
 
 def _validate(body: JobCreate, check: AlgorithmCheck | None) -> Experiment:
-    """The experiment with overrides applied, or 422 with a detail that names the bad field."""
+    """The experiment with overrides applied, or 422 with a detail that names the bad field.
+
+    Beyond the experiment schema, the spec must be one that every service can decode from the
+    bus (``spec_problem``: int64 integers, finite floats, bounded depth, strings and lists).
+    """
+    data = body.experiment_data()
+    # The raw input first: JSON mode would write inf and NaN as null, hiding them, and pydantic
+    # cannot even serialise a table nested hundreds deep.
+    problem = spec_problem(data)
+    if problem:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, problem)
     try:
-        experiment = parse_experiment(body.experiment_data())
+        experiment = parse_experiment(data)
     except ValidationError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, describe_errors(exc)) from None
+    problem = spec_problem(experiment.model_dump(mode="json"))  # defaults included
+    if problem:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, problem)
     if check is not None:
         try:
             check(experiment.algorithm.name, experiment.algorithm.config)
