@@ -4,9 +4,9 @@ app from the document with all of its checks, finds nothing the document does no
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import json
-import os
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -27,9 +27,9 @@ from shared.bus.memory import InMemoryBus
 from tests.test_api import AUTH, TOKEN, check_algorithm, experiment
 
 LIMIT = 4096  # a small body limit, so that the over-limit bodies stay small
-# Examples per operation in the fuzzing phase: the whole file takes about 20 s.
-MAX_EXAMPLES = int(os.environ.get("ST_N", "15"))
+MAX_EXAMPLES = 50  # per operation in the fuzzing phase: the schemathesis run takes about 10 s
 STATEFUL_STEPS = 10  # calls in a stateful scenario at most
+SEED = 20240601  # the same cases on every run
 
 
 @pytest.fixture
@@ -164,6 +164,36 @@ def test_a_body_over_the_limit_is_413_with_or_without_content_length(client: Tes
     assert small.status_code == 201, small.text
 
 
+def test_a_streamed_body_is_read_no_further_than_the_limit(store: Store) -> None:
+    """Chunks without end and no Content-Length: 413 once they add up to more than the limit."""
+    app = create_app(Settings(api_token=TOKEN, api_max_body_bytes=LIMIT), _bus(), store)
+    chunks_read = 0
+    sent: list[dict[str, Any]] = []
+
+    async def receive() -> dict[str, Any]:
+        nonlocal chunks_read
+        chunks_read += 1
+        return {"type": "http.request", "body": b" " * 1000, "more_body": True}
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    headers = [
+        (b"content-type", b"application/json"),
+        (b"authorization", AUTH["Authorization"].encode()),
+    ]
+    scope = {
+        "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
+        "scheme": "http", "path": "/jobs", "raw_path": b"/jobs", "query_string": b"",
+        "root_path": "", "headers": headers, "client": ("client", 1), "server": ("api", 80),
+    }  # fmt: skip
+    asyncio.run(app(scope, receive, send))
+    assert chunks_read == LIMIT // 1000 + 1
+    assert sent[0]["status"] == 413
+    body = b"".join(message.get("body", b"") for message in sent[1:])
+    assert json.loads(body) == {"detail": f"request body over {LIMIT} bytes"}
+
+
 def test_the_body_limit_is_a_setting() -> None:
     assert Settings().api_max_body_bytes == 1_048_576
     assert load_settings({"ZENRL_API_MAX_BODY_BYTES": "2048"}).api_max_body_bytes == 2048
@@ -200,13 +230,10 @@ def _actors_min_within_count(_: schemathesis.HookContext, case: schemathesis.Cas
 
 
 def _describe(check: Any, interaction: Any) -> str:
-    failure, request, response = (
-        check.failure_info.failure,
-        interaction.request,
-        interaction.response,
-    )
+    failure = check.failure_info.failure
+    request, response = interaction.request, interaction.response
     answer = f"{response.status_code} {response.content[:300]!r}" if response else "no response"
-    sent = f"{request.method} {request.uri} {request.body!r:.5000}"
+    sent = f"{request.method} {request.uri} {request.body!r:.2000}"
     return f"{check.name}: {failure.title}: {failure.message}\n  {sent}\n  -> {answer}"
 
 
@@ -222,7 +249,7 @@ def test_schemathesis_finds_nothing_that_the_document_does_not_say(store: Store)
     config = schemathesis.Config.from_dict(
         {
             "headers": {"Authorization": f"Bearer {TOKEN}"},
-            "seed": int(os.environ.get("ST_SEED", "20240601")),  # the same cases on every run
+            "seed": SEED,
             "generation": {"max-examples": MAX_EXAMPLES, "database": "none"},
             "phases": {"stateful": {"max-steps": STATEFUL_STEPS}},
             "checks": {

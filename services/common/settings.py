@@ -47,7 +47,7 @@ class Settings:
     api_tls_cert: str = ""
     api_tls_key: str = ""
     api_tls_ca: str = ""  # client side: the CA (PEM) that signed an https API's certificate
-    # Request bodies over this many bytes get 413 before they are read: an experiment is a few KB.
+    # A request body over this many bytes gets 413, no more of it read: an experiment is a few KB.
     api_max_body_bytes: int = 1_048_576
     log_level: str = "INFO"
     host_label: str = ""  # names this machine in service ids; default: the host name
