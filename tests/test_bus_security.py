@@ -515,3 +515,19 @@ def test_acl_router_config_matches_the_plain_router_config() -> None:
         assert json.loads(acl.get_json(path)) == json.loads(plain.get_json(path)), path
     assert json.loads(acl.get_json("access_control/enabled")) is True
     assert json.loads(acl.get_json("access_control/default_permission")) == "deny"
+
+
+@pytest.mark.parametrize("role", ["actor", "evaluator"])
+def test_a_follower_can_ask_whether_a_learner_holds_the_jobs_token(router: Router, role: str):
+    """Actors and the evaluator take status and weights only from a learner holding the job's
+    token (services/common/jobs.py, LearnerCheck): the rules must let them ask."""
+    with _client(router, role) as follower, _client(router, "learner") as learner:
+        token = learner.declare_alive(keys.job_member(JOB, "learner", "learner-1"))
+        try:
+            deadline = time.monotonic() + 5.0
+            found: list[str] = []
+            while not found and time.monotonic() < deadline:
+                found = follower.alive(keys.job_member(JOB, "learner", "learner-1"), 1.0)
+            assert found == [keys.job_member(JOB, "learner", "learner-1")]
+        finally:
+            token.close()

@@ -24,6 +24,7 @@ from shared.bus import keys, qos
 from shared.bus.inbox import SequenceTracker
 from shared.bus.memory import InMemoryBus
 from shared.bus.messages import (
+    Control,
     JobSpec,
     LearnerStatus,
     ServiceStats,
@@ -332,3 +333,43 @@ def test_an_api_restarted_backfills_the_episodes_it_missed(tmp_path) -> None:
     assert bridge.backfill() == 0  # repeats are ignored
     handle.close()
     store.close()
+
+
+def test_weights_with_a_big_endian_array_pass_their_checksum() -> None:
+    params = {"w": np.arange(6, dtype=">f4").reshape(2, 3)}
+    weights = Weights("j", "l", 0, 1, params, {"family": "mlp"})
+    decoded = decode_message(encode_message(weights), expected=Weights)
+    assert decoded.params["w"].dtype.str == "<f4"
+    assert decoded.params["w"].tolist() == params["w"].tolist()
+
+
+def test_a_learner_counts_a_bad_batch_once_and_no_gap_after_it(tmp_path) -> None:
+    from tests.test_protocol_doc import PpoLearnerOnBus
+
+    learner = PpoLearnerOnBus(tmp_path)
+    try:
+        learner.send([0] * 8)
+        learner.send([0] * 8, reward=np.full(8, np.nan, np.float32))  # seq 1: dropped
+        learner.send([0] * 8)  # seq 2 follows the dropped one: no gap
+        status = learner.wait_for(lambda s: s.env_steps >= 16, "the third batch")
+        assert status.dropped == {"nonfinite": 1}
+    finally:
+        learner.close()
+
+
+def test_every_control_message_is_counted_even_when_the_queue_overflows(tmp_path) -> None:
+    from tests.test_protocol_doc import PpoLearnerOnBus
+
+    learner = PpoLearnerOnBus(tmp_path)
+    try:
+        publisher = learner.bus.publisher(keys.control(learner.JOB), qos.CONTROL)
+        not_ours = encode_message(Control(job_id="another-job", command="stop", reason="x"))
+        for _ in range(3000):  # far faster than the learner drains its 256 slots
+            publisher.put(not_ours)
+        status = learner.wait_for(
+            lambda s: sum(s.dropped.values()) >= 3000, "every message counted"
+        )
+        assert sum(status.dropped.values()) == 3000, status.dropped
+        assert set(status.dropped) == {"foreign", "overflow"}, status.dropped
+    finally:
+        learner.close()

@@ -325,6 +325,10 @@ class HealthPublic(BaseModel):
     bridge_running: bool
     jobs_active: int
     inbox_depth: int
+    dropped_unknown_job: dict[str, int] = Field(
+        default_factory=dict,
+        description="drop reason -> count for messages on keys that name no valid job id",
+    )
 
 
 def describe_errors(exc: ValidationError, prefix: str = "") -> str:

@@ -95,6 +95,8 @@ def arrays_digest(arrays: Mapping[str, np.ndarray]) -> str:
     digest = hashlib.sha256()
     for name in sorted(arrays):
         arr = np.ascontiguousarray(arrays[name])
+        if arr.dtype.byteorder == ">":  # as encode_array sends it, so the receiver's digest agrees
+            arr = arr.astype(arr.dtype.newbyteorder("<"))
         digest.update(name.encode())
         digest.update(arr.dtype.str.encode())
         digest.update(repr(tuple(arr.shape)).encode())

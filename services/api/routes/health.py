@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import collections
+
 from fastapi import APIRouter, Response, status
 
+from services.api.bridge import UNKNOWN_JOB
 from services.api.deps import BridgeDep, StoreDep
 from services.api.schemas import HealthPublic
 
@@ -24,4 +27,12 @@ def healthz(response: Response, store: StoreDep, bridge: BridgeDep) -> HealthPub
         bridge_running=running,
         jobs_active=len(store.active_jobs()),
         inbox_depth=bridge.queue_depth(),
+        dropped_unknown_job=_sum(store.api_drops(UNKNOWN_JOB), bridge.dropped(UNKNOWN_JOB)),
     )
+
+
+def _sum(*counts: dict[str, int]) -> dict[str, int]:
+    total: collections.Counter[str] = collections.Counter()
+    for count in counts:
+        total.update(count)
+    return dict(total)
