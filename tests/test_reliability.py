@@ -266,12 +266,22 @@ def test_a_stop_is_honoured_when_no_learner_confirms(api: Api) -> None:
     job_id = api.submit()["id"]
     api.publish(keys.status(job_id), status(job_id, "running", 0))
     assert api.client.post(f"/jobs/{job_id}/stop", headers=AUTH).json()["state"] == "running"
-    api.bridge.watch(now=time.time() + 1.0)
+    deadlines = api.bridge.deadlines
+    asked = time.time()  # one clock for every `now` below: watch takes it as both of its clocks
+    api.bridge.watch(now=asked + 1.0)
     assert api.job(job_id)["state"] == "running"  # the learner still has time to confirm
-    api.bridge.watch(now=time.time() + api.bridge.deadlines.stop_grace_s + 0.1)
+    closed = asked + deadlines.stop_grace_s + 0.1
+    api.bridge.watch(now=closed)
     job = api.job(job_id)
     assert job["state"] == "stopped" and "did not confirm" in job["message"]
     assert (api.controls[-1].command, api.controls[-1].job_id) == ("stop", job_id)
+    # Said again for a while, for a learner that was cut off when it went out, then no more.
+    sent = len(api.controls)
+    api.bridge.watch(now=closed + deadlines.repeat_stop_every_s + 0.1)
+    assert len(api.controls) == sent + 1 and api.controls[-1].job_id == job_id
+    api.bridge.watch(now=closed + deadlines.repeat_stop_for_s + 1)
+    api.bridge.watch(now=closed + deadlines.repeat_stop_for_s + 10)
+    assert len(api.controls) == sent + 1
 
 
 def test_a_stop_during_the_final_evaluation_ends_the_job_at_once(api: Api) -> None:
@@ -373,3 +383,41 @@ def test_every_control_message_is_counted_even_when_the_queue_overflows(tmp_path
         assert set(status.dropped) == {"foreign", "overflow"}, status.dropped
     finally:
         learner.close()
+
+
+def test_an_api_restarted_takes_a_final_evaluation_it_missed_from_the_evaluator(tmp_path) -> None:
+    from services.evaluator.service import EvaluatorService
+    from tests.test_api import evaluation
+
+    bus = InMemoryBus()
+    store = Store(tmp_path / "db")
+    store.create_job("j-1", "j", tiny_cartpole_experiment())
+    store.record_status(status("j-1", "done", 0))
+    evaluator = EvaluatorService(bus, EvaluatorOptions("eval-1"))
+    handle = bus.serve(keys.evaluation_log("*", "eval-1"), evaluator._answer_finals)
+    final = evaluation("j-1", "final", 3, env_steps=100)
+    evaluator._keep_final("j-1", encode_message(final))  # published while the API was down
+    bridge = Bridge(bus, store)
+    bridge.backfill()
+    job = store.get_job("j-1")
+    assert job.state == "done" and job.final_evaluation["weights_version"] == 7
+    assert not bridge.backfill_final("j-1")  # kept once
+    assert len(store.evaluations("j-1")) == 1  # once, not twice
+    handle.close()
+    store.close()
+
+
+def test_the_pool_ignores_a_status_from_no_learner_of_the_job() -> None:
+    from services.sim_actor.pool import JobStates
+
+    bus = InMemoryBus()
+    states = JobStates(bus)
+    publisher = bus.publisher(keys.status("j"), qos.REPORTS)
+    publisher.put(encode_message(status("j", "running", 0, learner_id="forger")))
+    assert not states.serving("j")  # no learner of the job said so
+    bus.declare_alive(keys.job_member("j", "learner", "learner-1"))
+    publisher.put(encode_message(status("j", "running", 0)))
+    assert states.serving("j")
+    publisher.put(encode_message(status("j", "failed", 1, learner_id="forger")))
+    assert states.serving("j")  # a forged end does not keep actors away
+    states.close()

@@ -54,6 +54,8 @@ class Deadlines:
     stop_grace_s: float = 5.0  # POST /stop: the learner's confirmation, then stopped anyway
     orphan_s: float = 30.0  # learner done and no evaluator on the job this long: done, missing
     final_timeout_s: float = 3600.0  # learner done, an evaluator on it, still no final table
+    repeat_stop_for_s: float = 120.0  # after the API ends a job itself, it repeats the stop...
+    repeat_stop_every_s: float = 5.0  # ... this often, for a service that was cut off
     check_every_s: float = 1.0
 
 
@@ -73,6 +75,7 @@ class Bridge:
         self.deadlines = deadlines
         self._next_watch = 0.0
         self._no_evaluator_since: dict[str, float] = {}
+        self._stops_to_repeat: dict[str, tuple[float, float, Control]] = {}  # (until, last, stop)
         self._gap_jobs: set[str] = set()  # jobs with a gap in an episode stream: backfill them
         self._gap_seen = threading.Event()
         self._learners_seen: dict[str, set[str]] = collections.defaultdict(set)
@@ -153,15 +156,18 @@ class Bridge:
         return len(self._inbox)
 
     # -- control ---------------------------------------------------------------------------
-    def send_control(self, control: Control) -> bool:
-        """Publish a control message; False if no subscriber matched within ``control_wait_s``.
+    def send_control(self, control: Control, wait_s: float | None = None) -> bool:
+        """Publish a control message; False if no subscriber matched within ``wait_s``
+        (``control_wait_s`` by default).
 
         A service that misses a start still finds the job through the ``jobs/active`` queryable.
         """
         try:
             publisher = self.bus.publisher(keys.control(control.job_id), qos.CONTROL)
             try:
-                matched = publisher.wait_for_subscribers(self.control_wait_s)
+                matched = publisher.wait_for_subscribers(
+                    self.control_wait_s if wait_s is None else wait_s
+                )
                 publisher.put(encode_message(control))
                 return matched
             finally:
@@ -353,9 +359,31 @@ class Bridge:
                     self._count(job.id, exc.reason)
                     continue
                 added += int(self.store.record_episode(message))
+            if job_ids is None or job.learner_state == "done":
+                self.backfill_final(job.id, timeout)
         if added:
             log.info("backfilled %d episodes sent while the API was down", added)
         return added
+
+    def backfill_final(self, job_id: str, timeout: float = 2.0) -> bool:
+        """Take a job's final evaluation from the evaluators' logs if it has none yet (it was
+        published while this API was down); True if one was recorded."""
+        job = self.store.get_job(job_id)
+        if job is None or job.final_evaluation is not None:
+            return False
+        for key, payload in self.bus.query(keys.evaluation_log(job_id, "*"), timeout):
+            try:
+                message = decode_message(payload, expected=Evaluation)
+                if message.job_id != job_id or key.rsplit("/", 1)[-1] != message.evaluator_id:
+                    raise DecodeError("sender", f"{message.evaluator_id!r} on {key}")
+            except DecodeError as exc:
+                self._count(job_id, exc.reason)
+                continue
+            if message.phase == "final" and self.store.record_evaluation(message):
+                log.info("job %s: took its final evaluation from %s's log", job_id,
+                         message.evaluator_id)  # fmt: skip
+                return True
+        return False
 
     # -- deadlines -------------------------------------------------------------------------
     def watch(self, now: float | None = None) -> None:
@@ -364,9 +392,10 @@ class Bridge:
         closed with a message that says why, and a ``control stop`` tells the services."""
         wall = time.time() if now is None else now
         clock = time.monotonic() if now is None else now
+        self._repeat_stops(clock)
         for job in self.store.overdue_stops(self.deadlines.stop_grace_s, wall):
             self._close(job.id, "stopped", f"stopped by the API: the learner did not confirm "
-                        f"within {self.deadlines.stop_grace_s:.0f} s")  # fmt: skip
+                        f"within {self.deadlines.stop_grace_s:.0f} s", clock)  # fmt: skip
         for job in self.store.awaiting_final():
             if self.members(job.id)["evaluator"]:
                 self._no_evaluator_since.pop(job.id, None)
@@ -374,6 +403,8 @@ class Bridge:
                 self._no_evaluator_since.setdefault(job.id, clock)
             orphaned = clock - self._no_evaluator_since.get(job.id, clock)
             waited = wall - (job.learner_done_at or wall)
+            if orphaned >= self.deadlines.orphan_s and self.backfill_final(job.id, 1.0):
+                continue  # it was played, and went out while this API was away
             version = int(job.metrics.get("final/weights_version") or job.weights_version)
             if orphaned >= self.deadlines.orphan_s:
                 why = f"no evaluator took the job within {self.deadlines.orphan_s:.0f} s"
@@ -382,13 +413,25 @@ class Bridge:
             else:
                 continue
             self._close(job.id, "done", f"final evaluation missing: {why}; the final weights "
-                        f"(version {version}) are in the learner's checkpoints")  # fmt: skip
+                        f"(version {version}) are in the learner's checkpoints", clock)  # fmt: skip
             self._no_evaluator_since.pop(job.id, None)
 
-    def _close(self, job_id: str, state: str, message: str) -> None:
+    def _close(self, job_id: str, state: str, message: str, clock: float) -> None:
         log.warning("job %s: %s", job_id, message)
         self.store.end_job(job_id, state, message)
-        self.send_control(Control(job_id=job_id, command="stop", reason=message))
+        stop = Control(job_id=job_id, command="stop", reason=message)
+        self.send_control(stop)
+        # A service cut off just now (hung, or its link down) would miss that one stop and work
+        # on a job that is over, holding back the next: say it again for a while.
+        self._stops_to_repeat[job_id] = (clock + self.deadlines.repeat_stop_for_s, clock, stop)
+
+    def _repeat_stops(self, clock: float) -> None:
+        for job_id, (until, last, stop) in list(self._stops_to_repeat.items()):
+            if clock >= until:
+                del self._stops_to_repeat[job_id]
+            elif clock - last >= self.deadlines.repeat_stop_every_s:
+                self._stops_to_repeat[job_id] = (until, clock, stop)
+                self.send_control(stop, wait_s=0.1)
 
     def _flush_drops(self) -> None:
         with self._lock:

@@ -333,6 +333,8 @@ class Store:
             job = self._get(evaluation.job_id)
             if job is None:
                 return False
+            if evaluation.phase == "final" and job.final_evaluation is not None:
+                return True  # the same final twice (live and from an evaluator's log): kept once
             self._db.execute("BEGIN")
             try:
                 self._insert_evaluation(evaluation, rows, now)

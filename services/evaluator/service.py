@@ -8,9 +8,11 @@ hand-crafted baselines on the same seeded episodes (and, for a two-player task w
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from services.common.jobs import DropCounter, JobEvents, serve_jobs
@@ -49,18 +51,48 @@ class EvaluatorOptions:
     stats_period_s: float = 2.0  # how often it reports its counts on the job (``stats``)
 
 
+FINALS_KEPT = 256  # final evaluations kept for the API to ask for again (a few KB each)
+
+
 class EvaluatorService:
     def __init__(self, bus: Bus, options: EvaluatorOptions) -> None:
         keys.check_id(options.evaluator_id, "evaluator id")
         self.bus = bus
         self.options = options
+        # job id -> the encoded final evaluation this instance published: an API that was down
+        # when it went out takes it from here (``keys.evaluation_log``), so no job's final table
+        # is lost to an API restart.
+        self.finals: collections.OrderedDict[str, bytes] = collections.OrderedDict()
+        self._finals_lock = threading.Lock()
 
     def run(self, stop: threading.Event, max_jobs: int | None = None) -> None:
-        serve_jobs(
-            self.bus, "evaluator", self.options.evaluator_id, stop,
-            lambda spec: JobEvaluator(self.bus, self.options, spec).run(stop),
-            max_jobs=max_jobs, idle_poll_s=self.options.idle_poll_s, accept=self._unclaimed,
-        )  # fmt: skip
+        log_handle = self.bus.serve(
+            keys.evaluation_log("*", self.options.evaluator_id), self._answer_finals
+        )
+        try:
+            serve_jobs(
+                self.bus, "evaluator", self.options.evaluator_id, stop,
+                lambda spec: JobEvaluator(self.bus, self.options, spec, self._keep_final).run(stop),
+                max_jobs=max_jobs, idle_poll_s=self.options.idle_poll_s, accept=self._unclaimed,
+            )  # fmt: skip
+        finally:
+            log_handle.close()
+
+    def _keep_final(self, job_id: str, payload: bytes) -> None:
+        with self._finals_lock:
+            self.finals[job_id] = payload
+            while len(self.finals) > FINALS_KEPT:
+                self.finals.popitem(last=False)
+
+    def _answer_finals(self, selector: str) -> list[tuple[str, bytes]]:
+        wanted = selector.split("/")[3] if selector.count("/") >= 3 else "*"
+        with self._finals_lock:
+            kept = list(self.finals.items())
+        return [
+            (keys.evaluation_log(job_id, self.options.evaluator_id), payload)
+            for job_id, payload in kept
+            if wanted in ("*", job_id)
+        ]
 
     def _unclaimed(self, spec: JobSpec) -> bool:
         """One evaluator per job, as one learner: with several jobs at once, a second
@@ -69,8 +101,15 @@ class EvaluatorService:
 
 
 class JobEvaluator:
-    def __init__(self, bus: Bus, options: EvaluatorOptions, spec: JobSpec) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        options: EvaluatorOptions,
+        spec: JobSpec,
+        keep_final: Callable[[str, bytes], None] | None = None,
+    ) -> None:
         self.bus, self.options, self.job_id = bus, options, spec.job_id
+        self.keep_final = keep_final
         self.experiment: Experiment = parse_experiment(spec.experiment)
         self.task = get_task(self.experiment.task)
         env = self.task.make_env(**self.experiment.evaluation_task_args)
@@ -94,7 +133,10 @@ class JobEvaluator:
             matches=tuple(matches or ()),
         )
         self.seq += 1
-        self.publisher.put(encode_message(evaluation))
+        payload = encode_message(evaluation)
+        self.publisher.put(payload)
+        if phase == "final" and self.keep_final is not None:
+            self.keep_final(self.job_id, payload)
 
     def _due(self, weights: Weights) -> bool:
         """Due once per ``every_updates`` block: a version skipped while busy is not lost."""

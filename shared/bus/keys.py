@@ -37,6 +37,12 @@ def episode_log(job_id: str = "*", actor_id: str = "*") -> str:
     return f"{PREFIX}/jobs/{_seg(job_id)}/episode_log/{_seg(actor_id)}"
 
 
+def evaluation_log(job_id: str = "*", evaluator_id: str = "*") -> str:
+    """An evaluator's queryable: the final evaluations it published (the API takes one it
+    missed, e.g. while it restarted, from here)."""
+    return f"{PREFIX}/jobs/{_seg(job_id)}/evaluation_log/{_seg(evaluator_id)}"
+
+
 def weights(job_id: str) -> str:
     """Where each new weights version is published."""
     return f"{PREFIX}/jobs/{check_id(job_id, 'job id')}/weights"

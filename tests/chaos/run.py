@@ -12,6 +12,8 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import signal
+import sys
 import tempfile
 import time
 import traceback
@@ -45,6 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--per-key", type=int, default=150, help="fuzz payloads per key")
     parser.add_argument("--out", default="docs/reliability.md")
     args = parser.parse_args(argv)
+    # SIGTERM (a timeout, a supervisor) unwinds through the stack's exit, which stops its
+    # processes: they run in sessions of their own and would be left behind otherwise.
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     results: list[dict[str, Any]] = []
     started = time.monotonic()
     with tempfile.TemporaryDirectory() as var, Stack(var_dir=Path(var), actors=2) as stack:
