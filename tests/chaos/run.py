@@ -13,6 +13,7 @@ import argparse
 import json
 import platform
 import signal
+import subprocess
 import sys
 import tempfile
 import time
@@ -71,8 +72,28 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             client.close()
             restarts = dict(stack.restarts)
+    fuzzer = api_fuzzer()
+    results.append(fuzzer)
     Path(args.out).write_text(report(results, restarts, args, time.monotonic() - started))
     return 0 if all(r["ok"] for r in results) else 1
+
+
+API_FUZZER_TEST = (
+    "tests/test_openapi.py::test_schemathesis_finds_nothing_that_the_document_does_not_say"
+)
+
+
+def api_fuzzer() -> dict[str, Any]:
+    """schemathesis over /openapi.json with every check, as ``make test`` runs it."""
+    t0 = time.monotonic()
+    command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", API_FUZZER_TEST]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    tail = done.stdout.strip().splitlines()[-1:] or [""]
+    row = {"round": 0, "scenario": "API fuzzer (schemathesis, every check)",
+           "ok": done.returncode == 0, "error": "" if done.returncode == 0 else done.stdout[-500:],
+           "seconds": round(time.monotonic() - t0, 1), "pytest": tail[0]}  # fmt: skip
+    print(json.dumps(row), flush=True)
+    return row
 
 
 def report(results: list[dict[str, Any]], restarts: dict[str, int], args: argparse.Namespace,
@@ -89,7 +110,8 @@ def report(results: list[dict[str, Any]], restarts: dict[str, int], args: argpar
         f"Made by `{COMMAND}` (`python -m tests.chaos.run --rounds {args.rounds} --per-key "
         f"{args.per_key}`), on {platform.node() or 'this machine'}, in {seconds / 60:.1f} min: "
         "one embedded stack (router, API, learner, evaluator, 2 actors as processes over zenoh "
-        "on loopback, as `zenrl up` starts them), CartPole PPO jobs of 6,000 to 150,000 env steps. "
+        "on loopback, as `zenrl up` starts them), CartPole PPO jobs of 6,000 to 400,000 env "
+        "steps (the stop scenario's job, of 5 million, is stopped long before). "
         "`make test` runs each scenario once (`tests/chaos/test_chaos.py`); "
         "`tests/chaos/scenarios.py` says what each asserts.",
         "",
@@ -112,6 +134,8 @@ def report(results: list[dict[str, Any]], restarts: dict[str, int], args: argpar
         f"| killed evaluator's job taken over, worst | "
         f"{max((r['taken_over_s'] for r in evaluator), default=float('nan')):.1f} s |",
         f"| child restarts by the supervisor | {json.dumps(restarts, sort_keys=True)} |",
+        f"| API fuzzer (schemathesis over /openapi.json, every check) failures | "
+        f"{sum(not r['ok'] for r in results if r['scenario'].startswith('API fuzzer'))} |",
         "",
         "## Every run",
         "",
@@ -126,8 +150,8 @@ def report(results: list[dict[str, Any]], restarts: dict[str, int], args: argpar
                      f"{r['seconds']} | {detail.replace('|', '/')} |")  # fmt: skip
     lines += [
         "",
-        "The API fuzzer (schemathesis over `/openapi.json`, every check) runs in `make test` "
-        "(`tests/test_openapi.py`), against the app in process.",
+        f"The API fuzzer is `{API_FUZZER_TEST}` (also in `make test`): schemathesis against the "
+        "app in process, with its bus bridge on an in-memory bus.",
         "",
     ]
     return "\n".join(lines)

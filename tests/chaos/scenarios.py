@@ -203,7 +203,8 @@ def _nan_or_foreign(job_id: str, key: str, kind: str, i: int) -> bytes:
 def bus_fuzz(stack: Stack, client: Client, per_key: int = 60) -> dict[str, Any]:
     """Malformed payloads on every key of a training job; the job finishes, and its drop
     counters hold exactly the number sent (each once, by its counting receiver)."""
-    job_id = client.submit(chaos_experiment(14_000, "chaos_fuzz"))
+    # Long enough that every receiver is still on the job when the last key is fuzzed.
+    job_id = client.submit(chaos_experiment(400_000, "chaos_fuzz"))
     running_with_everyone(client, job_id)
     before = client.job(job_id)["dropped"]
     fuzz_keys = [
@@ -224,8 +225,10 @@ def bus_fuzz(stack: Stack, client: Client, per_key: int = 60) -> dict[str, Any]:
                 time.sleep(0.002)  # bounded and gentle: no receiver queue should overflow
             publisher.close()
         fuzz_s = time.monotonic() - started
+        during = client.job(job_id)
     finally:
         bus.close()
+    assert during["phase"] == "training", "the job ended before the fuzz did"
     job = client.finished(job_id)
     check_done(job)
 
