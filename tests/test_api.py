@@ -41,6 +41,7 @@ from shared.bus.messages import (
     LearnerStatus,
     MatchRow,
     Message,
+    ServiceStats,
     decode_message,
     encode_message,
 )
@@ -65,9 +66,15 @@ class Api:
         return response.json()
 
     def publish(self, key: str, payload: Message | bytes) -> None:
-        if isinstance(payload, LearnerStatus):
-            # The API takes a job's status only from a learner that holds the job's token.
-            token = keys.job_member(payload.job_id, "learner", payload.learner_id)
+        # The API takes a job's status, evaluations and stats only from an instance that holds
+        # the job's token of its role.
+        sender = {
+            LearnerStatus: lambda m: ("learner", m.learner_id),
+            Evaluation: lambda m: ("evaluator", m.evaluator_id),
+            ServiceStats: lambda m: (m.role, m.instance_id),
+        }.get(type(payload))
+        if sender is not None:
+            token = keys.job_member(payload.job_id, *sender(payload))
             if not self.bus.alive(token, 0.0):
                 self.bus.declare_alive(token)
         data = payload if isinstance(payload, bytes) else encode_message(payload)

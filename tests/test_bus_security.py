@@ -520,7 +520,7 @@ def test_acl_router_config_matches_the_plain_router_config() -> None:
 @pytest.mark.parametrize("role", ["actor", "evaluator"])
 def test_a_follower_can_ask_whether_a_learner_holds_the_jobs_token(router: Router, role: str):
     """Actors and the evaluator take status and weights only from a learner holding the job's
-    token (services/common/jobs.py, LearnerCheck): the rules must let them ask."""
+    token (services/common/jobs.py, MemberCheck): the rules must let them ask."""
     with _client(router, role) as follower, _client(router, "learner") as learner:
         token = learner.declare_alive(keys.job_member(JOB, "learner", "learner-1"))
         try:

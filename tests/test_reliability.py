@@ -338,6 +338,9 @@ def test_an_api_restarted_backfills_the_episodes_it_missed(tmp_path) -> None:
         if seq < 2:  # the API was up for the first two
             store.record_episode(summary)
     bridge = Bridge(bus, store)
+    assert bridge.backfill() == 0  # a log from no running actor is not taken
+    assert bridge.dropped("j-1") == {"sender": 5}
+    bus.declare_alive(keys.alive("actor", "actor-1"))
     assert bridge.backfill() == 3
     assert [e["episode_id"] for e in store.episodes("j-1")] == [0, 1, 2, 3, 4]
     assert bridge.backfill() == 0  # repeats are ignored
@@ -397,6 +400,7 @@ def test_an_api_restarted_takes_a_final_evaluation_it_missed_from_the_evaluator(
     handle = bus.serve(keys.evaluation_log("*", "eval-1"), evaluator._answer_finals)
     final = evaluation("j-1", "final", 3, env_steps=100)
     evaluator._keep_final("j-1", encode_message(final))  # published while the API was down
+    bus.declare_alive(keys.alive("evaluator", "eval-1"))  # EvaluatorService.run holds it
     bridge = Bridge(bus, store)
     bridge.backfill()
     job = store.get_job("j-1")
@@ -421,3 +425,18 @@ def test_the_pool_ignores_a_status_from_no_learner_of_the_job() -> None:
     publisher.put(encode_message(status("j", "failed", 1, learner_id="forger")))
     assert states.serving("j")  # a forged end does not keep actors away
     states.close()
+
+
+def test_a_forged_final_evaluation_does_not_close_the_job(api: Api) -> None:
+    from tests.test_api import evaluation
+
+    job_id = api.submit()["id"]
+    api.publish(keys.status(job_id), status(job_id, "done", 0))
+    forged = evaluation(job_id, "final", 0, env_steps=1)  # from "eval-1", holding no token
+    api.publish(keys.evaluations(job_id), encode_message(forged))  # raw: no token declared
+    job = api.job(job_id)
+    assert (job["state"], job["final_evaluation"], job["dropped"]) == (
+        "running",
+        None,
+        {"sender": 1},
+    )

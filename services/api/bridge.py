@@ -78,7 +78,9 @@ class Bridge:
         self._stops_to_repeat: dict[str, tuple[float, float, Control]] = {}  # (until, last, stop)
         self._gap_jobs: set[str] = set()  # jobs with a gap in an episode stream: backfill them
         self._gap_seen = threading.Event()
-        self._learners_seen: dict[str, set[str]] = collections.defaultdict(set)
+        # (job, role) -> instances seen holding the job's token of that role, now or before
+        self._members_seen: dict[tuple[str, str], set[str]] = collections.defaultdict(set)
+        self._running: dict[str, set[str]] = collections.defaultdict(set)  # role -> alive ids
         self._pending_drops: dict[str, collections.Counter[str]] = collections.defaultdict(
             collections.Counter
         )  # counted here, not yet written to the store
@@ -252,15 +254,17 @@ class Bridge:
                 raise DecodeError("sender", f"actor {message.actor_id!r} on {key}")
             sender = f"episodes/{message.actor_id}/{message.run_id}"
         elif isinstance(message, LearnerStatus):
-            if not self._is_learner_of(job_id, message.learner_id):
-                # A status decides a job's state: only the job's learner may send one.
-                raise DecodeError("sender", f"{message.learner_id!r} is not a learner of the job")
+            # A status decides a job's state: only the job's learner may send one.
+            self._require_member(job_id, "learner", message.learner_id)
             sender = f"status/{message.learner_id}"
         elif isinstance(message, ServiceStats):
             if parts[-2:] != [message.role, message.instance_id]:
                 raise DecodeError("sender", f"{message.role} {message.instance_id!r} on {key}")
+            self._require_member(job_id, message.role, message.instance_id)
             sender = f"stats/{message.role}/{message.instance_id}"
         else:
+            # A final evaluation closes the job: only one of its evaluators may send one.
+            self._require_member(job_id, "evaluator", message.evaluator_id)
             sender = f"evaluations/{message.evaluator_id}"
         with self._lock:
             tracker = self._sequences[job_id]
@@ -299,20 +303,37 @@ class Bridge:
         if not known:
             raise DecodeError("foreign", f"job {job_id!r} is not known here")
 
-    def _is_learner_of(self, job_id: str, learner_id: str) -> bool:
-        """Has ``learner_id`` held the job's learner token (seen now or before)?"""
+    def _require_running(self, role: str, instance_id: str) -> None:
+        """``DecodeError("sender")`` unless ``instance_id`` runs as ``role`` now (holds its
+        ``alive`` token): a log answered from elsewhere must not write into a job's record."""
         with self._lock:
-            if learner_id in self._learners_seen[job_id]:
-                return True
+            if instance_id in self._running[role]:
+                return
         try:
-            key = keys.job_member(job_id, "learner", learner_id)
+            key = keys.alive(role, instance_id)
         except ValueError:
-            return False
-        if self.bus.alive(key, timeout=0.5):
+            key = ""
+        if key and self.bus.alive(key, timeout=0.5):
             with self._lock:
-                self._learners_seen[job_id].add(learner_id)
-            return True
-        return False
+                self._running[role].add(instance_id)
+            return
+        raise DecodeError("sender", f"no {role} {instance_id!r} is running")
+
+    def _require_member(self, job_id: str, role: str, instance_id: str) -> None:
+        """``DecodeError("sender")`` unless ``instance_id`` holds (or held) the job's token of
+        ``role``: seen by the watch, or found by one liveliness query."""
+        with self._lock:
+            if instance_id in self._members_seen[(job_id, role)]:
+                return
+        try:
+            key = keys.job_member(job_id, role, instance_id)
+        except ValueError:
+            key = ""
+        if key and self.bus.alive(key, timeout=0.5):
+            with self._lock:
+                self._members_seen[(job_id, role)].add(instance_id)
+            return
+        raise DecodeError("sender", f"{instance_id!r} holds no {role} token of job {job_id!r}")
 
     # -- after a restart ---------------------------------------------------------------------
     def _backfiller(self) -> None:
@@ -355,6 +376,7 @@ class Bridge:
                     message = decode_message(payload, expected=EpisodeSummary)
                     if message.job_id != job.id or key.rsplit("/", 1)[-1] != message.actor_id:
                         raise DecodeError("sender", f"{message.actor_id!r} on {key}")
+                    self._require_running("actor", message.actor_id)
                 except DecodeError as exc:
                     self._count(job.id, exc.reason)
                     continue
@@ -376,6 +398,7 @@ class Bridge:
                 message = decode_message(payload, expected=Evaluation)
                 if message.job_id != job_id or key.rsplit("/", 1)[-1] != message.evaluator_id:
                     raise DecodeError("sender", f"{message.evaluator_id!r} on {key}")
+                self._require_running("evaluator", message.evaluator_id)
             except DecodeError as exc:
                 self._count(job_id, exc.reason)
                 continue
@@ -455,8 +478,7 @@ class Bridge:
         roles = self._members.setdefault(job_id, {})
         if alive:
             roles.setdefault(role, set()).add(instance)
-            if role == "learner":
-                self._learners_seen[job_id].add(instance)
+            self._members_seen[(job_id, role)].add(instance)
         else:
             roles.get(role, set()).discard(instance)
 

@@ -86,27 +86,29 @@ class DropCounter:
         return out
 
 
-class LearnerCheck:
-    """Is a learner id one of the job's learners (does it hold the job's learner token)?
+class MemberCheck:
+    """Does an instance id hold the job's token of ``role`` (a learner, by default)?
 
-    ``status`` and ``weights`` decide a job's state and policy, so receivers take them only
-    from the job's learner. Ids found holding the token are kept; an id found without one is
-    asked again only after ``recheck_s``, and at most ``checks_per_s`` unknown ids are asked
-    about per second, so a flood of forged ids costs a few liveliness queries, not one each.
+    ``status`` and ``weights`` decide a job's state and policy, and ``evaluation`` its stop and
+    its final table, so receivers take them only from the job's learner (evaluator). Ids found
+    holding the token are kept; an id found without one is asked again only after
+    ``recheck_s``, and at most ``checks_per_s`` unknown ids are asked about per second, so a
+    flood of forged ids costs a few liveliness queries, not one each.
     """
 
-    def __init__(self, bus: Bus, job_id: str, recheck_s: float = 2.0, checks_per_s: int = 5):
-        self._bus, self._job_id = bus, job_id
+    def __init__(self, bus: Bus, job_id: str, role: str = "learner", recheck_s: float = 2.0,
+                 checks_per_s: int = 5) -> None:  # fmt: skip
+        self._bus, self._job_id, self._role = bus, job_id, role
         self._recheck_s, self._checks_per_s = recheck_s, checks_per_s
-        self._learners: set[str] = set()
+        self._members: set[str] = set()
         self._refused: dict[str, float] = {}  # id -> when it was found without a token
         self._window = (-math.inf, 0)  # (start of this second, queries in it)
 
-    def __call__(self, learner_id: str) -> bool:
-        if learner_id in self._learners:
+    def __call__(self, instance_id: str) -> bool:
+        if instance_id in self._members:
             return True
         now = time.monotonic()
-        if now - self._refused.get(learner_id, -math.inf) < self._recheck_s:
+        if now - self._refused.get(instance_id, -math.inf) < self._recheck_s:
             return False
         start, used = self._window
         if now - start >= 1.0:
@@ -115,16 +117,16 @@ class LearnerCheck:
             return False
         self._window = (start, used + 1)
         try:
-            key = keys.job_member(self._job_id, "learner", learner_id)
+            key = keys.job_member(self._job_id, self._role, instance_id)
         except ValueError:
             return False
         if self._bus.alive(key, 0.5):
-            self._learners.add(learner_id)
-            self._refused.pop(learner_id, None)
+            self._members.add(instance_id)
+            self._refused.pop(instance_id, None)
             return True
         if len(self._refused) > 1000:  # bounded: forget the oldest refusals
             self._refused.pop(next(iter(self._refused)))
-        self._refused[learner_id] = now
+        self._refused[instance_id] = now
         return False
 
 
@@ -136,7 +138,7 @@ class JobEvents:
         self.stop_requested = threading.Event()
         self.learner_state = ""
         self.last_status: LearnerStatus | None = None
-        self._is_learner = LearnerCheck(bus, job_id)
+        self._is_learner = MemberCheck(bus, job_id)
         self._drops = drops
         self._inbox = Inbox(256)
         self._handles: list[Handle] = [

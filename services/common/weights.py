@@ -7,7 +7,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from services.common.jobs import DropCounter, LearnerCheck
+from services.common.jobs import DropCounter, MemberCheck
 from shared.bus import keys
 from shared.bus.codec import DecodeError
 from shared.bus.inbox import Inbox
@@ -42,7 +42,7 @@ class WeightsFollower:
         self.current: Weights | None = None
         self.built: Any = None
         self._check = check
-        self._is_learner = LearnerCheck(bus, job_id)
+        self._is_learner = MemberCheck(bus, job_id)
         self._bus = bus
         self._drops = drops
         self._inbox = Inbox(capacity)

@@ -49,6 +49,7 @@ class EvaluatorOptions:
     # from the next job (the API closes such a job, docs/protocol.md "Job life cycle").
     learner_silence_s: float = 30.0
     stats_period_s: float = 2.0  # how often it reports its counts on the job (``stats``)
+    token_after_final_s: float = 1.0  # its job token held this long after the final evaluation
 
 
 FINALS_KEPT = 256  # final evaluations kept for the API to ask for again (a few KB each)
@@ -249,6 +250,9 @@ class JobEvaluator:
                     return
                 if events.learner_state == "done":
                     self._final(follower, events)
+                    # The token a moment longer: receivers check that a final evaluation comes
+                    # from an evaluator of the job, and may ask only once it has arrived.
+                    stop.wait(self.options.token_after_final_s)
                     return
                 if self._learner_gone(events):
                     log.warning("job %s: no learner for %.0f s, leaving it", job,

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.common.jobs import DropCounter, serve_jobs
+from services.common.jobs import DropCounter, MemberCheck, serve_jobs
 from services.learner.checkpoints import CheckpointDir
 from services.learner.registry import build_algorithm
 from shared.bus import keys, qos
@@ -135,6 +135,7 @@ class JobLearner:
         self._restore()
         self.data = Inbox(options.inbox_capacity)
         self.side = Inbox(256)  # control and evaluations: never behind bulk data
+        self._is_evaluator = MemberCheck(bus, self.job_id, "evaluator")
 
     # -- checkpoints ------------------------------------------------------------------------
     def _restore(self) -> None:
@@ -310,6 +311,10 @@ class JobLearner:
             self.drops.add("foreign", channel=channel)
         elif isinstance(message, Control) and message.command == "stop":
             self.stop_reason = self.stop_reason or "stopped"
+        elif isinstance(message, Evaluation) and not self._is_evaluator(message.evaluator_id):
+            # An evaluation can stop training (its target) or end the linger: only from the
+            # job's evaluator. Not in this learner's counts: the API counts evaluations.
+            self.drops.add("sender", channel=channel, detail=message.evaluator_id)
         elif isinstance(message, Evaluation) and message.phase == "periodic":
             target = self.experiment.stop.eval_mean_return
             learned = [row for row in message.rows if row.policy == "learned"]

@@ -25,7 +25,7 @@ import threading
 import time
 from collections.abc import Iterable, Sequence
 
-from services.common.jobs import LearnerCheck
+from services.common.jobs import MemberCheck
 from shared.bus import keys
 from shared.bus.codec import DecodeError
 from shared.bus.inbox import Inbox
@@ -102,7 +102,7 @@ class JobStates:
         self.fresh_s = fresh_s
         self._bus = bus
         self._state: dict[str, tuple[str, float]] = {}  # job id -> (state, when heard)
-        self._learners: dict[str, LearnerCheck] = {}  # job id -> who may report on it
+        self._learners: dict[str, MemberCheck] = {}  # job id -> who may report on it
         self._inbox = Inbox(256)
         self._handle = bus.subscribe(keys.status("*"), self._inbox.offer)
 
@@ -116,7 +116,7 @@ class JobStates:
                 continue  # the job's own followers count drops; this view only filters
             check = self._learners.get(status.job_id)
             if check is None:
-                check = self._learners[status.job_id] = LearnerCheck(self._bus, status.job_id)
+                check = self._learners[status.job_id] = MemberCheck(self._bus, status.job_id)
             if not check(status.learner_id):
                 continue  # a forged status must not keep actors off a job (or lure them on)
             self._state[status.job_id] = (status.state, now)
