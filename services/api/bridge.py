@@ -11,6 +11,7 @@ import collections
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from services.api.store import Store
@@ -153,6 +154,12 @@ class Bridge:
         has the rest): decode failures, overflow, sequence gaps and repeats."""
         with self._lock:
             return {r: n for r, n in self._pending_drops.get(job_id, {}).items() if n}
+
+    def dropped_total(self, job_id: str) -> dict[str, int]:
+        """The job's drops, each message once: what the store holds plus what is pending."""
+        total = collections.Counter(self.store.dropped_total(job_id))
+        total.update(self.dropped(job_id))
+        return dict(sorted(total.items()))
 
     def queue_depth(self) -> int:
         return len(self._inbox)
@@ -306,40 +313,39 @@ class Bridge:
     def _require_running(self, role: str, instance_id: str) -> None:
         """``DecodeError("sender")`` unless ``instance_id`` runs as ``role`` now (holds its
         ``alive`` token): a log answered from elsewhere must not write into a job's record."""
-        with self._lock:
-            if instance_id in self._running[role]:
-                return
-        try:
-            key = keys.alive(role, instance_id)
-        except ValueError:
-            key = ""
-        if key and self.bus.alive(key, timeout=0.5):
-            with self._lock:
-                self._running[role].add(instance_id)
-            return
-        raise DecodeError("sender", f"no {role} {instance_id!r} is running")
+        self._require_token(self._running[role], instance_id, lambda: keys.alive(role, instance_id),
+                            f"no {role} {instance_id!r} is running")  # fmt: skip
 
     def _require_member(self, job_id: str, role: str, instance_id: str) -> None:
         """``DecodeError("sender")`` unless ``instance_id`` holds (or held) the job's token of
         ``role``: seen by the watch, or found by one liveliness query."""
+        self._require_token(
+            self._members_seen[(job_id, role)], instance_id,
+            lambda: keys.job_member(job_id, role, instance_id),
+            f"{instance_id!r} holds no {role} token of job {job_id!r}",
+        )  # fmt: skip
+
+    def _require_token(self, seen: set[str], instance_id: str, key: Callable[[], str],
+                       refusal: str) -> None:  # fmt: skip
+        """Pass if ``instance_id`` is in ``seen`` or its token ``key()`` is held now (then it is
+        kept in ``seen``); else ``DecodeError("sender", refusal)``."""
         with self._lock:
-            if instance_id in self._members_seen[(job_id, role)]:
+            if instance_id in seen:
                 return
         try:
-            key = keys.job_member(job_id, role, instance_id)
-        except ValueError:
-            key = ""
-        if key and self.bus.alive(key, timeout=0.5):
-            with self._lock:
-                self._members_seen[(job_id, role)].add(instance_id)
-            return
-        raise DecodeError("sender", f"{instance_id!r} holds no {role} token of job {job_id!r}")
+            held = bool(self.bus.alive(key(), timeout=0.5))
+        except ValueError:  # not an id a key can hold
+            held = False
+        if not held:
+            raise DecodeError("sender", refusal)
+        with self._lock:
+            seen.add(instance_id)
 
     # -- after a restart ---------------------------------------------------------------------
     def _backfiller(self) -> None:
         """Backfill every live job once at start (this API may have restarted), then each job
         whose episode stream shows a gap (the router or a link was down), at most every
-        ``BACKFILL_EVERY_S`` per job."""
+        ``BACKFILL_EVERY_S``."""
         job_ids: list[str] | None = None  # None: every active job
         while not self._stopping.is_set():
             try:
@@ -347,13 +353,13 @@ class Bridge:
             except Exception:  # e.g. the store closed under it at shutdown: nothing to lose
                 if not self._stopping.is_set():
                     log.exception("backfilling the curves failed")
-            self._gap_seen.wait(1.0)
-            time.sleep(self.BACKFILL_EVERY_S if self._gap_seen.is_set() else 0.0)
+            while not self._gap_seen.wait(1.0):
+                if self._stopping.is_set():
+                    return
+            self._stopping.wait(self.BACKFILL_EVERY_S)  # one query for a burst of gaps
             with self._lock:
                 job_ids, self._gap_jobs = sorted(self._gap_jobs), set()
                 self._gap_seen.clear()
-            if not job_ids:
-                job_ids = []
 
     BACKFILL_EVERY_S = 2.0  # a burst of gaps (a router restart) costs one query per job
 
@@ -419,7 +425,10 @@ class Bridge:
         for job in self.store.overdue_stops(self.deadlines.stop_grace_s, wall):
             self._close(job.id, "stopped", f"stopped by the API: the learner did not confirm "
                         f"within {self.deadlines.stop_grace_s:.0f} s", clock)  # fmt: skip
-        for job in self.store.awaiting_final():
+        awaiting = self.store.awaiting_final()
+        for job_id in set(self._no_evaluator_since) - {job.id for job in awaiting}:
+            del self._no_evaluator_since[job_id]  # it ended some other way
+        for job in awaiting:
             if self.members(job.id)["evaluator"]:
                 self._no_evaluator_since.pop(job.id, None)
             else:

@@ -86,7 +86,7 @@ class EvaluatorService:
                 self.finals.popitem(last=False)
 
     def _answer_finals(self, selector: str) -> list[tuple[str, bytes]]:
-        wanted = selector.split("/")[3] if selector.count("/") >= 3 else "*"
+        wanted = keys.job_in_query(selector)
         with self._finals_lock:
             kept = list(self.finals.items())
         return [

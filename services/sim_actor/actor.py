@@ -124,7 +124,7 @@ class SimActor:
 
     def _answer_episode_log(self, selector: str) -> list[tuple[str, bytes]]:
         """Every summary kept for the job the query names (or for every job, on ``*``)."""
-        wanted = selector.split("/")[3] if selector.count("/") >= 3 else "*"
+        wanted = keys.job_in_query(selector)
         replies = []
         with self._log_lock:
             for job_id, resume in list(self._resume.items()):  # one atomic copy

@@ -115,5 +115,14 @@ def job_of(key: str) -> str:
     return parts[3]
 
 
+def job_in_query(selector: str) -> str:
+    """The job a query on a per-job queryable names, or ``*`` when it names none (``*``,
+    ``**`` or a key outside ``zenrl/v1/jobs``)."""
+    try:
+        return job_of(selector)
+    except ValueError:
+        return "*"
+
+
 def _seg(value: str) -> str:
     return value if value == "*" else check_id(value)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import collections
-
 from fastapi import APIRouter, Response, status
 
 from services.api.bridge import UNKNOWN_JOB
@@ -27,12 +25,5 @@ def healthz(response: Response, store: StoreDep, bridge: BridgeDep) -> HealthPub
         bridge_running=running,
         jobs_active=len(store.active_jobs()),
         inbox_depth=bridge.queue_depth(),
-        dropped_unknown_job=_sum(store.api_drops(UNKNOWN_JOB), bridge.dropped(UNKNOWN_JOB)),
+        dropped_unknown_job=bridge.dropped_total(UNKNOWN_JOB),
     )
-
-
-def _sum(*counts: dict[str, int]) -> dict[str, int]:
-    total: collections.Counter[str] = collections.Counter()
-    for count in counts:
-        total.update(count)
-    return dict(total)

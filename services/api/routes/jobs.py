@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import collections
 import csv
 import io
 import secrets
@@ -112,8 +111,6 @@ def stop_job(_: Authorized, job: JobDep, store: StoreDep, bridge: BridgeDep) -> 
 def to_public(job: JobRecord, bridge: Bridge) -> JobPublic:
     """A job as clients see it: the stored record plus what the bridge knows live."""
     members = bridge.members(job.id)
-    dropped = collections.Counter(bridge.store.dropped_total(job.id))
-    dropped.update(bridge.dropped(job.id))
     budget = job.spec["budget"]["env_steps"]
     return JobPublic.model_validate(
         dict(
@@ -131,7 +128,7 @@ def to_public(job: JobRecord, bridge: Bridge) -> JobPublic:
             actors_alive=members["actor"],
             learners_alive=members["learner"],
             evaluators_alive=members["evaluator"],
-            dropped=dict(dropped),
+            dropped=bridge.dropped_total(job.id),
             services=[
                 {**row, "updated_at": datetime.fromtimestamp(row["updated_at"], UTC)}
                 for row in bridge.store.service_stats(job.id)
