@@ -1,5 +1,6 @@
 """The golden set (issue 24): what `zenrl eval` and `zenrl match` print with ``--json`` for every
-shipped policy and its task's hand-crafted controllers, on fixed seeds. Recorded before the
+shipped policy and its task's hand-crafted controllers, on fixed seeds, and one seeded
+in-process training run per algorithm (``tests/golden/training.py``). Recorded before the
 redesign of the house; ``tests/test_golden.py`` keeps the behaviour identical.
 
 Record again only on purpose, when behaviour is meant to change:
@@ -29,11 +30,12 @@ EVAL_SEED = 10_000
 @dataclass(frozen=True)
 class Case:
     name: str  # the file under data/
-    argv: tuple[str, ...]  # after `zenrl`
+    argv: tuple[str, ...]  # after `zenrl` (or after ``python -m module``)
+    module: str = "services.cli"
 
     def run(self) -> dict[str, Any]:
         done = subprocess.run(
-            [sys.executable, "-m", "services.cli", *self.argv],
+            [sys.executable, "-m", self.module, *self.argv],
             cwd=ROOT,
             capture_output=True,
             text=True,
@@ -41,7 +43,7 @@ class Case:
             check=False,
         )
         if done.returncode != 0:
-            raise RuntimeError(f"zenrl {' '.join(self.argv)} failed: {done.stderr[-2000:]}")
+            raise RuntimeError(f"{self.module} {' '.join(self.argv)} failed: {done.stderr[-2000:]}")
         return dict(json.loads(done.stdout.strip().splitlines()[-1]))
 
     @property
@@ -133,6 +135,9 @@ def cases() -> list[Case]:
                 ),
             )
         )
+    from tests.golden.training import RUNS
+
+    found += [Case(f"train__{name}", (name,), "tests.golden.training") for name in sorted(RUNS)]
     return found
 
 
