@@ -1,6 +1,6 @@
 """PPO wall-clock on CartPole-v1: zenrl's PPO in-process against Stable-Baselines3's PPO.
 
-zenrl: :class:`services.learner.algorithms.ppo.PPO` with the config of
+zenrl: :class:`shared.algorithms.ppo.PPO` with the config of
 ``experiments/cartpole_ppo.toml``, driven by a plain loop over 2 envs that acts with
 :class:`shared.policies.mlp.MlpPolicy` built from ``get_variables()`` after every update, fills
 one :class:`shared.experience.TransitionWriter` per env (each env is one "actor" with its own run
@@ -44,7 +44,7 @@ def ppo_config_values(seed: int) -> dict[str, Any]:
     Read once, in the parent, and handed to both children, so that both train (and the results
     record) the same settings even if the file changes during the run.
     """
-    from services.learner.registry import algorithm_config
+    from shared.algorithms.registry import algorithm_config
     from shared.experiment import parse_experiment
 
     with open(ROOT / "experiments" / "cartpole_ppo.toml", "rb") as handle:
@@ -56,7 +56,7 @@ def ppo_config_values(seed: int) -> dict[str, Any]:
 
 
 def _config(values: dict[str, Any]) -> Any:
-    from services.learner.algorithms.ppo import PPOConfig
+    from shared.algorithms.ppo import PPOConfig
 
     return PPOConfig(**{**values, "hidden_sizes": tuple(values["hidden_sizes"])})
 
@@ -85,7 +85,7 @@ def train_zenrl(
     import gymnasium as gym
     import torch
 
-    from services.learner.algorithms.ppo import PPO
+    from shared.algorithms.ppo import PPO
     from shared.experience import TransitionWriter
     from shared.policies.mlp import MlpPolicy
 

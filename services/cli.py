@@ -60,7 +60,7 @@ def cmd_router(args: argparse.Namespace, settings: Settings) -> int:
 
 def cmd_api(args: argparse.Namespace, settings: Settings) -> int:
     from services.api.main import run_api
-    from services.learner.registry import validate_algorithm
+    from shared.algorithms.registry import validate_algorithm
 
     def check_algorithm(name: str, config: dict[str, Any]) -> None:
         validate_algorithm(name, config)
@@ -164,7 +164,7 @@ def _load_toml(path: str) -> dict[str, Any]:
 
 
 def _validate_experiment(data: dict[str, Any], path: str) -> Any:
-    from services.learner.registry import algorithm_config
+    from shared.algorithms.registry import algorithm_config
     from shared.experiment import parse_experiment
 
     try:

@@ -2,7 +2,7 @@
 
 An experiment names a task, an algorithm with its config section, a budget, a stop rule and how
 to evaluate. The algorithm section is validated against that algorithm's frozen config dataclass
-by the learner registry (``services.learner.algorithms``); here it stays a plain table so that
+by the learner registry (``shared.algorithms``); here it stays a plain table so that
 ``shared`` does not depend on torch.
 """
 

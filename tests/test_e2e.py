@@ -15,7 +15,7 @@ import pytest
 
 from services.common.api_client import ApiClient
 from services.launcher import Stack
-from services.learner.registry import build_algorithm
+from shared.algorithms.registry import build_algorithm
 from shared.bus.messages import Weights
 from shared.evaluation import evaluate
 from shared.experiment import parse_experiment

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from services.cli import main as cli_main
-from services.learner.registry import algorithm_config
+from shared.algorithms.registry import algorithm_config
 from shared.experiment import load_experiment
 from shared.tasks import get_task
 

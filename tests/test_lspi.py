@@ -9,7 +9,7 @@ import numpy as np
 import pydantic
 import pytest
 
-from services.learner.algorithms.lspi import (
+from shared.algorithms.lspi import (
     LSPIConfig,
     LSPILearner,
     Samples,
@@ -20,7 +20,7 @@ from services.learner.algorithms.lspi import (
     lstdq,
     solve_lstd,
 )
-from services.learner.registry import ALGORITHMS, TaskContext, validate_algorithm
+from shared.algorithms.registry import ALGORITHMS, TaskContext, validate_algorithm
 from shared.bus.messages import Weights, encode_message
 from shared.policies.linear_q import LinearQPolicy
 from shared.policies.loading import policy_from_weights

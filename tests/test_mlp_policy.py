@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.learner.algorithms.ppo import PPO, ObsStats, PPOConfig
+from shared.algorithms.ppo import PPO, ObsStats, PPOConfig
 from shared.policies.mlp import MlpPolicy, log_softmax
 
 DISCRETE = gymnasium.spaces.Discrete(3)

@@ -7,7 +7,7 @@ import numpy as np
 import pydantic
 import pytest
 
-from services.learner.algorithms.module_rl import (
+from shared.algorithms.module_rl import (
     TERMINAL,
     ADPConfig,
     ARTDPConfig,

@@ -14,7 +14,7 @@ import pytest
 import torch
 from torch import nn
 
-from services.learner.algorithms.neural_q import (
+from shared.algorithms.neural_q import (
     Minibatch,
     NeuralQ,
     NeuralQConfig,
@@ -23,7 +23,7 @@ from services.learner.algorithms.neural_q import (
     td_loss,
     td_target,
 )
-from services.learner.registry import TaskContext, validate_algorithm
+from shared.algorithms.registry import TaskContext, validate_algorithm
 from shared.lessons import Episode
 from shared.policies.loading import policy_from_weights
 from shared.policies.mlp_q import MlpQPolicy

@@ -11,7 +11,7 @@ import pydantic
 import pytest
 import torch
 
-from services.learner.algorithms.ppo import (
+from shared.algorithms.ppo import (
     PPO,
     ObsStats,
     PPOConfig,

@@ -24,7 +24,7 @@ import zenoh
 
 from services.common.settings import Settings
 from services.common.zenoh_bus import ZenohBus
-from services.learner.registry import build_algorithm
+from shared.algorithms.registry import build_algorithm
 from services.learner.service import LearnerOptions, LearnerService
 from services.sim_actor.pool import (
     actor_members,

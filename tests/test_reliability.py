@@ -18,7 +18,7 @@ from services.api.store import Store
 from services.common.jobs import DropCounter, JobEvents, fetch_active_jobs
 from services.common.weights import WeightsFollower
 from services.evaluator.service import EvaluatorOptions, JobEvaluator
-from services.learner.registry import build_algorithm
+from shared.algorithms.registry import build_algorithm
 from services.learner.service import LearnerOptions, LearnerService
 from shared.bus import keys, qos
 from shared.bus.inbox import SequenceTracker

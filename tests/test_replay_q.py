@@ -10,7 +10,7 @@ import pytest
 
 from services.common.jobs import DropCounter
 from services.common.weights import WeightsFollower
-from services.learner.algorithms.replay_q import (
+from shared.algorithms.replay_q import (
     ReplayQ,
     ReplayQConfig,
     StateEpisode,

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from services.learner.algorithms.reps import (
+from shared.algorithms.reps import (
     LinearGaussian,
     REPSConfig,
     REPSLearner,
@@ -30,7 +30,7 @@ from services.learner.algorithms.reps import (
     weighted_ml,
     weights_kl,
 )
-from services.learner.registry import ALGORITHMS, TaskContext, validate_algorithm
+from shared.algorithms.registry import ALGORITHMS, TaskContext, validate_algorithm
 from shared.bus.messages import Weights, encode_message
 from shared.policies.linear_gaussian import LinearGaussianPolicy
 from shared.policies.loading import policy_from_weights

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from services.learner.registry import ALGORITHMS, TaskContext, validate_algorithm
+from shared.algorithms.registry import ALGORITHMS, TaskContext, validate_algorithm
 from shared.evaluation import run_episode
 from shared.lessons import play_episode
 from shared.policies.loading import LearnedController, policy_from_weights

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from services.evaluator.tetherball_figures import EVAL_SEEDS
-from services.learner.algorithms.reps import from_demonstrations
+from shared.algorithms.reps import from_demonstrations
 from shared.experiment import load_experiment
 from shared.tasks.tetherball.demonstrations import DEMONSTRATION_SEEDS, demonstrate_turn
 from shared.tasks.tetherball.env import CONTEXT_HIGH, CONTEXT_LOW, TetherballEnv

@@ -19,7 +19,7 @@ import numpy as np
 
 from services.common.jobs import DropCounter, MemberCheck, serve_jobs
 from services.learner.checkpoints import CheckpointDir
-from services.learner.registry import build_algorithm
+from shared.algorithms.registry import build_algorithm
 from shared.bus import keys, qos
 from shared.bus.codec import DecodeError
 from shared.bus.inbox import Inbox, SequenceTracker

@@ -1,4 +1,4 @@
-"""A numpy MLP Q-function that acts from the weights :mod:`services.learner.algorithms.neural_q`
+"""A numpy MLP Q-function that acts from the weights :mod:`shared.algorithms.neural_q`
 publishes, exploring exactly as the tabular Q policy does.
 
 ``meta`` (JSON-like)::

@@ -79,7 +79,7 @@ def _plain(value: Any) -> Any:
 def run(name: str) -> dict[str, Any]:
     import torch
 
-    from services.learner.registry import build_algorithm
+    from shared.algorithms.registry import build_algorithm
     from shared.algorithms.loop import TrainingLoop
     from shared.experiment import load_experiment
     from shared.tasks import get_task

@@ -5,7 +5,7 @@ varied contexts and "allowing low quality demonstrations in which the robot miss
 Here each demonstration is one referee throw played by the analytical player: its desired
 trajectory over the DMP's stroke (including every replan, and the return to rest) is imitated
 by eq. 8, and paired with the turn's context. Eq. 9 itself is the REPS learner's
-(:func:`services.learner.algorithms.reps.from_demonstrations`).
+(:func:`shared.algorithms.reps.from_demonstrations`).
 
 Ours, beyond the paper: further rounds of demonstrations in the turns of the learned player's
 own matches (DAgger, Ross, Gordon and Bagnell 2011). A policy imitated from the first

@@ -1,6 +1,6 @@
 """Replay Q-learning with an MLP Q-function (DQN, Mnih et al. 2015) and a teacher's lessons.
 
-The neural sibling of :mod:`services.learner.algorithms.replay_q`. Read top to bottom: the
+The neural sibling of :mod:`shared.algorithms.replay_q`. Read top to bottom: the
 config; the maths (:func:`td_target`, :func:`td_loss`, :func:`gradient_step`); the replay
 memory; then :class:`NeuralQ`, the learner-facing shell.
 
@@ -38,7 +38,7 @@ from pydantic import ConfigDict, Field, model_validator
 from pydantic.dataclasses import dataclass
 from torch import nn
 
-from services.learner.algorithms.ppo import orthogonal_mlp
+from shared.algorithms.ppo import orthogonal_mlp
 from shared.lessons import Episode, record_lessons
 
 STATE_FORMAT = "zenrl.neural_q/1"

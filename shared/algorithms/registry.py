@@ -1,6 +1,6 @@
 """The learners zenrl hosts, by name: config dataclass and algorithm class.
 
-Each algorithm module in ``services/learner/algorithms`` offers one frozen config dataclass and
+Each algorithm module in ``shared/algorithms`` offers one frozen config dataclass and
 one class with the small learner interface (``observe``, ``ready``, ``update``,
 ``get_variables``, ``save``, ``restore``). The learner service knows nothing else about them.
 """
@@ -35,38 +35,38 @@ class AlgorithmEntry:
 
 
 def _ppo() -> AlgorithmEntry:
-    from services.learner.algorithms.ppo import PPO, PPOConfig
+    from shared.algorithms.ppo import PPO, PPOConfig
 
     return AlgorithmEntry(PPOConfig, lambda config, obs, act, context: PPO(config, obs, act))
 
 
 def _replay_q() -> AlgorithmEntry:
-    from services.learner.algorithms.replay_q import ReplayQConfig, build_replay_q
+    from shared.algorithms.replay_q import ReplayQConfig, build_replay_q
 
     return AlgorithmEntry(ReplayQConfig, build_replay_q)
 
 
 def _neural_q() -> AlgorithmEntry:
-    from services.learner.algorithms.neural_q import NeuralQConfig, build_neural_q
+    from shared.algorithms.neural_q import NeuralQConfig, build_neural_q
 
     return AlgorithmEntry(NeuralQConfig, build_neural_q)
 
 
 def _lspi() -> AlgorithmEntry:
-    from services.learner.algorithms.lspi import LSPIConfig, build_lspi
+    from shared.algorithms.lspi import LSPIConfig, build_lspi
 
     return AlgorithmEntry(LSPIConfig, build_lspi)
 
 
 def _reps() -> AlgorithmEntry:
-    from services.learner.algorithms.reps import REPSConfig, build_reps
+    from shared.algorithms.reps import REPSConfig, build_reps
 
     return AlgorithmEntry(REPSConfig, build_reps)
 
 
 def _module_rl(config_name: str) -> Callable[[], AlgorithmEntry]:
     def entry() -> AlgorithmEntry:
-        from services.learner.algorithms import module_rl
+        from shared.algorithms import module_rl
 
         return AlgorithmEntry(getattr(module_rl, config_name), module_rl.build_module_learner)
 

@@ -1,1 +1,0 @@
-"""Learning algorithms: pure update maths behind a small interface (observe, ready, update)."""
