@@ -5,7 +5,7 @@ Two paths are measured with the same publishers and the same bytes, in separate 
 - ``learner``: the learner's real path. The receiver subscribes exactly as
   :class:`services.learner.service.JobLearner` does (``ZenohBus.subscribe`` -> its zenoh callback
   copies the payload into the learner's :class:`~shared.bus.inbox.Inbox`), and its main loop
-  takes and drains the inbox as ``JobLearner._train`` does, calling ``JobLearner._ingest``
+  takes and drains the inbox as ``JobLearner._train`` does, calling ``JobLearner.ingest``
   (``decode_message`` with full validation, job check, ``SequenceTracker``, on-policy version
   check) on a real ``JobLearner`` whose algorithm is replaced by one that only counts rows.
 - ``raw``: a plain zenoh subscriber on the same session type whose callback only counts bytes.
@@ -42,18 +42,20 @@ from bench._common import (
     start_router,
     wait_events,
 )
+from shared.algorithms.base import LearnerSpec
 from shared.bus import keys
 
 ROOT = Path(__file__).resolve().parents[1]
 JOB_ID = "bench-ingest"
-OBS_DIM = 8
+OBS_DIM = 4  # CartPole's: the job's batch check refuses any other shape
 MODES = ("learner", "raw")
 
 
 class CountingAlgorithm:
-    """A stand-in for the job's algorithm: on-policy like PPO, it only counts what it is given."""
+    """A stand-in for the job's learner: on-policy like PPO (it needs ``logp``), it only counts
+    what it is given."""
 
-    on_policy = True
+    spec = LearnerSpec(name="counting", on_policy=True, extras=("logp",))
 
     def __init__(self) -> None:
         self.rows = 0
@@ -68,9 +70,24 @@ class CountingAlgorithm:
     def ready(self) -> bool:
         return False
 
+    def update(self) -> dict[str, float]:
+        raise AssertionError("the counting learner is never ready")
+
+    def variables(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        return {}, {"family": "counting"}
+
+    def delta(self) -> None:
+        return None
+
+    def save(self) -> dict[str, Any]:
+        return {}
+
+    def restore(self, state: Any) -> None:
+        pass
+
 
 def make_batch_arrays(rows: int, seed: int) -> dict[str, Any]:
-    """Finite columns of ``rows`` 8-dim float32 transitions, like a sim actor's batch."""
+    """Finite columns of ``rows`` CartPole-shaped float32 transitions, like an actor's batch."""
     rng = np.random.default_rng(seed)
     obs = rng.standard_normal((rows, OBS_DIM)).astype(np.float32)
     step_index = np.arange(rows, dtype=np.int64) % 200
@@ -101,12 +118,11 @@ def make_job_learner(bus: Any, checkpoint_root: Path) -> Any:
     from services.learner.service import JobLearner, LearnerOptions
     from shared.bus.messages import JobSpec
 
-    with open(ROOT / "experiments" / "cartpole_ppo.toml", "rb") as handle:
+    with open(ROOT / "experiments" / "cartpole" / "ppo.toml", "rb") as handle:
         experiment = tomllib.load(handle)
     options = LearnerOptions(learner_id="bench-learner", checkpoint_root=checkpoint_root)
-    learner = JobLearner(bus, options, JobSpec(job_id=JOB_ID, experiment=experiment))
-    learner.algorithm = CountingAlgorithm()
-    return learner
+    spec = JobSpec(job_id=JOB_ID, experiment=experiment)
+    return JobLearner(bus, options, spec, build=lambda experiment, obs, act: CountingAlgorithm())
 
 
 # -- processes --------------------------------------------------------------------------------
@@ -278,11 +294,7 @@ def _receive_learner(
         return algorithm.batches + learner.data.overflow + len(learner.data) + drops
 
     def step() -> None:  # one pass of JobLearner._train's ingest part
-        item = learner.data.take(0.05)
-        if item is not None:
-            learner._ingest(*item)
-            for key, payload in learner.data.drain(64):
-                learner._ingest(key, payload)
+        learner.ingest_pending(0.05)
 
     def accounted() -> int:
         drops = sum(learner.drops.as_dict().values())
@@ -355,7 +367,7 @@ def run_once(
             receiver_ready,
             go,
             results,
-        ),  # fmt: skip
+        ),
         f"bench-receiver-{mode}",
         placement.head_ns,
     )
@@ -411,7 +423,7 @@ def run_once(
 
 
 def ingest_cpu_cost(rows: int = 1000, messages: int = 2000) -> dict[str, float]:
-    """``JobLearner._ingest`` alone, one thread, no bus: microseconds per batch (a ceiling)."""
+    """``JobLearner.ingest`` alone, one thread, no bus: microseconds per batch (a ceiling)."""
     checkpoint_root = Path(tempfile.mkdtemp(prefix="zenrl-bench-ingest-"))
     try:
         learner = make_job_learner(None, checkpoint_root)
@@ -420,7 +432,7 @@ def ingest_cpu_cost(rows: int = 1000, messages: int = 2000) -> dict[str, float]:
         key = keys.transitions(JOB_ID, "actor-0")
         started = time.perf_counter()
         for payload in payloads:
-            learner._ingest(key, payload)
+            learner.ingest(key, payload)
         seconds = time.perf_counter() - started
         assert learner.algorithm.rows == rows * messages, "the learner refused bench batches"
         encode_started = time.perf_counter()
@@ -464,7 +476,7 @@ def run(
             f"{publishers} publisher processes -> 1 receiver process via a zenoh router "
             f"(clients, tcp loopback), TransitionBatch of {rows} rows x {OBS_DIM}-dim float32 obs, "
             "EXPERIENCE QoS (BLOCK); learner = ZenohBus.subscribe_inbox -> Inbox -> "
-            "JobLearner._ingest "
+            "JobLearner.ingest "
             "(decode_message + validation, SequenceTracker, counting algorithm); raw = zenoh "
             "subscriber counting bytes"
         ),

@@ -2,7 +2,7 @@
 
 zenrl: :class:`shared.algorithms.ppo.PPO` with the config of
 ``experiments/cartpole_ppo.toml``, driven by a plain loop over 2 envs that acts with
-:class:`shared.policies.mlp.MlpPolicy` built from ``get_variables()`` after every update, fills
+:class:`shared.policies.mlp.MlpPolicy` built from ``variables()`` after every update, fills
 one :class:`shared.experience.TransitionWriter` per env (each env is one "actor" with its own run
 id) and hands the batches to ``observe`` - the maths of the distributed run without the bus.
 Each env collects ``n_steps / 2`` rows per policy version, as the two actors' quota does.
@@ -111,7 +111,7 @@ def train_zenrl(
 
     started = time.perf_counter()
     while steps < total_steps:
-        params, meta = algorithm.get_variables()
+        params, meta = algorithm.variables()
         policy = MlpPolicy.from_weights(params, meta)
         for _ in range(per_env):
             actions, logps = policy.select_actions(obs, rng)
@@ -140,7 +140,7 @@ def train_zenrl(
         version += 1
     seconds = time.perf_counter() - started
 
-    params, meta = algorithm.get_variables()
+    params, meta = algorithm.variables()
     final = MlpPolicy.from_weights(params, meta)
     eval_rng = np.random.default_rng(0)
     evaluation = _evaluate(

@@ -32,14 +32,14 @@ def run(episodes: int = 300, seed: int = 0) -> dict[str, Any]:
     env = task.make_env()
     learner = build_learner(task, {}, "replay_q", experiment["algorithm"]["config"], seed,
                             env.observation_space, env.action_space)  # fmt: skip
-    learner.take_delta()  # version 0 is pushed whole
+    learner.delta()  # version 0 is pushed whole
     delta_bytes, snapshot_bytes, delta_rows = [], [], []
     seeds = np.random.SeedSequence(seed).generate_state(episodes)
     try:
         for i in range(episodes):
             train_episode(task, env, learner, int(seeds[i]), i)
-            params, meta = learner.get_variables()
-            delta = learner.take_delta()
+            params, meta = learner.variables()
+            delta = learner.delta()
             delta_rows.append(len(delta["rows"]))
             delta_bytes.append(len(encode_message(WeightsDelta(
                 job_id="bench", learner_id="bench", seq=i + 1, version=i + 1, base_version=i,

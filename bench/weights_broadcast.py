@@ -20,8 +20,9 @@ from __future__ import annotations
 
 import queue
 import time
+from multiprocessing.context import SpawnProcess
 from multiprocessing.synchronize import Event
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgpack
 import numpy as np
@@ -38,8 +39,12 @@ from bench._common import (
     wait_events,
 )
 
+if TYPE_CHECKING:
+    from shared.bus.interface import Publisher
+
 JOB_ID = "bench-weights"
 ARRAY_SHAPE = (512, 256)  # float32: two of these are 1 MiB
+META = {"family": "mlp", "bench": True}
 
 
 def ack_key(actor_id: str = "*") -> str:
@@ -80,12 +85,92 @@ def actor_main(index: int, router: str, shm: bool, ready: Event, stop: Event, re
                 ack = {"actor": actor_id, "version": follower.current.version, "t": verified_ns}
                 acks.put(msgpack.packb(ack))
                 received += 1
-        results.put({"role": "actor", "actor": actor_id, "received": received,
-                     "drops": drops.as_dict()})  # fmt: skip
+        results.put(
+            {"role": "actor", "actor": actor_id, "received": received, "drops": drops.as_dict()}
+        )
         follower.close()
         acks.close()
     finally:
         bus.close()
+
+
+class _Broadcast:
+    """The learner side of one publish: put a version, then wait for every actor's ack of it."""
+
+    def __init__(
+        self,
+        pub: Publisher,
+        inbox: queue.SimpleQueue[tuple[int, bytes]],
+        actors: int,
+        ack_timeout_s: float,
+    ) -> None:
+        self.pub, self.inbox = pub, inbox
+        self.actors, self.ack_timeout_s = actors, ack_timeout_s
+        self.payload_bytes = 0
+
+    def publish(self, version: int) -> dict[str, Any]:
+        """Put ``version`` and wait (up to ``ack_timeout_s``) for the acks; its record."""
+        from shared.bus.messages import Weights, encode_message
+
+        weights = Weights(JOB_ID, "bench-learner", version, version, make_params(version), META)
+        encode_start = time.perf_counter()
+        payload = encode_message(weights)  # includes the sha256 over the arrays
+        encode_s = time.perf_counter() - encode_start
+        self.payload_bytes = len(payload)
+        put_ns = time.monotonic_ns()
+        self.pub.put(payload)
+        verified, acked = self._acks(version)
+        return {
+            "version": version,
+            "encode_ms": encode_s * 1e3,
+            "one_way_ms": {a: (t - put_ns) / 1e6 for a, t in verified.items()},
+            "round_trip_ms": (max(acked.values()) - put_ns) / 1e6 if acked else None,
+            "complete": len(acked) == self.actors,
+        }
+
+    def _acks(self, version: int) -> tuple[dict[str, int], dict[str, int]]:
+        """Each actor's ack of ``version``: when it verified it (its clock), and when its ack
+        came back (this one's)."""
+        verified: dict[str, int] = {}
+        acked: dict[str, int] = {}
+        deadline = time.monotonic() + self.ack_timeout_s
+        while len(acked) < self.actors and time.monotonic() < deadline:
+            try:
+                recv_ns, raw = self.inbox.get(timeout=max(0.001, deadline - time.monotonic()))
+            except queue.Empty:
+                break
+            ack = msgpack.unpackb(raw)
+            if ack["version"] == version:
+                verified[ack["actor"]] = ack["t"]
+                acked[ack["actor"]] = recv_ns
+        return verified, acked
+
+    def warm_up(self, warmup: int, gap_s: float) -> int:
+        """Publish until ``warmup`` versions are out and the last one reached every actor (their
+        subscriptions reach the router at their own pace); how many were published."""
+        deadline = time.monotonic() + 30.0
+        published = 0
+        complete = False
+        while published < warmup or not complete:
+            published += 1
+            complete = self.publish(published)["complete"]
+            time.sleep(gap_s)
+            if time.monotonic() > deadline:
+                raise TimeoutError("actors never all acked during the warm-up")
+        return published
+
+
+def _decode_verify_ms(repeats: int = 10) -> list[float]:
+    """What an actor spends on decode + sha256 check, measured off the publishes' clock."""
+    from shared.bus.messages import Weights, decode_message, encode_message
+
+    payload = encode_message(Weights(JOB_ID, "bench-learner", 0, 0, make_params(0), META))
+    decode_ms = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        decode_message(payload, expected=Weights)
+        decode_ms.append((time.perf_counter() - started) * 1e3)
+    return decode_ms
 
 
 def publisher_main(
@@ -103,7 +188,6 @@ def publisher_main(
     """Publish ``warmup + publishes`` versions, one at a time; report per-publish latencies."""
     from services.common.zenoh_bus import ZenohBus
     from shared.bus import keys, qos
-    from shared.bus.messages import Weights, decode_message, encode_message
 
     bus = ZenohBus(client_settings(router, shm))
     inbox: queue.SimpleQueue[tuple[int, bytes]] = queue.SimpleQueue()
@@ -112,70 +196,24 @@ def publisher_main(
         # Followers take weights only from a learner holding the job's token, as a real one does.
         member = bus.declare_alive(keys.job_member(JOB_ID, "learner", "bench-learner"))
         pub = bus.publisher(keys.weights(JOB_ID), qos.WEIGHTS)
-        meta = {"family": "mlp", "bench": True}
         ready.set()
         go.wait()
         if not pub.wait_for_subscribers(30.0):
             raise TimeoutError("no actor subscribed to the weights")
-        records: list[dict[str, Any]] = []
-        version = 0
-        payload_bytes = 0
-
-        def publish_one(version: int) -> dict[str, Any]:
-            nonlocal payload_bytes
-            weights = Weights(JOB_ID, "bench-learner", version, version, make_params(version), meta)
-            encode_start = time.perf_counter()
-            payload = encode_message(weights)  # includes the sha256 over the arrays
-            encode_s = time.perf_counter() - encode_start
-            payload_bytes = len(payload)
-            put_ns = time.monotonic_ns()
-            pub.put(payload)
-            verified: dict[str, int] = {}
-            acked: dict[str, int] = {}
-            deadline = time.monotonic() + ack_timeout_s
-            while len(acked) < actors and time.monotonic() < deadline:
-                try:
-                    recv_ns, raw = inbox.get(timeout=max(0.001, deadline - time.monotonic()))
-                except queue.Empty:
-                    break
-                ack = msgpack.unpackb(raw)
-                if ack["version"] == version:
-                    verified[ack["actor"]] = ack["t"]
-                    acked[ack["actor"]] = recv_ns
-            return {
-                "version": version,
-                "encode_ms": encode_s * 1e3,
-                "one_way_ms": {a: (t - put_ns) / 1e6 for a, t in verified.items()},
-                "round_trip_ms": (max(acked.values()) - put_ns) / 1e6 if acked else None,
-                "complete": len(acked) == actors,
-            }
-
-        # Warm-up until every actor acks (their subscriptions reach the router at their own
-        # pace), then the counted publishes.
-        warm_deadline = time.monotonic() + 30.0
-        warm_done = 0
-        while warm_done < warmup or not records or not records[-1]["complete"]:
-            version += 1
-            records.append(publish_one(version))
-            warm_done += 1
-            time.sleep(gap_s)
-            if time.monotonic() > warm_deadline:
-                raise TimeoutError("actors never all acked during the warm-up")
+        broadcast = _Broadcast(pub, inbox, actors, ack_timeout_s)
+        warm_done = broadcast.warm_up(warmup, gap_s)
         measured = []
-        for _ in range(publishes):
-            version += 1
-            measured.append(publish_one(version))
+        for version in range(warm_done + 1, warm_done + publishes + 1):
+            measured.append(broadcast.publish(version))
             time.sleep(gap_s)
-        # What an actor spends on decode + sha256 check, measured here, off the clock above.
-        payload = encode_message(Weights(JOB_ID, "bench-learner", 0, 0, make_params(0), meta))
-        decode_ms = []
-        for _ in range(10):
-            started = time.perf_counter()
-            decode_message(payload, expected=Weights)
-            decode_ms.append((time.perf_counter() - started) * 1e3)
-        results.put({"role": "publisher", "records": measured, "warmup": warm_done,
-                     "payload_bytes": payload_bytes,
-                     "decode_verify_ms_p50": percentile(decode_ms, 50)})  # fmt: skip
+        report = {
+            "role": "publisher",
+            "records": measured,
+            "warmup": warm_done,
+            "payload_bytes": broadcast.payload_bytes,
+            "decode_verify_ms_p50": percentile(_decode_verify_ms(), 50),
+        }
+        results.put(report)
         pub.close()
         member.close()
         ack_handle.close()
@@ -202,18 +240,7 @@ def run(
     pub_ready = SPAWN.Event()
     publisher = process(
         publisher_main,
-        (
-            endpoint,
-            shm,
-            actors,
-            publishes,
-            warmup,
-            gap_s,
-            ack_timeout_s,
-            pub_ready,
-            go,
-            results,
-        ),  # fmt: skip
+        (endpoint, shm, actors, publishes, warmup, gap_s, ack_timeout_s, pub_ready, go, results),
         "bench-weights-publisher",
         placement.head_ns,
     )
@@ -227,7 +254,6 @@ def run(
         for i in range(actors)
     ]
     processes = [publisher, *actor_procs]
-    collected: list[dict[str, Any]] = []
     try:
         publisher.start()  # its ack subscriber exists before any actor waits for it
         wait_events([pub_ready], timeout_s, processes)
@@ -236,26 +262,52 @@ def run(
         wait_events(actor_ready, timeout_s, processes)
         go.set()
         deadline = time.monotonic() + timeout_s + publishes * (ack_timeout_s + gap_s)
-        while not any(c["role"] == "publisher" for c in collected):
-            try:
-                collected.append(results.get(timeout=0.2))
-            except queue.Empty:
-                if time.monotonic() > deadline:
-                    raise TimeoutError("weights benchmark did not finish in time") from None
-                if publisher.exitcode not in (None, 0):
-                    raise RuntimeError(f"publisher exited with {publisher.exitcode}") from None
-        stop.set()
-        while sum(1 for c in collected if c["role"] == "actor") < actors:
-            try:
-                collected.append(results.get(timeout=max(0.1, deadline - time.monotonic())))
-            except queue.Empty:
-                raise TimeoutError("actors did not report") from None
+        collected = _collect(results, publisher, actors, stop, deadline)
     finally:
         stop.set()
         go.set()
         reap(processes)
         router_stop.set()
         reap([router])
+    return _summary(collected, actors, publishes, shm, gap_s)
+
+
+def _collect(
+    results: Any, publisher: SpawnProcess, actors: int, stop: Event, deadline: float
+) -> list[dict[str, Any]]:
+    """The publisher's report, then (once ``stop`` tells the actors) every actor's."""
+    collected: list[dict[str, Any]] = []
+    while not any(c["role"] == "publisher" for c in collected):
+        try:
+            collected.append(results.get(timeout=0.2))
+        except queue.Empty:
+            if time.monotonic() > deadline:
+                raise TimeoutError("weights benchmark did not finish in time") from None
+            if publisher.exitcode not in (None, 0):
+                raise RuntimeError(f"publisher exited with {publisher.exitcode}") from None
+    stop.set()
+    while sum(1 for c in collected if c["role"] == "actor") < actors:
+        try:
+            collected.append(results.get(timeout=max(0.1, deadline - time.monotonic())))
+        except queue.Empty:
+            raise TimeoutError("actors did not report") from None
+    return collected
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": float("nan"), "p95": float("nan"), "max": float("nan")}
+    return {
+        "p50": percentile(values, 50),
+        "p95": percentile(values, 95),
+        "max": max(values),
+    }
+
+
+def _summary(
+    collected: list[dict[str, Any]], actors: int, publishes: int, shm: bool, gap_s: float
+) -> dict[str, Any]:
+    """The benchmark's result from the processes' reports."""
     published = next(c for c in collected if c["role"] == "publisher")
     records = published["records"]
     all_actors = [max(r["one_way_ms"].values()) for r in records if r["complete"]]
@@ -264,16 +316,6 @@ def run(
     for record in records:
         for actor, ms in record["one_way_ms"].items():
             per_actor.setdefault(actor, []).append(ms)
-
-    def stats(values: list[float]) -> dict[str, float]:
-        if not values:
-            return {"p50": float("nan"), "p95": float("nan"), "max": float("nan")}
-        return {
-            "p50": percentile(values, 50),
-            "p95": percentile(values, 95),
-            "max": max(values),
-        }
-
     return {
         "description": (
             f"1 publisher -> {actors} actor processes via a zenoh router (clients, tcp "
@@ -294,8 +336,8 @@ def run(
         "payload_bytes": published["payload_bytes"],
         "shm": shm,
         "gap_s": gap_s,
-        "all_actors_ms": stats(all_actors),
-        "round_trip_ms": stats(round_trips),
+        "all_actors_ms": _stats(all_actors),
+        "round_trip_ms": _stats(round_trips),
         "per_actor_p50_ms": {a: percentile(v, 50) for a, v in sorted(per_actor.items())},
         "encode_ms_p50": percentile([r["encode_ms"] for r in records], 50),
         "decode_verify_ms_p50": published["decode_verify_ms_p50"],

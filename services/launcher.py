@@ -4,7 +4,7 @@ Every process runs the same ``zenrl`` subcommand that ``deploy/docker-compose.ym
 the same ``ZENRL_*`` variables, so tests of this stack exercise what compose starts. With a
 :class:`BusSecurity` the stack runs on the locked-down bus of docs/scale-out.md: the router
 carries ``deploy/zenoh/router-acl.json5``, each service signs in as its role, and with
-certificates every link is mutual TLS.
+certificates every link is mutual TLS (its identities: ``launcher_security.py``).
 
 Once up, the stack supervises its children: one that exits is reaped and started again, under
 the same name, command, environment and log file, after a backoff that grows while it keeps
@@ -23,14 +23,30 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
 
-from services.common.acl import actor_username, check_host
 from services.launcher_commands import SERVICE_COMMANDS
+from services.launcher_security import (
+    BUS_IDENTITY_VARIABLES,
+    REPO,
+    SERVICE_ROLES,
+    ZENOH_CONFIG_DIR,
+    BusSecurity,
+)
+
+__all__ = [
+    "REPO",
+    "SERVICE_ROLES",
+    "ZENOH_CONFIG_DIR",
+    "BusSecurity",
+    "RestartPolicy",
+    "Stack",
+    "free_port",
+    "zenrl_command",
+]
 
 log = logging.getLogger("zenrl.launcher")
 
@@ -39,101 +55,6 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
-
-
-REPO = Path(__file__).resolve().parents[1]
-ZENOH_CONFIG_DIR = REPO / "deploy" / "zenoh"
-SERVICE_ROLES = {"api": "api", "learner": "learner", "evaluator": "evaluator", "sim_actor": "actor"}
-"""The bus identity (username, certificate) each service signs in with."""
-BUS_IDENTITY_VARIABLES = (
-    "ZENRL_ZENOH_CONFIG", "ZENRL_AUTH_DICTIONARY", "ZENRL_USER", "ZENRL_PASSWORD",
-    "ZENRL_TLS_ROOT_CA", "ZENRL_TLS_CERT", "ZENRL_TLS_KEY", "ZENRL_HOST_LABEL",
-)  # fmt: skip
-
-
-@dataclass(frozen=True)
-class BusSecurity:
-    """Credentials and rules for a locked-down stack bus.
-
-    ``passwords`` maps each username to its password, which the router's ``auth_dictionary``
-    file lists: a role of :data:`SERVICE_ROLES` each, except that with ``actor_hosts`` every
-    actor host has its own username ``actor-<host>`` instead of the shared ``actor``
-    (``services/common/acl.py``). ``certs`` is a ``deploy/make-test-certs.sh`` directory;
-    without it the links stay plain TCP (authenticated and access-controlled all the same).
-    """
-
-    auth_dictionary: Path
-    passwords: Mapping[str, str]
-    certs: Path | None = None
-    actor_hosts: tuple[str, ...] = ()
-    router_config: Path = ZENOH_CONFIG_DIR / "router-acl.json5"
-    client_config: Path = ZENOH_CONFIG_DIR / "client.json5"
-
-    @classmethod
-    def generate(
-        cls,
-        directory: Path,
-        tls: bool = True,
-        router_names: Sequence[str] = (),
-        actor_hosts: Sequence[str] = (),
-    ) -> BusSecurity:
-        """Fresh random passwords, and with ``tls`` fresh test certificates, under ``directory``
-        (readable by its owner only). ``router_names`` are subjectAltNames the router's
-        certificate holds besides localhost, e.g. ``IP:10.0.0.2`` for clients on other hosts."""
-        directory.mkdir(parents=True, exist_ok=True)
-        directory.chmod(0o700)
-        users = sorted(set(SERVICE_ROLES.values()) - ({"actor"} if actor_hosts else set()))
-        users += [actor_username(check_host(host)) for host in actor_hosts]
-        passwords = {user: secrets.token_urlsafe(18) for user in users}
-        dictionary = directory / "users.txt"
-        dictionary.write_text("".join(f"{user}:{word}\n" for user, word in passwords.items()))
-        dictionary.chmod(0o600)
-        certs = None
-        if tls:
-            if shutil.which("openssl") is None:
-                raise RuntimeError("a TLS bus needs openssl to make its test certificates")
-            certs = directory / "tls"
-            subprocess.run(
-                ["sh", str(REPO / "deploy" / "make-test-certs.sh"), str(certs), *router_names],
-                check=True, capture_output=True, timeout=120,
-            )  # fmt: skip
-        return cls(dictionary, passwords, certs, tuple(actor_hosts))
-
-    @property
-    def scheme(self) -> str:
-        return "tls" if self.certs is not None else "tcp"
-
-    def environment(self, service: str, host: str = "") -> dict[str, str]:
-        """The ``ZENRL_*`` variables that put ``service`` on this bus; an actor on a bus with
-        ``actor_hosts`` signs in as its ``host``, and names it in its ids."""
-        name = "router" if service == "router" else SERVICE_ROLES[service]
-        user = name
-        env: dict[str, str] = {}
-        if name == "actor" and self.actor_hosts:
-            if host not in self.actor_hosts:
-                raise ValueError(f"actor host {host!r} is not one of {list(self.actor_hosts)}")
-            user = actor_username(host)
-            env.update(ZENRL_HOST_LABEL=host)
-        if self.certs is not None:
-            env.update(
-                ZENRL_TLS_ROOT_CA=str(self.certs / "ca.pem"),
-                ZENRL_TLS_CERT=str(self.certs / f"{name}.pem"),
-                ZENRL_TLS_KEY=str(self.certs / f"{name}-key.pem"),
-            )
-        if service == "router":
-            env.update(
-                ZENRL_ZENOH_CONFIG=str(self.router_config),
-                ZENRL_AUTH_DICTIONARY=str(self.auth_dictionary),
-            )
-            if self.actor_hosts:
-                env.update(ZENRL_ACL_ACTOR_HOSTS=",".join(self.actor_hosts))
-        else:
-            env.update(
-                ZENRL_ZENOH_CONFIG=str(self.client_config),
-                ZENRL_USER=user,
-                ZENRL_PASSWORD=self.passwords[user],
-            )
-        return env
 
 
 def zenrl_command(service: str) -> list[str]:
@@ -212,8 +133,10 @@ class Stack:
         self.token = self.token or secrets.token_urlsafe(24)
         self.log_dir = self.var_dir / "logs"
         if self.security is not None and self.security.actor_hosts:
-            raise ValueError("per-host actor identities are for actors on other machines; "
-                             "the embedded stack's actors share the `actor` identity")  # fmt: skip
+            raise ValueError(
+                "per-host actor identities are for actors on other machines; "
+                "the embedded stack's actors share the `actor` identity"
+            )
 
     @property
     def api_url(self) -> str:
@@ -313,9 +236,12 @@ class Stack:
                     child.restart_at = now + child.last_delay_s
                     log.warning(
                         "%s exited with %s after %.1f s up; restart %d in %.1f s",
-                        name, process.returncode, uptime_s, self.restarts[name] + 1,
+                        name,
+                        process.returncode,
+                        uptime_s,
+                        self.restarts[name] + 1,
                         child.last_delay_s,
-                    )  # fmt: skip
+                    )
                 if now >= child.restart_at:
                     try:
                         restarted = self._launch(name, child, now)

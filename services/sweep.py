@@ -114,8 +114,10 @@ def run_sweep(
     results_path.parent.mkdir(parents=True, exist_ok=True)
     done = read_results(results_path)
     todo = [run for run in runs if run.run_id not in done]
-    print(f"sweep {sweep.name}: {len(runs)} runs, {len(runs) - len(todo)} already done",
-          file=sys.stderr)  # fmt: skip
+    print(
+        f"sweep {sweep.name}: {len(runs)} runs, {len(runs) - len(todo)} already done",
+        file=sys.stderr,
+    )
     for i, run in enumerate(todo, 1):
         print(f"[{i}/{len(todo)}] {run.run_id}", file=sys.stderr, flush=True)
         record = run_one(client, run, timeout_per_run)

@@ -13,7 +13,8 @@ from gymnasium.utils.env_checker import check_env
 
 from shared.bus import keys, qos
 from shared.bus.interface import Bus
-from shared.bus.messages import Control, JobSpec, encode_message
+from shared.algorithms.feed import LearnerFeed
+from shared.bus.messages import Control, JobSpec, TransitionBatch, encode_message
 
 
 class FakeJobSource:
@@ -77,6 +78,31 @@ class TransitionRows:
     episode_id: np.ndarray
     step_index: np.ndarray
     run_id: str = "run"
+    extras: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+
+    def as_batch(self) -> TransitionBatch:
+        """The rows as the TransitionBatch an actor would send (version 0), dtypes as given."""
+        n = int(np.asarray(self.reward).shape[0])
+        return TransitionBatch(
+            job_id="job", actor_id="actor", run_id=self.run_id, seq=0,
+            obs=np.asarray(self.obs), action=np.asarray(self.action),
+            reward=np.asarray(self.reward), next_obs=np.asarray(self.next_obs),
+            terminated=np.asarray(self.terminated), truncated=np.asarray(self.truncated),
+            episode_id=np.asarray(self.episode_id), step_index=np.asarray(self.step_index),
+            policy_version=np.zeros(n, np.int64), extras=dict(self.extras),
+        )  # fmt: skip
+
+
+class Fed:
+    """The learner service's way into a learner (:class:`LearnerFeed`: one batch check bound to
+    the spaces, whole episodes for a learner that takes them), for hand-built batches too."""
+
+    def __init__(self, learner: Any, obs_space: gym.Space, action_space: gym.Space) -> None:
+        self.feed = LearnerFeed(learner, obs_space, action_space)
+
+    def __call__(self, batch: TransitionBatch | TransitionRows) -> int:
+        """Rows the learner used; ``ValueError`` if the check or the learner refuses it."""
+        return self.feed(batch.as_batch() if isinstance(batch, TransitionRows) else batch)
 
 
 def check_env_without_warnings(env_id: str, allow: tuple[str, ...] = (), **kwargs: Any) -> None:

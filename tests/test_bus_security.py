@@ -267,10 +267,9 @@ def test_only_the_learner_identity_serves_latest_weights(router: Router) -> None
     ("key", "subscriber_role"),
     [
         (keys.transitions(JOB, "actor-1"), "learner"),
-        (keys.rollouts(JOB, "actor-1"), "learner"),
         (keys.episodes(JOB, "actor-1"), "api"),
     ],
-    ids=["transitions", "rollouts", "episodes"],
+    ids=["transitions", "episodes"],
 )
 def test_the_actor_identity_publishes_experience(
     router: Router, key: str, subscriber_role: str
@@ -391,11 +390,13 @@ def test_an_actor_watches_its_peers_on_a_job_and_nothing_else(router: Router) ->
     ):
         seen = _Received()
         watches = [
-            watcher.watch_alive(keys.job_member(JOB, "actor", "*"),
-                                lambda key, alive: seen(key, key.encode())),
-            watcher.watch_alive(keys.job_member(JOB, "learner", "*"),
-                                lambda key, alive: seen(key, key.encode())),
-        ]  # fmt: skip
+            watcher.watch_alive(
+                keys.job_member(JOB, "actor", "*"), lambda key, alive: seen(key, key.encode())
+            ),
+            watcher.watch_alive(
+                keys.job_member(JOB, "learner", "*"), lambda key, alive: seen(key, key.encode())
+            ),
+        ]
         tokens = [learner.declare_alive(keys.job_member(JOB, "learner", "learner-1"))]
         try:
             time.sleep(GRACE_S)  # the learner's token, if it could reach the watcher, has
@@ -421,9 +422,13 @@ def host_router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Router]:
     dictionary.write_text("".join(f"{u}:{p}\n" for u, p in HOST_PASSWORDS.items()))
     spec = Router(_free_port(), "tcp")
     settings = Settings(
-        mode="router", listen=(spec.endpoint(),), shm=False, zenoh_config=str(ACL_CONFIG),
-        auth_dictionary=str(dictionary), acl_actor_hosts=HOSTS,
-    )  # fmt: skip
+        mode="router",
+        listen=(spec.endpoint(),),
+        shm=False,
+        zenoh_config=str(ACL_CONFIG),
+        auth_dictionary=str(dictionary),
+        acl_actor_hosts=HOSTS,
+    )
     bus = ZenohBus(settings)
     try:
         yield spec
@@ -435,11 +440,9 @@ def _host_client(router: Router, user: str) -> AbstractContextManager[ZenohBus]:
     return _client(router, user, HOST_PASSWORDS)
 
 
-@pytest.mark.parametrize("kind", ["transitions", "rollouts", "episodes"])
+@pytest.mark.parametrize("kind", ["transitions", "episodes"])
 def test_an_actor_host_publishes_only_under_its_own_actor_ids(host_router: Router, kind: str):
-    key = {"transitions": keys.transitions, "rollouts": keys.rollouts, "episodes": keys.episodes}[
-        kind
-    ](JOB, "actor-a2-0001")
+    key = {"transitions": keys.transitions, "episodes": keys.episodes}[kind](JOB, "actor-a2-0001")
     with (
         _host_client(host_router, "actor-a1") as a1,
         _host_client(host_router, "actor-a2") as a2,
@@ -489,8 +492,11 @@ def test_with_host_identities_the_shared_actor_username_publishes_nothing(
 
 def test_host_identities_need_an_access_controlled_router() -> None:
     with pytest.raises(ValueError, match="access_control enabled"):
-        zenoh_config(Settings(mode="router", zenoh_config=str(ZENOH_DIR / "router.json5"),
-                              acl_actor_hosts=("a1",)))  # fmt: skip
+        zenoh_config(
+            Settings(
+                mode="router", zenoh_config=str(ZENOH_DIR / "router.json5"), acl_actor_hosts=("a1",)
+            )
+        )
     with pytest.raises(ValueError, match="access_control enabled"):
         zenoh_config(Settings(mode="client", zenoh_config=str(ACL_CONFIG), acl_actor_hosts=("a1",)))
     with pytest.raises(ValueError, match="actor host 'a-1'"):

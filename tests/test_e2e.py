@@ -153,7 +153,7 @@ def initial_policy_return(experiment: dict) -> float:
     env = task.make_env(**parsed.task_args)
     algorithm = build_algorithm(parsed, env.observation_space, env.action_space)
     env.close()
-    params, meta = algorithm.get_variables()
+    params, meta = algorithm.variables()
     factory = learned_controller_factory(
         Weights(job_id="initial", learner_id="test", seq=0, version=0, params=params, meta=meta)
     )

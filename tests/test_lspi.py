@@ -9,23 +9,15 @@ import numpy as np
 import pydantic
 import pytest
 
-from shared.algorithms.lspi import (
-    LSPIConfig,
-    LSPILearner,
-    Samples,
-    build_lspi,
-    embed_lstd,
-    greedy_actions,
-    lspi,
-    lstdq,
-    solve_lstd,
-)
+from shared.algorithms.lspi import LSPIConfig, LSPILearner, build_lspi
+from shared.algorithms.lstd import Samples, embed_lstd, greedy_actions, lspi, lstdq, solve_lstd
 from shared.algorithms.registry import ALGORITHMS, TaskContext, validate_algorithm
-from shared.bus.messages import Weights, encode_message
+from shared.bus.codec import DecodeError
+from shared.bus.messages import TransitionBatch, Weights, encode_message
 from shared.policies.linear_q import LinearQPolicy
 from shared.policies.loading import policy_from_weights
 from shared.tasks.base import LinearFeatures, TaskSpec
-from tests.fakes import TransitionRows
+from tests.fakes import Fed, TransitionRows
 
 # -- the chain walk (L&P 2003, section 5.1): 4 states, L/R, the move fails (goes the other way)
 # with probability 0.1; reward 1 on arriving in either middle state.
@@ -137,6 +129,11 @@ def chain_task(monkeypatch):
     return CHAIN
 
 
+def fed(learner: LSPILearner) -> Fed:
+    """The learner service's way into ``learner``: the batch check bound to the chain's spaces."""
+    return Fed(learner, ChainWalk.observation_space, ChainWalk.action_space)
+
+
 def make_learner(**changes) -> LSPILearner:
     """A learner for the chain through the registry's factory: small batches, much exploring."""
     config = LSPIConfig(**{"batch_episodes": 10, "ridge": 1e-6, "epsilon": 0.3, **changes})
@@ -168,11 +165,11 @@ def rollout(policy, episodes: int, seed: int, steps: int = 20) -> list[Transitio
 
 
 def train(learner: LSPILearner, updates: int, seed: int = 0) -> list[dict[str, float]]:
-    stats = []
+    stats, feed = [], fed(learner)
     for round_ in range(updates):
-        policy = policy_from_weights(*learner.get_variables())
+        policy = policy_from_weights(*learner.variables())
         for batch in rollout(policy, learner.config.batch_episodes, seed * 100 + round_):
-            learner.observe(batch)
+            feed(batch)
         assert learner.ready()
         stats.append(learner.update())
         assert not learner.ready()
@@ -230,14 +227,22 @@ def test_lspi_reaches_the_optimal_policy_of_the_chain_in_a_few_iterations():
 
 def test_accumulate_mode_reaches_it_over_several_batches():
     learner = make_learner(mode="accumulate", stop_on_convergence=False)
+    feed = fed(learner)
     for seed in range(6):
         samples = uniform_samples(100, seed=10 + seed)
         truncated = np.zeros(len(samples), bool)
         truncated[:: len(samples) // 10] = True  # ten "episodes" per batch
-        learner.observe(TransitionRows(samples.obs, samples.action, samples.reward,
-                                       samples.next_obs, samples.terminated, truncated,
-                                       np.zeros(len(samples), np.int64),
-                                       np.arange(len(samples))))  # fmt: skip
+        rows = TransitionRows(
+            samples.obs,
+            samples.action,
+            samples.reward,
+            samples.next_obs,
+            samples.terminated,
+            truncated,
+            np.zeros(len(samples), np.int64),
+            np.arange(len(samples)),
+        )
+        assert feed(rows) == len(samples)  # a transitions learner: every row, as it comes
         stats = learner.update()
     assert stats["charts/samples"] == 6 * 800
     q = w_as_q(learner.w)
@@ -263,7 +268,7 @@ def test_embed_lstd_keeps_the_old_q_where_the_new_features_are_zero():
 
 def test_the_learner_learns_the_chain_and_its_weights_act_as_linear_q(chain_task):
     learner = make_learner()
-    params, meta = learner.get_variables()
+    params, meta = learner.variables()
     assert not params["w"].any() and meta["family"] == "linear_q" and meta["n_features"] == 8
     stats = train(learner, updates=4)
     assert set(stats[-1]) >= {
@@ -278,7 +283,7 @@ def test_the_learner_learns_the_chain_and_its_weights_act_as_linear_q(chain_task
     assert [learner.greedy_action(np.array([s], np.float32)) for s in range(N_STATES)] == list(
         OPTIMAL
     )
-    params, meta = learner.get_variables()
+    params, meta = learner.variables()
     assert params["w"].dtype == np.float32 and params["lstd/A"].shape == (8, 8)
     policy = policy_from_weights(params, meta)
     assert isinstance(policy, LinearQPolicy) and policy.epsilon == 0.3
@@ -290,49 +295,85 @@ def test_the_learner_learns_the_chain_and_its_weights_act_as_linear_q(chain_task
         LinearQPolicy.from_weights({"w": np.zeros(5, np.float32)}, meta)
 
 
+def test_the_spec_paces_the_actors_by_batches_of_episodes():
+    learner = make_learner(batch_episodes=7)
+    spec = learner.spec
+    assert (spec.name, spec.on_policy, spec.data_kind) == ("lspi", False, "transitions")
+    assert (spec.pacing, spec.per_version, spec.deltas, spec.extras) == ("episodes", 7, False, ())
+    assert spec.pacing_meta() == {"episodes_per_version": 7}
+    assert "episodes_per_version" not in learner.variables()[1]  # the spec's, not the meta's
+
+
 def test_stop_on_convergence_freezes_w_but_counts_the_data(chain_task):
     learner = make_learner(mode="accumulate", tolerance=10.0)  # converges at the second batch
     stats = train(learner, updates=3)
     assert [s["charts/converged"] for s in stats] == [0.0, 1.0, 1.0]
     assert stats[2]["charts/weight_change"] == 0.0 and stats[2]["charts/ignored_samples"] == 200
-    assert stats[2]["charts/episodes"] == 30 and learner.get_variables()[1]["converged"] is True
+    assert stats[2]["charts/episodes"] == 30 and learner.variables()[1]["converged"] is True
+
+
+def good_rows() -> dict[str, np.ndarray]:
+    return dict(
+        obs=np.zeros((2, 1), np.float32),
+        action=np.array([0, 1]),
+        reward=np.zeros(2),
+        next_obs=np.ones((2, 1), np.float32),
+        terminated=np.zeros(2, bool),
+        truncated=np.ones(2, bool),
+        episode_id=np.arange(2),
+        step_index=np.zeros(2, np.int64),
+    )
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"action": np.array([0, 2])}, "out of range"),
+        ({"action": np.array([0.0, 1.0], np.float32)}, "expected int"),
+        ({"obs": np.zeros((2, 2), np.float32), "next_obs": np.ones((2, 2), np.float32)}, "obs"),
+    ],
+)
+def test_batches_that_do_not_fit_the_spaces_are_refused_and_change_nothing(change, match):
+    """The batch check (shared.algorithms.feed.BatchCheck) refuses them before the learner."""
+    learner = make_learner()
+    feed = fed(learner)
+    before = learner.save()
+    with pytest.raises(ValueError, match=match):
+        feed(TransitionRows(**{**good_rows(), **change}))
+    after = learner.save()
+    assert after["pending_episodes"] == 0 and len(after["pending"]["reward"]) == 0
+    assert before.keys() == after.keys()
+    assert feed(TransitionRows(**good_rows())) == 2 and learner.pending_episodes == 2
 
 
 @pytest.mark.parametrize(
     "change",
     [
         {"reward": np.array([0.0, np.nan])},
-        {"action": np.array([0, 2])},
-        {"obs": np.zeros((2, 2), np.float32)},
         {"next_obs": np.array([[0.0], [np.inf]], np.float32)},
+        {"obs": np.array([[np.nan], [0.0]], np.float32)},
     ],
 )
-def test_bad_batches_are_refused_and_change_nothing(change):
-    learner = make_learner()
-    good = dict(obs=np.zeros((2, 1), np.float32), action=np.array([0, 1]),
-                reward=np.zeros(2), next_obs=np.ones((2, 1), np.float32),
-                terminated=np.zeros(2, bool), truncated=np.ones(2, bool),
-                episode_id=np.arange(2), step_index=np.zeros(2, np.int64))  # fmt: skip
-    before = learner.save()
-    with pytest.raises(ValueError):
-        learner.observe(TransitionRows(**{**good, **change}))
-    after = learner.save()
-    assert after["pending_episodes"] == 0 and len(after["pending"]["reward"]) == 0
-    assert before.keys() == after.keys()
-    assert learner.observe(TransitionRows(**good)) == 2 and learner.pending_episodes == 2
+def test_non_finite_batches_are_refused_by_the_decoder(change):
+    """NaN and inf never reach the learner: a message holding them does not decode."""
+    TransitionBatch.from_map(TransitionRows(**good_rows()).as_batch().to_map())
+    with pytest.raises(DecodeError) as refused:
+        TransitionBatch.from_map(TransitionRows(**{**good_rows(), **change}).as_batch().to_map())
+    assert refused.value.reason == "nonfinite"
 
 
 def test_save_restore_round_trip_gives_identical_weights(chain_task):
     learner = make_learner()
     train(learner, updates=2)
-    learner.observe(rollout(policy_from_weights(*learner.get_variables()), 3, seed=7)[0])
+    fed(learner)(rollout(policy_from_weights(*learner.variables()), 3, seed=7)[0])
     state = learner.save()
     twin = make_learner()
     twin.restore(state)
     np.testing.assert_array_equal(twin.w, learner.w)
     for each in (learner, twin):
-        for batch in rollout(policy_from_weights(*each.get_variables()), 10, seed=8):
-            each.observe(batch)
+        feed = fed(each)
+        for batch in rollout(policy_from_weights(*each.variables()), 10, seed=8):
+            feed(batch)
         each.update()
     np.testing.assert_array_equal(twin.w, learner.w)
     with pytest.raises(ValueError, match="format"):
@@ -340,7 +381,7 @@ def test_save_restore_round_trip_gives_identical_weights(chain_task):
 
 
 def write_policy(learner: LSPILearner, path) -> str:
-    params, meta = learner.get_variables()
+    params, meta = learner.variables()
     weights = Weights(job_id="job", learner_id="l0", seq=0, version=3, params=params, meta=meta)
     path.write_bytes(encode_message(weights))
     return str(path)

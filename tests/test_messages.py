@@ -18,7 +18,6 @@ from shared.bus.messages import (
     JobSpec,
     LearnerStatus,
     MatchRow,
-    RolloutBatch,
     TransitionBatch,
     Weights,
     decode_message,
@@ -62,16 +61,6 @@ def weights() -> Weights:
 ROW = EvaluationRow("learned", 10, 480.5, 12.0, 480.5, 0.9, {"balanced": 9, "fell": 1})
 MESSAGES = [
     transition_batch(),
-    RolloutBatch(
-        job_id="job-1",
-        actor_id="actor-1",
-        run_id="run1",
-        seq=0,
-        context=np.zeros((3, 2), np.float32),
-        params=np.ones((3, 5), np.float32),
-        returns=np.array([1.0, 2.0, 3.0], np.float32),
-        policy_version=np.zeros(3, np.int64),
-    ),
     EpisodeSummary("job-1", "actor-1", "run1", 0, 2, 37.0, 37, "fell", False, True, 3, 120),
     weights(),
     JobSpec("job-1", {"name": "x", "budget": {"env_steps": 10}}),
@@ -91,7 +80,7 @@ MESSAGES = [
             MatchRow("analytical", "learned", 25, 8, 16, 0.848, 178),
             MatchRow("learned", "analytical", 25, 16, 21, 0.868, 174),
         ),
-    ),  # fmt: skip
+    ),
 ]
 
 
@@ -155,7 +144,7 @@ def test_wrong_schema_version():
 
 def test_unknown_kind_and_unexpected_kind():
     assert reason_of(mutate(transition_batch(), kind="nope")) == "schema"
-    payload = encode_message(MESSAGES[2])
+    payload = encode_message(next(m for m in MESSAGES if m.kind == "episode"))
     assert reason_of(payload, expected=TransitionBatch) == "schema"
 
 

@@ -35,7 +35,7 @@ def perturbed_ppo(action_space: gymnasium.spaces.Space, normalize_obs: bool) -> 
 @pytest.mark.parametrize("normalize_obs", [False, True], ids=["raw", "obs_norm"])
 def test_forward_matches_torch(action_space: gymnasium.spaces.Space, normalize_obs: bool) -> None:
     ppo = perturbed_ppo(action_space, normalize_obs)
-    policy = MlpPolicy.from_weights(*ppo.get_variables())
+    policy = MlpPolicy.from_weights(*ppo.variables())
     rng = np.random.default_rng(1)
     obs = rng.normal(scale=3.0, size=(64, 5)).astype(np.float32)
     if isinstance(action_space, gymnasium.spaces.Discrete):
@@ -53,7 +53,7 @@ def test_forward_matches_torch(action_space: gymnasium.spaces.Space, normalize_o
 
 
 def test_discrete_sampling_follows_softmax() -> None:
-    policy = MlpPolicy.from_weights(*perturbed_ppo(DISCRETE, False).get_variables())
+    policy = MlpPolicy.from_weights(*perturbed_ppo(DISCRETE, False).variables())
     obs = np.linspace(-1, 1, 5, dtype=np.float32)
     probs = np.exp(policy.log_prob(np.repeat(obs[None], 3, axis=0), np.arange(3)))
     assert probs.sum() == pytest.approx(1.0)
@@ -70,7 +70,7 @@ def test_discrete_sampling_follows_softmax() -> None:
 
 def test_box_sampling_is_unclipped_gaussian() -> None:
     ppo = perturbed_ppo(BOX, False)
-    params, meta = ppo.get_variables()
+    params, meta = ppo.variables()
     policy = MlpPolicy.from_weights(params, meta)
     obs = np.zeros(5, dtype=np.float32)
     mean = policy.distribution_params(obs[None])[0]
@@ -92,7 +92,7 @@ def test_box_sampling_is_unclipped_gaussian() -> None:
 
 
 def test_batched_deterministic_matches_single() -> None:
-    policy = MlpPolicy.from_weights(*perturbed_ppo(DISCRETE, True).get_variables())
+    policy = MlpPolicy.from_weights(*perturbed_ppo(DISCRETE, True).variables())
     obs = np.random.default_rng(2).normal(size=(10, 5)).astype(np.float32)
     rng = np.random.default_rng(0)
     actions, logps = policy.select_actions(obs, rng, deterministic=True)

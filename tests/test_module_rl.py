@@ -142,7 +142,7 @@ def test_adp_beats_constant_rate_q_learning_on_the_early_trials():
 def test_published_table_is_a_cost_policy_with_the_mask():
     learner = ModuleLearner(ADPConfig(temperature0=0.0, gamma=GAMMA), 4, 3, index, mask, "toy")
     play(learner, 50, np.random.default_rng(2))
-    params, meta = learner.get_variables()
+    params, meta = learner.variables()
     assert meta["objective"] == "cost" and meta["rule"] == "boltzmann"
     table = SparseQTable(4, 3, 0, 0.0, 0.0)
     table.load(params)

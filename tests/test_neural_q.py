@@ -14,16 +14,10 @@ import pytest
 import torch
 from torch import nn
 
-from shared.algorithms.neural_q import (
-    Minibatch,
-    NeuralQ,
-    NeuralQConfig,
-    build_neural_q,
-    sample_indices,
-    td_loss,
-    td_target,
-)
+from shared.algorithms.dqn_math import Minibatch, td_loss, td_target
+from shared.algorithms.neural_q import NeuralQ, NeuralQConfig, build_neural_q
 from shared.algorithms.registry import TaskContext, validate_algorithm
+from shared.algorithms.replay_buffer import sample_indices
 from shared.lessons import Episode
 from shared.policies.loading import policy_from_weights
 from shared.policies.mlp_q import MlpQPolicy
@@ -128,7 +122,7 @@ def test_build_checks_spaces_and_obs_slice() -> None:
     with pytest.raises(ValueError, match="obs slice"):
         build_neural_q(NeuralQConfig(), box, actions, context)  # default slice starts at 9
     learner = build_neural_q(NeuralQConfig(obs_start=1, obs_stop=3), box, actions, context)
-    assert learner.input_dim == 2 and learner.get_variables()[1]["task"] == "cartpole"
+    assert learner.input_dim == 2 and learner.variables()[1]["task"] == "cartpole"
     with pytest.raises(ValueError, match="Discrete"):
         build_neural_q(NeuralQConfig(obs_start=0), box, box, context)
 
@@ -224,7 +218,7 @@ def test_chain_learns_exact_q_and_goes_right(trained_chain: NeuralQ) -> None:
 
 
 def test_published_policy_matches_the_torch_net(trained_chain: NeuralQ) -> None:
-    params, meta = trained_chain.get_variables()
+    params, meta = trained_chain.variables()
     policy = policy_from_weights(params, meta)
     assert isinstance(policy, MlpQPolicy)
     obs = np.random.default_rng(1).normal(size=(16, N_POS)).astype(np.float32)
@@ -238,7 +232,7 @@ def test_published_policy_matches_the_torch_net(trained_chain: NeuralQ) -> None:
 def test_published_policy_scales_and_checks() -> None:
     learner = NeuralQ(NeuralQConfig(obs_start=2, obs_stop=5, obs_scale=0.5, reward_scale=0.01,
                                     hidden_sizes=(8, 4)), 7, 3, "t")  # fmt: skip
-    params, meta = learner.get_variables()
+    params, meta = learner.variables()
     policy = MlpQPolicy.from_weights(params, meta)
     obs = np.random.default_rng(2).normal(size=(5, 7)).astype(np.float32)
     np.testing.assert_allclose(policy.q_values(obs), learner.q_values(obs), rtol=1e-5, atol=1e-3)
@@ -259,7 +253,7 @@ def test_published_policy_scales_and_checks() -> None:
 def test_epsilon_decays_per_finished_episode() -> None:
     learner = chain_learner(episodes_per_update=2, gradient_steps=1)
     rng = np.random.default_rng(3)
-    assert learner.get_variables()[1]["epsilon"] == pytest.approx(0.3)
+    assert learner.variables()[1]["epsilon"] == pytest.approx(0.3)
     learner.observe(chain_episode(rng, 0))
     assert not learner.ready()
     for i in (1, 2):
@@ -267,7 +261,7 @@ def test_epsilon_decays_per_finished_episode() -> None:
     assert learner.ready()
     metrics = learner.update()
     assert not learner.ready() and learner.episodes_trained == 3
-    assert learner.get_variables()[1]["epsilon"] == pytest.approx(0.3 * 0.98**3)
+    assert learner.variables()[1]["epsilon"] == pytest.approx(0.3 * 0.98**3)
     assert metrics["charts/epsilon"] == pytest.approx(0.3 * 0.98**3)
     assert all(k.startswith(("losses/", "charts/")) for k in metrics)
 
@@ -302,10 +296,10 @@ def test_save_restore_continues_identically() -> None:
     metrics = [train(learner, np.random.default_rng(6), 5, first_id=100)
                for learner in (original, resumed)]  # fmt: skip
     assert metrics[0] == metrics[1]
-    for (k, a), (_, b) in zip(original.get_variables()[0].items(),
-                              resumed.get_variables()[0].items(), strict=True):  # fmt: skip
+    for (k, a), (_, b) in zip(original.variables()[0].items(),
+                              resumed.variables()[0].items(), strict=True):  # fmt: skip
         np.testing.assert_array_equal(a, b, err_msg=k)
-    assert original.get_variables()[1] == resumed.get_variables()[1]
+    assert original.variables()[1] == resumed.variables()[1]
 
 
 def test_restore_rejects_other_states() -> None:

@@ -233,7 +233,7 @@ def test_update_buffers_and_reports() -> None:
         assert np.isfinite(metrics[key]), key
     assert metrics["charts/gradient_steps"] == 2 * (300 // 64)
     assert any(not torch.equal(before[k], v) for k, v in ppo.model.state_dict().items())
-    assert ppo.get_variables()[1]["updates"] == 1
+    assert ppo.variables()[1]["updates"] == 1
 
 
 def test_observe_rejects_malformed_batches() -> None:
@@ -261,7 +261,7 @@ def test_box_actions_update_and_publish() -> None:
     for batch in random_batches(0, 2, 64, box=True):
         ppo.observe(batch)
     ppo.update()
-    params, meta = ppo.get_variables()
+    params, meta = ppo.variables()
     assert meta["action"] == {"kind": "box", "dim": 2, "low": [-2.0, -2.0], "high": [2.0, 2.0]}
     assert params["obs_norm/var"].shape == (4,) and ppo.obs_stats.count == 128
     policy = MlpPolicy.from_weights(params, meta)
@@ -365,7 +365,7 @@ def train_cartpole(config: PPOConfig, max_steps: int, target: float, n_actors: i
     obs = [env.reset(seed=1000 * config.seed + i)[0] for i, env in enumerate(envs)]
     episode, step = [0] * n_actors, [0] * n_actors
     ppo = PPO(config, envs[0].observation_space, envs[0].action_space)
-    policy = MlpPolicy.from_weights(*ppo.get_variables())
+    policy = MlpPolicy.from_weights(*ppo.variables())
     rows: list[list[tuple]] = [[] for _ in range(n_actors)]
     steps = 0
     while steps < max_steps:
@@ -390,7 +390,7 @@ def train_cartpole(config: PPOConfig, max_steps: int, target: float, n_actors: i
                     ppo.observe(to_batch(f"actor-{i}", rows[i]))
                     rows[i] = []
             ppo.update()
-            policy = MlpPolicy.from_weights(*ppo.get_variables())
+            policy = MlpPolicy.from_weights(*ppo.variables())
             if evaluate(policy, 10) >= target:
                 return steps
     return -1

@@ -3,18 +3,22 @@
 Each test is written from the doc's text (its recipes and rules), not from the reference code,
 and then compared with the reference implementation: the `jobs/active` query over real zenoh,
 the weights `sha256` recipe, acting with the `mlp` family, stale on-policy rows, a PPO batch
-without `logp`, and the actor pool's use of token instance ids.
+without `logp`, and the actor pool's use of token instance ids. The message list is checked the
+other way round: every kind and field the code declares is named on the page.
 """
 
 from __future__ import annotations
 
 import hashlib
 import math
+import re
 import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, get_args, get_type_hints
 
 import gymnasium
 import msgpack
@@ -24,7 +28,6 @@ import zenoh
 
 from services.common.settings import Settings
 from services.common.zenoh_bus import ZenohBus
-from shared.algorithms.registry import build_algorithm
 from services.learner.service import LearnerOptions, LearnerService
 from services.sim_actor.pool import (
     actor_members,
@@ -32,16 +35,72 @@ from services.sim_actor.pool import (
     should_make_room,
     spare_actors,
 )
+from shared.algorithms.registry import build_algorithm
 from shared.bus import keys
 from shared.bus.codec import arrays_digest
 from shared.bus.memory import InMemoryBus
-from shared.bus.messages import JobSpec, LearnerStatus, Weights, decode_message, encode_message
+from shared.bus.messages import (
+    MESSAGE_TYPES,
+    JobSpec,
+    LearnerStatus,
+    Weights,
+    decode_message,
+    encode_message,
+)
 from shared.bus.qos import EXPERIENCE
+from shared.bus.schema import Record, wire_fields
 from shared.experiment import ActorsSection, parse_experiment
 from shared.policies.loading import LearnedController, policy_from_weights
 from shared.tasks import get_task
 from tests.fakes import FakeJobSource, tiny_cartpole_experiment
 from tests.test_messages import transition_batch
+
+PROTOCOL_DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
+
+# -- the message list: every kind and field the code declares --------------------------------
+
+
+def _sections(text: str) -> dict[str, str]:
+    """Each message's section of the page (from its ``### `kind` ...`` heading), by kind."""
+    sections = {}
+    for part in re.split(r"^### ", text, flags=re.MULTILINE)[1:]:
+        heading = re.match(r"`(\w+)`", part)
+        if heading:
+            sections[heading.group(1)] = part.split("\n## ")[0]
+    return sections
+
+
+def _nested_records(cls: type) -> list[type]:
+    """The records a message carries inside it that have no section of their own (rows)."""
+    found = []
+    for annotation in get_type_hints(cls).values():
+        for arg in (annotation, *get_args(annotation)):
+            if isinstance(arg, type) and issubclass(arg, Record) and not hasattr(arg, "kind"):
+                found.append(arg)
+    return found
+
+
+def test_the_page_names_every_kind_the_code_declares():
+    text = PROTOCOL_DOC.read_text()
+    listed = re.search(r"^\| `kind` \| str \| one of (.*) \|$", text, re.MULTILINE)
+    assert listed, "the `kind` row of the Encoding table"
+    assert sorted(re.findall(r"`(\w+)`", listed.group(1))) == sorted(MESSAGE_TYPES)
+    assert sorted(_sections(text)) == sorted(MESSAGE_TYPES)
+
+
+@pytest.mark.parametrize("kind", sorted(MESSAGE_TYPES))
+def test_the_page_names_every_field_of_each_kind(kind: str):
+    sections = _sections(PROTOCOL_DOC.read_text())
+    text = sections[kind]
+    same_as = re.search(r"Same fields as `(\w+)`", text)  # weights_delta: weights' and its own
+    if same_as:
+        text += sections[same_as.group(1)]
+    named = set(re.findall(r"`(\w+)`", text))
+    cls: Any = MESSAGE_TYPES[kind]
+    for record in [cls, *_nested_records(cls)]:
+        missing = [name for name in wire_fields(record) if name not in named]
+        assert not missing, f"{record.__name__}: {missing} not in the `{kind}` section"
+
 
 # -- jobs/active: every reply has the same key -----------------------------------------------
 
@@ -167,8 +226,15 @@ def _odd_params() -> dict[str, np.ndarray]:
 
 def test_the_sha256_recipe_sorts_names_by_code_point():
     assert sorted(_odd_params()) == [
-        "Z", "a", "pi/b0", "pi/w10", "pi/w2", "é", "\ufb01", "\U0001f600",
-    ]  # fmt: skip
+        "Z",
+        "a",
+        "pi/b0",
+        "pi/w10",
+        "pi/w2",
+        "é",
+        "\ufb01",
+        "\U0001f600",
+    ]
     assert [repr(tuple(np.zeros(s).shape)) for s in [(), (1,), (4, 2)]] == ["()", "(1,)", "(4, 2)"]
 
 
@@ -251,16 +317,21 @@ def _ppo_weights(action_space: gymnasium.Space | None = None) -> tuple[dict, dic
         tiny_cartpole_experiment(
             algorithm={
                 "name": "ppo",
-                "config": {"n_steps": 64, "batch_size": 32, "n_epochs": 1,
-                           "hidden_sizes": [8, 6], "normalize_obs": True},
+                "config": {
+                    "n_steps": 64,
+                    "batch_size": 32,
+                    "n_epochs": 1,
+                    "hidden_sizes": [8, 6],
+                    "normalize_obs": True,
+                },
             }
         )
-    )  # fmt: skip
+    )
     env = get_task(experiment.task).make_env(**experiment.task_args)
     space = env.action_space if action_space is None else action_space
     learner = build_algorithm(experiment, env.observation_space, space)
     env.close()
-    params, meta = learner.get_variables()
+    params, meta = learner.variables()
     rng = np.random.default_rng(11)
     moved = {
         k: (v + rng.normal(scale=0.7, size=v.shape)).astype(np.float32) for k, v in params.items()
@@ -290,8 +361,9 @@ def test_the_documented_mlp_forward_pass_and_greedy_action_match_a_ppo_policy():
         np.testing.assert_allclose(
             policy.log_prob(obs, np.full(len(obs), action)),
             [doc.log_softmax(o)[action] for o in obs],
-            rtol=1e-6, atol=1e-6,
-        )  # fmt: skip
+            rtol=1e-6,
+            atol=1e-6,
+        )
 
 
 def test_a_discrete_mlp_actor_samples_from_the_softmax_and_sends_its_logp():
@@ -376,9 +448,11 @@ class PpoLearnerOnBus:
         )
         self.stop = threading.Event()
         self.thread = threading.Thread(
-            target=LearnerService(self.bus, options).run, args=(self.stop,),
-            kwargs={"max_jobs": 1}, daemon=True,
-        )  # fmt: skip
+            target=LearnerService(self.bus, options).run,
+            args=(self.stop,),
+            kwargs={"max_jobs": 1},
+            daemon=True,
+        )
         self.thread.start()
         self.pub = self.bus.publisher(keys.transitions(self.JOB, "actor-a"), EXPERIENCE)
         self.seq = 0
@@ -391,10 +465,17 @@ class PpoLearnerOnBus:
         """One batch from actor-a whose rows were played with ``versions``."""
         n = len(versions)
         batch = transition_batch(
-            n, obs_dim=4, job_id=self.JOB, actor_id="actor-a", run_id="run-a", seq=self.seq,
-            obs=np.zeros((n, 4), np.float32), next_obs=np.zeros((n, 4), np.float32),
-            policy_version=np.asarray(versions, np.int64), **changes,
-        )  # fmt: skip
+            n,
+            obs_dim=4,
+            job_id=self.JOB,
+            actor_id="actor-a",
+            run_id="run-a",
+            seq=self.seq,
+            obs=np.zeros((n, 4), np.float32),
+            next_obs=np.zeros((n, 4), np.float32),
+            policy_version=np.asarray(versions, np.int64),
+            **changes,
+        )
         self.pub.put(encode_message(batch))
         self.seq += 1
 
@@ -488,6 +569,9 @@ def test_an_actor_whose_token_instance_is_not_its_actor_id_never_leaves_and_no_o
         assert not should_make_room(actor_id, "job-a", limits, members, [NEEDY])
     # Over its maximum of 2, the job should shed "host-x"; the actor behind it is actor-3.
     capped = ActorsSection(min=1, count=2)
-    assert [a for a in ("actor-1", "actor-2", "actor-3")
-            if should_leave_for_cap(a, "job-a", capped, members)] == []  # fmt: skip
+    assert [
+        a
+        for a in ("actor-1", "actor-2", "actor-3")
+        if should_leave_for_cap(a, "job-a", capped, members)
+    ] == []
     assert should_leave_for_cap("host-x", "job-a", capped, members)

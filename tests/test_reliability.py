@@ -153,7 +153,7 @@ def _cartpole_weights(job_id: str, version: int, **meta_changes: Any) -> Weights
     spec = parse_experiment(tiny_cartpole_experiment())
     env = get_task("cartpole").make_env()
     algorithm = build_algorithm(spec, env.observation_space, env.action_space)
-    params, meta = algorithm.get_variables()
+    params, meta = algorithm.variables()
     return Weights(job_id, "learner-1", version, version, params, {**meta, **meta_changes})
 
 

@@ -208,9 +208,9 @@ def test_save_restore_round_trip_continues_identically():
     for learner in (a, b):
         learner.observe(follow_up)
         learner.update()
-    assert a.get_variables()[1] == b.get_variables()[1]
+    assert a.variables()[1] == b.variables()[1]
     for key in ("rows", "values"):
-        np.testing.assert_array_equal(a.get_variables()[0][key], b.get_variables()[0][key])
+        np.testing.assert_array_equal(a.variables()[0][key], b.variables()[0][key])
     with pytest.raises(ValueError, match="format"):
         b.restore({"format": "other"})
 

@@ -12,13 +12,11 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from shared.algorithms.reps import (
+from shared.algorithms.reps import REPSConfig, REPSLearner, build_reps
+from shared.algorithms.reps_math import (
     LinearGaussian,
-    REPSConfig,
-    REPSLearner,
     Rollouts,
     bounded_kl,
-    build_reps,
     kernel_basis,
     kinds_of,
     policy_kl,
@@ -60,7 +58,7 @@ def one_step_rows(s: np.ndarray, theta: np.ndarray, reward: np.ndarray) -> Trans
 
 def rollouts(learner: REPSLearner, n: int, rng: np.random.Generator) -> TransitionRows:
     """n episodes of the quadratic played by the learner's published policy."""
-    policy = policy_from_weights(*learner.get_variables())
+    policy = policy_from_weights(*learner.variables())
     s = rng.uniform(-1.0, 1.0, (n, 1))
     theta = np.array([policy.select_action(x, rng)[0] for x in s])
     return one_step_rows(s, theta, -((theta[:, 0] - (K * s[:, 0] + C)) ** 2))
@@ -174,7 +172,7 @@ def test_the_dual_value_is_reported_in_return_units():
 def test_reps_learns_the_optimal_linear_policy_of_a_contextual_quadratic(kind):
     learner = make_learner(value_features=kind)  # the paper's epsilon, 25 rollouts, 20 reused
     stats = train(learner, updates=25)
-    policy = policy_from_weights(*learner.get_variables())
+    policy = policy_from_weights(*learner.variables())
     assert policy.a[0] == pytest.approx(C, abs=0.02)
     assert policy.A[0, 0] == pytest.approx(K, abs=0.02)
     assert np.sqrt(policy.Sigma[0, 0]) < 0.02
@@ -188,7 +186,7 @@ def test_reps_learns_the_optimal_linear_policy_of_a_contextual_quadratic(kind):
 def test_reps_within_a_policy_trust_region_still_learns_the_quadratic_and_keeps_its_bound():
     learner = make_learner(policy_kl_bound=0.5)
     stats = train(learner, updates=40)
-    policy = policy_from_weights(*learner.get_variables())
+    policy = policy_from_weights(*learner.variables())
     assert policy.a[0] == pytest.approx(C, abs=0.05)
     assert policy.A[0, 0] == pytest.approx(K, abs=0.05)
     assert all(s["charts/policy_kl"] <= 0.5 * (1 + 1e-3) for s in stats)
@@ -199,7 +197,7 @@ def test_the_learner_publishes_one_version_per_iteration_and_its_spaces():
     learner = make_learner(obs=gym.spaces.Box(-1, 1, (3,), np.float32),
                            act=gym.spaces.Box(np.float32([0, -2]), np.float32([4, 2])),
                            rollouts_per_iteration=10, init_sd=0.5)  # fmt: skip
-    params, meta = learner.get_variables()
+    params, meta = learner.variables()
     assert meta["family"] == "linear_gaussian" and meta["episodes_per_version"] == 10
     assert (meta["context_dim"], meta["theta_dim"]) == (3, 2)
     assert meta["action_low"] == [0.0, -2.0] and meta["action_high"] == [4.0, 2.0]
@@ -220,7 +218,7 @@ def test_ready_counts_new_rollouts_and_update_consumes_them():
     assert learner.ready()
     stats = learner.update()
     assert stats["charts/samples"] == 7 and not learner.ready()
-    assert learner.get_variables()[1]["updates"] == 1
+    assert learner.variables()[1]["updates"] == 1
 
 
 # -- demonstrations ----------------------------------------------------------------------------
@@ -453,10 +451,10 @@ def test_save_restore_gives_an_identical_next_update():
     learner.observe(batch)
     twin.observe(batch)
     assert learner.update() == twin.update()  # the kernel centres too: seeded by update number
-    for (k, mine), theirs in zip(learner.get_variables()[0].items(),
-                                 twin.get_variables()[0].values(), strict=True):  # fmt: skip
+    for (k, mine), theirs in zip(learner.variables()[0].items(),
+                                 twin.variables()[0].values(), strict=True):  # fmt: skip
         np.testing.assert_array_equal(mine, theirs, err_msg=k)
-    assert learner.get_variables()[1] == twin.get_variables()[1]
+    assert learner.variables()[1] == twin.variables()[1]
 
 
 def test_restore_rejects_other_states():
@@ -473,7 +471,7 @@ def test_restore_rejects_other_states():
 
 def test_the_policy_round_trips_and_samples_its_gaussian():
     learner = make_learner(DEMO_TASK, DEMO_OBS, DEMO_ACT, demonstrations=12)
-    params, meta = learner.get_variables()
+    params, meta = learner.variables()
     policy = policy_from_weights(params, meta)
     assert isinstance(policy, LinearGaussianPolicy)
     s = np.array([0.3, -0.7], np.float32)
@@ -493,7 +491,7 @@ def test_the_policy_round_trips_and_samples_its_gaussian():
 
 
 def test_the_policy_rejects_bad_params():
-    params, meta = make_learner(DEMO_TASK, DEMO_OBS, DEMO_ACT, demonstrations=12).get_variables()
+    params, meta = make_learner(DEMO_TASK, DEMO_OBS, DEMO_ACT, demonstrations=12).variables()
     cases = {
         "not positive definite": {"Sigma": np.diag([1.0, -1.0, 1.0]).astype(np.float32)},
         "not symmetric": {"Sigma": np.array([[1, 0.5, 0], [0, 1, 0], [0, 0, 1]], np.float32)},
@@ -516,11 +514,11 @@ def policy_file(tmp_path, params, meta) -> str:
 
 
 def test_a_run_can_start_from_a_policy_file(tmp_path):
-    params, meta = make_learner(DEMO_TASK, DEMO_OBS, DEMO_ACT, demonstrations=12).get_variables()
+    params, meta = make_learner(DEMO_TASK, DEMO_OBS, DEMO_ACT, demonstrations=12).variables()
     path = policy_file(tmp_path, params, meta)
     learner = make_learner(DEMO_TASK, DEMO_OBS, DEMO_ACT, init_policy=path)
     for key in ("a", "A", "Sigma"):
-        np.testing.assert_array_equal(learner.get_variables()[0][key], params[key])
+        np.testing.assert_array_equal(learner.variables()[0][key], params[key])
     with pytest.raises(ValueError, match="maps 2 context entries"):
         make_learner(DEMO_TASK, gym.spaces.Box(-1, 1, (4,)), DEMO_ACT, init_policy=path)
     with pytest.raises(ValueError, match="not 'linear_gaussian'"):

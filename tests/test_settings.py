@@ -67,8 +67,8 @@ def test_per_host_rules_confine_each_host_to_its_own_actor_ids():
     assert len(ids) == len(set(ids))  # a host named like a rule suffix clashes with nothing
     rules = {rule["id"]: rule for rule in rewritten["rules"]}
     assert rules["actor-publish@a1"]["key_exprs"] == [
-        "zenrl/v1/jobs/*/transitions/actor-a1-$*", "zenrl/v1/jobs/*/rollouts/actor-a1-$*",
-        "zenrl/v1/jobs/*/episodes/actor-a1-$*", "zenrl/v1/jobs/*/stats/actor/actor-a1-$*",
+        "zenrl/v1/jobs/*/transitions/actor-a1-$*", "zenrl/v1/jobs/*/episodes/actor-a1-$*",
+        "zenrl/v1/jobs/*/stats/actor/actor-a1-$*",
     ]  # fmt: skip
     assert rules["actor-serve@a1"]["key_exprs"] == ["zenrl/v1/jobs/*/episode_log/actor-a1-$*"]
     policy = next(p for p in rewritten["policies"] if p["id"] == "actor-a1")

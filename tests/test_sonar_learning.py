@@ -49,7 +49,7 @@ def test_lessons_make_the_greedy_table_policy_follow_the_teacher():
     env = TASK.make_env()
     learner = build_learner(TASK, {}, "replay_q", algorithm["config"], 0, env.observation_space,
                             env.action_space)  # fmt: skip
-    policy = policy_from_weights(*learner.get_variables())
+    policy = policy_from_weights(*learner.variables())
     rng = np.random.default_rng(0)
     agree = total = 0
     for lesson in learner.lessons:

@@ -528,7 +528,7 @@ def test_a_learned_side_with_a_delay_reads_its_context_later_in_a_match():
 
 def test_a_figures_learning_run_reports_each_iteration():
     from services.evaluator.tetherball_figures import _blocks, reps_run
-    from shared.algorithms.reps import from_demonstrations
+    from shared.algorithms.reps_math import from_demonstrations
 
     config = {"rollouts_per_iteration": 10, "demonstrations": 3, "value_features": "linear"}
     run = reps_run(config, {}, 0, 30, eval_every=1, eval_episodes=2)

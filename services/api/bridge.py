@@ -3,6 +3,9 @@
 Bus callbacks only copy samples into an :class:`Inbox`; one worker thread decodes and records
 them, so a slow disk never stalls zenoh's receive thread. A message that fails to decode is
 counted under its drop reason for its job and the worker goes on with the next one.
+
+Its parts: who is on each job (``members.py``), the deadlines the API holds the services to
+(``deadlines.py``), and what it takes from the services' logs after a restart (``backfill.py``).
 """
 
 from __future__ import annotations
@@ -11,9 +14,10 @@ import collections
 import logging
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
 
+from services.api.backfill import Backfill
+from services.api.deadlines import Deadlines, DeadlineWatch
+from services.api.members import MEMBERS_KEY, Members
 from services.api.store import Store
 from shared.bus import keys, qos
 from shared.bus.codec import DecodeError
@@ -31,10 +35,11 @@ from shared.bus.messages import (
     spec_problem,
 )
 
+__all__ = ["COUNTED_CHANNELS", "MEMBERS_KEY", "UNKNOWN_JOB", "Bridge", "Deadlines"]
+
 log = logging.getLogger(__name__)
 
 UNKNOWN_JOB = "_unknown"
-MEMBERS_KEY = "zenrl/v1/jobs/*/members/**"
 # Key segment after the job id -> the message type expected there.
 _EXPECTED = {
     "episodes": EpisodeSummary,
@@ -47,17 +52,8 @@ _EXPECTED = {
 # channels in its status; the API counts episodes, status, evaluations and stats itself.
 COUNTED_CHANNELS = {"evaluator": ("weights",), "actor": ()}
 
-
-@dataclass(frozen=True)
-class Deadlines:
-    """How long the API waits on the services before it ends a job itself (``Bridge.watch``)."""
-
-    stop_grace_s: float = 5.0  # POST /stop: the learner's confirmation, then stopped anyway
-    orphan_s: float = 30.0  # learner done and no evaluator on the job this long: done, missing
-    final_timeout_s: float = 3600.0  # learner done, an evaluator on it, still no final table
-    repeat_stop_for_s: float = 120.0  # after the API ends a job itself, it repeats the stop...
-    repeat_stop_every_s: float = 5.0  # ... this often, for a service that was cut off
-    check_every_s: float = 1.0
+_Message = EpisodeSummary | LearnerStatus | Evaluation | ServiceStats
+_DEFAULT_DEADLINES = Deadlines()  # frozen: one instance serves every bridge
 
 
 class Bridge:
@@ -69,19 +65,11 @@ class Bridge:
         store: Store,
         inbox_capacity: int = 10_000,
         control_wait_s: float = 0.5,
-        deadlines: Deadlines = Deadlines(),
+        deadlines: Deadlines = _DEFAULT_DEADLINES,
     ) -> None:
         self.bus, self.store = bus, store
         self.control_wait_s = control_wait_s  # how long a control put waits for a subscriber
-        self.deadlines = deadlines
         self._next_watch = 0.0
-        self._no_evaluator_since: dict[str, float] = {}
-        self._stops_to_repeat: dict[str, tuple[float, float, Control]] = {}  # (until, last, stop)
-        self._gap_jobs: set[str] = set()  # jobs with a gap in an episode stream: backfill them
-        self._gap_seen = threading.Event()
-        # (job, role) -> instances seen holding the job's token of that role, now or before
-        self._members_seen: dict[tuple[str, str], set[str]] = collections.defaultdict(set)
-        self._running: dict[str, set[str]] = collections.defaultdict(set)  # role -> alive ids
         self._pending_drops: dict[str, collections.Counter[str]] = collections.defaultdict(
             collections.Counter
         )  # counted here, not yet written to the store
@@ -91,11 +79,22 @@ class Bridge:
         self._offered = 0  # samples queued, and samples handled, for flush()
         self._handled = 0
         self._sequences: dict[str, SequenceTracker] = collections.defaultdict(SequenceTracker)
-        self._members: dict[str, dict[str, set[str]]] = {}
-        self._watched: set[str] = set()  # member keys the watcher has reported on
         self._handles: list[Handle] = []
         self._stopping = threading.Event()
         self._worker: threading.Thread | None = None
+        self._members = Members(bus)
+        self._backfill = Backfill(bus, store, self._members, self._count, self._stopping)
+        self._deadlines = DeadlineWatch(
+            store,
+            deadlines,
+            lambda job_id: self.members(job_id)["evaluator"],
+            self.send_control,
+            self.backfill_final,
+        )
+
+    @property
+    def deadlines(self) -> Deadlines:
+        return self._deadlines.deadlines
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> None:
@@ -113,14 +112,9 @@ class Bridge:
     def _declare(self) -> None:
         for key in (keys.episodes("*"), keys.status("*"), keys.evaluations("*"), keys.stats()):
             self._handles.append(self.bus.subscribe(key, self._on_sample))
-        self._handles.append(self.bus.watch_alive(MEMBERS_KEY, self._on_member))
-        # Tokens declared before the watcher may not be replayed by every bus: take a snapshot.
-        for key in self.bus.alive(MEMBERS_KEY, timeout=0.5):
-            with self._lock:
-                if key not in self._watched:
-                    self._set_member(key, True)
+        self._handles.append(self._members.declare())
         self._handles.append(self.bus.serve(keys.jobs_active(), self._answer_active))
-        threading.Thread(target=self._backfiller, name="api-backfill", daemon=True).start()
+        threading.Thread(target=self._backfill.run, name="api-backfill", daemon=True).start()
 
     def stop(self, timeout: float = 5.0) -> None:
         for handle in reversed(self._handles):
@@ -145,9 +139,7 @@ class Bridge:
     # -- what the routes read ----------------------------------------------------------------
     def members(self, job_id: str) -> dict[str, list[str]]:
         """Instance ids holding a membership token for ``job_id``, by role."""
-        with self._lock:
-            roles = self._members.get(job_id, {})
-            return {role: sorted(roles.get(role, ())) for role in keys.ROLES}
+        return self._members.of_job(job_id)
 
     def dropped(self, job_id: str) -> dict[str, int]:
         """Drops counted here for ``job_id`` and not yet in the store (``Store.dropped_total``
@@ -185,6 +177,24 @@ class Bridge:
             log.exception("could not publish %s for job %s", control.command, control.job_id)
             return False
 
+    # -- after a restart, and the deadlines ---------------------------------------------------
+    def backfill(self, timeout: float = 5.0, job_ids: list[str] | None = None) -> int:
+        """Ask every actor for the episodes it sent on the live jobs and record those missing
+        (those sent while this API was down); see :meth:`Backfill.episodes`. Returns how many
+        episodes were added."""
+        return self._backfill.episodes(timeout, job_ids)
+
+    def backfill_final(self, job_id: str, timeout: float = 2.0) -> bool:
+        """Take a job's final evaluation from the evaluators' logs if it has none yet (it was
+        published while this API was down); True if one was recorded."""
+        return self._backfill.final(job_id, timeout)
+
+    def watch(self, now: float | None = None) -> None:
+        """End the jobs that wait past a deadline (``Deadlines``): a stop no learner confirmed,
+        and a final evaluation that no evaluator is there to play or that never came. Each is
+        closed with a message that says why, and a ``control stop`` tells the services."""
+        self._deadlines.watch(now)
+
     # -- bus callbacks: copy and return ------------------------------------------------------
     def _on_sample(self, key: str, payload: bytes) -> None:
         if self._inbox.offer(key, payload):
@@ -192,11 +202,6 @@ class Bridge:
                 self._offered += 1
         else:
             self._count(_job_of(key), "overflow")
-
-    def _on_member(self, key: str, alive: bool) -> None:
-        with self._lock:
-            self._watched.add(key)
-            self._set_member(key, alive)
 
     def _answer_active(self, selector: str) -> list[tuple[str, bytes]]:
         """One reply per active job. A job whose spec cannot travel (stored before the API
@@ -254,25 +259,35 @@ class Bridge:
         message = decode_message(payload, expected)
         if message.job_id != job_id:
             raise DecodeError("foreign", f"message for job {message.job_id!r} on {key}")
+        sender = self._sender(job_id, key, message)
+        if self._fresh(job_id, sender, message) and not self._store_message(job_id, message):
+            raise DecodeError("foreign", f"job {job_id!r} is not known here")
+
+    def _sender(self, job_id: str, key: str, message: _Message) -> str:
+        """The stream ``message`` is numbered in, once it is checked to come from whom its key
+        says; ``DecodeError("sender")`` if not."""
+        parts = key.split("/")
         if isinstance(message, EpisodeSummary):
             if message.length < 0:
                 raise DecodeError("schema", "episode length is negative")
             if parts[-1] != message.actor_id:  # as the learner checks batches
                 raise DecodeError("sender", f"actor {message.actor_id!r} on {key}")
-            sender = f"episodes/{message.actor_id}/{message.run_id}"
-        elif isinstance(message, LearnerStatus):
+            return f"episodes/{message.actor_id}/{message.run_id}"
+        if isinstance(message, LearnerStatus):
             # A status decides a job's state: only the job's learner may send one.
-            self._require_member(job_id, "learner", message.learner_id)
-            sender = f"status/{message.learner_id}"
-        elif isinstance(message, ServiceStats):
+            self._members.require_member(job_id, "learner", message.learner_id)
+            return f"status/{message.learner_id}"
+        if isinstance(message, ServiceStats):
             if parts[-2:] != [message.role, message.instance_id]:
                 raise DecodeError("sender", f"{message.role} {message.instance_id!r} on {key}")
-            self._require_member(job_id, message.role, message.instance_id)
-            sender = f"stats/{message.role}/{message.instance_id}"
-        else:
-            # A final evaluation closes the job: only one of its evaluators may send one.
-            self._require_member(job_id, "evaluator", message.evaluator_id)
-            sender = f"evaluations/{message.evaluator_id}"
+            self._members.require_member(job_id, message.role, message.instance_id)
+            return f"stats/{message.role}/{message.instance_id}"
+        # A final evaluation closes the job: only one of its evaluators may send one.
+        self._members.require_member(job_id, "evaluator", message.evaluator_id)
+        return f"evaluations/{message.evaluator_id}"
+
+    def _fresh(self, job_id: str, sender: str, message: _Message) -> bool:
+        """Track ``message``'s sequence number, counting gaps and repeats; False for a repeat."""
         with self._lock:
             tracker = self._sequences[job_id]
             before = (tracker.gaps, tracker.duplicates)
@@ -284,186 +299,35 @@ class Bridge:
                 tracker.forget(sender)
                 fresh = tracker.observe(sender, message.seq)
             pending = self._pending_drops[job_id]
-            if tracker.gaps > before[0] and isinstance(message, EpisodeSummary):
-                self._gap_jobs.add(job_id)  # the missing summaries are in the actor's log
-                self._gap_seen.set()
+            gap = tracker.gaps > before[0]
             pending["gap"] += tracker.gaps - before[0]
             pending["duplicate"] += tracker.duplicates - before[1]
-        if not fresh:
-            return
+        if gap and isinstance(message, EpisodeSummary):
+            self._backfill.note_gap(job_id)  # the missing summaries are in the actor's log
+        return fresh
+
+    def _store_message(self, job_id: str, message: _Message) -> bool:
+        """Record ``message``; False if its job is not known here."""
         if isinstance(message, EpisodeSummary):
-            known = self.store.record_episode(message) or self.store.get_job(job_id) is not None
-        elif isinstance(message, LearnerStatus):
-            known = self.store.record_status(message)
-        elif isinstance(message, ServiceStats):
-            known = self.store.get_job(job_id) is not None
-            if known:
-                counted = collections.Counter()
-                for channel in COUNTED_CHANNELS[message.role]:
-                    counted.update(message.dropped.get(channel, {}))
-                self.store.record_service_stats(
-                    job_id, message.instance_id, message.role, message.dropped, dict(counted),
-                    message.episodes_sent,
-                )  # fmt: skip
-        else:
-            known = self.store.record_evaluation(message)
-        if not known:
-            raise DecodeError("foreign", f"job {job_id!r} is not known here")
-
-    def _require_running(self, role: str, instance_id: str) -> None:
-        """``DecodeError("sender")`` unless ``instance_id`` runs as ``role`` now (holds its
-        ``alive`` token): a log answered from elsewhere must not write into a job's record."""
-        self._require_token(self._running[role], instance_id, lambda: keys.alive(role, instance_id),
-                            f"no {role} {instance_id!r} is running")  # fmt: skip
-
-    def _require_member(self, job_id: str, role: str, instance_id: str) -> None:
-        """``DecodeError("sender")`` unless ``instance_id`` holds (or held) the job's token of
-        ``role``: seen by the watch, or found by one liveliness query."""
-        self._require_token(
-            self._members_seen[(job_id, role)], instance_id,
-            lambda: keys.job_member(job_id, role, instance_id),
-            f"{instance_id!r} holds no {role} token of job {job_id!r}",
-        )  # fmt: skip
-
-    def _require_token(self, seen: set[str], instance_id: str, key: Callable[[], str],
-                       refusal: str) -> None:  # fmt: skip
-        """Pass if ``instance_id`` is in ``seen`` or its token ``key()`` is held now (then it is
-        kept in ``seen``); else ``DecodeError("sender", refusal)``."""
-        with self._lock:
-            if instance_id in seen:
-                return
-        try:
-            held = bool(self.bus.alive(key(), timeout=0.5))
-        except ValueError:  # not an id a key can hold
-            held = False
-        if not held:
-            raise DecodeError("sender", refusal)
-        with self._lock:
-            seen.add(instance_id)
-
-    # -- after a restart ---------------------------------------------------------------------
-    def _backfiller(self) -> None:
-        """Backfill every live job once at start (this API may have restarted), then each job
-        whose episode stream shows a gap (the router or a link was down), at most every
-        ``BACKFILL_EVERY_S``."""
-        job_ids: list[str] | None = None  # None: every active job
-        while not self._stopping.is_set():
-            try:
-                self.backfill(job_ids=job_ids)
-            except Exception:  # e.g. the store closed under it at shutdown: nothing to lose
-                if not self._stopping.is_set():
-                    log.exception("backfilling the curves failed")
-            while not self._gap_seen.wait(1.0):
-                if self._stopping.is_set():
-                    return
-            self._stopping.wait(self.BACKFILL_EVERY_S)  # one query for a burst of gaps
-            with self._lock:
-                job_ids, self._gap_jobs = sorted(self._gap_jobs), set()
-                self._gap_seen.clear()
-
-    BACKFILL_EVERY_S = 2.0  # a burst of gaps (a router restart) costs one query per job
-
-    def backfill(self, timeout: float = 5.0, job_ids: list[str] | None = None) -> int:
-        """Ask every actor for the episodes it sent on the live jobs and record those missing
-        (those sent while this API was down). Repeats are ignored by the store's key; the
-        replies bypass the sequence tracker, as old numbers would look like duplicates.
-        Returns how many episodes were added."""
-        added = 0
-        for job in self.store.active_jobs():
-            if job_ids is not None and job.id not in job_ids:
-                continue
-            try:
-                replies = self.bus.query(keys.episode_log(job.id, "*"), timeout)
-            except Exception:
-                log.exception("backfilling job %s failed", job.id)
-                continue
-            for key, payload in replies:
-                try:
-                    message = decode_message(payload, expected=EpisodeSummary)
-                    if message.job_id != job.id or key.rsplit("/", 1)[-1] != message.actor_id:
-                        raise DecodeError("sender", f"{message.actor_id!r} on {key}")
-                    self._require_running("actor", message.actor_id)
-                except DecodeError as exc:
-                    self._count(job.id, exc.reason)
-                    continue
-                added += int(self.store.record_episode(message))
-            if job_ids is None or job.learner_state == "done":
-                self.backfill_final(job.id, timeout)
-        if added:
-            log.info("backfilled %d episodes sent while the API was down", added)
-        return added
-
-    def backfill_final(self, job_id: str, timeout: float = 2.0) -> bool:
-        """Take a job's final evaluation from the evaluators' logs if it has none yet (it was
-        published while this API was down); True if one was recorded."""
-        job = self.store.get_job(job_id)
-        if job is None or job.final_evaluation is not None:
+            return self.store.record_episode(message) or self.store.get_job(job_id) is not None
+        if isinstance(message, LearnerStatus):
+            return self.store.record_status(message)
+        if isinstance(message, Evaluation):
+            return self.store.record_evaluation(message)
+        if self.store.get_job(job_id) is None:
             return False
-        for key, payload in self.bus.query(keys.evaluation_log(job_id, "*"), timeout):
-            try:
-                message = decode_message(payload, expected=Evaluation)
-                if message.job_id != job_id or key.rsplit("/", 1)[-1] != message.evaluator_id:
-                    raise DecodeError("sender", f"{message.evaluator_id!r} on {key}")
-                self._require_running("evaluator", message.evaluator_id)
-            except DecodeError as exc:
-                self._count(job_id, exc.reason)
-                continue
-            if message.phase == "final" and self.store.record_evaluation(message):
-                log.info("job %s: took its final evaluation from %s's log", job_id,
-                         message.evaluator_id)  # fmt: skip
-                return True
-        return False
-
-    # -- deadlines -------------------------------------------------------------------------
-    def watch(self, now: float | None = None) -> None:
-        """End the jobs that wait past a deadline (``Deadlines``): a stop no learner confirmed,
-        and a final evaluation that no evaluator is there to play or that never came. Each is
-        closed with a message that says why, and a ``control stop`` tells the services."""
-        wall = time.time() if now is None else now
-        clock = time.monotonic() if now is None else now
-        self._repeat_stops(clock)
-        for job in self.store.overdue_stops(self.deadlines.stop_grace_s, wall):
-            self._close(job.id, "stopped", f"stopped by the API: the learner did not confirm "
-                        f"within {self.deadlines.stop_grace_s:.0f} s", clock)  # fmt: skip
-        awaiting = self.store.awaiting_final()
-        for job_id in set(self._no_evaluator_since) - {job.id for job in awaiting}:
-            del self._no_evaluator_since[job_id]  # it ended some other way
-        for job in awaiting:
-            if self.members(job.id)["evaluator"]:
-                self._no_evaluator_since.pop(job.id, None)
-            else:
-                self._no_evaluator_since.setdefault(job.id, clock)
-            orphaned = clock - self._no_evaluator_since.get(job.id, clock)
-            waited = wall - (job.learner_done_at or wall)
-            if orphaned >= self.deadlines.orphan_s and self.backfill_final(job.id, 1.0):
-                continue  # it was played, and went out while this API was away
-            version = int(job.metrics.get("final/weights_version") or job.weights_version)
-            if orphaned >= self.deadlines.orphan_s:
-                why = f"no evaluator took the job within {self.deadlines.orphan_s:.0f} s"
-            elif waited >= self.deadlines.final_timeout_s:
-                why = f"none came within {self.deadlines.final_timeout_s:.0f} s"
-            else:
-                continue
-            self._close(job.id, "done", f"final evaluation missing: {why}; the final weights "
-                        f"(version {version}) are in the learner's checkpoints", clock)  # fmt: skip
-            self._no_evaluator_since.pop(job.id, None)
-
-    def _close(self, job_id: str, state: str, message: str, clock: float) -> None:
-        log.warning("job %s: %s", job_id, message)
-        self.store.end_job(job_id, state, message)
-        stop = Control(job_id=job_id, command="stop", reason=message)
-        self.send_control(stop)
-        # A service cut off just now (hung, or its link down) would miss that one stop and work
-        # on a job that is over, holding back the next: say it again for a while.
-        self._stops_to_repeat[job_id] = (clock + self.deadlines.repeat_stop_for_s, clock, stop)
-
-    def _repeat_stops(self, clock: float) -> None:
-        for job_id, (until, last, stop) in list(self._stops_to_repeat.items()):
-            if clock >= until:
-                del self._stops_to_repeat[job_id]
-            elif clock - last >= self.deadlines.repeat_stop_every_s:
-                self._stops_to_repeat[job_id] = (until, clock, stop)
-                self.send_control(stop, wait_s=0.1)
+        counted: collections.Counter[str] = collections.Counter()
+        for channel in COUNTED_CHANNELS[message.role]:
+            counted.update(message.dropped.get(channel, {}))
+        self.store.record_service_stats(
+            job_id,
+            message.instance_id,
+            message.role,
+            message.dropped,
+            dict(counted),
+            message.episodes_sent,
+        )
+        return True
 
     def _flush_drops(self) -> None:
         with self._lock:
@@ -472,24 +336,9 @@ class Bridge:
         if pending:
             self.store.add_api_drops(pending)
 
-    # -- helpers (call with self._lock held where noted) --------------------------------------
     def _count(self, job_id: str, reason: str) -> None:
         with self._lock:
             self._pending_drops[job_id][reason] += 1
-
-    def _set_member(self, key: str, alive: bool) -> None:
-        """Lock held."""
-        try:
-            job_id, role, instance = keys.parse_member(key)
-        except ValueError:
-            log.debug("ignoring liveliness key %s", key)
-            return
-        roles = self._members.setdefault(job_id, {})
-        if alive:
-            roles.setdefault(role, set()).add(instance)
-            self._members_seen[(job_id, role)].add(instance)
-        else:
-            roles.get(role, set()).discard(instance)
 
 
 def _job_of(key: str) -> str:

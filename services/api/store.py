@@ -1,144 +1,33 @@
 """The API's SQLite store: jobs, the episodes of their learning curves and their evaluations.
 
-The only module that touches the database. The API process is its sole writer: one connection
-shared by the HTTP threads and the bus bridge's worker, serialised by a lock. WAL mode lets other
-processes (a notebook, ``sqlite3`` on the command line) read while the API writes.
-
-Job states: ``queued`` (created) → ``running`` (the learner reports running) → ``done`` (the final
-evaluation arrives). ``failed`` and ``stopped`` come from the learner, or ``stopped`` at once when
-a queued job is stopped. Terminal states never change again.
+The only module that reads or writes the database (``tables.py`` opens it: its tables and
+their migrations). The API process is its sole writer: one connection shared by the HTTP threads
+and the bus bridge's worker, serialised by a lock. WAL mode lets other processes (a notebook,
+``sqlite3`` on the command line) read while the API writes. A job's record and the rules of its
+states are in ``records.py`` (re-exported here).
 """
 
 from __future__ import annotations
 
 import collections
 import json
-import math
-import sqlite3
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from services.api.records import (
+    JOB_STATES,
+    TERMINAL_STATES,
+    JobRecord,
+    finite_or_none,
+    job_from_row,
+    state_after_status,
+)
+from services.api.tables import connect
 from shared.bus.messages import EpisodeSummary, Evaluation, LearnerStatus
 
-JOB_STATES = ("queued", "running", "done", "failed", "stopped")
-TERMINAL_STATES = ("done", "failed", "stopped")
-
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS jobs (
-    id TEXT PRIMARY KEY,
-    name TEXT NOT NULL,
-    spec TEXT NOT NULL,
-    state TEXT NOT NULL,
-    learner_state TEXT NOT NULL DEFAULT '',
-    created_at REAL NOT NULL,
-    updated_at REAL NOT NULL,
-    env_steps INTEGER NOT NULL DEFAULT 0,
-    episodes INTEGER NOT NULL DEFAULT 0,
-    updates INTEGER NOT NULL DEFAULT 0,
-    weights_version INTEGER NOT NULL DEFAULT 0,
-    metrics TEXT NOT NULL DEFAULT '{}',
-    dropped TEXT NOT NULL DEFAULT '{}',
-    message TEXT NOT NULL DEFAULT '',
-    last_evaluation TEXT,
-    final_evaluation TEXT
-);
-CREATE TABLE IF NOT EXISTS episodes (
-    job_id TEXT NOT NULL REFERENCES jobs (id),
-    actor_id TEXT NOT NULL,
-    run_id TEXT NOT NULL,
-    episode_id INTEGER NOT NULL,
-    episode_return REAL NOT NULL,
-    length INTEGER NOT NULL,
-    outcome TEXT NOT NULL,
-    success INTEGER NOT NULL,
-    terminated INTEGER NOT NULL,
-    policy_version INTEGER NOT NULL,
-    cum_env_steps INTEGER NOT NULL,
-    received_at REAL NOT NULL,
-    PRIMARY KEY (job_id, run_id, episode_id)
-);
-CREATE INDEX IF NOT EXISTS episodes_by_steps ON episodes (job_id, cum_env_steps);
-CREATE TABLE IF NOT EXISTS evaluations (
-    job_id TEXT NOT NULL REFERENCES jobs (id),
-    evaluator_id TEXT NOT NULL,
-    phase TEXT NOT NULL,
-    weights_version INTEGER NOT NULL,
-    env_steps INTEGER NOT NULL,
-    rows TEXT NOT NULL,
-    received_at REAL NOT NULL
-);
-CREATE INDEX IF NOT EXISTS evaluations_by_job ON evaluations (job_id);
-CREATE TABLE IF NOT EXISTS api_drops (
-    job_id TEXT NOT NULL,
-    reason TEXT NOT NULL,
-    n INTEGER NOT NULL,
-    PRIMARY KEY (job_id, reason)
-);
-CREATE TABLE IF NOT EXISTS service_stats (
-    job_id TEXT NOT NULL,
-    instance_id TEXT NOT NULL,
-    role TEXT NOT NULL,
-    dropped TEXT NOT NULL,
-    counted TEXT NOT NULL,
-    episodes_sent INTEGER NOT NULL,
-    updated_at REAL NOT NULL,
-    PRIMARY KEY (job_id, instance_id)
-);
-"""
-# Columns added after the first release: ALTER TABLE for databases made before them.
-_ADDED_COLUMNS = {
-    "jobs": (
-        ("stop_requested_at", "REAL"),  # when POST /stop came (the stop deadline runs from it)
-        ("learner_done_at", "REAL"),  # when the learner first said done (final evaluation due)
-    ),
-}
-
-
-@dataclass(frozen=True)
-class JobRecord:
-    """One row of ``jobs`` with its JSON columns decoded."""
-
-    id: str
-    name: str
-    spec: dict[str, Any]  # the validated experiment, as JSON
-    state: str
-    learner_state: str  # the learner's last reported state, "" before its first report
-    created_at: float
-    updated_at: float
-    env_steps: int
-    episodes: int
-    updates: int
-    weights_version: int
-    metrics: dict[str, float | None]  # None where the learner reported NaN or inf
-    dropped: dict[str, int]  # drop counts reported by the learner
-    message: str
-    last_evaluation: dict[str, Any] | None  # {phase, weights_version, env_steps, rows}
-    final_evaluation: dict[str, Any] | None  # the same for the final evaluation
-    stop_requested_at: float | None = None  # when POST /stop came for the live job
-    learner_done_at: float | None = None  # when the learner first reported done
-
-    @property
-    def phase(self) -> str | None:
-        """What a live job is doing now; None once it has ended."""
-        if self.state == "queued":
-            return "starting" if self.learner_state == "starting" else "waiting"
-        if self.state == "running":
-            return "final_evaluation" if self.learner_state == "done" else "training"
-        return None
-
-
-def state_after_status(state: str, learner_state: str) -> str:
-    """The job state after a learner status report (the learner saying done keeps it running)."""
-    if state in TERMINAL_STATES:
-        return state
-    if learner_state in ("running", "done"):
-        return "running"
-    if learner_state in ("failed", "stopped"):
-        return learner_state
-    return state
+__all__ = ["JOB_STATES", "TERMINAL_STATES", "JobRecord", "Store", "state_after_status"]
 
 
 class Store:
@@ -148,18 +37,7 @@ class Store:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
-        self._db.row_factory = sqlite3.Row
-        self._db.execute("PRAGMA journal_mode=WAL")
-        # In WAL mode NORMAL survives a process crash; only an OS crash can lose the last commits.
-        self._db.execute("PRAGMA synchronous=NORMAL")
-        self._db.execute("PRAGMA busy_timeout=5000")
-        self._db.executescript(_SCHEMA)
-        for table, columns in _ADDED_COLUMNS.items():
-            have = {row["name"] for row in self._db.execute(f"PRAGMA table_info({table})")}
-            for name, sql_type in columns:
-                if name not in have:
-                    self._db.execute(f"ALTER TABLE {table} ADD COLUMN {name} {sql_type}")
+        self._db = connect(self.path)
 
     def close(self) -> None:
         with self._lock:
@@ -178,7 +56,9 @@ class Store:
                 " VALUES (?, ?, ?, 'queued', ?, ?)",
                 (job_id, name, json.dumps(spec), now, now),
             )
-            return self._get(job_id)  # type: ignore[return-value]
+            job = self._get(job_id)
+        assert job is not None  # inserted just now
+        return job
 
     def get_job(self, job_id: str) -> JobRecord | None:
         with self._lock:
@@ -188,7 +68,7 @@ class Store:
         """All jobs, newest first."""
         with self._lock:
             rows = self._db.execute("SELECT * FROM jobs ORDER BY created_at DESC, rowid DESC")
-            return [_job(row) for row in rows.fetchall()]
+            return [job_from_row(row) for row in rows.fetchall()]
 
     def active_jobs(self) -> list[JobRecord]:
         """Queued and running jobs, oldest first."""
@@ -196,7 +76,7 @@ class Store:
             rows = self._db.execute(
                 "SELECT * FROM jobs WHERE state IN ('queued', 'running') ORDER BY created_at, rowid"
             )
-            return [_job(row) for row in rows.fetchall()]
+            return [job_from_row(row) for row in rows.fetchall()]
 
     def request_stop(self, job_id: str) -> JobRecord | None:
         """A queued job stops at once, and so does one whose learner is done (its final
@@ -232,7 +112,7 @@ class Store:
                 " AND stop_requested_at IS NOT NULL AND stop_requested_at <= ?",
                 (cutoff,),
             )
-            return [_job(row) for row in rows.fetchall()]
+            return [job_from_row(row) for row in rows.fetchall()]
 
     def awaiting_final(self) -> list[JobRecord]:
         """Running jobs whose learner is done: their final evaluation is due."""
@@ -240,7 +120,7 @@ class Store:
             rows = self._db.execute(
                 "SELECT * FROM jobs WHERE state = 'running' AND learner_state = 'done'"
             )
-            return [_job(row) for row in rows.fetchall()]
+            return [job_from_row(row) for row in rows.fetchall()]
 
     def end_job(self, job_id: str, state: str, message: str) -> JobRecord | None:
         """End a live job as ``state`` with ``message`` (the API's own decision: a spec no
@@ -275,7 +155,7 @@ class Store:
                     status.episodes,
                     status.updates,
                     status.weights_version,
-                    json.dumps(_finite_or_none(status.metrics)),
+                    json.dumps(finite_or_none(status.metrics)),
                     json.dumps(status.dropped),
                     status.message or job.message,
                     now,
@@ -284,8 +164,9 @@ class Store:
                 ),
             )
         # The learner is the counting receiver of every channel its status reports.
-        self.record_service_stats(status.job_id, status.learner_id, "learner",
-                                  {"learner": status.dropped}, status.dropped)  # fmt: skip
+        self.record_service_stats(
+            status.job_id, status.learner_id, "learner", {"learner": status.dropped}, status.dropped
+        )
         return True
 
     def record_episode(self, episode: EpisodeSummary) -> bool:
@@ -382,7 +263,7 @@ class Store:
                     (job, reason, n)
                     for job, by_reason in counts.items()
                     for reason, n in by_reason.items()
-                ],  # fmt: skip
+                ],
             )
 
     def api_drops(self, job_id: str) -> dict[str, int]:
@@ -391,9 +272,14 @@ class Store:
             return {row["reason"]: row["n"] for row in rows.fetchall()}
 
     def record_service_stats(
-        self, job_id: str, instance_id: str, role: str, dropped: dict[str, Any],
-        counted: dict[str, int], episodes_sent: int = 0,
-    ) -> None:  # fmt: skip
+        self,
+        job_id: str,
+        instance_id: str,
+        role: str,
+        dropped: dict[str, Any],
+        counted: dict[str, int],
+        episodes_sent: int = 0,
+    ) -> None:
         """One service instance's latest counts on a job. ``counted`` is the part of its drops
         that the job's total takes (the channels that role is the counting receiver of)."""
         with self._lock:
@@ -403,9 +289,16 @@ class Store:
                 " ON CONFLICT (job_id, instance_id) DO UPDATE SET dropped = excluded.dropped,"
                 " counted = excluded.counted, episodes_sent = excluded.episodes_sent,"
                 " updated_at = excluded.updated_at",
-                (job_id, instance_id, role, json.dumps(dropped), json.dumps(counted),
-                 episodes_sent, time.time()),
-            )  # fmt: skip
+                (
+                    job_id,
+                    instance_id,
+                    role,
+                    json.dumps(dropped),
+                    json.dumps(counted),
+                    episodes_sent,
+                    time.time(),
+                ),
+            )
 
     def service_stats(self, job_id: str) -> list[dict[str, Any]]:
         """Every instance that reported on the job, by role and id."""
@@ -416,10 +309,13 @@ class Store:
                 (job_id,),
             )
             return [
-                {**dict(row), "dropped": json.loads(row["dropped"]),
-                 "counted": json.loads(row["counted"])}
+                {
+                    **dict(row),
+                    "dropped": json.loads(row["dropped"]),
+                    "counted": json.loads(row["counted"]),
+                }
                 for row in rows.fetchall()
-            ]  # fmt: skip
+            ]
 
     def dropped_total(self, job_id: str) -> dict[str, int]:
         """The job's drops, each message counted once: the API's own, plus what each service
@@ -461,35 +357,4 @@ class Store:
 
     def _get(self, job_id: str) -> JobRecord | None:
         row = self._db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
-        return _job(row) if row is not None else None
-
-
-def _finite_or_none(metrics: dict[str, float]) -> dict[str, float | None]:
-    # JSON has no NaN; a diverged loss shows as null rather than breaking every response.
-    return {k: v if math.isfinite(v) else None for k, v in metrics.items()}
-
-
-def _job(row: sqlite3.Row) -> JobRecord:
-    def decoded(name: str) -> Any:
-        return json.loads(row[name]) if row[name] is not None else None
-
-    return JobRecord(
-        id=row["id"],
-        name=row["name"],
-        spec=decoded("spec"),
-        state=row["state"],
-        learner_state=row["learner_state"],
-        created_at=row["created_at"],
-        updated_at=row["updated_at"],
-        env_steps=row["env_steps"],
-        episodes=row["episodes"],
-        updates=row["updates"],
-        weights_version=row["weights_version"],
-        metrics=decoded("metrics"),
-        dropped=decoded("dropped"),
-        message=row["message"],
-        last_evaluation=decoded("last_evaluation"),
-        final_evaluation=decoded("final_evaluation"),
-        stop_requested_at=row["stop_requested_at"],
-        learner_done_at=row["learner_done_at"],
-    )
+        return job_from_row(row) if row is not None else None

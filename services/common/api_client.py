@@ -20,13 +20,16 @@ class ApiClient:
         """``verify``: for an https API, the CA file (PEM) its certificate is checked against, or
         True for the system's CAs."""
         headers = {"Authorization": f"Bearer {token}"} if token else {}
+        checked: ssl.SSLContext | bool
         if isinstance(verify, str):
             try:
-                verify = ssl.create_default_context(cafile=verify)
+                checked = ssl.create_default_context(cafile=verify)
             except (OSError, ssl.SSLError) as exc:
                 raise ApiError(f"cannot use {verify} as the API's CA certificate: {exc}") from None
+        else:
+            checked = verify
         self._http = httpx.Client(
-            base_url=base_url, headers=headers, timeout=timeout, verify=verify
+            base_url=base_url, headers=headers, timeout=timeout, verify=checked
         )
 
     def healthy(self) -> bool:

@@ -65,8 +65,13 @@ class DropCounter:
                 return
             self._logged_at[key] = now
             count, self._unlogged[key] = self._unlogged[key], 0
-        log.warning("dropped %d message(s) on %s as %s%s", count, channel or "?", reason,
-                    f", latest: {detail}" if detail else "")  # fmt: skip
+        log.warning(
+            "dropped %d message(s) on %s as %s%s",
+            count,
+            channel or "?",
+            reason,
+            f", latest: {detail}" if detail else "",
+        )
 
     def as_dict(self, channels: tuple[str, ...] | None = None) -> dict[str, int]:
         """Counts per reason, over ``channels`` (all when None)."""
@@ -96,8 +101,14 @@ class MemberCheck:
     flood of forged ids costs a few liveliness queries, not one each.
     """
 
-    def __init__(self, bus: Bus, job_id: str, role: str = "learner", recheck_s: float = 2.0,
-                 checks_per_s: int = 5) -> None:  # fmt: skip
+    def __init__(
+        self,
+        bus: Bus,
+        job_id: str,
+        role: str = "learner",
+        recheck_s: float = 2.0,
+        checks_per_s: int = 5,
+    ) -> None:
         self._bus, self._job_id, self._role = bus, job_id, role
         self._recheck_s, self._checks_per_s = recheck_s, checks_per_s
         self._members: set[str] = set()
@@ -142,8 +153,8 @@ class JobEvents:
         self._drops = drops
         self._inbox = Inbox(256)
         self._handles: list[Handle] = [
-            bus.subscribe(keys.control(job_id), self._inbox.offer),
-            bus.subscribe(keys.status(job_id), self._inbox.offer),
+            bus.subscribe_inbox(keys.control(job_id), self._inbox),
+            bus.subscribe_inbox(keys.status(job_id), self._inbox),
         ]
 
     def poll(self) -> None:

@@ -47,7 +47,7 @@ class WeightsFollower:
         self._drops = drops
         self._inbox = Inbox(capacity)
         self._missed_delta = False
-        self._handle = bus.subscribe(keys.weights(job_id), self._inbox.offer)
+        self._handle = bus.subscribe_inbox(keys.weights(job_id), self._inbox)
 
     def _consider(self, payload: bytes) -> bool:
         try:
@@ -107,9 +107,13 @@ class WeightsFollower:
             self._missed_delta = True
             return None
         return Weights(
-            job_id=delta.job_id, learner_id=delta.learner_id, seq=delta.seq,
-            version=delta.version, params=params, meta=delta.meta,
-        )  # fmt: skip
+            job_id=delta.job_id,
+            learner_id=delta.learner_id,
+            seq=delta.seq,
+            version=delta.version,
+            params=params,
+            meta=delta.meta,
+        )
 
     def poll(self) -> bool:
         """Take any pushed weights; True if a newer version is now current."""

@@ -12,7 +12,7 @@ import json
 import logging
 import threading
 import time
-from typing import Any
+from typing import Any, cast
 
 import zenoh
 
@@ -92,7 +92,9 @@ class _Publisher:
 
     def has_subscribers(self) -> bool:
         # The status object itself is always truthy; its ``matching`` field is the answer.
-        return bool(self._publisher.matching_status.matching)
+        # zenoh 1.x's stub types ``matching_status`` as bool; it returns a MatchingStatus.
+        status = cast(zenoh.MatchingStatus, self._publisher.matching_status)
+        return bool(status.matching)
 
     def wait_for_subscribers(self, timeout: float) -> bool:
         deadline = time.monotonic() + timeout

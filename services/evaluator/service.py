@@ -15,6 +15,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import gymnasium as gym
+
 from services.common.jobs import DropCounter, JobEvents, serve_jobs
 from services.common.weights import WeightsFollower
 from services.evaluator.contenders import PolicyNotFound, resolve_policy
@@ -25,6 +27,7 @@ from shared.bus.messages import (
     Evaluation,
     EvaluationRow,
     JobSpec,
+    LearnerStatus,
     MatchRow,
     ServiceStats,
     Weights,
@@ -34,7 +37,7 @@ from shared.bus.messages import (
 from shared.evaluation import evaluate, matches_against
 from shared.experiment import Experiment, parse_experiment
 from shared.policies.loading import acting_policy, learned_controller_factory
-from shared.tasks import get_task
+from shared.tasks import Controller, get_task
 
 log = logging.getLogger(__name__)
 
@@ -72,10 +75,15 @@ class EvaluatorService:
         )
         try:
             serve_jobs(
-                self.bus, "evaluator", self.options.evaluator_id, stop,
+                self.bus,
+                "evaluator",
+                self.options.evaluator_id,
+                stop,
                 lambda spec: JobEvaluator(self.bus, self.options, spec, self._keep_final).run(stop),
-                max_jobs=max_jobs, idle_poll_s=self.options.idle_poll_s, accept=self._unclaimed,
-            )  # fmt: skip
+                max_jobs=max_jobs,
+                idle_poll_s=self.options.idle_poll_s,
+                accept=self._unclaimed,
+            )
         finally:
             log_handle.close()
 
@@ -120,9 +128,17 @@ class JobEvaluator:
         self.seq = self.stats_seq = 0
         self.last_evaluated = -1
         self.last_block = 0
+        # The learner's last status seen, and when it changed (``_learner_gone``).
+        self._last_status: LearnerStatus | None = None
+        self._heard_at = time.monotonic()
 
-    def _publish(self, phase: str, weights: Weights, rows: list[EvaluationRow],
-                 matches: list[MatchRow] | None = None) -> None:  # fmt: skip
+    def _publish(
+        self,
+        phase: str,
+        weights: Weights,
+        rows: list[EvaluationRow],
+        matches: list[MatchRow] | None = None,
+    ) -> None:
         evaluation = Evaluation(
             job_id=self.job_id,
             evaluator_id=self.options.evaluator_id,
@@ -148,14 +164,23 @@ class JobEvaluator:
     def _periodic(self, weights: Weights) -> None:
         section = self.experiment.evaluation
         row = evaluate(
-            self.task, "learned", learned_controller_factory(weights), section.episodes,
-            section.seed, self.experiment.evaluation_task_args,
-        )  # fmt: skip
+            self.task,
+            "learned",
+            learned_controller_factory(weights),
+            section.episodes,
+            section.seed,
+            self.experiment.evaluation_task_args,
+        )
         self.last_evaluated = weights.version
         updates = int(weights.meta.get("updates", weights.version))
         self.last_block = updates // section.every_updates
-        log.info("job %s v%d: mean return %.1f ± %.1f", self.job_id, weights.version,
-                 row.mean_return, row.ci95_return)  # fmt: skip
+        log.info(
+            "job %s v%d: mean return %.1f ± %.1f",
+            self.job_id,
+            weights.version,
+            row.mean_return,
+            row.ci95_return,
+        )
         self._publish("periodic", weights, [row])
 
     def _final(self, follower: WeightsFollower, events: JobEvents) -> None:
@@ -185,24 +210,37 @@ class JobEvaluator:
             log.error("job %s: no final weights to evaluate", self.job_id)
             return
         section = self.experiment.evaluation
-        contenders = {"learned": learned_controller_factory(final)}
+        contenders: dict[str, Callable[[gym.Env], Controller]] = {
+            "learned": learned_controller_factory(final)
+        }
         for name in section.baselines:
             try:
                 contenders[name] = resolve_policy(self.task, name)
             except PolicyNotFound as exc:
                 log.error("job %s: baseline skipped: %s", self.job_id, exc)
         rows = [
-            evaluate(self.task, name, factory, section.final_episodes, section.seed,
-                     self.experiment.evaluation_task_args)
+            evaluate(
+                self.task,
+                name,
+                factory,
+                section.final_episodes,
+                section.seed,
+                self.experiment.evaluation_task_args,
+            )
             for name, factory in contenders.items()
-        ]  # fmt: skip
+        ]
         matches: list[MatchRow] = []
         if section.final_matches:
             learned = contenders.pop("learned")
             try:
-                matches = matches_against(self.task, ("learned", learned), contenders,
-                                          section.final_matches, section.seed,
-                                          self.experiment.evaluation_task_args)  # fmt: skip
+                matches = matches_against(
+                    self.task,
+                    ("learned", learned),
+                    contenders,
+                    section.final_matches,
+                    section.seed,
+                    self.experiment.evaluation_task_args,
+                )
             except ValueError as exc:  # the job still closes, with its episode table
                 log.error("job %s: final matches not played: %s", self.job_id, exc)
         self._publish("final", final, rows, matches)
@@ -210,9 +248,12 @@ class JobEvaluator:
     def _report_stats(self) -> None:
         self.next_stats = time.monotonic() + self.options.stats_period_s
         report = ServiceStats(
-            job_id=self.job_id, role="evaluator", instance_id=self.options.evaluator_id,
-            seq=self.stats_seq, dropped=self.drops.by_channel(),
-        )  # fmt: skip
+            job_id=self.job_id,
+            role="evaluator",
+            instance_id=self.options.evaluator_id,
+            seq=self.stats_seq,
+            dropped=self.drops.by_channel(),
+        )
         self.stats_publisher.put(encode_message(report))
         self.stats_seq += 1
 
@@ -237,8 +278,13 @@ class JobEvaluator:
         )
         events = JobEvents(self.bus, job, self.drops)
         space = self.observation_space
-        follower = WeightsFollower(self.bus, job, self.drops, capacity=64,
-                                   check=lambda weights: acting_policy(weights, space))  # fmt: skip
+        follower = WeightsFollower(
+            self.bus,
+            job,
+            self.drops,
+            capacity=64,
+            check=lambda weights: acting_policy(weights, space),
+        )
         self._last_status, self._heard_at, self.next_stats = None, time.monotonic(), 0.0
         try:
             follower.fetch(1.0)
@@ -255,8 +301,11 @@ class JobEvaluator:
                     stop.wait(self.options.token_after_final_s)
                     return
                 if self._learner_gone(events):
-                    log.warning("job %s: no learner for %.0f s, leaving it", job,
-                                self.options.learner_silence_s)  # fmt: skip
+                    log.warning(
+                        "job %s: no learner for %.0f s, leaving it",
+                        job,
+                        self.options.learner_silence_s,
+                    )
                     return
                 follower.poll()
                 if follower.current is not None and self._due(follower.current):

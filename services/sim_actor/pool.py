@@ -67,8 +67,9 @@ def neediest_job(specs: Sequence[JobSpec], members: dict[str, list[str]]) -> Job
     return best
 
 
-def should_leave_for_cap(actor_id: str, job_id: str, limits: ActorsSection,
-                         members: dict[str, list[str]]) -> bool:  # fmt: skip
+def should_leave_for_cap(
+    actor_id: str, job_id: str, limits: ActorsSection, members: dict[str, list[str]]
+) -> bool:
     """True if the job holds more than its maximum and this actor is one of the extra ones."""
     own = members.get(job_id, [])
     return actor_id in own and own.index(actor_id) >= limits.count
@@ -79,8 +80,13 @@ def spare_actors(job_id: str, limits: ActorsSection, members: dict[str, list[str
     return max(0, len(members.get(job_id, ())) - limits.min)
 
 
-def should_make_room(actor_id: str, job_id: str, limits: ActorsSection,
-                     members: dict[str, list[str]], others: Iterable[JobSpec]) -> bool:  # fmt: skip
+def should_make_room(
+    actor_id: str,
+    job_id: str,
+    limits: ActorsSection,
+    members: dict[str, list[str]],
+    others: Iterable[JobSpec],
+) -> bool:
     """True if this actor should leave ``job_id`` for another job that is below its minimum."""
     own = members.get(job_id, [])
     spare = spare_actors(job_id, limits, members)
@@ -104,7 +110,7 @@ class JobStates:
         self._state: dict[str, tuple[str, float]] = {}  # job id -> (state, when heard)
         self._learners: dict[str, MemberCheck] = {}  # job id -> who may report on it
         self._inbox = Inbox(256)
-        self._handle = bus.subscribe(keys.status("*"), self._inbox.offer)
+        self._handle = bus.subscribe_inbox(keys.status("*"), self._inbox)
 
     def serving(self, job_id: str) -> bool:
         """True if a learner works on the job: it spoke within ``fresh_s`` and has not ended."""

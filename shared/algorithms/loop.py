@@ -16,6 +16,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from shared.algorithms.base import Learner
+from shared.algorithms.feed import LearnerFeed
 from shared.bus.messages import TransitionBatch
 from shared.experience import TransitionWriter
 from shared.policies.loading import Policy, policy_from_weights
@@ -60,21 +62,28 @@ class TrainingLoop:
     """Plays ``env`` with ``learner``'s policy and trains it on what was played.
 
     ``batch_rows`` is the actor's batch size: a batch reaches the learner when that many rows are
-    written or an episode ends. ``episode_seeds`` gives each episode's ``env.reset`` seed (None:
-    the env goes on from its first seed, as an actor's does); ``rng`` picks the actions.
+    written or an episode ends; None sends each episode whole, as one batch (the env's time limit
+    bounds its rows), for a protocol that hands the learner episode by episode. ``rng`` picks the
+    actions, unless an episode is given its own.
     """
 
     def __init__(
         self,
         env: gym.Env,
-        learner: Any,
+        learner: Learner,
         rng: np.random.Generator,
-        batch_rows: int,
+        batch_rows: int | None,
         run_id: str = "loop",
     ) -> None:
+        if batch_rows is None:
+            batch_rows = getattr(env.spec, "max_episode_steps", None)
+            if batch_rows is None:
+                raise ValueError("batch_rows=None (whole episodes) needs an env with a time limit")
         if batch_rows < 1:
             raise ValueError(f"batch_rows must be at least 1, got {batch_rows}")
         self.env, self.learner, self.rng = env, learner, rng
+        # The service's path into the learner: the batch check, episodes assembled if wanted.
+        self.feed = LearnerFeed(learner, env.observation_space, env.action_space)
         self.writer = writer_for(env, batch_rows)
         self.run_id = run_id
         self.version = 0
@@ -84,7 +93,7 @@ class TrainingLoop:
         self.policy = self._policy()
 
     def _policy(self) -> Policy:
-        params, meta = self.learner.get_variables()
+        params, meta = self.learner.variables()
         return policy_from_weights(params, meta)
 
     def _ship(self) -> None:
@@ -92,19 +101,23 @@ class TrainingLoop:
             return
         batch: TransitionBatch = self.writer.flush("local", "local", self.run_id, self.seq)
         self.seq += 1
-        self.learner.observe(batch)
+        self.feed(batch)
         while self.learner.ready():
             metrics = self.learner.update()
             self.version += 1
             self.updates.append(LoopUpdate(self.version, self.episodes, dict(metrics or {})))
             self.policy = self._policy()
 
-    def episode(self, seed: int | None = None) -> LoopEpisode:
-        """One training episode from ``env.reset(seed=seed)``."""
+    def episode(
+        self, seed: int | None = None, rng: np.random.Generator | None = None
+    ) -> LoopEpisode:
+        """One training episode from ``env.reset(seed=seed)``, acting with ``rng`` if given
+        (a protocol that seeds each episode's actions apart) or else the loop's."""
+        rng = self.rng if rng is None else rng
         obs, _ = self.env.reset(seed=seed)
         total, step = 0.0, 0
         while True:
-            action, logp = self.policy.select_action(np.asarray(obs, np.float32), self.rng)
+            action, logp = self.policy.select_action(np.asarray(obs, np.float32), rng)
             clip: Callable[[Any], Any] | None = getattr(self.policy, "clip_action", None)
             next_obs, reward, terminated, truncated, info = self.env.step(
                 clip(action) if clip is not None else action

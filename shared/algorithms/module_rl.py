@@ -25,12 +25,16 @@ rule on -Q with T_t = T0 * 0.999^t (t counts decisions); it travels in the publi
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import Annotated, Any, Literal
 
 import gymnasium
 import numpy as np
 from pydantic import ConfigDict, Field
 from pydantic.dataclasses import dataclass
+
+from shared.algorithms.base import LearnerSpec, Params
+from shared.bus.messages import TransitionBatch
 
 STATE_FORMAT = "zenrl.module_rl/1"
 
@@ -126,9 +130,13 @@ def state_values(q: np.ndarray, admissible: np.ndarray) -> np.ndarray:
 
 
 def value_iteration(
-    model: CostModel, admissible: np.ndarray, gamma: float, values: np.ndarray,
-    tolerance: float = 1e-6, max_sweeps: int = 10_000,
-) -> tuple[np.ndarray, int]:  # fmt: skip
+    model: CostModel,
+    admissible: np.ndarray,
+    gamma: float,
+    values: np.ndarray,
+    tolerance: float = 1e-6,
+    max_sweeps: int = 10_000,
+) -> tuple[np.ndarray, int]:
     """Solve the estimated MDP from ``values``; the converged V and the sweeps it took."""
     estimates = model.estimates()
     for sweep in range(1, max_sweeps + 1):
@@ -150,14 +158,21 @@ def bellman_backup(
 
 
 def rtql_update(
-    q: np.ndarray, admissible: np.ndarray, s: int, a: int, cost: float, s_next: int,
-    alpha: float, gamma: float,
-) -> float:  # fmt: skip
+    q: np.ndarray,
+    admissible: np.ndarray,
+    s: int,
+    a: int,
+    cost: float,
+    s_next: int,
+    alpha: float,
+    gamma: float,
+) -> float:
     """Q(s, a) <- (1 - alpha) Q(s, a) + alpha (c + gamma min_a' Q(s', a')); the TD error."""
     target = cost
     if s_next != TERMINAL:
-        target += gamma * float(state_values(q[s_next : s_next + 1],
-                                             admissible[s_next : s_next + 1])[0])  # fmt: skip
+        target += gamma * float(
+            state_values(q[s_next : s_next + 1], admissible[s_next : s_next + 1])[0]
+        )
     error = target - float(q[s, a])
     q[s, a] += alpha * error
     return error
@@ -169,13 +184,15 @@ def rtql_update(
 class ModuleLearner:
     """ADP, ARTDP or RTQL behind the learner interface; publishes Q as a ``q_table``."""
 
-    data_kind = "transitions"
-    on_policy = False
-
     def __init__(
-        self, config: ADPConfig | ARTDPConfig | RTQLConfig, n_states: int, n_actions: int,
-        state_index: Any, action_mask: Any, task_name: str,
-    ) -> None:  # fmt: skip
+        self,
+        config: ADPConfig | ARTDPConfig | RTQLConfig,
+        n_states: int,
+        n_actions: int,
+        state_index: Any,
+        action_mask: Any,
+        task_name: str,
+    ) -> None:
         self.config, self.task_name = config, task_name
         self.name = {ADPConfig: "adp", ARTDPConfig: "artdp", RTQLConfig: "rtql"}[type(config)]
         self.n_states, self.n_actions = n_states, n_actions
@@ -190,23 +207,23 @@ class ModuleLearner:
         self._pending: list[tuple[int, int, float, int]] = []
 
     # -- ingesting --------------------------------------------------------------------------
-    def observe(self, batch: Any) -> int:
-        """Queue a batch of module-level transitions; ``ValueError`` (nothing kept) if bad."""
-        reward = np.asarray(batch.reward, np.float64)
-        n = reward.shape[0] if reward.ndim == 1 else -1
-        action = np.asarray(batch.action)
-        if n < 0 or action.shape != (n,) or action.dtype.kind not in "iu":
-            raise ValueError("batch needs int actions and float rewards of one length")
-        if np.any((action < 0) | (action >= self.n_actions)) or not np.all(np.isfinite(reward)):
-            raise ValueError("batch action out of range or reward not finite")
-        obs, next_obs = np.asarray(batch.obs), np.asarray(batch.next_obs)
+    @property
+    def spec(self) -> LearnerSpec:
+        return LearnerSpec(name=self.name, on_policy=False)
+
+    def observe(self, batch: TransitionBatch) -> int:
+        """Queue a checked batch of module-level transitions; ``ValueError`` (nothing kept) if
+        its observations do not map to states of this table."""
+        n = len(batch)
+        action, reward = batch.action, batch.reward.astype(np.float64)
+        obs, next_obs = batch.obs, batch.next_obs
         states = np.asarray(self.state_index(obs), np.int64)
         next_states = np.asarray(self.state_index(next_obs), np.int64)
         if np.any((states < 0) | (states >= self.n_states)) or np.any(
             (next_states < 0) | (next_states >= self.n_states)
         ):
             raise ValueError("batch obs do not map to states of this table")
-        ended = np.asarray(batch.terminated, bool)
+        ended = batch.terminated
         for i in range(n):
             for state, row in ((states[i], obs[i]), (next_states[i], next_obs[i])):
                 if not self.seen[state] and self.action_mask is not None:
@@ -226,20 +243,34 @@ class ModuleLearner:
             self.visits[s, a] += 1
             self.decisions += 1
             if isinstance(config, RTQLConfig):
-                alpha = (config.learning_rate if config.schedule == "constant"
-                         else config.stc_c / (config.stc_n0 + self.visits[s, a]))  # fmt: skip
-                errors.append(abs(rtql_update(self.q, self.admissible, s, a, cost, s_next,
-                                              alpha, config.gamma)))  # fmt: skip
+                alpha = (
+                    config.learning_rate
+                    if config.schedule == "constant"
+                    else config.stc_c / (config.stc_n0 + self.visits[s, a])
+                )
+                errors.append(
+                    abs(
+                        rtql_update(
+                            self.q, self.admissible, s, a, cost, s_next, alpha, config.gamma
+                        )
+                    )
+                )
                 continue
             self.model.add(s, a, cost, s_next)
             if isinstance(config, ADPConfig):
-                self.values, used = value_iteration(self.model, self.admissible, config.gamma,
-                                                    self.values, config.tolerance,
-                                                    config.max_sweeps)  # fmt: skip
+                self.values, used = value_iteration(
+                    self.model,
+                    self.admissible,
+                    config.gamma,
+                    self.values,
+                    config.tolerance,
+                    config.max_sweeps,
+                )
                 sweeps += used
             else:
-                self.values = bellman_backup(self.model, self.admissible, config.gamma,
-                                             self.values, s)  # fmt: skip
+                self.values = bellman_backup(
+                    self.model, self.admissible, config.gamma, self.values, s
+                )
         self._pending.clear()
         if not isinstance(config, RTQLConfig):
             self.q = q_from_values(self.model, self.values, config.gamma)
@@ -256,37 +287,53 @@ class ModuleLearner:
         return self.config.temperature0 * self.config.temperature_decay**self.decisions
 
     # -- serving ----------------------------------------------------------------------------
-    def get_variables(self) -> tuple[dict[str, np.ndarray], dict]:
-        params = {
+    def variables(self) -> tuple[Params, dict[str, Any]]:
+        params: Params = {
             "rows": np.arange(self.n_states, dtype=np.int64),
             "values": self.q.astype(np.float32),
             "model/counts": self.model.counts.astype(np.float32),
             "model/cost_sum": self.model.cost_sum.astype(np.float32),
         }
-        meta = {
-            "family": "q_table", "algorithm": self.name, "task": self.task_name,
-            "n_states": self.n_states, "n_actions": self.n_actions, "init_seed": 0,
-            "init_low": 0.0, "init_high": 0.0, "objective": "cost", "rule": "boltzmann",
-            "temperature": self.temperature, "epsilon": 0.0, "decisions": self.decisions,
+        meta: dict[str, Any] = {
+            "family": "q_table",
+            "algorithm": self.name,
+            "task": self.task_name,
+            "n_states": self.n_states,
+            "n_actions": self.n_actions,
+            "init_seed": 0,
+            "init_low": 0.0,
+            "init_high": 0.0,
+            "objective": "cost",
+            "rule": "boltzmann",
+            "temperature": self.temperature,
+            "epsilon": 0.0,
+            "decisions": self.decisions,
             "states_seen": int(self.seen.sum()),
-        }  # fmt: skip
+        }
         return params, meta
 
     def greedy_action(self, state: int) -> int:
         allowed = np.flatnonzero(self.admissible[state])
         return int(allowed[np.argmin(self.q[state, allowed])])
 
-    # -- checkpointing ----------------------------------------------------------------------
-    def save(self) -> dict:
-        return {
-            "format": STATE_FORMAT, "algorithm": self.name,
-            "arrays": {k: getattr(self, k).copy() for k in ("values", "q", "visits",
-                                                             "admissible", "seen")},
-            "counts": self.model.counts.copy(), "cost_sum": self.model.cost_sum.copy(),
-            "decisions": self.decisions, "updates": self.updates,
-        }  # fmt: skip
+    def delta(self) -> Params | None:
+        return None  # the model-based table is re-solved whole each update
 
-    def restore(self, state: dict) -> None:
+    # -- checkpointing ----------------------------------------------------------------------
+    def save(self) -> dict[str, Any]:
+        return {
+            "format": STATE_FORMAT,
+            "algorithm": self.name,
+            "arrays": {
+                k: getattr(self, k).copy() for k in ("values", "q", "visits", "admissible", "seen")
+            },
+            "counts": self.model.counts.copy(),
+            "cost_sum": self.model.cost_sum.copy(),
+            "decisions": self.decisions,
+            "updates": self.updates,
+        }
+
+    def restore(self, state: Mapping[str, Any]) -> None:
         if state.get("format") != STATE_FORMAT or state.get("algorithm") != self.name:
             raise ValueError(f"not a {self.name} state: {state.get('format')!r}")
         for key, value in state["arrays"].items():
@@ -301,7 +348,15 @@ def build_module_learner(
 ) -> ModuleLearner:
     task = context.task
     if task.discrete_state is None or not isinstance(action_space, gymnasium.spaces.Discrete):
-        raise ValueError(f"module learners need a discrete state and Discrete actions; "
-                         f"task {task.name!r} has neither")  # fmt: skip
-    return ModuleLearner(config, task.discrete_state.n_states, int(action_space.n),
-                         task.discrete_state.index, task.action_mask, task.name)  # fmt: skip
+        raise ValueError(
+            f"module learners need a discrete state and Discrete actions; "
+            f"task {task.name!r} has neither"
+        )
+    return ModuleLearner(
+        config,
+        task.discrete_state.n_states,
+        int(action_space.n),
+        task.discrete_state.index,
+        task.action_mask,
+        task.name,
+    )

@@ -27,22 +27,24 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Annotated, Any
 
 import gymnasium
 import numpy as np
 import torch
-import torch.nn.functional as F
 from pydantic import ConfigDict, Field, model_validator
 from pydantic.dataclasses import dataclass
 from torch import nn
 
-from shared.algorithms.ppo import orthogonal_mlp
+from shared.algorithms.base import LearnerSpec, Params
+from shared.algorithms.dqn_math import Minibatch, td_loss
+from shared.algorithms.nets import orthogonal_mlp
+from shared.algorithms.replay_buffer import COLUMNS, ReplayBuffer, Transitions, sample_indices
+from shared.bus.messages import TransitionBatch
 from shared.lessons import Episode, record_lessons
 
 STATE_FORMAT = "zenrl.neural_q/1"
-MAX_PARTIAL_EPISODES = 1024  # unfinished episodes whose return is being summed (for metrics)
 
 
 @dataclass(frozen=True, config=ConfigDict(extra="forbid"))
@@ -110,54 +112,17 @@ class NeuralQConfig:
 # -- the maths ---------------------------------------------------------------------------------
 
 
-def td_target(
-    reward: torch.Tensor, next_q_target: torch.Tensor, terminated: torch.Tensor, gamma: float,
-    next_q_online: torch.Tensor | None = None,
-) -> torch.Tensor:  # fmt: skip
-    """``r + gamma Q_target(s', a*)``, just ``r`` where terminated (a truncated step bootstraps).
-
-    ``a* = argmax Q_target(s', .)`` (DQN), or ``argmax Q_online(s', .)`` when ``next_q_online``
-    is given (double DQN, van Hasselt et al. 2016, eq. 4).
-    """
-    if next_q_online is None:
-        next_value = next_q_target.max(dim=-1).values
-    else:
-        best = next_q_online.argmax(dim=-1, keepdim=True)
-        next_value = next_q_target.gather(-1, best).squeeze(-1)
-    return reward + torch.where(terminated, torch.zeros_like(next_value), gamma * next_value)
-
-
-@dataclasses.dataclass(frozen=True)
-class Minibatch:
-    """The tensors one gradient step sees: net inputs and *scaled* rewards."""
-
-    obs: torch.Tensor  # float32 [b, d]
-    action: torch.Tensor  # int64 [b]
-    reward: torch.Tensor  # float32 [b]
-    next_obs: torch.Tensor  # float32 [b, d]
-    terminated: torch.Tensor  # bool [b]
-
-
-def td_loss(
-    q_net: nn.Module, target_net: nn.Module, mb: Minibatch, gamma: float, huber_delta: float,
-    double_q: bool,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
-    """Mean Huber loss of ``Q(s, a)`` against :func:`td_target`; also the TD errors and Q(s, a)."""
-    q = q_net(mb.obs).gather(1, mb.action[:, None]).squeeze(1)
-    with torch.no_grad():
-        next_online = q_net(mb.next_obs) if double_q else None
-        target = td_target(mb.reward, target_net(mb.next_obs), mb.terminated, gamma, next_online)
-    loss = F.huber_loss(q, target, delta=huber_delta)
-    return loss, (target - q).detach(), q.detach()
-
-
 def gradient_step(
-    q_net: nn.Module, target_net: nn.Module, optimizer: torch.optim.Optimizer, mb: Minibatch,
+    q_net: nn.Module,
+    target_net: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    mb: Minibatch,
     config: NeuralQConfig,
-) -> tuple[float, float, float]:  # fmt: skip
+) -> tuple[float, float, float]:
     """One Adam step on :func:`td_loss`; ``(loss, mean |TD error|, mean Q)``, scaled units."""
-    loss, td_error, q = td_loss(q_net, target_net, mb, config.gamma, config.huber_delta,
-                                config.double_q)  # fmt: skip
+    loss, td_error, q = td_loss(
+        q_net, target_net, mb, config.gamma, config.huber_delta, config.double_q
+    )
     optimizer.zero_grad()
     loss.backward()
     if config.max_grad_norm is not None:
@@ -170,73 +135,6 @@ def epsilon_after(config: NeuralQConfig, episodes_trained: int) -> float:
     return max(config.epsilon_end, config.epsilon_start * config.epsilon_decay**episodes_trained)
 
 
-# -- replay memory -----------------------------------------------------------------------------
-
-_COLUMNS = ("obs", "action", "reward", "next_obs", "terminated")
-
-
-@dataclasses.dataclass(frozen=True)
-class Transitions:
-    """Transitions as the net sees them: the observation slice (unscaled), unscaled rewards."""
-
-    obs: np.ndarray  # float32 [n, d]
-    action: np.ndarray  # int64 [n]
-    reward: np.ndarray  # float32 [n]
-    next_obs: np.ndarray  # float32 [n, d]
-    terminated: np.ndarray  # bool [n]
-
-    def __len__(self) -> int:
-        return int(self.reward.shape[0])
-
-    @classmethod
-    def empty(cls, n: int, obs_dim: int) -> Transitions:
-        return cls(np.zeros((n, obs_dim), np.float32), np.zeros(n, np.int64),
-                   np.zeros(n, np.float32), np.zeros((n, obs_dim), np.float32),
-                   np.zeros(n, bool))  # fmt: skip
-
-    def take(self, idx: np.ndarray) -> Transitions:
-        return Transitions(*(getattr(self, k)[idx] for k in _COLUMNS))
-
-    @staticmethod
-    def concat(parts: Sequence[Transitions]) -> Transitions:
-        return Transitions(*(np.concatenate([getattr(p, k) for p in parts]) for k in _COLUMNS))
-
-
-class ReplayBuffer:
-    """A ring of ``capacity`` transitions, the oldest overwritten first; sampled uniformly."""
-
-    def __init__(self, capacity: int, obs_dim: int) -> None:
-        self.capacity = capacity
-        self.data = Transitions.empty(capacity, obs_dim)
-        self.size = self.pos = 0
-
-    def __len__(self) -> int:
-        return self.size
-
-    def add(self, rows: Transitions) -> None:
-        n = len(rows)
-        if n > self.capacity:  # only the newest rows would survive anyway
-            rows, n = rows.take(np.arange(n - self.capacity, n)), self.capacity
-        idx = (self.pos + np.arange(n)) % self.capacity
-        for k in _COLUMNS:
-            getattr(self.data, k)[idx] = getattr(rows, k)
-        self.pos = (self.pos + n) % self.capacity
-        self.size = min(self.size + n, self.capacity)
-
-
-def sample_indices(
-    rng: np.random.Generator, n_own: int, n_lessons: int, batch_size: int,
-    lesson_fraction: float | None,
-) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """Row numbers ``(own, lessons)`` for one minibatch (see the module docstring)."""
-    if lesson_fraction is None or n_own == 0 or n_lessons == 0:
-        idx = rng.integers(n_own + n_lessons, size=batch_size)
-        return idx[idx < n_own], idx[idx >= n_own] - n_own
-    n_from_lessons = int(round(lesson_fraction * batch_size))
-    return (rng.integers(n_own, size=batch_size - n_from_lessons),
-            rng.integers(n_lessons, size=n_from_lessons))  # fmt: skip
-
-
 # -- the learner-facing shell ------------------------------------------------------------------
 
 _STATE_FIELDS = ("hidden_sizes", "obs_start", "obs_stop", "buffer_capacity")
@@ -246,17 +144,21 @@ class NeuralQ:
     """Stores transitions, learns an MLP Q-function by replay, serves it as ``mlp_q`` weights."""
 
     name = "neural_q"
-    data_kind = "transitions"
-    on_policy = False
 
     def __init__(
-        self, config: NeuralQConfig, obs_dim: int, n_actions: int, task_name: str,
+        self,
+        config: NeuralQConfig,
+        obs_dim: int,
+        n_actions: int,
+        task_name: str,
         lessons: Sequence[Episode] = (),
-    ) -> None:  # fmt: skip
+    ) -> None:
         stop = obs_dim if config.obs_stop is None else config.obs_stop
         if not config.obs_start < stop <= obs_dim:
-            raise ValueError(f"neural_q: obs slice [{config.obs_start}:{config.obs_stop}] is "
-                             f"empty or outside an observation of {obs_dim}")  # fmt: skip
+            raise ValueError(
+                f"neural_q: obs slice [{config.obs_start}:{config.obs_stop}] is "
+                f"empty or outside an observation of {obs_dim}"
+            )
         self.config, self.task_name = config, task_name
         self.obs_dim, self.n_actions = obs_dim, n_actions
         self.obs_slice = slice(config.obs_start, stop)
@@ -267,8 +169,9 @@ class NeuralQ:
         self.q_net = orthogonal_mlp(sizes, "relu", 1.0, self._generator)
         self.target_net = copy.deepcopy(self.q_net).requires_grad_(False)
         # The fused kernel: a third of a small net's step time goes to Adam's per-tensor loop.
-        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=config.learning_rate,
-                                          fused=True)  # fmt: skip
+        self.optimizer = torch.optim.Adam(
+            self.q_net.parameters(), lr=config.learning_rate, fused=True
+        )
         self.buffer = ReplayBuffer(config.buffer_capacity, self.input_dim)
         parts = [self._rows(e.obs, e.action, e.reward, e.next_obs, e.terminated) for e in lessons]
         self.lessons = Transitions.concat(parts) if parts else Transitions.empty(0, self.input_dim)
@@ -276,74 +179,44 @@ class NeuralQ:
             raise ValueError(f"neural_q: a lesson's action is outside [0, {n_actions})")
         self.updates = self.episodes_trained = self.total_gradient_steps = 0
         self.pending_episodes = 0  # finished since the last update
-        self._returns: dict[tuple[str, int], list[float]] = {}  # (run, episode) -> [return, len]
         self._finished: list[list[float]] = []
-        self.pretrain_loss = self._train(config.lesson_pretrain_steps if len(self.lessons) else 0,
-                                         lessons_only=True)[0]  # fmt: skip
+        self.pretrain_loss = self._train(
+            config.lesson_pretrain_steps if len(self.lessons) else 0, lessons_only=True
+        )[0]
 
-    def _rows(self, obs: Any, action: Any, reward: Any, next_obs: Any,
-              terminated: Any) -> Transitions:  # fmt: skip
+    def _rows(
+        self, obs: Any, action: Any, reward: Any, next_obs: Any, terminated: Any
+    ) -> Transitions:
         n = len(reward)
 
         def net_part(x: Any) -> np.ndarray:
             return np.asarray(x, np.float32).reshape(n, self.obs_dim)[:, self.obs_slice].copy()
 
-        return Transitions(net_part(obs), np.asarray(action, np.int64),
-                           np.asarray(reward, np.float32), net_part(next_obs),
-                           np.asarray(terminated, bool))  # fmt: skip
+        return Transitions(
+            net_part(obs),
+            np.asarray(action, np.int64),
+            np.asarray(reward, np.float32),
+            net_part(next_obs),
+            np.asarray(terminated, bool),
+        )
 
     # -- ingesting --------------------------------------------------------------------------
-    def observe(self, batch: Any) -> int:
-        """Store one transition batch; ``ValueError`` (nothing kept) if it is malformed."""
-        reward = np.asarray(batch.reward)
-        if reward.ndim != 1:
-            raise ValueError(f"batch reward has shape {reward.shape}, expected (n,)")
-        n = reward.shape[0]
+    @property
+    def spec(self) -> LearnerSpec:
+        # Whole episodes: learning happens per finished episode, and its return is a metric.
+        return LearnerSpec(name=self.name, on_policy=False, data_kind="episodes")
+
+    def observe(self, batch: TransitionBatch) -> int:
+        """Store one whole, checked episode (the host assembles it); its rows."""
+        n = len(batch)
         if n == 0:
             return 0
-        obs = self._obs_rows(batch.obs, n, "obs")
-        next_obs = self._obs_rows(batch.next_obs, n, "next_obs")
-        action = np.asarray(batch.action)
-        if action.shape != (n,) or action.dtype.kind not in "iu":
-            raise ValueError(f"batch action has {action.dtype}{action.shape}, expected int ({n},)")
-        if np.any((action < 0) | (action >= self.n_actions)):
-            raise ValueError(f"batch action out of range [0, {self.n_actions})")
-        if reward.dtype.kind not in "iuf" or not np.all(np.isfinite(reward)):
-            raise ValueError("batch reward has non-finite or non-numeric values")
-        terminated = self._vector(batch.terminated, n, "terminated", "biu").astype(bool)
-        truncated = self._vector(batch.truncated, n, "truncated", "biu").astype(bool)
-        episode_id = self._vector(batch.episode_id, n, "episode_id", "iu")
-        self._vector(batch.step_index, n, "step_index", "iu")
-
-        self.buffer.add(self._rows(obs, action, reward, next_obs, terminated))
-        end = terminated | truncated
-        self.pending_episodes += int(end.sum())
-        for eid in np.unique(episode_id):
-            rows = episode_id == eid
-            key = (str(batch.run_id), int(eid))
-            tally = self._returns.setdefault(key, [0.0, 0.0])
-            tally[0] += float(reward[rows].sum())
-            tally[1] += float(rows.sum())
-            if end[rows].any():
-                self._finished.append(self._returns.pop(key))
-        while len(self._returns) > MAX_PARTIAL_EPISODES:
-            self._returns.pop(next(iter(self._returns)))  # the oldest: its actor has gone
+        self.buffer.add(
+            self._rows(batch.obs, batch.action, batch.reward, batch.next_obs, batch.terminated)
+        )
+        self.pending_episodes += int(np.count_nonzero(batch.terminated | batch.truncated))
+        self._finished.append([float(batch.reward.sum()), float(n)])
         return n
-
-    def _obs_rows(self, obs: Any, n: int, name: str) -> np.ndarray:
-        arr = np.asarray(obs)
-        if arr.ndim < 1 or arr.shape[0] != n or arr.size != n * self.obs_dim:
-            raise ValueError(f"batch {name} has shape {arr.shape}, expected ({n}, {self.obs_dim})")
-        if arr.dtype.kind not in "iuf" or not np.all(np.isfinite(arr)):
-            raise ValueError(f"batch {name} has non-finite or non-numeric values")
-        return arr.reshape(n, self.obs_dim)
-
-    @staticmethod
-    def _vector(values: Any, n: int, name: str, kinds: str) -> np.ndarray:
-        arr = np.asarray(values)
-        if arr.shape != (n,) or arr.dtype.kind not in kinds:
-            raise ValueError(f"batch {name} has {arr.dtype}{arr.shape}, expected ({n},)")
-        return arr
 
     def ready(self) -> bool:
         return self.pending_episodes >= self.config.episodes_per_update
@@ -368,10 +241,12 @@ class NeuralQ:
             return 0.0, 0.0, 0.0
         totals = np.zeros(3)
         for _ in range(steps):
-            own, lesson = sample_indices(self._np_rng, n_own, len(self.lessons),
-                                         config.batch_size, config.lesson_fraction)  # fmt: skip
-            totals += gradient_step(self.q_net, self.target_net, self.optimizer,
-                                    self._minibatch(own, lesson), config)  # fmt: skip
+            own, lesson = sample_indices(
+                self._np_rng, n_own, len(self.lessons), config.batch_size, config.lesson_fraction
+            )
+            totals += gradient_step(
+                self.q_net, self.target_net, self.optimizer, self._minibatch(own, lesson), config
+            )
             self.total_gradient_steps += 1
             if self.total_gradient_steps % config.target_update_every == 0:
                 self.target_net.load_state_dict(self.q_net.state_dict())
@@ -405,7 +280,7 @@ class NeuralQ:
         return epsilon_after(self.config, self.episodes_trained)
 
     # -- serving ----------------------------------------------------------------------------
-    def get_variables(self) -> tuple[dict[str, np.ndarray], dict]:
+    def variables(self) -> tuple[Params, dict[str, Any]]:
         """The online net as ``(params, meta)`` for :class:`shared.policies.mlp_q.MlpQPolicy`."""
         params: dict[str, np.ndarray] = {}
         linears = [m for m in self.q_net if isinstance(m, nn.Linear)]
@@ -441,12 +316,15 @@ class NeuralQ:
     def greedy_action(self, obs: np.ndarray) -> int:
         return int(np.argmax(self.q_values(obs)[0]))
 
+    def delta(self) -> Params | None:
+        return None  # the net goes out whole
+
     # -- checkpointing ----------------------------------------------------------------------
-    def save(self) -> dict:
+    def save(self) -> dict[str, Any]:
         """Nets, optimizer, rng states, replay memory and counters; tensors and plain values
         only, so it round-trips through ``torch.save`` / ``torch.load(weights_only=True)``."""
         size, data = self.buffer.size, self.buffer.data
-        buffer = {k: torch.from_numpy(getattr(data, k)[:size].copy()) for k in _COLUMNS}
+        buffer = {k: torch.from_numpy(getattr(data, k)[:size].copy()) for k in COLUMNS}
         return {
             "format": STATE_FORMAT,
             "config": _config_dict(self.config),
@@ -456,7 +334,7 @@ class NeuralQ:
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),
             "buffer": buffer,
             "buffer_pos": self.buffer.pos,
-            "lessons": {k: torch.from_numpy(getattr(self.lessons, k).copy()) for k in _COLUMNS},
+            "lessons": {k: torch.from_numpy(getattr(self.lessons, k).copy()) for k in COLUMNS},
             "updates": self.updates,
             "episodes_trained": self.episodes_trained,
             "total_gradient_steps": self.total_gradient_steps,
@@ -465,33 +343,35 @@ class NeuralQ:
             "numpy_rng": copy.deepcopy(self._np_rng.bit_generator.state),
         }
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: Mapping[str, Any]) -> None:
         """Load a :meth:`save` snapshot; running episode returns (metrics only) are dropped."""
         if state.get("format") != STATE_FORMAT:
             raise ValueError(f"not a neural Q state: format {state.get('format')!r}")
         saved, ours = state["config"], _config_dict(self.config)
         for name in _STATE_FIELDS:
             if saved.get(name) != ours[name]:
-                raise ValueError(f"state has {name}={saved.get(name)!r}, this learner "
-                                 f"{ours[name]!r}")  # fmt: skip
+                raise ValueError(
+                    f"state has {name}={saved.get(name)!r}, this learner {ours[name]!r}"
+                )
         if state["shape"] != {"obs_dim": self.obs_dim, "n_actions": self.n_actions}:
-            raise ValueError(f"state is for {state['shape']}, this learner has obs_dim "
-                             f"{self.obs_dim}, n_actions {self.n_actions}")  # fmt: skip
+            raise ValueError(
+                f"state is for {state['shape']}, this learner has obs_dim "
+                f"{self.obs_dim}, n_actions {self.n_actions}"
+            )
         self.q_net.load_state_dict(state["q_net"])
         self.target_net.load_state_dict(state["target_net"])
         self.optimizer.load_state_dict(state["optimizer"])
         size = int(state["buffer"]["reward"].shape[0])
-        for k in _COLUMNS:
+        for k in COLUMNS:
             getattr(self.buffer.data, k)[:size] = state["buffer"][k].numpy()
         self.buffer.size, self.buffer.pos = size, int(state["buffer_pos"])
-        self.lessons = Transitions(*(state["lessons"][k].numpy().copy() for k in _COLUMNS))
+        self.lessons = Transitions(*(state["lessons"][k].numpy().copy() for k in COLUMNS))
         self.updates = int(state["updates"])
         self.episodes_trained = int(state["episodes_trained"])
         self.total_gradient_steps = int(state["total_gradient_steps"])
         self.pending_episodes = int(state["pending_episodes"])
         self._generator.set_state(state["torch_rng"])
         self._np_rng.bit_generator.state = copy.deepcopy(state["numpy_rng"])
-        self._returns.clear()
         self._finished.clear()
 
 
@@ -512,6 +392,7 @@ def build_neural_q(
     task = context.task
     lessons: list[Episode] = []
     if config.lessons:
-        lessons = record_lessons(task, context.task_args, config.lessons, context.seed,
-                                 config.teacher)  # fmt: skip
+        lessons = record_lessons(
+            task, context.task_args, config.lessons, context.seed, config.teacher
+        )
     return NeuralQ(config, int(np.prod(obs_space.shape)), int(action_space.n), task.name, lessons)

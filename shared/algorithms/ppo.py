@@ -14,8 +14,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
-from collections.abc import Sequence
+from collections.abc import Mapping
 from typing import Annotated, Any, Literal
 
 import gymnasium
@@ -25,10 +24,22 @@ from pydantic import ConfigDict, Field, model_validator
 from pydantic.dataclasses import dataclass
 from torch import nn
 
-from shared.bus.codec import DecodeError
+from shared.algorithms.base import LearnerSpec, Params
+from shared.algorithms.nets import ActorCritic
+from shared.algorithms.ppo_math import (
+    OBS_NORM_EPS,
+    Minibatch,
+    ObsStats,
+    compute_gae,
+    explained_variance,
+    normalize_obs,
+    ppo_loss,
+    stream_order,
+    update_obs_stats,
+)
+from shared.bus.messages import TransitionBatch
 
 STATE_FORMAT = "zenrl.ppo/1"
-OBS_NORM_EPS = 1e-8  # added to the variance before the square root, as in the published meta
 
 
 @dataclass(frozen=True, config=ConfigDict(extra="forbid"))
@@ -87,220 +98,6 @@ class PPOConfig:
         return self
 
 
-# -- GAE ---------------------------------------------------------------------------------------
-
-
-def compute_gae(
-    rewards: np.ndarray,
-    values: np.ndarray,
-    next_values: np.ndarray,
-    terminated: np.ndarray,
-    chain_cut: np.ndarray,
-    gamma: float,
-    lam: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Generalised advantage estimates (Schulman et al. 2016, arXiv:1506.02438, eq. 16).
-
-    Rows are in stream order. ``delta_t = r_t + gamma V(s'_t) (1 - terminated_t) - V(s_t)`` and
-    ``A_t = delta_t + gamma lam A_{t+1}``, where the ``A_{t+1}`` term is dropped when
-    ``chain_cut_t`` (row ``t+1`` does not continue row ``t``) or ``terminated_t``. A truncated
-    step is cut but still bootstraps from ``V(s'_t)``. Returns ``(advantages, returns)`` as
-    float64, with ``returns = advantages + values`` (the TD(lambda) value targets).
-    """
-    n = len(rewards)
-    r = np.asarray(rewards, dtype=np.float64)
-    v = np.asarray(values, dtype=np.float64)
-    not_done = 1.0 - np.asarray(terminated, dtype=np.float64)
-    continues = ~(np.asarray(chain_cut, dtype=bool) | np.asarray(terminated, dtype=bool))
-    delta = r + gamma * np.asarray(next_values, dtype=np.float64) * not_done - v
-    advantages = np.zeros(n, dtype=np.float64)
-    next_advantage = 0.0
-    for t in range(n - 1, -1, -1):
-        next_advantage = delta[t] + (gamma * lam * next_advantage if continues[t] else 0.0)
-        advantages[t] = next_advantage
-    return advantages, advantages + v
-
-
-def stream_order(
-    stream_key: np.ndarray, episode_id: np.ndarray, step_index: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Order interleaved rows into streams and mark where each stream's chain breaks.
-
-    Rows are grouped by ``(stream_key, episode_id)`` in order of first arrival, keeping arrival
-    order within a group (grouping by episode too keeps an actor that steps several envs under
-    one run id correct). Returns ``(order, chain_cut)``: ``rows[order]`` is in stream order and
-    ``chain_cut[i]`` is True unless ordered row ``i + 1`` is the next step of ordered row ``i``
-    (same stream and episode, ``step_index + 1``).
-    """
-    keys = np.stack([np.asarray(stream_key, np.int64), np.asarray(episode_id, np.int64)], axis=1)
-    _, first_seen, group = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-    group_rank = np.argsort(np.argsort(first_seen))  # group -> its rank by first arrival
-    order = np.argsort(group_rank[group.reshape(-1)], kind="stable")
-    ordered_keys, ordered_steps = keys[order], np.asarray(step_index, np.int64)[order]
-    chain_cut = np.ones(len(order), dtype=bool)
-    chain_cut[:-1] = ~(
-        np.all(ordered_keys[1:] == ordered_keys[:-1], axis=1)
-        & (ordered_steps[1:] == ordered_steps[:-1] + 1)
-    )
-    return order, chain_cut
-
-
-# -- observation statistics ------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class ObsStats:
-    """Running mean and variance of observations (population variance, ``count`` samples)."""
-
-    mean: np.ndarray  # float64 [obs_dim]
-    var: np.ndarray  # float64 [obs_dim]
-    count: float
-
-    @classmethod
-    def initial(cls, obs_dim: int) -> ObsStats:
-        return cls(np.zeros(obs_dim), np.ones(obs_dim), 0.0)
-
-
-def update_obs_stats(stats: ObsStats, obs: np.ndarray) -> ObsStats:
-    """Merge a batch into the statistics (Chan et al.'s parallel variance update)."""
-    n = obs.shape[0]
-    if n == 0:
-        return stats
-    batch_mean = obs.mean(axis=0, dtype=np.float64)
-    batch_var = obs.var(axis=0, dtype=np.float64)
-    total = stats.count + n
-    delta = batch_mean - stats.mean
-    mean = stats.mean + delta * (n / total)
-    m2 = stats.var * stats.count + batch_var * n + delta**2 * (stats.count * n / total)
-    return ObsStats(mean, m2 / total, total)
-
-
-def normalize_obs(stats: ObsStats, obs: np.ndarray, clip: float) -> np.ndarray:
-    """Standardise and clip, exactly as :class:`shared.policies.mlp.MlpPolicy` does."""
-    z = (obs - stats.mean) / np.sqrt(stats.var + OBS_NORM_EPS)
-    return np.clip(z, -clip, clip).astype(np.float32)
-
-
-# -- networks ----------------------------------------------------------------------------------
-
-
-def orthogonal_mlp(
-    sizes: Sequence[int], activation: str, out_gain: float, generator: torch.Generator
-) -> nn.Sequential:
-    """Linear layers with orthogonal init (gain sqrt(2) hidden, ``out_gain`` last), zero bias."""
-    act = nn.Tanh if activation == "tanh" else nn.ReLU
-    layers: list[nn.Module] = []
-    for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
-        linear = nn.Linear(fan_in, fan_out)
-        last = i == len(sizes) - 2
-        nn.init.orthogonal_(linear.weight, out_gain if last else math.sqrt(2), generator=generator)
-        nn.init.zeros_(linear.bias)
-        layers.append(linear)
-        if not last:
-            layers.append(act())
-    return nn.Sequential(*layers)
-
-
-class ActorCritic(nn.Module):
-    """Separate actor and critic MLPs; a state-independent log std for box actions."""
-
-    def __init__(
-        self,
-        obs_dim: int,
-        action_size: int,
-        discrete: bool,
-        hidden_sizes: Sequence[int],
-        activation: str,
-        generator: torch.Generator,
-    ) -> None:
-        super().__init__()
-        self.discrete = discrete
-        # Small last-layer gain keeps the initial policy near uniform (CleanRL, Andrychowicz 2021).
-        self.actor = orthogonal_mlp(
-            [obs_dim, *hidden_sizes, action_size], activation, 0.01, generator
-        )
-        self.critic = orthogonal_mlp([obs_dim, *hidden_sizes, 1], activation, 1.0, generator)
-        self.log_std = None if discrete else nn.Parameter(torch.zeros(action_size))
-
-    def value(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.critic(obs).squeeze(-1)
-
-    def distribution(self, obs: torch.Tensor) -> torch.distributions.Distribution:
-        out = self.actor(obs)
-        if self.discrete:
-            return torch.distributions.Categorical(logits=out)
-        assert self.log_std is not None
-        return torch.distributions.Normal(out, self.log_std.exp().expand_as(out))
-
-    def evaluate(
-        self, obs: torch.Tensor, action: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(log_prob, entropy, value)`` of ``action`` at ``obs``."""
-        dist = self.distribution(obs)
-        logp, entropy = dist.log_prob(action), dist.entropy()
-        if not self.discrete:
-            logp, entropy = logp.sum(-1), entropy.sum(-1)
-        return logp, entropy, self.value(obs)
-
-
-# -- the loss ----------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class Minibatch:
-    """The tensors one gradient step sees."""
-
-    obs: torch.Tensor
-    action: torch.Tensor
-    old_logp: torch.Tensor  # behaviour policy's log-prob of action
-    old_value: torch.Tensor  # critic's value before this update
-    advantage: torch.Tensor
-    value_target: torch.Tensor
-
-
-def ppo_loss(
-    model: ActorCritic, mb: Minibatch, config: PPOConfig
-) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The PPO objective (arXiv:1707.06347 eq. 9, negated to a loss) and its diagnostics."""
-    logp, entropy, value = model.evaluate(mb.obs, mb.action)
-    log_ratio = logp - mb.old_logp
-    ratio = log_ratio.exp()
-
-    advantage = mb.advantage
-    if config.norm_adv and advantage.numel() > 1:
-        advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
-    clip = config.clip_range
-    policy_loss = torch.max(-advantage * ratio, -advantage * ratio.clamp(1 - clip, 1 + clip)).mean()
-
-    value_loss = (value - mb.value_target) ** 2
-    if config.clip_range_vf is not None:
-        c = config.clip_range_vf
-        value_clipped = mb.old_value + (value - mb.old_value).clamp(-c, c)
-        value_loss = torch.max(value_loss, (value_clipped - mb.value_target) ** 2)
-    value_loss = 0.5 * value_loss.mean()
-
-    entropy_mean = entropy.mean()
-    loss = policy_loss - config.ent_coef * entropy_mean + config.vf_coef * value_loss
-    with torch.no_grad():
-        # Low-variance estimator of KL(old || new), http://joschu.net/blog/kl-approx.html
-        approx_kl = ((ratio - 1) - log_ratio).mean()
-        clip_fraction = ((ratio - 1).abs() > clip).float().mean()
-    stats = {
-        "losses/policy": policy_loss.detach(),
-        "losses/value": value_loss.detach(),
-        "losses/entropy": entropy_mean.detach(),
-        "losses/approx_kl": approx_kl,
-        "losses/clip_fraction": clip_fraction,
-    }
-    return loss, stats
-
-
-def explained_variance(prediction: np.ndarray, target: np.ndarray) -> float:
-    """``1 - Var(target - prediction) / Var(target)``; NaN when the target is constant."""
-    var = float(np.var(target))
-    return float("nan") if var == 0 else 1.0 - float(np.var(target - prediction)) / var
-
-
 # -- the learner-facing shell ------------------------------------------------------------------
 
 _NETWORK_FIELDS = ("hidden_sizes", "activation", "normalize_obs")
@@ -310,14 +107,12 @@ class PPO:
     """Buffers on-policy transitions, updates with PPO, serves its actor as MLP weights."""
 
     name = "ppo"
-    data_kind = "transitions"
-    on_policy = True
 
     def __init__(
         self,
         config: PPOConfig,
-        obs_space: gymnasium.spaces.Box,
-        action_space: gymnasium.spaces.Space,
+        obs_space: gymnasium.Space,
+        action_space: gymnasium.Space,
     ) -> None:
         if not isinstance(obs_space, gymnasium.spaces.Box):
             raise ValueError(f"PPO needs a Box observation space, got {obs_space}")
@@ -355,64 +150,37 @@ class PPO:
 
     # -- ingesting --------------------------------------------------------------------------
 
-    def observe(self, batch: Any) -> int:
-        """Buffer one transition batch; returns the rows accepted. ``ValueError`` if malformed."""
-        n = int(np.asarray(batch.reward).shape[0])
+    @property
+    def spec(self) -> LearnerSpec:
+        # On-policy, paced in rows: each update takes n_steps rows played by one version.
+        return LearnerSpec(
+            name=self.name,
+            on_policy=True,
+            pacing="rows",
+            per_version=self.config.n_steps,
+            extras=("logp",),
+        )
+
+    def observe(self, batch: TransitionBatch) -> int:
+        """Buffer one checked batch (:class:`~shared.algorithms.feed.BatchCheck`); its rows."""
+        n = len(batch)
         if n == 0:
             return 0
         rows = {
-            "obs": self._obs_rows(batch.obs, n, "obs"),
-            "next_obs": self._obs_rows(batch.next_obs, n, "next_obs"),
-            "action": self._action_rows(batch.action, n),
-            "reward": self._vector(batch.reward, n, "reward", np.float32),
-            "terminated": self._vector(batch.terminated, n, "terminated", np.bool_),
-            "truncated": self._vector(batch.truncated, n, "truncated", np.bool_),
-            "episode_id": self._vector(batch.episode_id, n, "episode_id", np.int64),
-            "step_index": self._vector(batch.step_index, n, "step_index", np.int64),
+            "obs": batch.obs.reshape(n, self.obs_dim).astype(np.float32, copy=False),
+            "next_obs": batch.next_obs.reshape(n, self.obs_dim).astype(np.float32, copy=False),
+            "action": batch.action.astype(np.int64 if self.discrete else np.float32),
+            "reward": batch.reward.astype(np.float32),
+            "terminated": batch.terminated.astype(np.bool_),
+            "truncated": batch.truncated.astype(np.bool_),
+            "episode_id": batch.episode_id.astype(np.int64),
+            "step_index": batch.step_index.astype(np.int64),
+            "old_logp": np.asarray(batch.extras["logp"]).astype(np.float32),
         }
-        if "logp" not in batch.extras:
-            # A column PPO needs is missing: a schema fault, not data it refuses (shape).
-            raise DecodeError(
-                "schema", "PPO needs extras['logp'], the behaviour policy's log-probabilities"
-            )
-        rows["old_logp"] = self._vector(batch.extras["logp"], n, "extras['logp']", np.float32)
-        for name in ("obs", "next_obs", "reward", "old_logp"):
-            if not np.all(np.isfinite(rows[name])):
-                raise ValueError(f"batch {name} has non-finite values")
         stream = self._stream_ids.setdefault(str(batch.run_id), len(self._stream_ids))
         rows["stream"] = np.full(n, stream, dtype=np.int64)
         self._buffer.append(rows)
         return n
-
-    def _obs_rows(self, obs: Any, n: int, name: str) -> np.ndarray:
-        arr = np.asarray(obs, dtype=np.float32)
-        if arr.shape not in ((n, *self.obs_shape), (n, self.obs_dim)):
-            raise ValueError(f"batch {name} has shape {arr.shape}, expected ({n}, {self.obs_dim})")
-        return arr.reshape(n, self.obs_dim)
-
-    def _action_rows(self, action: Any, n: int) -> np.ndarray:
-        arr = np.asarray(action)
-        if self.discrete:
-            if arr.shape != (n,) or not np.issubdtype(arr.dtype, np.integer):
-                raise ValueError(f"batch action has {arr.dtype}{arr.shape}, expected int64 ({n},)")
-            if np.any((arr < 0) | (arr >= self.action_size)):
-                raise ValueError(f"batch action out of range [0, {self.action_size})")
-            return arr.astype(np.int64)
-        if arr.shape != (n, self.action_size):
-            raise ValueError(
-                f"batch action has shape {arr.shape}, expected ({n}, {self.action_size})"
-            )
-        arr = arr.astype(np.float32)
-        if not np.all(np.isfinite(arr)):
-            raise ValueError("batch action has non-finite values")
-        return arr
-
-    @staticmethod
-    def _vector(values: Any, n: int, name: str, dtype: type) -> np.ndarray:
-        arr = np.asarray(values)
-        if arr.shape != (n,):
-            raise ValueError(f"batch {name} has shape {arr.shape}, expected ({n},)")
-        return arr.astype(dtype)
 
     def buffered(self) -> int:
         return sum(len(rows["reward"]) for rows in self._buffer)
@@ -511,7 +279,7 @@ class PPO:
 
     # -- serving ----------------------------------------------------------------------------
 
-    def get_variables(self) -> tuple[dict[str, np.ndarray], dict]:
+    def variables(self) -> tuple[Params, dict[str, Any]]:
         """The actor (and critic) as ``(params, meta)`` for :class:`MlpPolicy`."""
         params: dict[str, np.ndarray] = {}
         for prefix, net in (("pi", self.model.actor), ("vf", self.model.critic)):
@@ -559,9 +327,12 @@ class PPO:
             out = self.model.actor(x)
         return out.numpy(), logp.numpy(), value.numpy()
 
+    def delta(self) -> Params | None:
+        return None  # the MLP goes out whole
+
     # -- checkpointing ----------------------------------------------------------------------
 
-    def save(self) -> dict:
+    def save(self) -> dict[str, Any]:
         """A snapshot of the learner (not the buffer): tensors and plain values only, so it
         round-trips through ``torch.save`` / ``torch.load(weights_only=True)``."""
         return {
@@ -580,7 +351,7 @@ class PPO:
             "numpy_rng": copy.deepcopy(self._np_rng.bit_generator.state),
         }
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: Mapping[str, Any]) -> None:
         """Load a :meth:`save` snapshot; the buffer is emptied."""
         if state.get("format") != STATE_FORMAT:
             raise ValueError(f"not a PPO state: format {state.get('format')!r}")

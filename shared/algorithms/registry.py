@@ -1,8 +1,9 @@
-"""The learners zenrl hosts, by name: config dataclass and algorithm class.
+"""The learners zenrl hosts, by name: config dataclass and factory.
 
-Each algorithm module in ``shared/algorithms`` offers one frozen config dataclass and
-one class with the small learner interface (``observe``, ``ready``, ``update``,
-``get_variables``, ``save``, ``restore``). The learner service knows nothing else about them.
+Each algorithm module in ``shared/algorithms`` offers one frozen config dataclass and one class
+with the :class:`~shared.algorithms.base.Learner` interface, which declares what it needs of its
+host in a :class:`~shared.algorithms.base.LearnerSpec`. The learner service knows nothing else
+about them; ``docs/extending.md`` says how to add one.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from typing import Any
 import gymnasium as gym
 from pydantic import ValidationError
 
+from shared.algorithms.base import Learner
 from shared.experiment import Experiment
 from shared.tasks import TaskSpec, get_task
 
@@ -31,7 +33,7 @@ class TaskContext:
 @dataclass(frozen=True)
 class AlgorithmEntry:
     config_type: type
-    build: Callable[[Any, gym.Space, gym.Space, TaskContext], Any]
+    build: Callable[[Any, gym.Space, gym.Space, TaskContext], Learner]
 
 
 def _ppo() -> AlgorithmEntry:
@@ -114,7 +116,9 @@ def algorithm_config(experiment: Experiment) -> Any:
     )
 
 
-def build_algorithm(experiment: Experiment, obs_space: gym.Space, action_space: gym.Space) -> Any:
+def build_algorithm(
+    experiment: Experiment, obs_space: gym.Space, action_space: gym.Space
+) -> Learner:
     entry = ALGORITHMS[experiment.algorithm.name]()
     context = TaskContext(get_task(experiment.task), dict(experiment.task_args), experiment.seed)
     return entry.build(algorithm_config(experiment), obs_space, action_space, context)

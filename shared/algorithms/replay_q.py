@@ -3,12 +3,13 @@
 Read top to bottom: the config; the update maths (:func:`q_update`, eq. 11 of the thesis, and
 :func:`replay_backward`, Lin's backward replay); then :class:`ReplayQ`, the learner-facing shell.
 
-Experience arrives as transition batches; rows are regrouped into whole episodes (an actor may
-split one over several batches). After each finished episode the learner updates along it
-backward in time (so a goal reward reaches the start in one pass), keeps it in a replay memory of
-recent episodes, and replays that memory - the teacher's lessons included - ``replay_passes``
-times. Before any learning the lessons are replayed ``lesson_replays`` times: the thesis's
-"replayed offline multiple times to update the agent's Q estimate".
+Experience arrives as whole episodes, which the host assembles from the transition batches
+(an actor may split one over several; :class:`shared.algorithms.feed.EpisodeAssembler`). After
+each finished episode the learner updates along it backward in time (so a goal reward reaches
+the start in one pass), keeps it in a replay memory of recent episodes, and replays that memory
+- the teacher's lessons included - ``replay_passes`` times. Before any learning the lessons are
+replayed ``lesson_replays`` times: the thesis's "replayed offline multiple times to update the
+agent's Q estimate".
 
 Terminated steps do not bootstrap; truncated ones (time limit) do. The table starts uniformly
 random in [-1, 1] as in the thesis and is published as a snapshot plus per-version deltas
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Annotated, Any
 
 import gymnasium
@@ -28,11 +29,12 @@ import numpy as np
 from pydantic import ConfigDict, Field
 from pydantic.dataclasses import dataclass
 
+from shared.algorithms.base import LearnerSpec, Params
+from shared.bus.messages import TransitionBatch
 from shared.lessons import Episode, record_lessons
 from shared.policies.q_table import SparseQTable, StateIndex
 
 STATE_FORMAT = "zenrl.replay_q/1"
-MAX_PARTIAL_EPISODES = 1024  # unfinished episodes held per learner (actors that died mid-way)
 
 
 @dataclass(frozen=True, config=ConfigDict(extra="forbid"))
@@ -75,9 +77,15 @@ class ReplayQConfig:
 
 
 def q_update(
-    table: SparseQTable, state: int, action: int, reward: float, next_state: int,
-    terminated: bool, learning_rate: float, gamma: float,
-) -> float:  # fmt: skip
+    table: SparseQTable,
+    state: int,
+    action: int,
+    reward: float,
+    next_state: int,
+    terminated: bool,
+    learning_rate: float,
+    gamma: float,
+) -> float:
     """Eq. 11; returns the TD error. A terminated step has no successor value."""
     target = reward if terminated else reward + gamma * table.max_value(next_state)
     current = float(table.row(state)[action])
@@ -116,7 +124,7 @@ def replay_backward(
                 bool(episode.terminated[i]),
                 learning_rate,
                 gamma,
-            )  # fmt: skip
+            )
         )
     return total / max(len(episode), 1)
 
@@ -132,32 +140,37 @@ class ReplayQ:
     """Regroups transitions into episodes, learns by replay, serves the table in deltas."""
 
     name = "replay_q"
-    data_kind = "transitions"
-    on_policy = False
 
     def __init__(
-        self, config: ReplayQConfig, n_states: int, n_actions: int, state_index: StateIndex,
-        task_name: str, lessons: Sequence[Episode] = (),
-    ) -> None:  # fmt: skip
+        self,
+        config: ReplayQConfig,
+        n_states: int,
+        n_actions: int,
+        state_index: StateIndex,
+        task_name: str,
+        lessons: Sequence[Episode] = (),
+    ) -> None:
         self.config, self.task_name = config, task_name
         self.state_index = state_index
         self.n_actions = n_actions
-        self.table = SparseQTable(n_states, n_actions, config.seed,
-                                  config.init_low, config.init_high)  # fmt: skip
-        self.lessons = [self._to_states(e.obs, e.action, e.reward, e.next_obs, e.terminated)
-                        for e in lessons]  # fmt: skip
+        self.table = SparseQTable(
+            n_states, n_actions, config.seed, config.init_low, config.init_high
+        )
+        self.lessons = [
+            self._to_states(e.obs, e.action, e.reward, e.next_obs, e.terminated) for e in lessons
+        ]
         self.memory: collections.deque[StateEpisode] = collections.deque(
             maxlen=config.memory_episodes
         )
         self.updates = self.episodes_trained = 0
-        self._partial: dict[tuple[str, int], list[dict[str, np.ndarray]]] = {}
         self._complete: list[StateEpisode] = []
         for _ in range(config.lesson_replays):
             for lesson in self.lessons:
                 replay_backward(self.table, lesson, config.learning_rate, config.gamma)
 
-    def _to_states(self, obs: Any, action: Any, reward: Any, next_obs: Any,
-                   terminated: Any) -> StateEpisode:  # fmt: skip
+    def _to_states(
+        self, obs: Any, action: Any, reward: Any, next_obs: Any, terminated: Any
+    ) -> StateEpisode:
         return StateEpisode(
             state=np.asarray(self.state_index(np.asarray(obs)), np.int64),
             action=np.asarray(action, np.int64),
@@ -167,49 +180,26 @@ class ReplayQ:
         )
 
     # -- ingesting --------------------------------------------------------------------------
-    def observe(self, batch: Any) -> int:
-        """Take one transition batch; ``ValueError`` (nothing kept) if it is malformed."""
-        n = int(np.asarray(batch.reward).shape[0])
+    @property
+    def spec(self) -> LearnerSpec:
+        # Whole episodes (Lin's backward replay needs them); the table goes out in deltas.
+        return LearnerSpec(name=self.name, on_policy=False, data_kind="episodes", deltas=True)
+
+    def observe(self, batch: TransitionBatch) -> int:
+        """Take one whole, checked episode (the host assembles it); ``ValueError`` (nothing
+        kept) if its observations do not map to states of this table."""
+        n = len(batch)
         if n == 0:
             return 0
-        action = np.asarray(batch.action)
-        reward = np.asarray(batch.reward, np.float64)
-        if action.shape != (n,) or action.dtype.kind not in "iu":
-            raise ValueError(f"batch action has {action.dtype}{action.shape}, expected int ({n},)")
-        if np.any((action < 0) | (action >= self.n_actions)):
-            raise ValueError(f"batch action out of range [0, {self.n_actions})")
-        if not np.all(np.isfinite(reward)):
-            raise ValueError("batch reward has non-finite values")
-        states = np.asarray(self.state_index(np.asarray(batch.obs)), np.int64)
-        next_states = np.asarray(self.state_index(np.asarray(batch.next_obs)), np.int64)
+        episode = self._to_states(
+            batch.obs, batch.action, batch.reward, batch.next_obs, batch.terminated
+        )
         n_states = self.table.n_states
-        if states.shape != (n,) or np.any((states < 0) | (states >= n_states)):
-            raise ValueError("batch obs do not map to states of this table")
-        if next_states.shape != (n,) or np.any((next_states < 0) | (next_states >= n_states)):
-            raise ValueError("batch next_obs do not map to states of this table")
-        columns = {
-            "state": states, "action": action.astype(np.int64), "reward": reward,
-            "next_state": next_states, "terminated": np.asarray(batch.terminated, bool),
-            "end": np.asarray(batch.terminated, bool) | np.asarray(batch.truncated, bool),
-            "step_index": np.asarray(batch.step_index, np.int64),
-        }  # fmt: skip
-        episode_ids = np.asarray(batch.episode_id, np.int64)
-        for episode_id in np.unique(episode_ids):
-            rows = episode_ids == episode_id
-            key = (str(batch.run_id), int(episode_id))
-            self._partial.setdefault(key, []).append({k: v[rows] for k, v in columns.items()})
-            if columns["end"][rows].any():
-                self._complete.append(self._assemble(self._partial.pop(key)))
-        while len(self._partial) > MAX_PARTIAL_EPISODES:
-            self._partial.pop(next(iter(self._partial)))  # the oldest: its actor has gone
+        for name, states in (("obs", episode.state), ("next_obs", episode.next_state)):
+            if states.shape != (n,) or np.any((states < 0) | (states >= n_states)):
+                raise ValueError(f"batch {name} do not map to states of this table")
+        self._complete.append(episode)
         return n
-
-    @staticmethod
-    def _assemble(pieces: list[dict[str, np.ndarray]]) -> StateEpisode:
-        joined = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
-        order = np.argsort(joined["step_index"], kind="stable")
-        fields = ("state", "action", "reward", "next_state", "terminated")
-        return StateEpisode(*(joined[k][order] for k in fields))
 
     def ready(self) -> bool:
         return len(self._complete) >= self.config.episodes_per_update
@@ -219,8 +209,7 @@ class ReplayQ:
         config = self.config
         td_new, returns, lengths = [], [], []
         for episode in self._complete:
-            td_new.append(replay_backward(self.table, episode, config.learning_rate,
-                                          config.gamma))  # fmt: skip
+            td_new.append(replay_backward(self.table, episode, config.learning_rate, config.gamma))
             returns.append(float(episode.reward.sum()))
             lengths.append(len(episode))
             if config.memory_episodes:
@@ -230,8 +219,9 @@ class ReplayQ:
         td_replay = []
         for _ in range(config.replay_passes):
             for episode in (*self.memory, *self.lessons):
-                td_replay.append(replay_backward(self.table, episode, config.learning_rate,
-                                                 config.gamma))  # fmt: skip
+                td_replay.append(
+                    replay_backward(self.table, episode, config.learning_rate, config.gamma)
+                )
         self.updates += 1
         return {
             "losses/td_abs_new": float(np.mean(td_new)) if td_new else 0.0,
@@ -249,7 +239,7 @@ class ReplayQ:
         return epsilon_after(self.config, self.episodes_trained)
 
     # -- serving ----------------------------------------------------------------------------
-    def get_variables(self) -> tuple[dict[str, np.ndarray], dict]:
+    def variables(self) -> tuple[Params, dict[str, Any]]:
         meta = {
             "family": "q_table",
             "algorithm": self.name,
@@ -265,7 +255,7 @@ class ReplayQ:
         }
         return self.table.snapshot(), meta
 
-    def take_delta(self) -> dict[str, np.ndarray]:
+    def delta(self) -> Params | None:
         """The rows written since the last call: what the next pushed version changes."""
         delta = self.table.delta()
         self.table.mark_published()
@@ -276,7 +266,7 @@ class ReplayQ:
         return int(np.argmax(self.table.row(state)))
 
     # -- checkpointing ----------------------------------------------------------------------
-    def save(self) -> dict:
+    def save(self) -> dict[str, Any]:
         return {
             "format": STATE_FORMAT,
             "config": dataclasses.asdict(self.config),
@@ -287,7 +277,7 @@ class ReplayQ:
             "episodes_trained": self.episodes_trained,
         }
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: Mapping[str, Any]) -> None:
         if state.get("format") != STATE_FORMAT:
             raise ValueError(f"not a replay Q state: format {state.get('format')!r}")
         if state["config"].get("seed") != self.config.seed:
@@ -298,7 +288,6 @@ class ReplayQ:
         self.lessons = [StateEpisode(**e) for e in state["lessons"]]
         self.updates = int(state["updates"])
         self.episodes_trained = int(state["episodes_trained"])
-        self._partial.clear()
         self._complete.clear()
 
 
@@ -313,7 +302,14 @@ def build_replay_q(
         raise ValueError(f"replay_q needs Discrete actions, got {action_space}")
     lessons: list[Episode] = []
     if config.lessons:
-        lessons = record_lessons(task, context.task_args, config.lessons, context.seed,
-                                 config.teacher)  # fmt: skip
-    return ReplayQ(config, task.discrete_state.n_states, int(action_space.n),
-                   task.discrete_state.index, task.name, lessons)  # fmt: skip
+        lessons = record_lessons(
+            task, context.task_args, config.lessons, context.seed, config.teacher
+        )
+    return ReplayQ(
+        config,
+        task.discrete_state.n_states,
+        int(action_space.n),
+        task.discrete_state.index,
+        task.name,
+        lessons,
+    )

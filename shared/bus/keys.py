@@ -23,10 +23,6 @@ def transitions(job_id: str, actor_id: str = "*") -> str:
     return f"{PREFIX}/jobs/{check_id(job_id, 'job id')}/transitions/{_seg(actor_id)}"
 
 
-def rollouts(job_id: str, actor_id: str = "*") -> str:
-    return f"{PREFIX}/jobs/{check_id(job_id, 'job id')}/rollouts/{_seg(actor_id)}"
-
-
 def episodes(job_id: str = "*", actor_id: str = "*") -> str:
     return f"{PREFIX}/jobs/{_seg(job_id)}/episodes/{_seg(actor_id)}"
 

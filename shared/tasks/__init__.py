@@ -7,11 +7,13 @@ from shared.tasks.base import Controller, Outcome, TaskSpec
 from shared.tasks.cartpole import CARTPOLE
 from shared.tasks.emitter import EMITTER
 from shared.tasks.khepera import KHEPERA
+from shared.tasks.mountain_car import MOUNTAIN_CAR
 from shared.tasks.sonar_nav import SONAR_NAV
 from shared.tasks.tetherball import TETHERBALL
 
 TASKS: dict[str, TaskSpec] = {
-    task.name: task for task in (CARTPOLE, EMITTER, SONAR_NAV, KHEPERA, ACTIVE_SENSING, TETHERBALL)
+    task.name: task
+    for task in (CARTPOLE, EMITTER, SONAR_NAV, KHEPERA, ACTIVE_SENSING, TETHERBALL, MOUNTAIN_CAR)
 }
 
 

@@ -63,7 +63,7 @@ class LinearFeatures:
 
     The features come in ``n_blocks`` blocks of ``block_size``; a richer feature set of the same
     task that only appends entries to each block (the opponent features, say) can start from a
-    smaller one's statistics (:func:`shared.algorithms.lspi.embed_lstd`)."""
+    smaller one's statistics (:func:`shared.algorithms.lstd.embed_lstd`)."""
 
     n_actions: int
     n_blocks: int

@@ -27,18 +27,18 @@ class TrainingRun:
 
 
 RUNS: dict[str, TrainingRun] = {
-    "ppo": TrainingRun("cartpole_ppo.toml", 40, {"n_steps": 256, "batch_size": 64, "n_epochs": 2}),
+    "ppo": TrainingRun("cartpole/ppo.toml", 40, {"n_steps": 256, "batch_size": 64, "n_epochs": 2}),
     "ppo_continuous": TrainingRun(
-        "emitter_ppo.toml", 6, {"n_steps": 128, "batch_size": 64, "n_epochs": 2}
+        "emitter/ppo.toml", 6, {"n_steps": 128, "batch_size": 64, "n_epochs": 2}
     ),
-    "replay_q": TrainingRun("sonar_nav_q_teacher.toml", 12, {"lessons": 2, "lesson_replays": 2}),
-    "neural_q": TrainingRun("sonar_nav_neural.toml", 8, {"gradient_steps": 5}),
-    "adp": TrainingRun("khepera_adp.toml", 3),
-    "artdp": TrainingRun("khepera_adp.toml", 3, algorithm="artdp"),
-    "rtql": TrainingRun("khepera_adp.toml", 3, algorithm="rtql"),
-    "lspi": TrainingRun("active_sensing_lspi.toml", 6, {"batch_episodes": 3}),
+    "replay_q": TrainingRun("sonar_nav/q_teacher.toml", 12, {"lessons": 2, "lesson_replays": 2}),
+    "neural_q": TrainingRun("sonar_nav/neural.toml", 8, {"gradient_steps": 5}),
+    "adp": TrainingRun("khepera/adp.toml", 3),
+    "artdp": TrainingRun("khepera/adp.toml", 3, algorithm="artdp"),
+    "rtql": TrainingRun("khepera/adp.toml", 3, algorithm="rtql"),
+    "lspi": TrainingRun("active_sensing/lspi.toml", 6, {"batch_episodes": 3}),
     "reps": TrainingRun(
-        "tetherball_reps.toml", 24, {"rollouts_per_iteration": 8, "demonstrations": 4}
+        "tetherball/reps.toml", 24, {"rollouts_per_iteration": 8, "demonstrations": 4}
     ),
 }
 
@@ -79,8 +79,8 @@ def _plain(value: Any) -> Any:
 def run(name: str) -> dict[str, Any]:
     import torch
 
-    from shared.algorithms.registry import build_algorithm
     from shared.algorithms.loop import TrainingLoop
+    from shared.algorithms.registry import build_algorithm
     from shared.experiment import load_experiment
     from shared.tasks import get_task
 
@@ -103,7 +103,8 @@ def run(name: str) -> dict[str, Any]:
             env, learner, np.random.default_rng(experiment.seed), experiment.actors.batch_size
         )
         episodes = loop.run(spec.episodes, seeds)
-        params, meta = learner.get_variables()
+        params, meta = learner.variables()
+        meta = {**meta, **learner.spec.pacing_meta()}  # as the learner service publishes it
     finally:
         env.close()
     return _plain(

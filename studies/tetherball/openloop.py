@@ -36,12 +36,12 @@ from typing import Any
 
 import numpy as np
 
-from services.evaluator.tetherball_figures import EVAL_SEEDS
 from shared.algorithms.reps import from_demonstrations
 from shared.experiment import load_experiment
 from shared.tasks.tetherball.demonstrations import DEMONSTRATION_SEEDS, demonstrate_turn
 from shared.tasks.tetherball.env import CONTEXT_HIGH, CONTEXT_LOW, TetherballEnv
 from shared.tasks.tetherball.players import AnalyticalSettings
+from studies.tetherball.defaults import EVAL_SEEDS
 
 OPENINGS = ("opponent", "throw")
 NEVER_COMMIT_S = 60.0  # longer than any turn: the first plan is the only one
@@ -81,15 +81,25 @@ def _analytical_hits(task_args: dict[str, Any], seeds: list[int], commit_s: floa
         env.close()
 
 
-def opening_row(task_args: dict[str, Any], turns: int, demos: int, seed: int, ridge: float,
-                commits: tuple[float, ...] = ()) -> dict[str, Any]:  # fmt: skip
+def opening_row(
+    task_args: dict[str, Any],
+    turns: int,
+    demos: int,
+    seed: int,
+    ridge: float,
+    commits: tuple[float, ...] = (),
+) -> dict[str, Any]:
     """One opening's row: hit rates of the strokes on ``turns`` turns, velocity errors."""
     seeds = [EVAL_SEEDS + i for i in range(turns)]
-    if (task_args.get("context_frame", "cartesian") != "cartesian"
-            or task_args.get("context_features", "plain") != "plain"):  # fmt: skip
+    if (
+        task_args.get("context_frame", "cartesian") != "cartesian"
+        or task_args.get("context_features", "plain") != "plain"
+    ):
         # true_context and the velocity error read x, y, z and their rates from the context.
-        raise ValueError("the open-loop diagnostic needs context_frame = 'cartesian' and "
-                         "context_features = 'plain'")  # fmt: skip
+        raise ValueError(
+            "the open-loop diagnostic needs context_frame = 'cartesian' and "
+            "context_features = 'plain'"
+        )
     env = TetherballEnv(**task_args)
     try:
         shown, truths = [], []
@@ -113,25 +123,31 @@ def opening_row(task_args: dict[str, Any], turns: int, demos: int, seed: int, ri
     finally:
         env.close()
     return {
-        "opening": task_args["opening"], "turns": turns, "demonstrations": demos,
+        "opening": task_args["opening"],
+        "turns": turns,
+        "demonstrations": demos,
         "demonstration_hit_rate": float(np.mean([d.outcome == "hit" for d in shown])),
         "analytical": _analytical_hits(task_args, seeds, None) / turns,
         "analytical_first_plan": _analytical_hits(task_args, seeds, NEVER_COMMIT_S) / turns,
-        "analytical_committed": {f"{c:g}": _analytical_hits(task_args, seeds, c) / turns
-                                 for c in commits},
-        "eq9_ukf_context": ukf_hits / turns, "eq9_true_state": true_hits / turns,
+        "analytical_committed": {
+            f"{c:g}": _analytical_hits(task_args, seeds, c) / turns for c in commits
+        },
+        "eq9_ukf_context": ukf_hits / turns,
+        "eq9_true_state": true_hits / turns,
         "velocity_error_median": float(np.median(velocity_errors)),
         "velocity_error_p90": float(np.percentile(velocity_errors, 90)),
-    }  # fmt: skip
+    }
 
 
 def _markdown(rows: list[dict[str, Any]]) -> str:
     commits = list(rows[0]["analytical_committed"]) if rows else []
-    lines = ["| turn starts after | analytical | "
-             + "".join(f"analytical, committed {c} s before the hit | " for c in commits)
-             + "analytical, first plan | eq. 9 fit, UKF context | eq. 9 fit, true ball state "
-             "| UKF velocity error at the start (median / p90) |",
-             "|---|---:|" + "---:|" * len(commits) + "---:|---:|---:|---:|"]  # fmt: skip
+    lines = [
+        "| turn starts after | analytical | "
+        + "".join(f"analytical, committed {c} s before the hit | " for c in commits)
+        + "analytical, first plan | eq. 9 fit, UKF context | eq. 9 fit, true ball state "
+        "| UKF velocity error at the start (median / p90) |",
+        "|---|---:|" + "---:|" * len(commits) + "---:|---:|---:|---:|",
+    ]
     for r in rows:
         after = "the opponent's hit" if r["opening"] == "opponent" else "a referee's throw"
         committed = "".join(f" {r['analytical_committed'][c]:.0%} |" for c in commits)
@@ -148,9 +164,11 @@ def openloop(args: argparse.Namespace) -> dict[str, Any]:
     ridge = float(dict(experiment.algorithm.config).get("ridge", 1e-6))
     base = dict(experiment.task_args)
     commits = tuple(float(c) for c in str(args.commit_s).split(",") if c.strip())
-    rows = [opening_row(dict(base, opening=opening), args.turns, args.demos, args.seed, ridge,
-                        commits) for opening in OPENINGS]  # fmt: skip
-    summary = {"experiment": Path(args.experiment).name, "seed": args.seed, "rows": rows}
+    rows = [
+        opening_row(dict(base, opening=opening), args.turns, args.demos, args.seed, ridge, commits)
+        for opening in OPENINGS
+    ]
+    summary = {"experiment": experiment.name, "seed": args.seed, "rows": rows}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{args.tag}_openloop.json").write_text(json.dumps(summary, indent=2, sort_keys=True))

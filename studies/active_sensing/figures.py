@@ -100,7 +100,7 @@ def fig3(args: argparse.Namespace) -> dict[str, Any]:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(rows, out / f"{args.tag}_fig3.csv")
-    params, meta = learner.get_variables()
+    params, meta = learner.variables()
     meta = dict(
         meta,
         experiment=Path(args.experiment).name,

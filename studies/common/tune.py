@@ -40,9 +40,14 @@ def parse_grid(items: Sequence[str]) -> dict[str, list[float]]:
 
 
 def tune(
-    task: TaskSpec, controller: str, grid: Mapping[str, Sequence[float]], episodes: int,
-    seed: int, task_args: Mapping[str, Any] | None = None, objective: str = "return",
-) -> tuple[dict[str, float], list[dict[str, Any]]]:  # fmt: skip
+    task: TaskSpec,
+    controller: str,
+    grid: Mapping[str, Sequence[float]],
+    episodes: int,
+    seed: int,
+    task_args: Mapping[str, Any] | None = None,
+    objective: str = "return",
+) -> tuple[dict[str, float], list[dict[str, Any]]]:
     """The best parameters and one row per combination (params, return, success, outcomes)."""
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
@@ -52,22 +57,49 @@ def tune(
         params = dict(zip(names, values, strict=True))
         build_controller(task, controller, params)  # a bad name or parameter fails before play
         row: EvaluationRow = evaluate(
-            task, controller, lambda env, p=params: build_controller(task, controller, p, env),
-            episodes, seed, dict(task_args or {}),
-        )  # fmt: skip
-        rows.append({"params": params, "mean_return": row.mean_return,
-                     "ci95_return": row.ci95_return, "success_rate": row.success_rate,
-                     "mean_length": row.mean_length, "outcomes": row.outcomes})  # fmt: skip
+            task,
+            controller,
+            lambda env, p=params: build_controller(task, controller, p, env),
+            episodes,
+            seed,
+            dict(task_args or {}),
+        )
+        rows.append(
+            {
+                "params": params,
+                "mean_return": row.mean_return,
+                "ci95_return": row.ci95_return,
+                "success_rate": row.success_rate,
+                "mean_length": row.mean_length,
+                "outcomes": row.outcomes,
+            }
+        )
     key = "mean_return" if objective == "return" else "success_rate"
     best = max(rows, key=lambda r: (r[key], r["mean_return"]))
     return dict(best["params"]), rows
 
 
-def tuned_weights(task: TaskSpec, controller: str, params: Mapping[str, float],
-                  rows: list[dict[str, Any]], tuning: Mapping[str, Any]) -> Weights:  # fmt: skip
+def tuned_weights(
+    task: TaskSpec,
+    controller: str,
+    params: Mapping[str, float],
+    rows: list[dict[str, Any]],
+    tuning: Mapping[str, Any],
+) -> Weights:
     """The tuned controller as a policy file's Weights message."""
-    meta = {"family": "controller", "task": task.name, "controller": controller,
-            "params": dict(params), "tuning": {**dict(tuning), "grid_results": rows},
-            TASK_ARGS_META: dict(tuning.get("task_args", {}))}  # fmt: skip
-    return Weights(job_id=f"tune-{task.name}-{controller}", learner_id="zenrl-tune", seq=0,
-                   version=1, params={}, meta=meta)  # fmt: skip
+    meta = {
+        "family": "controller",
+        "task": task.name,
+        "controller": controller,
+        "params": dict(params),
+        "tuning": {**dict(tuning), "grid_results": rows},
+        TASK_ARGS_META: dict(tuning.get("task_args", {})),
+    }
+    return Weights(
+        job_id=f"tune-{task.name}-{controller}",
+        learner_id="zenrl-tune",
+        seq=0,
+        version=1,
+        params={},
+        meta=meta,
+    )

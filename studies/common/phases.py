@@ -2,9 +2,9 @@
 
 One *experiment* is ``phases`` rounds of ``train_episodes`` exploring episodes followed by
 ``eval_episodes`` greedy ones, from the same start. The learner is the same object the learner
-service hosts (built by the registry from the experiment's algorithm section), it learns from the
-same transition batches, and the actor side acts through the same published-weights policy
-(:func:`shared.policies.loading.policy_from_weights`); only the bus is left out, because the
+service hosts (built by the registry from the experiment's algorithm section); it trains through
+:class:`shared.algorithms.loop.TrainingLoop`, which plays the published-weights policy as an actor
+does and hands over each episode as one transition batch. Only the bus is left out, because the
 protocol is sequential - each evaluation must see exactly the episodes trained before it.
 
 Per phase the thesis reports the goal-reached percentage, the average steps before a collision
@@ -20,11 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from shared.algorithms.registry import ALGORITHMS, TaskContext, validate_algorithm
+from shared.algorithms.loop import TrainingLoop
 from shared.evaluation import run_episode
-from shared.lessons import play_episode
 from shared.policies.loading import LearnedController, policy_from_weights
 from shared.tasks.base import TaskSpec
+from studies.common.learners import build_learner
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,29 +44,14 @@ class PhaseResult:
         return float(np.mean(steps)) if steps else None
 
 
-def train_episode(task: TaskSpec, env: Any, learner: Any, seed: int, episode_id: int) -> str:
-    """One exploring episode with the learner's published policy, fed back to it; the outcome."""
-    params, meta = learner.get_variables()
-    policy = policy_from_weights(params, meta)
-
-    def act(obs: Any, rng: np.random.Generator) -> Any:
-        return policy.select_action(np.asarray(obs, np.float32), rng)[0]
-
-    episode = play_episode(task, env, act, seed)
-    learner.observe(episode.as_batch("protocol", episode_id))
-    while learner.ready():
-        learner.update()
-    return episode.outcome
-
-
-def build_learner(
-    task: TaskSpec, task_args: Mapping[str, Any], algorithm: str, config: Mapping[str, Any],
-    seed: int, obs_space: Any, action_space: Any,
-) -> Any:  # fmt: skip
-    """The learner the service would host for this algorithm section and seed."""
-    cfg = validate_algorithm(algorithm, dict(config), seed)
-    context = TaskContext(task, dict(task_args), seed)
-    return ALGORITHMS[algorithm]().build(cfg, obs_space, action_space, context)
+def train_episode(task: TaskSpec, loop: TrainingLoop, seed: int) -> str:
+    """One exploring episode from ``seed``, fed back to the learner whole; its outcome. Its
+    actions are drawn from a generator of the same seed, so that each episode of the protocol
+    replays on its own."""
+    played = loop.episode(seed, np.random.default_rng(seed))
+    return task.outcome(
+        played.terminated, played.truncated, played.info, played.episode_return
+    ).label
 
 
 def run_experiment(
@@ -83,29 +68,28 @@ def run_experiment(
     task_args = dict(task_args or {})
     env = task.make_env(**task_args)
     try:
-        learner = build_learner(task, task_args, algorithm, config, seed, env.observation_space,
-                                env.action_space)  # fmt: skip
-        seeds = np.random.SeedSequence([seed, 0x5EED]).generate_state(
-            phases * (train_episodes + eval_episodes)
+        learner = build_learner(
+            task, task_args, algorithm, config, seed, env.observation_space, env.action_space
         )
-        results, trained, k = [], 0, 0
+        loop = TrainingLoop(env, learner, np.random.default_rng(seed), None, run_id="protocol")
+        seeds = iter(
+            int(s)
+            for s in np.random.SeedSequence([seed, 0x5EED]).generate_state(
+                phases * (train_episodes + eval_episodes)
+            )
+        )
+        results = []
         for phase in range(1, phases + 1):
-            train_outcomes = []
-            for _ in range(train_episodes):
-                train_outcomes.append(train_episode(task, env, learner, int(seeds[k]), trained))
-                trained, k = trained + 1, k + 1
-            greedy = LearnedController(policy_from_weights(*learner.get_variables()))
-            played = []
-            for _ in range(eval_episodes):
-                played.append(run_episode(task, env, greedy, int(seeds[k])))
-                k += 1
+            trained = [train_episode(task, loop, next(seeds)) for _ in range(train_episodes)]
+            greedy = LearnedController(policy_from_weights(*learner.variables()))
+            played = [run_episode(task, env, greedy, next(seeds)) for _ in range(eval_episodes)]
             results.append(
                 PhaseResult(
                     phase=phase,
-                    train_episodes_so_far=trained,
+                    train_episodes_so_far=loop.episodes,
                     outcomes=tuple(r.outcome for r in played),
                     lengths=tuple(r.length for r in played),
-                    train_goal_rate=float(np.mean([o == "goal" for o in train_outcomes])),
+                    train_goal_rate=float(np.mean([o == "goal" for o in trained])),
                 )
             )
         return results

@@ -1,0 +1,150 @@
+"""How batches reach a learner: one check bound to the job's spaces, one episode assembler.
+
+``TransitionBatch.from_map`` has already checked what a message can say on its own (dtypes,
+equal rows, finite floats). What only the job knows - the observation shape, the action space,
+the extras its learner needs - is checked here, once per batch, by a :class:`BatchCheck` built
+once per job. A learner that takes whole episodes gets them from the one
+:class:`EpisodeAssembler`. :class:`LearnerFeed` does both, for the learner service and for the
+in-process loop alike, so each algorithm's ``observe`` keeps only its own logic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from shared.algorithms.base import Learner
+from shared.bus.codec import DecodeError
+from shared.bus.messages import TransitionBatch
+
+# Episodes still open at once (one per actor run, a few when batches cross); past this the
+# oldest is given up: its actor has gone, and would otherwise hold its rows for ever.
+MAX_PARTIAL_EPISODES = 1024
+
+
+class BatchCheck:
+    """The job's batch schema: observation shape, action space and required extras.
+
+    ``__call__`` returns the batch unchanged or raises ``ValueError`` naming the column (the
+    service counts it as ``shape``), or ``DecodeError("schema")`` for a missing extra.
+    """
+
+    def __init__(
+        self, obs_space: gym.Space, action_space: gym.Space, extras: Sequence[str] = ()
+    ) -> None:
+        self.obs_shape = tuple(obs_space.shape or ())
+        self.extras = tuple(extras)
+        if isinstance(action_space, gym.spaces.Discrete):
+            self.n_actions: int | None = int(action_space.n)
+            self.action_start = int(action_space.start)
+            self.action_shape: tuple[int, ...] = ()
+        elif isinstance(action_space, gym.spaces.Box):
+            self.n_actions, self.action_start = None, 0
+            self.action_shape = tuple(action_space.shape)
+        else:
+            raise ValueError(f"batches of {action_space} cannot be checked: Discrete or Box only")
+
+    def __call__(self, batch: TransitionBatch) -> TransitionBatch:
+        n = len(batch)
+        for name in ("obs", "next_obs"):
+            arr = getattr(batch, name)
+            if arr.shape != (n, *self.obs_shape):
+                raise ValueError(
+                    f"batch {name} has shape {arr.shape}, expected {(n, *self.obs_shape)}"
+                )
+        self._check_action(np.asarray(batch.action), n)
+        for name in self.extras:
+            if name not in batch.extras:
+                raise DecodeError("schema", f"the learner needs extras[{name!r}]")
+            column = np.asarray(batch.extras[name])
+            if column.shape != (n,) or column.dtype.kind not in "fiu":
+                found = f"{column.dtype}{column.shape}"
+                raise ValueError(f"batch extras[{name!r}] is {found}, expected numbers ({n},)")
+            if not np.all(np.isfinite(column)):
+                raise ValueError(f"batch extras[{name!r}] has non-finite values")
+        return batch
+
+    def _check_action(self, action: np.ndarray, n: int) -> None:
+        if self.n_actions is None:
+            expected = (n, *self.action_shape)
+            if action.shape != expected or action.dtype.kind != "f":
+                found = f"{action.dtype}{action.shape}"
+                raise ValueError(f"batch action has {found}, expected float {expected}")
+            if not np.all(np.isfinite(action)):
+                raise ValueError("batch action has non-finite values")
+            return
+        if action.shape != (n,) or action.dtype.kind not in "iu":
+            raise ValueError(f"batch action has {action.dtype}{action.shape}, expected int ({n},)")
+        low, high = self.action_start, self.action_start + self.n_actions
+        if n and (int(action.min()) < low or int(action.max()) >= high):
+            raise ValueError(f"batch action out of range [{low}, {high})")
+
+
+def _rows(batch: TransitionBatch, rows: np.ndarray) -> dict[str, np.ndarray]:
+    columns = {name: getattr(batch, name)[rows] for name in TransitionBatch.ARRAYS}
+    columns.update({f"extras.{k}": v[rows] for k, v in batch.extras.items()})
+    return columns
+
+
+class EpisodeAssembler:
+    """Joins the pieces of each episode, keyed by (run, episode id), from batches that may cut
+    episodes anywhere; hands out each episode, in step order, once its last row has come."""
+
+    def __init__(self, max_partial: int = MAX_PARTIAL_EPISODES) -> None:
+        self.max_partial = max_partial
+        self._partial: dict[tuple[str, int], list[dict[str, np.ndarray]]] = {}
+        self._senders: dict[tuple[str, int], tuple[str, str, str]] = {}
+        self.abandoned = 0  # episodes given up, unfinished
+
+    def __len__(self) -> int:
+        return len(self._partial)
+
+    def add(self, batch: TransitionBatch) -> list[TransitionBatch]:
+        """The episodes this batch completes, each one batch of one whole episode."""
+        if not len(batch):
+            return []
+        done: list[TransitionBatch] = []
+        ends = batch.terminated | batch.truncated
+        for episode_id in np.unique(batch.episode_id):
+            rows = batch.episode_id == episode_id
+            key = (str(batch.run_id), int(episode_id))
+            self._partial.setdefault(key, []).append(_rows(batch, rows))
+            self._senders[key] = (batch.job_id, batch.actor_id, batch.run_id)
+            if ends[rows].any():
+                done.append(self._assemble(key, batch.seq))
+        while len(self._partial) > self.max_partial:
+            oldest = next(iter(self._partial))
+            del self._partial[oldest], self._senders[oldest]
+            self.abandoned += 1
+        return done
+
+    def _assemble(self, key: tuple[str, int], seq: int) -> TransitionBatch:
+        pieces = self._partial.pop(key)
+        job_id, actor_id, run_id = self._senders.pop(key)
+        joined = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
+        order = np.argsort(joined["step_index"], kind="stable")
+        ordered = {k: v[order] for k, v in joined.items()}
+        extras = {k[len("extras.") :]: v for k, v in ordered.items() if k.startswith("extras.")}
+        arrays = {name: ordered[name] for name in TransitionBatch.ARRAYS}
+        return TransitionBatch(
+            job_id=job_id, actor_id=actor_id, run_id=run_id, seq=seq, extras=extras, **arrays
+        )
+
+
+class LearnerFeed:
+    """Checks each batch once, assembles episodes for a learner that takes them, observes."""
+
+    def __init__(self, learner: Learner, obs_space: gym.Space, action_space: gym.Space) -> None:
+        self.learner = learner
+        self.spec = learner.spec
+        self.check = BatchCheck(obs_space, action_space, self.spec.extras)
+        self.episodes = EpisodeAssembler() if self.spec.data_kind == "episodes" else None
+
+    def __call__(self, batch: TransitionBatch) -> int:
+        """The rows the learner used; ``ValueError`` (nothing kept) if the batch is refused."""
+        batch = self.check(batch)
+        if self.episodes is None:
+            return self.learner.observe(batch)
+        return sum(self.learner.observe(episode) for episode in self.episodes.add(batch))
