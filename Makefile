@@ -27,14 +27,14 @@ $(VENDOR)/uPlot.iife.min.js:
 vendor: $(VENDOR)/uPlot.iife.min.js
 
 demo: $(STAMP) vendor
-	$(VENV)/bin/zenrl train experiments/cartpole_ppo.toml --actors 2
+	$(VENV)/bin/zenrl train experiments/cartpole/ppo.toml --actors 2
 
 up: $(STAMP) vendor
 	$(VENV)/bin/zenrl up --actors 2
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check shared services tests bench
-	$(VENV)/bin/ruff format --check shared services tests bench
+	$(VENV)/bin/ruff check shared services studies tests bench
+	$(VENV)/bin/ruff format --check shared services studies tests bench
 	$(VENV)/bin/mypy
 
 # docker-compose (Debian's package) validates deploy/docker-compose.yml; its test skips with a
@@ -59,7 +59,7 @@ reproduce-cartpole: $(STAMP) vendor
 
 # The thesis's protocol (Tables 3-4, Figs. 16-18) for the four sonar learners, in the paper's
 # room, in random rooms, and with a person walking; docs/results/sonar_navigation.md reads it.
-SONAR_EXPERIMENTS = $(foreach e,q q_teacher neural neural_teacher,--experiment experiments/sonar_nav_$(e).toml)
+SONAR_EXPERIMENTS = $(foreach e,q q_teacher neural neural_teacher,--experiment experiments/sonar_nav/$(e).toml)
 SONAR_OUT = docs/results/sonar_navigation
 reproduce-sonar: $(STAMP)
 	$(VENV)/bin/zenrl figures sonar_nav protocol $(SONAR_EXPERIMENTS) --tag paper --out $(SONAR_OUT) \
@@ -86,7 +86,7 @@ reproduce-khepera: $(STAMP)
 # the learned policy looks at, and the oracle-triggered ceiling in the default world and with
 # each of its two settings (frames per decision, kick noise) put back to the old values;
 # docs/results/active_sensing.md reads it (11 min). The tables use the shipped
-# policy, which `zenrl train experiments/active_sensing_lspi.toml` made (not rerun here: a bus
+# policy, which `zenrl train experiments/active_sensing/lspi.toml` made (not rerun here: a bus
 # run is not bit-reproducible).
 ACTIVE_OUT = docs/results/active_sensing
 ACTIVE_POLICIES = policies/active_sensing
@@ -131,7 +131,7 @@ reproduce-active-sensing: $(STAMP)
 # seeds for Fig. 3, one for the others, for time), Fig. 7 (single-player hit rates), Table I
 # (25 matches) and a rally's frames;
 # docs/results/tetherball.md reads it. Table I and the frames use the shipped policy, which
-# `zenrl train experiments/tetherball_reps.toml` made (not rerun here: a bus run is not
+# `zenrl train experiments/tetherball/reps.toml` made (not rerun here: a bus run is not
 # bit-reproducible).
 TETHER_OUT = docs/results/tetherball
 TETHER_LEARNED = policies/tetherball/tetherball_reps_seed0.msgpack

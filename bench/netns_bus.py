@@ -52,7 +52,7 @@ SUBNET = "10.213.9"  # not tests/test_netns.py's, so the two never meet
 HEAD_IP = f"{SUBNET}.1"
 ACTORS_PER_HOST = 2
 JOB_ID = "bench-netns"
-JOBS = {"cartpole": "cartpole_ppo.toml", "emitter": "emitter_ppo.toml"}  # in experiments/
+JOBS = {"cartpole": "cartpole/ppo.toml", "emitter": "emitter/ppo.toml"}  # in experiments/
 
 
 @contextlib.contextmanager

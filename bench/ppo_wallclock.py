@@ -1,7 +1,7 @@
 """PPO wall-clock on CartPole-v1: zenrl's PPO in-process against Stable-Baselines3's PPO.
 
 zenrl: :class:`shared.algorithms.ppo.PPO` with the config of
-``experiments/cartpole_ppo.toml``, driven by a plain loop over 2 envs that acts with
+``experiments/cartpole/ppo.toml``, driven by a plain loop over 2 envs that acts with
 :class:`shared.policies.mlp.MlpPolicy` built from ``variables()`` after every update, fills
 one :class:`shared.experience.TransitionWriter` per env (each env is one "actor" with its own run
 id) and hands the batches to ``observe`` - the maths of the distributed run without the bus.
@@ -39,7 +39,7 @@ EVAL_SEED = 10_000
 
 
 def ppo_config_values(seed: int) -> dict[str, Any]:
-    """The PPOConfig fields that ``experiments/cartpole_ppo.toml`` gives the learner.
+    """The PPOConfig fields that ``experiments/cartpole/ppo.toml`` gives the learner.
 
     Read once, in the parent, and handed to both children, so that both train (and the results
     record) the same settings even if the file changes during the run.
@@ -47,7 +47,7 @@ def ppo_config_values(seed: int) -> dict[str, Any]:
     from shared.algorithms.registry import algorithm_config
     from shared.experiment import parse_experiment
 
-    with open(ROOT / "experiments" / "cartpole_ppo.toml", "rb") as handle:
+    with open(ROOT / "experiments" / "cartpole" / "ppo.toml", "rb") as handle:
         data = tomllib.load(handle)
     data["seed"] = seed
     values = dataclasses.asdict(algorithm_config(parse_experiment(data)))
@@ -75,8 +75,11 @@ def _evaluate(act: Any, episodes: int = EVAL_EPISODES) -> dict[str, float]:
             done = terminated or truncated
         returns.append(total)
     env.close()
-    return {"mean_return": float(np.mean(returns)), "min_return": float(np.min(returns)),
-            "episodes": episodes}  # fmt: skip
+    return {
+        "mean_return": float(np.mean(returns)),
+        "min_return": float(np.min(returns)),
+        "episodes": episodes,
+    }
 
 
 def train_zenrl(
@@ -109,6 +112,10 @@ def train_zenrl(
     steps = version = 0
     update_s = 0.0
 
+    # Not shared.algorithms.loop.TrainingLoop: that loop plays one env episode by episode, while
+    # SB3's rollout, which this must match step for step, is vectorised - one batched
+    # select_actions draw for all envs, n_steps / N rows per env per version, then exactly
+    # one update - and the clock must time the updates apart.
     started = time.perf_counter()
     while steps < total_steps:
         params, meta = algorithm.variables()
@@ -118,9 +125,17 @@ def train_zenrl(
             for i, env in enumerate(envs):
                 next_obs, reward, terminated, truncated, _ = env.step(int(actions[i]))
                 writers[i].add(
-                    obs[i], actions[i], float(reward), next_obs, terminated, truncated,
-                    episode_id[i], step_index[i], version, logp=logps[i],
-                )  # fmt: skip
+                    obs[i],
+                    actions[i],
+                    float(reward),
+                    next_obs,
+                    terminated,
+                    truncated,
+                    episode_id[i],
+                    step_index[i],
+                    version,
+                    logp=logps[i],
+                )
                 running_return[i] += float(reward)
                 step_index[i] += 1
                 if terminated or truncated:

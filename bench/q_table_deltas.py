@@ -1,7 +1,8 @@
 """``python -m bench.q_table_deltas [--episodes N]``: bytes the replay-Q learner puts on the bus.
 
-Trains the sonar navigation replay-Q learner (``experiments/sonar_nav_q_teacher.toml``'s
-algorithm section) on exploring episodes in this process and, after every update, encodes
+Trains the sonar navigation replay-Q learner (``experiments/sonar_nav/q_teacher.toml``'s
+algorithm section) on exploring episodes in this process (the thesis protocol's training
+episodes, through :class:`shared.algorithms.loop.TrainingLoop`) and, after every update, encodes
 what the learner service would send: the pushed :class:`WeightsDelta` (rows changed since the
 last version) and the :class:`Weights` snapshot the queryable serves (every written row). Both
 are the exact wire bytes (msgpack, with checksum); the dense float32 table is what a naive
@@ -18,13 +19,16 @@ from typing import Any
 
 import numpy as np
 
-EXPERIMENT = Path(__file__).resolve().parent.parent / "experiments" / "sonar_nav_q_teacher.toml"
+EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
+EXPERIMENT = EXPERIMENTS / "sonar_nav" / "q_teacher.toml"
 
 
 def run(episodes: int = 300, seed: int = 0) -> dict[str, Any]:
-    from services.evaluator.phases import build_learner, train_episode
+    from shared.algorithms.loop import TrainingLoop
     from shared.bus.messages import Weights, WeightsDelta, encode_message
     from shared.tasks import get_task
+    from studies.common.learners import build_learner
+    from studies.common.phases import train_episode
 
     with EXPERIMENT.open("rb") as handle:
         experiment = tomllib.load(handle)
@@ -35,9 +39,10 @@ def run(episodes: int = 300, seed: int = 0) -> dict[str, Any]:
     learner.delta()  # version 0 is pushed whole
     delta_bytes, snapshot_bytes, delta_rows = [], [], []
     seeds = np.random.SeedSequence(seed).generate_state(episodes)
+    loop = TrainingLoop(env, learner, np.random.default_rng(seed), None, run_id="protocol")
     try:
         for i in range(episodes):
-            train_episode(task, env, learner, int(seeds[i]), i)
+            train_episode(task, loop, int(seeds[i]))
             params, meta = learner.variables()
             delta = learner.delta()
             delta_rows.append(len(delta["rows"]))
@@ -51,7 +56,7 @@ def run(episodes: int = 300, seed: int = 0) -> dict[str, Any]:
         env.close()
     dense = learner.table.dense_nbytes()
     return {
-        "experiment": str(EXPERIMENT.name),
+        "experiment": EXPERIMENT.relative_to(EXPERIMENTS).as_posix(),
         "episodes": episodes,
         "updates": learner.updates,
         "delta_rows": {"mean": float(np.mean(delta_rows)), "max": int(np.max(delta_rows))},

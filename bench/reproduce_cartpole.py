@@ -1,7 +1,7 @@
 """``python -m bench.reproduce_cartpole --seeds 0 1 2``: the platform's proof job, per seed.
 
 For each seed: start the embedded stack (:class:`services.launcher.Stack`, 2 actors, a fresh var
-dir under ``build/reproduce/``), submit ``experiments/cartpole_ppo.toml`` with that seed through
+dir under ``build/reproduce/``), submit ``experiments/cartpole/ppo.toml`` with that seed through
 the API, wait until the job ends, and record the env steps at stop, whether a periodic
 evaluation of the learned policy reached the stop target (mean return >= 450) within the
 300,000-step budget, wall-clock seconds and the final match rows. Writes
@@ -26,7 +26,7 @@ from services.common.api_client import ApiClient
 from services.launcher import Stack
 
 ROOT = Path(__file__).resolve().parents[1]
-EXPERIMENT = ROOT / "experiments" / "cartpole_ppo.toml"
+EXPERIMENT = ROOT / "experiments" / "cartpole" / "ppo.toml"
 OUT = Path(__file__).resolve().parent / "reproduce_cartpole.json"
 VAR_ROOT = ROOT / "build" / "reproduce"
 

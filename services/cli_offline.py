@@ -89,8 +89,8 @@ def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
         if args.task != "emitter":
             raise SystemExit("zenrl: --trajectories is available for the emitter task")
         from services.evaluator.contenders import resolve_policy
-        from services.evaluator.emitter_figures import plot_trajectories
         from shared.tasks import get_task
+        from studies.emitter.figures import plot_trajectories
 
         task = get_task(args.task)
         plot_trajectories(
@@ -141,9 +141,9 @@ def _match_two_players(args: argparse.Namespace, names: list[str]) -> int:
 
 
 def cmd_tune(args: argparse.Namespace, settings: Settings) -> int:
-    from services.evaluator.tune import parse_grid, tune, tuned_weights
     from shared.bus.messages import encode_message
     from shared.tasks import get_task
+    from studies.common.tune import parse_grid, tune, tuned_weights
 
     try:
         task = get_task(args.task)
@@ -172,19 +172,10 @@ def cmd_tune(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def cmd_figures(args: argparse.Namespace, settings: Settings) -> int:
-    if args.task == "emitter":
-        from services.evaluator.emitter_figures import main as figures
-    elif args.task == "sonar_nav":
-        from services.evaluator.sonar_figures import main as figures
-    elif args.task == "khepera":
-        from services.evaluator.khepera_figures import main as figures
-    elif args.task == "active_sensing":
-        from services.evaluator.active_sensing_figures import main as figures
-    elif args.task == "tetherball":
-        from services.evaluator.tetherball_figures import main as figures
-    else:
-        raise SystemExit(
-            f"zenrl: no figures for task {args.task!r} "
-            "(known: emitter, sonar_nav, khepera, active_sensing, tetherball)"
-        )
+    from studies import study_main
+
+    try:
+        figures = study_main(args.task)
+    except KeyError as exc:
+        raise SystemExit(f"zenrl: {exc.args[0]}") from None
     return int(figures(args.rest) or 0)

@@ -122,13 +122,19 @@ def matches_against(
     name, factory = player
     rows: list[MatchRow] = []
     for opponent, opponent_factory in opponents.items():
-        table = task.two_player_matches({opponent: opponent_factory, name: factory}, matches,
-                                        seed, dict(task_args or {}))  # fmt: skip
+        table = task.two_player_matches(
+            {opponent: opponent_factory, name: factory}, matches, seed, dict(task_args or {})
+        )
         for side, other in ((table[0], table[1]), (table[1], table[0])):
-            rows.append(MatchRow(
-                policy=str(side["policy"]), opponent=str(other["policy"]),
-                matches=int(side["matches"]), matches_won=int(side["matches_won"]),
-                score=int(side["score"]), hit_rate=float(side["hit_rate"]),
-                turns=int(side["turns"]),
-            ))  # fmt: skip
+            rows.append(
+                MatchRow(
+                    policy=str(side["policy"]),
+                    opponent=str(other["policy"]),
+                    matches=int(side["matches"]),
+                    matches_won=int(side["matches_won"]),
+                    score=int(side["score"]),
+                    hit_rate=float(side["hit_rate"]),
+                    turns=int(side["turns"]),
+                )
+            )
     return rows

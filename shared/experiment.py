@@ -39,14 +39,18 @@ class ActorsSection(_Strict):
     """How many actors of the shared pool serve the job (``services/sim_actor/pool.py``)."""
 
     min: int = Field(
-        default=1, ge=1, le=256,
+        default=1,
+        ge=1,
+        le=256,
         description="actors the job should keep: the pool moves actors from jobs above their "
         "minimum to a job below it",
-    )  # fmt: skip
+    )
     count: int = Field(
-        default=2, ge=1, le=256,
+        default=2,
+        ge=1,
+        le=256,
         description="most actors the job takes from the pool (and the launcher starts)",
-    )  # fmt: skip
+    )
     batch_size: int = Field(default=256, ge=1, le=65536, description="transitions per message")
 
     @model_validator(mode="after")
@@ -70,10 +74,12 @@ class EvaluationSection(_Strict):
         "(e.g. score with the paper's reward while training on a shaped one)",
     )
     final_matches: int = Field(
-        default=0, ge=0, le=1000,
+        default=0,
+        ge=0,
+        le=1000,
         description="a two-player task's full matches the final weights play against each "
         "baseline after the final episodes (tetherball: Table I's matches), from seed",
-    )  # fmt: skip
+    )
 
 
 class CheckpointSection(_Strict):
@@ -110,8 +116,10 @@ class Experiment(_Strict):
         from shared.tasks import TASKS
 
         if self.evaluation.final_matches and TASKS[self.task].two_player_matches is None:
-            raise ValueError(f"evaluation.final_matches: task {self.task!r} has no two-player "
-                             f"matches; only single-player episodes")  # fmt: skip
+            raise ValueError(
+                f"evaluation.final_matches: task {self.task!r} has no two-player "
+                f"matches; only single-player episodes"
+            )
         return self
 
 

@@ -36,12 +36,20 @@ class Episode:
         """The episode as the transition batch an actor would have sent for it."""
         n = len(self)
         return TransitionBatch(
-            job_id="local", actor_id="local", run_id=run_id, seq=episode_id,
-            obs=self.obs, action=self.action, reward=self.reward.astype(np.float32),
-            next_obs=self.next_obs, terminated=self.terminated, truncated=self.truncated,
-            episode_id=np.full(n, episode_id, np.int64), step_index=np.arange(n, dtype=np.int64),
+            job_id="local",
+            actor_id="local",
+            run_id=run_id,
+            seq=episode_id,
+            obs=self.obs,
+            action=self.action,
+            reward=self.reward.astype(np.float32),
+            next_obs=self.next_obs,
+            terminated=self.terminated,
+            truncated=self.truncated,
+            episode_id=np.full(n, episode_id, np.int64),
+            step_index=np.arange(n, dtype=np.int64),
             policy_version=np.full(n, policy_version, np.int64),
-        )  # fmt: skip
+        )
 
 
 def play_episode(
@@ -56,8 +64,9 @@ def play_episode(
     while True:
         action = act(obs, rng)
         next_obs, reward, terminated, truncated, info = env.step(action)
-        for column, value in zip(columns, (obs, action, reward, next_obs, terminated, truncated),
-                                 strict=True):  # fmt: skip
+        for column, value in zip(
+            columns, (obs, action, reward, next_obs, terminated, truncated), strict=True
+        ):
             column.append(value)
         total += float(reward)
         obs = next_obs
@@ -76,14 +85,18 @@ def play_episode(
 
 
 def record_lessons(
-    task: TaskSpec, task_args: Mapping[str, Any], n_lessons: int, seed: int,
+    task: TaskSpec,
+    task_args: Mapping[str, Any],
+    n_lessons: int,
+    seed: int,
     teacher: str | None = None,
-) -> list[Episode]:  # fmt: skip
+) -> list[Episode]:
     """``n_lessons`` runs of the task's teacher (or ``teacher``), each from its own seed."""
     name = teacher or task.teacher
     if name is None or name not in task.controllers:
-        raise ValueError(f"task {task.name!r} has no teacher {name!r}; "
-                         f"controllers: {sorted(task.controllers)}")  # fmt: skip
+        raise ValueError(
+            f"task {task.name!r} has no teacher {name!r}; controllers: {sorted(task.controllers)}"
+        )
     env = task.make_env(**task_args)
     seeds = np.random.SeedSequence([seed, 0x1E550]).generate_state(max(n_lessons, 1))
     try:

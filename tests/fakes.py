@@ -11,9 +11,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils.env_checker import check_env
 
+from shared.algorithms.feed import LearnerFeed
 from shared.bus import keys, qos
 from shared.bus.interface import Bus
-from shared.algorithms.feed import LearnerFeed
 from shared.bus.messages import Control, JobSpec, TransitionBatch, encode_message
 
 

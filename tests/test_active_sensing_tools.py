@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.evaluator.active_sensing_figures import main as figures_main
 from services.evaluator.contenders import resolve_policy
-from services.evaluator.tune import parse_grid, tune, tuned_weights
 from shared.bus.messages import encode_message
 from shared.evaluation import evaluate
 from shared.policies.loading import decode_policy_file, policy_from_weights
 from shared.tasks import get_task
+from studies.active_sensing.figures import main as figures_main
+from studies.common.tune import parse_grid, tune, tuned_weights
 
 TASK = get_task("active_sensing")
 
@@ -69,7 +69,7 @@ def test_fig3_tiny_budget(tmp_path: Path):
     assert set(summary["baselines"]) == {"pointing", "ball"}
     assert (out / "fig3_fig3.png").stat().st_size > 0
     policy = decode_policy_file((out / "fig3_policy.msgpack").read_bytes())
-    assert policy.meta["family"] == "linear_q" and policy.meta["experiment"] == "lspi.toml"
+    assert policy.meta["family"] == "linear_q" and policy.meta["experiment"] == "tiny"
     assert np.isfinite(policy.params["w"]).all() and np.any(policy.params["w"] != 0)
     # The same policy through the other figures, tiny: Fig. 3(c), Table 1 and the looks plot.
     file = f"checkpoint:{out / 'fig3_policy.msgpack'}"

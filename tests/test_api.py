@@ -48,7 +48,7 @@ from shared.bus.messages import (
 
 TOKEN = "test-token-1234"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-EXPERIMENT_FILE = Path(__file__).resolve().parents[1] / "experiments" / "cartpole_ppo.toml"
+EXPERIMENT_FILE = Path(__file__).resolve().parents[1] / "experiments" / "cartpole" / "ppo.toml"
 
 
 @dataclass

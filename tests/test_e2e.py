@@ -164,11 +164,11 @@ def initial_policy_return(experiment: dict) -> float:
 
 
 def test_short_emitter_ppo_improves_on_its_initial_policy(stack, client):
-    """experiments/emitter_ppo.toml over zenoh, stopping as soon as a periodic evaluation beats
+    """experiments/emitter/ppo.toml over zenoh, stopping as soon as a periodic evaluation beats
     the policy it started from by 100 (the initial policy never localizes: -500). Asynchronous
     PPO on a busy machine gets there anywhere from 10k to past 40k steps, so the budget is a
     bound, not the expected length."""
-    with open(ROOT / "experiments" / "emitter_ppo.toml", "rb") as handle:
+    with open(ROOT / "experiments" / "emitter" / "ppo.toml", "rb") as handle:
         experiment = tomllib.load(handle)
     experiment["seed"] = 1
     initial = initial_policy_return(experiment)
@@ -186,8 +186,8 @@ def test_short_emitter_ppo_improves_on_its_initial_policy(stack, client):
 
 
 def test_cartpole_ppo_reaches_450(stack, client):
-    """One seed of experiments/cartpole_ppo.toml, stopping as soon as the target is reached."""
-    with open(ROOT / "experiments" / "cartpole_ppo.toml", "rb") as handle:
+    """One seed of experiments/cartpole/ppo.toml, stopping as soon as the target is reached."""
+    with open(ROOT / "experiments" / "cartpole" / "ppo.toml", "rb") as handle:
         experiment = tomllib.load(handle)
     job = client.submit(experiment, seed=0)
     done = client.wait(job["id"], timeout=1500)
@@ -202,9 +202,9 @@ def test_cartpole_ppo_reaches_450(stack, client):
 
 
 def test_sonar_replay_q_with_teacher_learns_over_zenoh(stack, client):
-    """experiments/sonar_nav_q_teacher.toml as shipped: the table goes out as a snapshot and then
+    """experiments/sonar_nav/q_teacher.toml as shipped: the table goes out as a snapshot and then
     as per-version deltas over zenoh; the greedy policy reaches the goal in most episodes."""
-    with open(ROOT / "experiments" / "sonar_nav_q_teacher.toml", "rb") as handle:
+    with open(ROOT / "experiments" / "sonar_nav" / "q_teacher.toml", "rb") as handle:
         experiment = tomllib.load(handle)
     experiment["evaluation"].update(final_episodes=50, baselines=["rule_navigation"])
     job = client.submit(experiment, seed=0)

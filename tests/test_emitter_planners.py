@@ -161,7 +161,7 @@ def test_rollout_beats_myopic_on_the_same_episodes():
 
 
 def test_steering_mismatch_study_and_figures_smoke(tmp_path):
-    from services.evaluator import emitter_figures
+    from studies.emitter import figures as emitter_figures
 
     rows = emitter_figures.steering_mismatch_study([10.0, 20.0], episodes=3, seed=0)
     assert [r["believed_limit_deg"] for r in rows] == [10.0, 20.0]

@@ -344,9 +344,7 @@ def test_an_episodes_learner_gets_only_whole_episodes() -> None:
     assert episode.step_index.tolist() == list(range(5))
     np.testing.assert_array_equal(episode.obs, whole.obs)
     assert len(feed.feed.episodes) == 0
-    two = rows(
-        4, episode=np.array([1, 1, 2, 2]), steps=np.array([0, 1, 0, 1]), end=[0, 1, 0, 1]
-    )
+    two = rows(4, episode=np.array([1, 1, 2, 2]), steps=np.array([0, 1, 0, 1]), end=[0, 1, 0, 1])
     assert feed(two) == 4 and [len(e) for e in learner.seen[1:]] == [2, 2]
 
 
@@ -471,3 +469,51 @@ def test_the_protocol_check_can_fail() -> None:
     assert isinstance(Recorder(LearnerSpec("x", False)), Learner)
     assert not isinstance(object(), Learner)
     assert not isinstance(NoDelta(LearnerSpec("x", False)), Learner)
+
+
+# -- faults a review found ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("column", ["obs", "reward"])
+def test_a_finite_float64_value_that_overflows_float32_is_nonfinite(column: str) -> None:
+    batch = rows(2)
+    values = getattr(batch, column).astype(np.float64)
+    values.reshape(-1)[0] = 1e39  # finite as float64, inf in the learners' float32
+    batch = dataclasses.replace(batch, **{column: values})
+    with pytest.raises(DecodeError) as refused:
+        BatchCheck(OBS, DISCRETE)(batch.as_batch())
+    assert refused.value.reason == "nonfinite"
+    BatchCheck(OBS, DISCRETE)(dataclasses.replace(batch, **{column: values / 1e30}).as_batch())
+
+
+def test_a_piece_with_other_extras_is_refused_and_the_episode_kept() -> None:
+    assembler = EpisodeAssembler()
+    whole = ending(4, extras={"logp": np.zeros(4, np.float32)})
+    assembler.add(piece(whole, slice(0, 2)).as_batch())
+    odd = dataclasses.replace(piece(whole, slice(2, 4)), extras={})
+    with pytest.raises(ValueError, match="other extras"):
+        assembler.add(odd.as_batch())
+    assert len(assembler) == 1  # nothing of the refused batch was kept
+    (episode,) = assembler.add(piece(whole, slice(2, 4)).as_batch())
+    assert len(episode) == 4 and set(episode.extras) == {"logp"}
+
+
+def test_the_episode_given_up_is_the_one_silent_longest_not_the_one_started_first() -> None:
+    assembler = EpisodeAssembler(max_partial=2)
+    assembler.add(rows(1, episode=0).as_batch())  # started first, and still going
+    assembler.add(rows(1, episode=1).as_batch())
+    assembler.add(rows(1, episode=0, steps=[1]).as_batch())
+    assembler.add(rows(1, episode=2).as_batch())  # one too many: episode 1 has gone silent
+    (kept,) = assembler.add(rows(1, episode=0, steps=[2], end=[True]).as_batch())
+    assert kept.step_index.tolist() == [0, 1, 2] and assembler.abandoned == 1
+
+
+def test_one_refused_episode_of_a_batch_loses_only_itself() -> None:
+    learner = Recorder(LearnerSpec("e", on_policy=False, data_kind="episodes"), refuse_obs=-1.0)
+    feed = Fed(learner, OBS, DISCRETE)
+    three = rows(3, episode=np.array([0, 1, 2]), steps=np.zeros(3), end=[1, 1, 1])
+    three.obs[1, 1] = -1.0  # the learner refuses episode 1
+    with pytest.raises(ValueError, match="1 episode"):
+        feed(three)
+    assert [int(e.episode_id[0]) for e in learner.seen] == [0, 2]
+    assert len(feed.feed.episodes) == 0

@@ -6,9 +6,9 @@ import json
 
 import numpy as np
 
-from services.evaluator import khepera_figures
-from services.evaluator.trials import controller_trials, learning_trials
 from shared.tasks import get_task
+from studies.common.trials import controller_trials, learning_trials
+from studies.khepera import figures as khepera_figures
 from tests.test_pipeline_memory import run_job
 
 TASK = get_task("khepera")

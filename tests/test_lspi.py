@@ -330,6 +330,7 @@ def good_rows() -> dict[str, np.ndarray]:
     [
         ({"action": np.array([0, 2])}, "out of range"),
         ({"action": np.array([0.0, 1.0], np.float32)}, "expected int"),
+        ({"obs": np.zeros((2, 2), np.float32)}, "batch obs has shape"),
         ({"obs": np.zeros((2, 2), np.float32), "next_obs": np.ones((2, 2), np.float32)}, "obs"),
     ],
 )

@@ -3,6 +3,7 @@ a small stochastic MDP with admissible actions, save/restore, and the cost-minim
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pydantic
 import pytest
@@ -19,10 +20,15 @@ from shared.algorithms.module_rl import (
     rtql_update,
     value_iteration,
 )
+from shared.bus.codec import DecodeError
+from shared.bus.messages import TransitionBatch
 from shared.policies.q_table import QTablePolicy, SparseQTable, boltzmann_action_probs
-from tests.fakes import TransitionRows
+from tests.fakes import Fed, TransitionRows
 
 GAMMA = 0.9
+# The toy task's spaces: the state number as a one-entry observation, three modules.
+OBS_SPACE = gym.spaces.Box(0.0, 3.0, (1,), np.float32)
+ACTIONS = gym.spaces.Discrete(3)
 
 
 def test_value_iteration_matches_the_closed_form_of_a_chain():
@@ -71,10 +77,21 @@ def test_rtql_update_and_terminal_target():
 
 
 def one_step(s: int, a: int, cost: float, s_next: int | None) -> TransitionRows:
-    return TransitionRows(np.array([[s]], np.float32), np.array([a]), np.array([-cost], np.float32),
-                 np.array([[s_next if s_next is not None else s]], np.float32),
-                 np.array([s_next is None]), np.array([False]), np.zeros(1, np.int64),
-                 np.zeros(1, np.int64))  # fmt: skip
+    return TransitionRows(
+        np.array([[s]], np.float32),
+        np.array([a]),
+        np.array([-cost], np.float32),
+        np.array([[s_next if s_next is not None else s]], np.float32),
+        np.array([s_next is None]),
+        np.array([False]),
+        np.zeros(1, np.int64),
+        np.zeros(1, np.int64),
+    )
+
+
+def fed(learner: ModuleLearner) -> Fed:
+    """The learner service's way into ``learner``: the batch check bound to the toy's spaces."""
+    return Fed(learner, OBS_SPACE, ACTIONS)
 
 
 def index(obs: np.ndarray) -> np.ndarray:
@@ -89,7 +106,7 @@ def mask(obs: np.ndarray) -> np.ndarray:
 def play(learner: ModuleLearner, trials: int, rng: np.random.Generator) -> list[int]:
     """A 4-state task: from s0 action 1 reaches s1 (p .8) or stays; s1 action 1 reaches the goal
     at cost 1; action 0 always leads to s2 (stuck) where only action 2 escapes to s0."""
-    lengths = []
+    lengths, feed = [], fed(learner)
     for _ in range(trials):
         s, steps = 0, 0
         while steps < 30:
@@ -105,7 +122,8 @@ def play(learner: ModuleLearner, trials: int, rng: np.random.Generator) -> list[
                 s_next = 1 if rng.random() < 0.8 else 0
             else:
                 s_next = None
-            learner.observe(one_step(s, a, 1.0, s_next))
+            assert feed(one_step(s, a, 1.0, s_next)) == 1
+            assert learner.ready()
             learner.update()
             steps += 1
             if s_next is None:
@@ -115,11 +133,15 @@ def play(learner: ModuleLearner, trials: int, rng: np.random.Generator) -> list[
     return lengths
 
 
-@pytest.mark.parametrize("config", [ADPConfig(temperature0=5.0, gamma=GAMMA),
-                                    ARTDPConfig(temperature0=5.0, gamma=GAMMA),
-                                    RTQLConfig(temperature0=5.0, gamma=GAMMA,
-                                               schedule="constant", learning_rate=0.25),
-                                    RTQLConfig(temperature0=5.0, gamma=GAMMA)])  # fmt: skip
+@pytest.mark.parametrize(
+    "config",
+    [
+        ADPConfig(temperature0=5.0, gamma=GAMMA),
+        ARTDPConfig(temperature0=5.0, gamma=GAMMA),
+        RTQLConfig(temperature0=5.0, gamma=GAMMA, schedule="constant", learning_rate=0.25),
+        RTQLConfig(temperature0=5.0, gamma=GAMMA),
+    ],
+)
 def test_each_learner_finds_the_short_way_and_respects_admissibility(config):
     learner = ModuleLearner(config, 4, 3, index, mask, "toy")
     lengths = play(learner, 300, np.random.default_rng(0))
@@ -132,8 +154,8 @@ def test_each_learner_finds_the_short_way_and_respects_admissibility(config):
 
 def test_adp_beats_constant_rate_q_learning_on_the_early_trials():
     adp = ModuleLearner(ADPConfig(temperature0=5.0, gamma=GAMMA), 4, 3, index, mask, "toy")
-    rtql = ModuleLearner(RTQLConfig(temperature0=5.0, gamma=GAMMA, schedule="constant",
-                                    learning_rate=0.1), 4, 3, index, mask, "toy")  # fmt: skip
+    rtql_config = RTQLConfig(temperature0=5.0, gamma=GAMMA, schedule="constant", learning_rate=0.1)
+    rtql = ModuleLearner(rtql_config, 4, 3, index, mask, "toy")
     adp_steps = np.mean(play(adp, 40, np.random.default_rng(1)))
     rtql_steps = np.mean(play(rtql, 40, np.random.default_rng(1)))
     assert adp_steps < rtql_steps
@@ -146,12 +168,13 @@ def test_published_table_is_a_cost_policy_with_the_mask():
     assert meta["objective"] == "cost" and meta["rule"] == "boltzmann"
     table = SparseQTable(4, 3, 0, 0.0, 0.0)
     table.load(params)
-    policy = QTablePolicy(table, index, 0.0, meta["temperature"], minimize=True,
-                          rule="boltzmann", action_mask=mask)  # fmt: skip
+    policy = QTablePolicy(
+        table, index, 0.0, meta["temperature"], minimize=True, rule="boltzmann", action_mask=mask
+    )
     rng = np.random.default_rng(0)
     for s in (0, 1, 2):
-        assert policy.select_action(np.array([s], np.float32), rng, True)[0] == \
-            learner.greedy_action(s)  # fmt: skip
+        greedy = policy.select_action(np.array([s], np.float32), rng, True)[0]
+        assert greedy == learner.greedy_action(s)
     # Greedy and exploring alike never pick a masked action.
     picks = {policy.select_action(np.array([0], np.float32), rng)[0] for _ in range(50)}
     assert 2 not in picks
@@ -170,5 +193,50 @@ def test_save_restore_and_config_validation():
         ADPConfig(learning_rate=0.1)  # type: ignore[call-arg]
     with pytest.raises(pydantic.ValidationError):
         RTQLConfig(schedule="fast")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="reward"):
-        a.observe(one_step(0, 1, float("nan"), 1))
+
+
+def test_the_spec_takes_transitions_as_they_come_unpaced():
+    for config, name in ((ADPConfig(), "adp"), (ARTDPConfig(), "artdp"), (RTQLConfig(), "rtql")):
+        spec = ModuleLearner(config, 4, 3, index, mask, "toy").spec
+        assert (spec.name, spec.on_policy, spec.data_kind, spec.deltas) == (
+            name,
+            False,
+            "transitions",
+            False,
+        )
+        assert spec.pacing is None and spec.pacing_meta() == {}
+
+
+@pytest.mark.parametrize(
+    ("rows", "match"),
+    [
+        (one_step(0, 1, 1.0, 7), "do not map to states"),  # next_obs: state 7 of 4
+        (one_step(-1, 1, 1.0, 0), "do not map to states"),
+    ],
+    ids=["next_obs", "obs"],
+)
+def test_obs_that_are_no_state_are_refused_by_the_learner_and_change_nothing(rows, match):
+    learner = ModuleLearner(ADPConfig(gamma=GAMMA), 4, 3, index, mask, "toy")
+    feed = fed(learner)
+    assert feed(one_step(0, 1, 1.0, 1)) == 1
+    before = learner.save()
+    with pytest.raises(ValueError, match=match):
+        feed(rows)
+    assert len(learner._pending) == 1 and learner.ready()
+    after = learner.save()
+    for key, value in before["arrays"].items():
+        np.testing.assert_array_equal(after["arrays"][key], value, err_msg=key)
+
+
+def test_actions_outside_the_modules_are_refused_by_the_batch_check():
+    learner = ModuleLearner(ADPConfig(gamma=GAMMA), 4, 3, index, mask, "toy")
+    with pytest.raises(ValueError, match="out of range"):
+        fed(learner)(one_step(0, 3, 1.0, 1))
+    assert not learner.ready() and not learner.seen.any()
+
+
+def test_a_nan_cost_is_refused_by_the_decoder():
+    batch = one_step(0, 1, float("nan"), 1).as_batch()
+    with pytest.raises(DecodeError) as refused:
+        TransitionBatch.from_map(batch.to_map())
+    assert refused.value.reason == "nonfinite" and "reward" in str(refused.value)

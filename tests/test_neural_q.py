@@ -18,11 +18,13 @@ from shared.algorithms.dqn_math import Minibatch, td_loss, td_target
 from shared.algorithms.neural_q import NeuralQ, NeuralQConfig, build_neural_q
 from shared.algorithms.registry import TaskContext, validate_algorithm
 from shared.algorithms.replay_buffer import sample_indices
+from shared.bus.codec import DecodeError
+from shared.bus.messages import TransitionBatch
 from shared.lessons import Episode
 from shared.policies.loading import policy_from_weights
 from shared.policies.mlp_q import MlpQPolicy
 from shared.tasks import get_task
-from tests.fakes import TransitionRows
+from tests.fakes import Fed, TransitionRows
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -37,6 +39,14 @@ def one_torch_thread() -> Iterator[None]:
 # -- a chain MDP: positions 0..4, actions 0 (left, floored at 0) and 1 (right); stepping onto 4
 # ends the episode with +1, every other step costs 0.1. One-hot observations.
 N_POS, GOAL, STEP_COST, GAMMA = 5, 4, -0.1, 0.9
+OBS_SPACE = gymnasium.spaces.Box(0.0, 1.0, (N_POS,), np.float32)
+ACTIONS = gymnasium.spaces.Discrete(2)
+
+
+def fed(learner: NeuralQ) -> Fed:
+    """The learner service's way into ``learner``: the batch check, and whole episodes only
+    (shared.algorithms.feed.EpisodeAssembler)."""
+    return Fed(learner, OBS_SPACE, ACTIONS)
 
 
 def one_hot(s: int) -> np.ndarray:
@@ -91,9 +101,9 @@ def chain_learner(**overrides: object) -> NeuralQ:
 
 
 def train(learner: NeuralQ, rng: np.random.Generator, episodes: int, first_id: int = 0) -> list:
-    metrics = []
+    metrics, feed = [], fed(learner)
     for i in range(episodes):
-        learner.observe(chain_episode(rng, first_id + i))
+        feed(chain_episode(rng, first_id + i))
         assert learner.ready()
         metrics.append(learner.update())
     return metrics
@@ -130,34 +140,82 @@ def test_build_checks_spaces_and_obs_slice() -> None:
 # -- ingesting -------------------------------------------------------------------------------
 
 
-def test_observe_rejects_malformed_batches_and_keeps_nothing() -> None:
+def test_the_spec_asks_for_whole_episodes() -> None:
+    spec = chain_learner().spec
+    assert (spec.name, spec.on_policy, spec.data_kind, spec.deltas) == (
+        "neural_q",
+        False,
+        "episodes",
+        False,
+    )
+    assert spec.pacing is None and spec.pacing_meta() == {}
+
+
+def test_batches_that_do_not_fit_the_spaces_are_refused_and_nothing_is_kept() -> None:
     learner = chain_learner()
+    feed = fed(learner)
     good = chain_episode(np.random.default_rng(0), 0)
     n = len(good.reward)
     bad_batches = [
-        dataclasses.replace(good, reward=np.where(np.arange(n) == 0, np.nan, good.reward)),
         dataclasses.replace(good, action=good.action[:, None]),
         dataclasses.replace(good, action=good.action.astype(np.float32)),
         dataclasses.replace(good, action=np.full(n, 2)),
+        dataclasses.replace(good, obs=good.obs[:, :3], next_obs=good.next_obs[:, :3]),
         dataclasses.replace(good, obs=good.obs[:, :3]),
-        dataclasses.replace(good, next_obs=np.full_like(good.next_obs, np.inf)),
-        dataclasses.replace(good, terminated=good.terminated[:-1]),
     ]
     for batch in bad_batches:
         with pytest.raises(ValueError):
-            learner.observe(batch)
-    assert len(learner.buffer) == 0 and not learner.ready()
-    assert learner.observe(good) == n and len(learner.buffer) == n and learner.ready()
+            feed(batch)
+    assert len(learner.buffer) == 0 and not learner.ready() and len(feed.feed.episodes) == 0
+    assert feed(good) == n and len(learner.buffer) == n and learner.ready()
+
+
+def test_malformed_messages_are_refused_by_the_decoder() -> None:
+    good = chain_episode(np.random.default_rng(0), 0)
+    n = len(good.reward)
+    TransitionBatch.from_map(good.as_batch().to_map())
+    nan_reward = np.where(np.arange(n) == 0, np.nan, good.reward)
+    cases = [
+        (dataclasses.replace(good, reward=nan_reward), "nonfinite"),
+        (dataclasses.replace(good, next_obs=np.full_like(good.next_obs, np.inf)), "nonfinite"),
+        (dataclasses.replace(good, terminated=good.terminated[:-1]), "shape"),
+        (dataclasses.replace(good, terminated=good.terminated.astype(np.int64)), "schema"),
+    ]
+    for rows, reason in cases:
+        with pytest.raises(DecodeError) as refused:
+            TransitionBatch.from_map(rows.as_batch().to_map())
+        assert refused.value.reason == reason
+
+
+def test_only_whole_episodes_are_stored() -> None:
+    learner = chain_learner()
+    feed = fed(learner)
+    episode = chain_episode(np.random.default_rng(2), 0)
+    n = len(episode.reward)
+    assert n > 2
+    arrays = [f.name for f in dataclasses.fields(episode) if f.name not in ("run_id", "extras")]
+    head = dataclasses.replace(episode, **{k: getattr(episode, k)[:2] for k in arrays})
+    tail = dataclasses.replace(episode, **{k: getattr(episode, k)[2:] for k in arrays})
+    assert feed(head) == 0 and len(learner.buffer) == 0 and not learner.ready()
+    assert feed(tail) == n and len(learner.buffer) == n and learner.ready()
+    np.testing.assert_array_equal(learner.buffer.data.obs[:n], episode.obs)
+    assert learner.update()["charts/train_length"] == n
 
 
 def test_truncated_rows_are_stored_as_bootstrapping() -> None:
     learner = chain_learner()
-    batch = TransitionRows(np.stack([one_hot(0), one_hot(3)]), np.array([0, 1]),
-                           np.array([STEP_COST, 1.0], np.float32),
-                           np.stack([one_hot(0), one_hot(4)]), np.array([False, True]),
-                           np.array([True, False]), np.array([0, 1]), np.array([7, 2]),
-                           run_id="r")  # fmt: skip
-    learner.observe(batch)
+    batch = TransitionRows(
+        np.stack([one_hot(0), one_hot(3)]),
+        np.array([0, 1]),
+        np.array([STEP_COST, 1.0], np.float32),
+        np.stack([one_hot(0), one_hot(4)]),
+        np.array([False, True]),
+        np.array([True, False]),
+        np.array([0, 1]),
+        np.array([7, 2]),
+        run_id="r",
+    )
+    assert fed(learner)(batch) == 2  # the last rows of two episodes: each ends one
     np.testing.assert_array_equal(learner.buffer.data.terminated[:2], [False, True])
     assert learner.pending_episodes == 2
 
@@ -252,12 +310,13 @@ def test_published_policy_scales_and_checks() -> None:
 
 def test_epsilon_decays_per_finished_episode() -> None:
     learner = chain_learner(episodes_per_update=2, gradient_steps=1)
+    feed = fed(learner)
     rng = np.random.default_rng(3)
     assert learner.variables()[1]["epsilon"] == pytest.approx(0.3)
-    learner.observe(chain_episode(rng, 0))
+    feed(chain_episode(rng, 0))
     assert not learner.ready()
     for i in (1, 2):
-        learner.observe(chain_episode(rng, i))
+        feed(chain_episode(rng, i))
     assert learner.ready()
     metrics = learner.update()
     assert not learner.ready() and learner.episodes_trained == 3

@@ -11,6 +11,7 @@ import pydantic
 import pytest
 import torch
 
+from shared.algorithms.base import published_meta
 from shared.algorithms.ppo import (
     PPO,
     ObsStats,
@@ -19,27 +20,19 @@ from shared.algorithms.ppo import (
     stream_order,
     update_obs_stats,
 )
+from shared.bus.codec import DecodeError
+from shared.bus.messages import TransitionBatch, decode_message, encode_message
 from shared.policies.mlp import MlpPolicy
+from tests.fakes import Fed
 
 CARTPOLE_OBS = gymnasium.spaces.Box(low=-np.inf, high=np.inf, shape=(4,), dtype=np.float32)
 CARTPOLE_ACTIONS = gymnasium.spaces.Discrete(2)
+BOX_ACTIONS = gymnasium.spaces.Box(-2.0, 2.0, shape=(2,), dtype=np.float32)
 
 
-@dataclasses.dataclass
-class Batch:
-    """The fields of a TransitionBatch that PPO reads."""
-
-    run_id: str
-    obs: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    next_obs: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    episode_id: np.ndarray
-    step_index: np.ndarray
-    policy_version: np.ndarray
-    extras: dict[str, np.ndarray]
+def fed(ppo: PPO) -> Fed:
+    """The learner service's way into ``ppo``: the batch check bound to its spaces."""
+    return Fed(ppo, CARTPOLE_OBS, ppo.action_space)
 
 
 # -- GAE -------------------------------------------------------------------------------------
@@ -166,7 +159,9 @@ def test_config_from_toml_like_dict() -> None:
 # -- the learner -----------------------------------------------------------------------------
 
 
-def random_batches(seed: int, n_batches: int, rows: int, box: bool = False) -> list[Batch]:
+def random_batches(
+    seed: int, n_batches: int, rows: int, box: bool = False
+) -> list[TransitionBatch]:
     """Interleaved batches from two actors, each stepping through episodes of random length."""
     rng = np.random.default_rng(seed)
     episode, step = [0, 0], [0, 0]
@@ -188,8 +183,11 @@ def random_batches(seed: int, n_batches: int, rows: int, box: bool = False) -> l
         else:
             action = rng.integers(0, 2, size=rows)
         batches.append(
-            Batch(
+            TransitionBatch(
+                job_id="job",
+                actor_id=f"actor-{actor}",
                 run_id=f"actor-{actor}",
+                seq=b // 2,
                 obs=obs[:-1],
                 action=action,
                 reward=rng.normal(size=rows).astype(np.float32),
@@ -212,11 +210,12 @@ def params_of(ppo: PPO) -> dict[str, torch.Tensor]:
 def test_update_buffers_and_reports() -> None:
     config = PPOConfig(n_steps=256, batch_size=64, n_epochs=2)
     ppo = PPO(config, CARTPOLE_OBS, CARTPOLE_ACTIONS)
+    feed = fed(ppo)
     batches = random_batches(0, 5, 60)
     for batch in batches[:4]:
-        assert ppo.observe(batch) == 60
+        assert feed(batch) == 60
         assert not ppo.ready()
-    ppo.observe(batches[4])
+    feed(batches[4])
     assert ppo.ready() and ppo.buffered() == 300
     before = params_of(ppo)
     metrics = ppo.update()
@@ -236,30 +235,75 @@ def test_update_buffers_and_reports() -> None:
     assert ppo.variables()[1]["updates"] == 1
 
 
-def test_observe_rejects_malformed_batches() -> None:
+def test_the_spec_asks_for_logp_and_paces_n_steps_rows_per_version() -> None:
+    ppo = PPO(PPOConfig(n_steps=512, batch_size=64), CARTPOLE_OBS, CARTPOLE_ACTIONS)
+    spec = ppo.spec
+    assert (spec.name, spec.on_policy, spec.data_kind, spec.extras) == (
+        "ppo",
+        True,
+        "transitions",
+        ("logp",),
+    )
+    assert spec.pacing_meta() == {"rows_per_version": 512}
+    _, meta = ppo.variables()
+    assert "rows_per_version" not in meta  # the service adds the spec's pacing
+    assert published_meta(ppo) == {**meta, "rows_per_version": 512}
+
+
+def test_batches_that_do_not_fit_the_job_are_refused_before_ppo() -> None:
+    """The batch check (shared.algorithms.feed.BatchCheck): observation shape, action dtype,
+    shape and range, and the logp extra PPO declares."""
     ppo = PPO(PPOConfig(), CARTPOLE_OBS, CARTPOLE_ACTIONS)
+    feed = fed(ppo)
     good = random_batches(0, 1, 10)[0]
+    with pytest.raises(DecodeError) as missing:
+        feed(dataclasses.replace(good, extras={}))
+    assert missing.value.reason == "schema" and "logp" in str(missing.value)
     bad = [
-        dataclasses.replace(good, extras={}),
-        dataclasses.replace(good, obs=good.obs[:, :3]),
-        dataclasses.replace(good, action=good.action[:5]),
+        dataclasses.replace(good, obs=good.obs[:, :3], next_obs=good.next_obs[:, :3]),
         dataclasses.replace(good, action=good.action + 2),
         dataclasses.replace(good, action=good.action.astype(np.float32)),
-        dataclasses.replace(good, reward=np.full(10, np.nan, np.float32)),
+        dataclasses.replace(good, extras={"logp": np.full(10, np.nan, np.float32)}),
+        dataclasses.replace(good, extras={"logp": np.zeros(5, np.float32)}),
     ]
     for batch in bad:
         with pytest.raises(ValueError):
-            ppo.observe(batch)
+            feed(batch)
     assert ppo.buffered() == 0
+    assert feed(good) == 10 and ppo.buffered() == 10
+
+
+def test_malformed_messages_are_refused_by_the_decoder() -> None:
+    """What a message says wrong on its own - unequal rows, NaN, obs unlike next_obs - never
+    reaches the batch check or PPO."""
+    good = random_batches(0, 1, 10)[0]
+    decode_message(encode_message(good), expected=TransitionBatch)
+    cases = {
+        "shape": [
+            dataclasses.replace(good, action=good.action[:5]),
+            dataclasses.replace(good, obs=good.obs[:, :3]),
+        ],
+        "nonfinite": [
+            dataclasses.replace(good, reward=np.full(10, np.nan, np.float32)),
+            dataclasses.replace(good, obs=np.full_like(good.obs, np.inf)),
+        ],
+    }
+    for reason, batches in cases.items():
+        for batch in batches:
+            with pytest.raises(DecodeError) as refused:
+                decode_message(encode_message(batch), expected=TransitionBatch)
+            assert refused.value.reason == reason
 
 
 def test_box_actions_update_and_publish() -> None:
-    space = gymnasium.spaces.Box(-2.0, 2.0, shape=(2,), dtype=np.float32)
     ppo = PPO(
-        PPOConfig(n_steps=128, batch_size=64, n_epochs=1, normalize_obs=True), CARTPOLE_OBS, space
+        PPOConfig(n_steps=128, batch_size=64, n_epochs=1, normalize_obs=True),
+        CARTPOLE_OBS,
+        BOX_ACTIONS,
     )
+    feed = fed(ppo)
     for batch in random_batches(0, 2, 64, box=True):
-        ppo.observe(batch)
+        feed(batch)
     ppo.update()
     params, meta = ppo.variables()
     assert meta["action"] == {"kind": "box", "dim": 2, "low": [-2.0, -2.0], "high": [2.0, 2.0]}
@@ -280,10 +324,11 @@ def test_target_kl_stops_early_and_lr_anneals() -> None:
         learning_rate=1e-2,
     )
     ppo = PPO(config, CARTPOLE_OBS, CARTPOLE_ACTIONS)
+    feed = fed(ppo)
     rates = []
     for batches in (random_batches(0, 2, 64), random_batches(1, 2, 64)):
         for batch in batches:
-            ppo.observe(batch)
+            feed(batch)
         metrics = ppo.update()
         rates.append(metrics["charts/learning_rate"])
         assert metrics["charts/gradient_steps"] < 40
@@ -295,8 +340,9 @@ def test_same_seed_same_result() -> None:
     runs = []
     for _ in range(2):
         ppo = PPO(config, CARTPOLE_OBS, CARTPOLE_ACTIONS)
+        feed = fed(ppo)
         for batch in random_batches(0, 2, 64):
-            ppo.observe(batch)
+            feed(batch)
         runs.append((ppo.update(), params_of(ppo)))
     assert runs[0][0] == runs[1][0]
     assert all(torch.equal(runs[0][1][k], runs[1][1][k]) for k in runs[0][1])
@@ -307,7 +353,7 @@ def test_save_restore_round_trip(normalize_obs: bool) -> None:
     config = PPOConfig(n_steps=128, batch_size=32, n_epochs=3, normalize_obs=normalize_obs)
     first = PPO(config, CARTPOLE_OBS, CARTPOLE_ACTIONS)
     for batch in random_batches(0, 2, 64):
-        first.observe(batch)
+        fed(first)(batch)
     first.update()
 
     blob = io.BytesIO()
@@ -321,8 +367,9 @@ def test_save_restore_round_trip(normalize_obs: bool) -> None:
     for seed in (1, 2):
         metrics = []
         for ppo in (first, second):
+            feed = fed(ppo)
             for batch in random_batches(seed, 2, 64):
-                ppo.observe(batch)
+                feed(batch)
             metrics.append(ppo.update())
         assert metrics[0] == metrics[1]
     a, b = params_of(first), params_of(second)
@@ -365,6 +412,7 @@ def train_cartpole(config: PPOConfig, max_steps: int, target: float, n_actors: i
     obs = [env.reset(seed=1000 * config.seed + i)[0] for i, env in enumerate(envs)]
     episode, step = [0] * n_actors, [0] * n_actors
     ppo = PPO(config, envs[0].observation_space, envs[0].action_space)
+    feed = Fed(ppo, envs[0].observation_space, envs[0].action_space)
     policy = MlpPolicy.from_weights(*ppo.variables())
     rows: list[list[tuple]] = [[] for _ in range(n_actors)]
     steps = 0
@@ -382,12 +430,12 @@ def train_cartpole(config: PPOConfig, max_steps: int, target: float, n_actors: i
                 episode[i], step[i] = episode[i] + 1, 0
                 obs[i], _ = env.reset()
             if len(rows[i]) == 128:  # an actor's batch size; batches interleave at the learner
-                ppo.observe(to_batch(f"actor-{i}", rows[i]))
+                feed(to_batch(f"actor-{i}", rows[i]))
                 rows[i] = []
         if ppo.buffered() + sum(map(len, rows)) >= config.n_steps:
             for i in range(n_actors):
                 if rows[i]:
-                    ppo.observe(to_batch(f"actor-{i}", rows[i]))
+                    feed(to_batch(f"actor-{i}", rows[i]))
                     rows[i] = []
             ppo.update()
             policy = MlpPolicy.from_weights(*ppo.variables())
@@ -396,10 +444,13 @@ def train_cartpole(config: PPOConfig, max_steps: int, target: float, n_actors: i
     return -1
 
 
-def to_batch(run_id: str, rows: list[tuple]) -> Batch:
+def to_batch(run_id: str, rows: list[tuple]) -> TransitionBatch:
     cols = list(zip(*rows, strict=True))
-    return Batch(
+    return TransitionBatch(
+        job_id="job",
+        actor_id=run_id,
         run_id=run_id,
+        seq=0,
         obs=np.array(cols[0], np.float32),
         action=np.array(cols[1], np.int64),
         reward=np.array(cols[2], np.float32),

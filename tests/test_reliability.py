@@ -90,7 +90,7 @@ def test_spec_problem_allows_every_shipped_experiment() -> None:
     import tomllib
 
     checked = 0
-    for path in glob.glob("experiments/*.toml"):
+    for path in glob.glob("experiments/**/*.toml", recursive=True):
         with open(path, "rb") as handle:
             data = tomllib.load(handle)
         if "task" not in data:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import gymnasium as gym
 import numpy as np
 import pydantic
 import pytest
@@ -20,7 +21,13 @@ from shared.algorithms.replay_q import (
 from shared.bus import keys, qos
 from shared.bus.codec import DecodeError
 from shared.bus.memory import InMemoryBus
-from shared.bus.messages import Weights, WeightsDelta, decode_message, encode_message
+from shared.bus.messages import (
+    TransitionBatch,
+    Weights,
+    WeightsDelta,
+    decode_message,
+    encode_message,
+)
 from shared.lessons import Episode
 from shared.policies.q_table import (
     SparseQTable,
@@ -28,10 +35,13 @@ from shared.policies.q_table import (
     initial_q,
     sigmoid_action_probs,
 )
-from tests.fakes import TransitionRows
+from tests.fakes import Fed, TransitionRows
 
 # A chain of 6 states: 0 is the start, 5 the goal; action 1 moves right, action 0 left.
 N, GOAL, GAMMA = 6, 5, 0.9
+# Its spaces: the position as a one-entry observation (its bounds are not checked), two moves.
+OBS_SPACE = gym.spaces.Box(0.0, GOAL, (1,), np.float32)
+ACTIONS = gym.spaces.Discrete(2)
 
 
 def chain_index(obs: np.ndarray) -> np.ndarray:
@@ -65,6 +75,17 @@ def chain_episode(actions: list[int], episode_id: int = 0, start: int = 0) -> Tr
 def make_learner(**config) -> ReplayQ:
     cfg = ReplayQConfig(**{"gamma": GAMMA, "seed": 3, **config})
     return ReplayQ(cfg, N, 2, chain_index, "chain")
+
+
+def fed(learner: ReplayQ) -> Fed:
+    """The learner service's way into ``learner``: the batch check, and whole episodes only
+    (shared.algorithms.feed.EpisodeAssembler)."""
+    return Fed(learner, OBS_SPACE, ACTIONS)
+
+
+def piece(rows: TransitionRows, part: slice) -> TransitionRows:
+    arrays = [f.name for f in dataclasses.fields(rows) if f.name not in ("run_id", "extras")]
+    return dataclasses.replace(rows, **{k: getattr(rows, k)[part] for k in arrays})
 
 
 def test_initial_values_are_a_pure_function_of_seed_and_row():
@@ -127,10 +148,11 @@ def test_backward_replay_carries_the_goal_back_in_one_pass():
 
 def test_learner_finds_the_optimal_chain_policy_from_exploration():
     learner = make_learner(epsilon_start=1.0, epsilon_decay=0.9, memory_episodes=10)
+    feed = fed(learner)
     rng = np.random.default_rng(0)
     for episode_id in range(60):
         actions = [int(a) for a in rng.integers(0, 2, size=30)]
-        learner.observe(chain_episode(actions, episode_id))
+        feed(chain_episode(actions, episode_id))
         assert learner.ready()
         metrics = learner.update()
     assert not learner.ready()
@@ -142,38 +164,91 @@ def test_learner_finds_the_optimal_chain_policy_from_exploration():
     np.testing.assert_allclose([learner.table.row(s)[1] for s in range(5)], optimal, atol=0.5)
 
 
+def test_the_spec_asks_for_whole_episodes_and_pushes_deltas():
+    spec = make_learner(episodes_per_update=3).spec
+    assert (spec.name, spec.on_policy, spec.data_kind, spec.deltas) == (
+        "replay_q",
+        False,
+        "episodes",
+        True,
+    )
+    assert spec.pacing is None and spec.pacing_meta() == {}
+
+
 def test_an_episode_split_over_batches_is_reassembled_in_step_order():
-    learner = make_learner()
     whole = chain_episode([1, 1, 0, 1, 1, 1, 1])
-    arrays = [f.name for f in dataclasses.fields(whole) if f.name != "run_id"]
-    first = dataclasses.replace(whole, **{k: getattr(whole, k)[4:] for k in arrays})
-    second = dataclasses.replace(whole, **{k: getattr(whole, k)[:4] for k in arrays})
-    learner.observe(first)  # the end arrives first: the episode is complete only with both
-    assert learner.ready()  # ... but the ending row closes what it has
-    learner2 = make_learner()
-    learner2.observe(second)
-    assert not learner2.ready()
-    learner2.observe(first)
-    assert learner2.ready()
-    assert len(learner2._complete[0]) == len(whole.reward)
-    assert learner2._complete[0].state.tolist() == chain_index(whole.obs).tolist()
-
-
-def test_bad_batches_are_refused_whole():
+    first, second = piece(whole, slice(4, None)), piece(whole, slice(None, 4))
     learner = make_learner()
-    batch = chain_episode([1, 1])
-    batch.reward = np.array([np.nan, 1.0], np.float32)
-    with pytest.raises(ValueError, match="non-finite"):
-        learner.observe(batch)
+    feed = fed(learner)
+    assert feed(first) == 3  # the end arrives first: the episode is complete only with both
+    assert learner.ready()  # ... but the ending row closes what it has
+    assert learner._complete[0].state.tolist() == chain_index(whole.obs[4:]).tolist()
+    learner2 = make_learner()
+    feed2 = fed(learner2)
+    assert feed2(piece(second, slice(2, None))) == 0  # the middle first, then the start
+    assert feed2(piece(second, slice(None, 2))) == 0
+    assert not learner2.ready() and len(learner2._complete) == 0
+    assert feed2(first) == len(whole.reward)
+    assert learner2.ready()
+    (episode,) = learner2._complete
+    assert len(episode) == len(whole.reward)
+    assert episode.state.tolist() == chain_index(whole.obs).tolist()
+    assert episode.action.tolist() == whole.action.tolist()
+    assert episode.next_state.tolist() == chain_index(whole.next_obs).tolist()
+
+
+def test_episodes_of_two_actors_are_reassembled_apart():
+    learner = make_learner()
+    feed = fed(learner)
+    mine = chain_episode([1, 1, 1, 1, 1], episode_id=0)
+    theirs = dataclasses.replace(chain_episode([0, 1, 0], episode_id=0, start=2), run_id="other")
+    assert feed(piece(mine, slice(None, 2))) == 0
+    assert feed(piece(theirs, slice(None, 1))) == 0
+    assert feed(piece(theirs, slice(1, None))) == 3
+    assert feed(piece(mine, slice(2, None))) == 5
+    assert [e.state.tolist() for e in learner._complete] == [[2, 1, 2], [0, 1, 2, 3, 4]]
+
+
+def test_batches_that_do_not_fit_the_spaces_are_refused_by_the_check():
+    learner = make_learner()
+    feed = fed(learner)
     batch = chain_episode([1, 1])
     batch.action = np.array([0, 5])
     with pytest.raises(ValueError, match="out of range"):
-        learner.observe(batch)
+        feed(batch)
+    batch = chain_episode([1, 1])
+    batch.action = np.array([0.0, 1.0], np.float32)
+    with pytest.raises(ValueError, match="expected int"):
+        feed(batch)
+    batch = chain_episode([1, 1, 1])
+    with pytest.raises(ValueError, match="obs"):  # not even its start is held
+        feed(dataclasses.replace(piece(batch, slice(None, 2)), obs=np.zeros((2, 2), np.float32)))
+    assert len(feed.feed.episodes) == 0 and not learner.ready()
+
+
+def test_obs_that_are_no_state_are_refused_by_the_learner_whole():
+    learner = make_learner()
+    feed = fed(learner)
     batch = chain_episode([1, 1])
     batch.obs = np.array([[0], [99]], np.float32)
     with pytest.raises(ValueError, match="states"):
-        learner.observe(batch)
-    assert not learner._partial and not learner.ready()
+        feed(batch)
+    batch = chain_episode([1, 1, 1], episode_id=1)
+    batch.next_obs = np.array([[1], [2], [-1]], np.float32)
+    assert feed(piece(batch, slice(None, 2))) == 0  # held until its episode ends, then refused
+    with pytest.raises(ValueError, match="next_obs do not map to states"):
+        feed(piece(batch, slice(2, None)))
+    assert len(feed.feed.episodes) == 0 and not learner.ready() and not learner._complete
+    assert not learner.table.written  # nothing learnt from either
+
+
+def test_a_nan_reward_is_refused_by_the_decoder():
+    batch = chain_episode([1, 1])
+    TransitionBatch.from_map(batch.as_batch().to_map())
+    batch.reward = np.array([np.nan, 1.0], np.float32)
+    with pytest.raises(DecodeError) as refused:
+        decode_message(encode_message(batch.as_batch()))
+    assert refused.value.reason == "nonfinite" and "reward" in str(refused.value)
 
 
 def test_lessons_seed_the_table_before_learning():
@@ -198,15 +273,16 @@ def test_config_rejects_unknown_and_bad_values():
 
 def test_save_restore_round_trip_continues_identically():
     a = make_learner(epsilon_start=1.0)
+    feed = fed(a)
     rng = np.random.default_rng(1)
     for episode_id in range(5):
-        a.observe(chain_episode([int(x) for x in rng.integers(0, 2, 20)], episode_id))
+        feed(chain_episode([int(x) for x in rng.integers(0, 2, 20)], episode_id))
         a.update()
     b = make_learner(epsilon_start=1.0)
     b.restore(a.save())
     follow_up = chain_episode([1, 0, 1, 1, 1, 1, 1], 99)
     for learner in (a, b):
-        learner.observe(follow_up)
+        fed(learner)(follow_up)
         learner.update()
     assert a.variables()[1] == b.variables()[1]
     for key in ("rows", "values"):

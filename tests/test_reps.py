@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 import scipy.stats
 
+from shared.algorithms.base import published_meta
+from shared.algorithms.registry import ALGORITHMS, TaskContext, validate_algorithm
 from shared.algorithms.reps import REPSConfig, REPSLearner, build_reps
 from shared.algorithms.reps_math import (
     LinearGaussian,
@@ -28,12 +30,12 @@ from shared.algorithms.reps_math import (
     weighted_ml,
     weights_kl,
 )
-from shared.algorithms.registry import ALGORITHMS, TaskContext, validate_algorithm
-from shared.bus.messages import Weights, encode_message
+from shared.bus.codec import DecodeError
+from shared.bus.messages import TransitionBatch, Weights, encode_message
 from shared.policies.linear_gaussian import LinearGaussianPolicy
 from shared.policies.loading import policy_from_weights
 from shared.tasks.base import TaskSpec
-from tests.fakes import TransitionRows
+from tests.fakes import Fed, TransitionRows
 
 # -- the contextual quadratic: s ~ U(-1, 1), R(theta, s) = -(theta - (K s + C))^2; the optimal
 # policy is theta = C + K s with no noise.
@@ -47,13 +49,24 @@ def make_learner(task: TaskSpec = QUADRATIC, obs=CONTEXTS, act=THETAS, **changes
     return build_reps(REPSConfig(**changes), obs, act, TaskContext(task, {}, 7))
 
 
+def feed(learner: REPSLearner, rows: TransitionRows, obs=CONTEXTS, act=THETAS) -> int:
+    """Hand ``rows`` to ``learner`` as the learner service does: through the batch check."""
+    return Fed(learner, obs, act)(rows)
+
+
 def one_step_rows(s: np.ndarray, theta: np.ndarray, reward: np.ndarray) -> TransitionRows:
     n = len(reward)
     s = np.asarray(s, np.float32)
-    return TransitionRows(obs=s, action=np.asarray(theta), reward=np.asarray(reward, np.float32),
-                          next_obs=s.copy(), terminated=np.ones(n, bool),
-                          truncated=np.zeros(n, bool), episode_id=np.arange(n),
-                          step_index=np.zeros(n, np.int64))  # fmt: skip
+    return TransitionRows(
+        obs=s,
+        action=np.asarray(theta),
+        reward=np.asarray(reward, np.float32),
+        next_obs=s.copy(),
+        terminated=np.ones(n, bool),
+        truncated=np.zeros(n, bool),
+        episode_id=np.arange(n),
+        step_index=np.zeros(n, np.int64),
+    )
 
 
 def rollouts(learner: REPSLearner, n: int, rng: np.random.Generator) -> TransitionRows:
@@ -68,7 +81,7 @@ def train(learner: REPSLearner, updates: int, seed: int = 0) -> list[dict[str, f
     rng, stats = np.random.default_rng(seed), []
     for _ in range(updates):
         assert not learner.ready()
-        learner.observe(rollouts(learner, learner.config.rollouts_per_iteration, rng))
+        feed(learner, rollouts(learner, learner.config.rollouts_per_iteration, rng))
         assert learner.ready()
         stats.append(learner.update())
     return stats
@@ -198,7 +211,11 @@ def test_the_learner_publishes_one_version_per_iteration_and_its_spaces():
                            act=gym.spaces.Box(np.float32([0, -2]), np.float32([4, 2])),
                            rollouts_per_iteration=10, init_sd=0.5)  # fmt: skip
     params, meta = learner.variables()
-    assert meta["family"] == "linear_gaussian" and meta["episodes_per_version"] == 10
+    assert meta["family"] == "linear_gaussian" and "episodes_per_version" not in meta
+    spec = learner.spec
+    assert (spec.name, spec.on_policy, spec.data_kind) == ("reps", True, "transitions")
+    assert spec.pacing_meta() == {"episodes_per_version": 10}  # one version per iteration
+    assert published_meta(learner)["episodes_per_version"] == 10
     assert (meta["context_dim"], meta["theta_dim"]) == (3, 2)
     assert meta["action_low"] == [0.0, -2.0] and meta["action_high"] == [4.0, 2.0]
     np.testing.assert_array_equal(params["a"], [2.0, 0.0])  # the centre of the action box
@@ -212,9 +229,9 @@ def test_the_learner_publishes_one_version_per_iteration_and_its_spaces():
 def test_ready_counts_new_rollouts_and_update_consumes_them():
     learner, rng = make_learner(rollouts_per_iteration=6, value_features="linear"), None
     rng = np.random.default_rng(0)
-    learner.observe(rollouts(learner, 4, rng))
+    assert feed(learner, rollouts(learner, 4, rng)) == 4
     assert not learner.ready()
-    learner.observe(rollouts(learner, 3, rng))
+    assert feed(learner, rollouts(learner, 3, rng)) == 3
     assert learner.ready()
     stats = learner.update()
     assert stats["charts/samples"] == 7 and not learner.ready()
@@ -399,33 +416,45 @@ def test_build_needs_box_spaces():
 # -- bad batches -------------------------------------------------------------------------------
 
 
-def bad_batches() -> dict[str, TransitionRows]:
+def bad_batches() -> dict[str, tuple[TransitionRows, str, str]]:
+    """name: (rows, the layer that refuses them, what it says): the learner (one-step
+    episodes only), the batch check (the spaces), or the decoder (NaN, inf)."""
     s, theta, reward = np.zeros((3, 1)), np.zeros((3, 1), np.float32), np.zeros(3)
+    one_step = "reps episodes are one step"
     batches = {}
     rows = one_step_rows(s, theta, reward)
     rows.terminated = np.array([True, False, True])
-    batches["multi-step rows"] = rows
+    batches["multi-step rows"] = (rows, "learner", one_step)
     rows = one_step_rows(s, theta, reward)
     rows.step_index = np.array([0, 1, 0])
-    batches["a second step"] = rows
-    batches["NaN reward"] = one_step_rows(s, theta, np.array([0.0, np.nan, 0.0]))
+    batches["a second step"] = (rows, "learner", one_step)
+    rows = one_step_rows(s, theta, np.array([0.0, np.nan, 0.0]))
+    batches["NaN reward"] = (rows, "decoder", "reward")
     rows = one_step_rows(s, theta, reward)
     rows.obs = np.array([[0.0], [np.inf], [0.0]], np.float32)
-    batches["inf context"] = rows
-    batches["wrong action shape"] = one_step_rows(s, np.zeros((3, 2), np.float32), reward)
-    batches["flat actions"] = one_step_rows(s, np.zeros(3, np.float32), reward)
-    batches["int actions"] = one_step_rows(s, np.zeros((3, 1), np.int64), reward)
-    batches["wrong obs shape"] = one_step_rows(np.zeros((3, 2)), theta, reward)
+    batches["inf context"] = (rows, "decoder", "obs")
+    rows = one_step_rows(s, np.array([[0.0], [np.nan], [0.0]], np.float32), reward)
+    batches["NaN theta"] = (rows, "decoder", "action")
+    rows = one_step_rows(s, np.zeros((3, 2), np.float32), reward)
+    batches["wrong action shape"] = (rows, "check", "action")
+    batches["flat actions"] = (one_step_rows(s, np.zeros(3, np.float32), reward), "check", "action")
+    rows = one_step_rows(s, np.zeros((3, 1), np.int64), reward)
+    batches["int actions"] = (rows, "check", "expected float")
+    batches["wrong obs shape"] = (one_step_rows(np.zeros((3, 2)), theta, reward), "check", "obs")
     return batches
 
 
-@pytest.mark.parametrize("name", sorted(bad_batches()))
+@pytest.mark.parametrize(
+    "name", sorted(k for k, (_, layer, _) in bad_batches().items() if layer != "decoder")
+)
 def test_a_bad_batch_raises_and_leaves_the_learner_as_it_was(name):
+    rows, layer, match = bad_batches()[name]
     learner = make_learner(rollouts_per_iteration=3, value_features="linear")
-    learner.observe(rollouts(learner, 2, np.random.default_rng(0)))
+    feed(learner, rollouts(learner, 2, np.random.default_rng(0)))
     before = learner.save()
-    with pytest.raises(ValueError, match="reps"):
-        learner.observe(bad_batches()[name])
+    with pytest.raises(ValueError, match=match) as refused:
+        feed(learner, rows)
+    assert ("reps" in str(refused.value)) == (layer == "learner")  # who refused it
     after = learner.save()
     assert learner.pending_rollouts == 2 and not learner.ready()
     assert after.keys() == before.keys()
@@ -433,6 +462,18 @@ def test_a_bad_batch_raises_and_leaves_the_learner_as_it_was(name):
         np.testing.assert_array_equal(after[key], before[key])
     for field in before["pending"]:
         np.testing.assert_array_equal(after["pending"][field], before["pending"][field])
+
+
+@pytest.mark.parametrize(
+    "name", sorted(k for k, (_, layer, _) in bad_batches().items() if layer == "decoder")
+)
+def test_a_non_finite_batch_does_not_decode(name):
+    rows, _, column = bad_batches()[name]
+    with pytest.raises(DecodeError, match=column) as refused:
+        TransitionBatch.from_map(rows.as_batch().to_map())
+    assert refused.value.reason == "nonfinite"
+    s, theta = np.zeros((3, 1)), np.zeros((3, 1), np.float32)
+    TransitionBatch.from_map(one_step_rows(s, theta, np.zeros(3)).as_batch().to_map())
 
 
 # -- save / restore ----------------------------------------------------------------------------
@@ -443,13 +484,13 @@ def test_save_restore_gives_an_identical_next_update():
     learner = make_learner(**settings)
     train(learner, updates=4)
     rng = np.random.default_rng(5)
-    learner.observe(rollouts(learner, 4, rng))  # pending rows travel too
+    feed(learner, rollouts(learner, 4, rng))  # pending rows travel too
     state = learner.save()
     twin = make_learner(**settings)
     twin.restore(state)
     batch = rollouts(learner, 6, rng)
-    learner.observe(batch)
-    twin.observe(batch)
+    feed(learner, batch)
+    feed(twin, batch)
     assert learner.update() == twin.update()  # the kernel centres too: seeded by update number
     for (k, mine), theirs in zip(learner.variables()[0].items(),
                                  twin.variables()[0].values(), strict=True):  # fmt: skip

@@ -4,6 +4,7 @@ not in a user's ``zenrl eval``."""
 
 from __future__ import annotations
 
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -24,6 +25,20 @@ POLICIES = ROOT / "policies"
 SHIPPED = sorted(POLICIES.glob("*/*.msgpack"))
 
 
+def experiment_named(name: str) -> Path:
+    """The file under experiments/<task>/ of the experiment called ``name``; a policy file
+    written before experiments were grouped names the old file, ``<name>.toml``."""
+    name = name.removesuffix(".toml")
+    found = []
+    for path in (ROOT / "experiments").rglob("*.toml"):
+        with path.open("rb") as handle:
+            data = tomllib.load(handle)
+        if "task" in data and data.get("name") == name:  # a sweep file has no task
+            found.append(path)
+    assert len(found) == 1, f"experiment {name!r}: {found}"
+    return found[0]
+
+
 def evaluation_task_args(path: Path) -> dict:
     """The env arguments its experiment evaluates with: the experiment a ``figures`` run named
     in the file's meta, or for a file a ``zenrl train`` job wrote the job id's (the experiment's
@@ -31,9 +46,8 @@ def evaluation_task_args(path: Path) -> dict:
     policy = decode_policy_file(path.read_bytes())
     if "tuning" in policy.meta:
         return dict(policy.meta["tuning"]["task_args"])
-    named = policy.meta.get("experiment")
-    experiment = ROOT / "experiments" / (named or f"{policy.job_id.rsplit('-', 1)[0]}.toml")
-    return dict(load_experiment(experiment).evaluation_task_args)
+    named = policy.meta.get("experiment") or policy.job_id.rsplit("-", 1)[0]
+    return dict(load_experiment(experiment_named(named)).evaluation_task_args)
 
 
 def test_policies_are_shipped_for_the_paper_tasks():

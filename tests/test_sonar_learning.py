@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from services.evaluator import sonar_figures
-from services.evaluator.phases import build_learner, phase_table, run_experiment
 from shared.bus.messages import Weights, WeightsDelta, decode_message
 from shared.lessons import record_lessons
 from shared.policies.loading import decode_policy_file, policy_from_weights
 from shared.tasks import get_task
+from studies.common.learners import build_learner
+from studies.common.phases import phase_table, run_experiment
+from studies.sonar_nav import figures as sonar_figures
 from tests.test_pipeline_memory import run_job
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -31,7 +32,7 @@ def _one_torch_thread():
 
 
 def _algorithm(name: str) -> dict:
-    with open(ROOT / "experiments" / name, "rb") as handle:
+    with open(ROOT / "experiments" / "sonar_nav" / name, "rb") as handle:
         return tomllib.load(handle)["algorithm"]
 
 
@@ -45,7 +46,7 @@ def test_the_teacher_records_successful_lessons():
 
 
 def test_lessons_make_the_greedy_table_policy_follow_the_teacher():
-    algorithm = _algorithm("sonar_nav_q_teacher.toml")
+    algorithm = _algorithm("q_teacher.toml")
     env = TASK.make_env()
     learner = build_learner(TASK, {}, "replay_q", algorithm["config"], 0, env.observation_space,
                             env.action_space)  # fmt: skip
@@ -62,7 +63,7 @@ def test_lessons_make_the_greedy_table_policy_follow_the_teacher():
     assert policy.select_action(np.zeros(27, np.float32), rng)[0] in (0, 1, 2)
 
 
-@pytest.mark.parametrize("algorithm", ["sonar_nav_q_teacher.toml", "sonar_nav_neural.toml"])
+@pytest.mark.parametrize("algorithm", ["q_teacher.toml", "neural.toml"])
 def test_protocol_runs_phases_and_tables_them(algorithm):
     section = _algorithm(algorithm)
     config = dict(section["config"], lessons=2) if "lessons" in section["config"] else section[
@@ -78,7 +79,7 @@ def test_protocol_runs_phases_and_tables_them(algorithm):
 
 
 def test_protocol_is_reproducible_for_a_seed():
-    config = _algorithm("sonar_nav_q.toml")["config"]
+    config = _algorithm("q.toml")["config"]
     kwargs = {"seed": 4, "phases": 2, "train_episodes": 3, "eval_episodes": 2}
     a = run_experiment(TASK, "replay_q", config, **kwargs)
     b = run_experiment(TASK, "replay_q", config, **kwargs)
@@ -87,8 +88,8 @@ def test_protocol_is_reproducible_for_a_seed():
 
 def test_figures_command_writes_tables_and_plots(tmp_path):
     code = sonar_figures.main([
-        "protocol", "--experiment", str(ROOT / "experiments" / "sonar_nav_q.toml"),
-        "--experiment", str(ROOT / "experiments" / "sonar_nav_q_teacher.toml"),
+        "protocol", "--experiment", str(ROOT / "experiments" / "sonar_nav" / "q.toml"),
+        "--experiment", str(ROOT / "experiments" / "sonar_nav" / "q_teacher.toml"),
         "--runs", "2", "--phases", "2", "--train-episodes", "2", "--eval-episodes", "2",
         "--rule-episodes", "3", "--workers", "1", "--tag", "t", "--out", str(tmp_path),
     ])  # fmt: skip

@@ -527,8 +527,9 @@ def test_a_learned_side_with_a_delay_reads_its_context_later_in_a_match():
 
 
 def test_a_figures_learning_run_reports_each_iteration():
-    from services.evaluator.tetherball_figures import _blocks, reps_run
     from shared.algorithms.reps_math import from_demonstrations
+    from studies.tetherball.learning import reps_run
+    from studies.tetherball.sweeps import _blocks
 
     config = {"rollouts_per_iteration": 10, "demonstrations": 3, "value_features": "linear"}
     run = reps_run(config, {}, 0, 30, eval_every=1, eval_episodes=2)
@@ -548,7 +549,7 @@ def test_a_figures_learning_run_reports_each_iteration():
 
 
 def test_a_learning_run_can_also_play_its_greedy_player_in_its_own_matches():
-    from services.evaluator.tetherball_figures import own_match_hit_rate, reps_run
+    from studies.tetherball.learning import own_match_hit_rate, reps_run
 
     config = {"rollouts_per_iteration": 5, "demonstrations": 3, "value_features": "linear"}
     run = reps_run(config, {}, 0, 10, eval_every=1, eval_episodes=1, own_match_turns=3)
@@ -567,8 +568,8 @@ def test_a_learning_run_can_also_play_its_greedy_player_in_its_own_matches():
 
 
 def test_the_open_loop_diagnostic_plays_both_openings(tmp_path):
-    from services.evaluator.tetherball_figures import main as figures
-    from services.evaluator.tetherball_openloop import true_context
+    from studies.tetherball.figures import main as figures
+    from studies.tetherball.openloop import true_context
 
     env = TetherballEnv(opening="throw")
     try:
@@ -592,7 +593,7 @@ def test_the_open_loop_diagnostic_plays_both_openings(tmp_path):
 
 
 def test_fig7_with_own_matches_writes_both_players_rates_in_them(tmp_path):
-    from services.evaluator.tetherball_figures import main as figures
+    from studies.tetherball.figures import main as figures
 
     experiment = tmp_path / "tiny.toml"
     experiment.write_text(
@@ -618,8 +619,8 @@ def test_fig7_with_own_matches_writes_both_players_rates_in_them(tmp_path):
 def test_fig7_can_start_reps_from_a_saved_start_policy(tmp_path):
     """--start-policy: REPS starts from the file (not the demonstrations), its Sigma scaled by
     initial_sd_scale, so the start written back is the file's mean with that Sigma."""
-    from services.evaluator.tetherball_figures import main as figures
     from shared.policies.loading import decode_policy_file
+    from studies.tetherball.figures import main as figures
 
     experiment = tmp_path / "tiny.toml"
     experiment.write_text(
@@ -642,9 +643,9 @@ def test_fig7_can_start_reps_from_a_saved_start_policy(tmp_path):
 
 
 def test_fig7_keeps_each_evaluated_policy_and_select_chooses_by_held_out_matches(tmp_path):
-    from services.evaluator.tetherball_figures import best_candidate
-    from services.evaluator.tetherball_figures import main as figures
     from shared.policies.loading import decode_policy_file
+    from studies.tetherball.figures import main as figures
+    from studies.tetherball.matches import best_candidate
 
     experiment = tmp_path / "tiny.toml"
     experiment.write_text(

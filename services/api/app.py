@@ -62,6 +62,8 @@ def create_app(
     app.include_router(health.router)
     app.include_router(dashboard.router)
     app.mount("/static", StaticFiles(directory=dashboard.STATIC_DIR), name="static")
+    # Replacing ``app.openapi`` is FastAPI's documented way to change the document; mypy
+    # flags any assignment to a method.
     app.openapi = _true_document(app.openapi)  # type: ignore[method-assign]
     return app
 

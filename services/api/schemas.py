@@ -77,6 +77,7 @@ def _table_value(levels: int) -> Any:
     takes MAX_DEPTH in all): a schema cannot count, so each level is a schema of its own."""
     inner = _table_value(levels - 1) if levels else Any
     size = MAX_SPEC_ITEMS if levels else 0  # at the last level, lists and tables are empty
+    # The two ignores: ``inner`` is a type made at run time, which mypy cannot check statically.
     return TypeAliasType(
         f"TableValue{levels}",
         None

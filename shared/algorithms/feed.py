@@ -55,6 +55,8 @@ class BatchCheck:
                     f"batch {name} has shape {arr.shape}, expected {(n, *self.obs_shape)}"
                 )
         self._check_action(np.asarray(batch.action), n)
+        for name in ("obs", "next_obs", "reward", "action"):
+            _fits_float32(name, np.asarray(getattr(batch, name)))
         for name in self.extras:
             if name not in batch.extras:
                 raise DecodeError("schema", f"the learner needs extras[{name!r}]")
@@ -64,6 +66,7 @@ class BatchCheck:
                 raise ValueError(f"batch extras[{name!r}] is {found}, expected numbers ({n},)")
             if not np.all(np.isfinite(column)):
                 raise ValueError(f"batch extras[{name!r}] has non-finite values")
+            _fits_float32(f"extras[{name!r}]", column)
         return batch
 
     def _check_action(self, action: np.ndarray, n: int) -> None:
@@ -80,6 +83,16 @@ class BatchCheck:
         low, high = self.action_start, self.action_start + self.n_actions
         if n and (int(action.min()) < low or int(action.max()) >= high):
             raise ValueError(f"batch action out of range [{low}, {high})")
+
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _fits_float32(name: str, column: np.ndarray) -> None:
+    """A finite float64 column may still overflow the float32 the learners compute in (1e39
+    would become inf there, and poison every later update): ``nonfinite`` too."""
+    if column.dtype == np.float64 and column.size and float(np.abs(column).max()) > FLOAT32_MAX:
+        raise DecodeError("nonfinite", f"{name} overflows float32")
 
 
 def _rows(batch: TransitionBatch, rows: np.ndarray) -> dict[str, np.ndarray]:
@@ -105,12 +118,21 @@ class EpisodeAssembler:
         """The episodes this batch completes, each one batch of one whole episode."""
         if not len(batch):
             return []
+        episode_ids = np.unique(batch.episode_id)
+        keys = [(str(batch.run_id), int(episode_id)) for episode_id in episode_ids]
+        extras = {f"extras.{k}" for k in batch.extras}
+        for key in keys:  # refuse before keeping anything: pieces must join column for column
+            held = self._partial.get(key)
+            if held and {k for k in held[0] if k.startswith("extras.")} != extras:
+                raise ValueError(f"episode {key[1]} of run {key[0]}: a piece with other extras")
         done: list[TransitionBatch] = []
         ends = batch.terminated | batch.truncated
-        for episode_id in np.unique(batch.episode_id):
+        for key, episode_id in zip(keys, episode_ids, strict=True):
             rows = batch.episode_id == episode_id
-            key = (str(batch.run_id), int(episode_id))
-            self._partial.setdefault(key, []).append(_rows(batch, rows))
+            # Moved to the end on every piece: the oldest is then the longest silent.
+            pieces = self._partial.pop(key, [])
+            pieces.append(_rows(batch, rows))
+            self._partial[key] = pieces
             self._senders[key] = (batch.job_id, batch.actor_id, batch.run_id)
             if ends[rows].any():
                 done.append(self._assemble(key, batch.seq))
@@ -143,8 +165,19 @@ class LearnerFeed:
         self.episodes = EpisodeAssembler() if self.spec.data_kind == "episodes" else None
 
     def __call__(self, batch: TransitionBatch) -> int:
-        """The rows the learner used; ``ValueError`` (nothing kept) if the batch is refused."""
+        """The rows the learner used; ``ValueError`` if the batch is refused (nothing kept).
+
+        An episodes learner takes each episode the batch completes on its own: one it refuses
+        is lost, the others are kept, and the batch then counts as refused once."""
         batch = self.check(batch)
         if self.episodes is None:
             return self.learner.observe(batch)
-        return sum(self.learner.observe(episode) for episode in self.episodes.add(batch))
+        used, refused = 0, []
+        for episode in self.episodes.add(batch):
+            try:
+                used += self.learner.observe(episode)
+            except ValueError as exc:
+                refused.append(exc)
+        if refused:
+            raise ValueError(f"{len(refused)} episode(s) refused: {refused[0]}") from refused[0]
+        return used

@@ -19,8 +19,9 @@ def build_controller(task: Any, name: str, params: Mapping[str, Any], env: Any =
     """The task's controller ``name`` built with ``params``; ``ValueError`` naming what is wrong
     if the task has no such controller or the controller does not take those parameters."""
     if name not in task.controllers:
-        raise ValueError(f"task {task.name!r} has no controller {name!r}; "
-                         f"known: {sorted(task.controllers)}")  # fmt: skip
+        raise ValueError(
+            f"task {task.name!r} has no controller {name!r}; known: {sorted(task.controllers)}"
+        )
     settings = dict(params)
     try:
         return task.controllers[name](env, **settings)

@@ -25,9 +25,13 @@ class LinearGaussianPolicy:
     """theta ~ N(a + A s, Sigma); the mean a + A s when deterministic."""
 
     def __init__(
-        self, a: np.ndarray, A: np.ndarray, Sigma: np.ndarray,
-        low: np.ndarray | None = None, high: np.ndarray | None = None,
-    ) -> None:  # fmt: skip
+        self,
+        a: np.ndarray,
+        A: np.ndarray,
+        Sigma: np.ndarray,
+        low: np.ndarray | None = None,
+        high: np.ndarray | None = None,
+    ) -> None:
         self.a = np.asarray(a, np.float64)
         self.A = np.asarray(A, np.float64)
         self.Sigma = np.asarray(Sigma, np.float64)
@@ -56,13 +60,15 @@ class LinearGaussianPolicy:
         check_linear_gaussian(a, A, Sigma)
         for key, size in (("theta_dim", a.shape[0]), ("context_dim", A.shape[1])):
             if key in meta and meta[key] != size:
-                raise ValueError(f"linear_gaussian meta[{key!r}] is {meta[key]!r}, the params "
-                                 f"say {size}")  # fmt: skip
+                raise ValueError(
+                    f"linear_gaussian meta[{key!r}] is {meta[key]!r}, the params say {size}"
+                )
         low = _bound(meta.get("action_low"), a.shape[0], "action_low")
         high = _bound(meta.get("action_high"), a.shape[0], "action_high")
         if (low is None) != (high is None) or (low is not None and np.any(low > high)):
-            raise ValueError("linear_gaussian meta: action_low/action_high must come together, "
-                             "low <= high")  # fmt: skip
+            raise ValueError(
+                "linear_gaussian meta: action_low/action_high must come together, low <= high"
+            )
         return cls(a, A, Sigma, low, high)
 
     def mean(self, obs: np.ndarray) -> np.ndarray:

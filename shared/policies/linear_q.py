@@ -20,9 +20,12 @@ class LinearQPolicy:
     probability ``epsilon``, else greedy (ties go to the lowest action, as in the learner)."""
 
     def __init__(
-        self, w: np.ndarray, phi: Callable[[np.ndarray], np.ndarray], n_actions: int,
+        self,
+        w: np.ndarray,
+        phi: Callable[[np.ndarray], np.ndarray],
+        n_actions: int,
         epsilon: float,
-    ) -> None:  # fmt: skip
+    ) -> None:
         self.w, self.phi = np.asarray(w, np.float64), phi
         self.n_actions, self.epsilon = int(n_actions), float(epsilon)
 
@@ -36,14 +39,18 @@ class LinearQPolicy:
         name = str(meta.get("features"))
         features = task.linear_features.get(name)
         if features is None:
-            raise ValueError(f"task {task.name!r} has no linear feature set {name!r}; it has "
-                             f"{sorted(task.linear_features)}")  # fmt: skip
+            raise ValueError(
+                f"task {task.name!r} has no linear feature set {name!r}; it has "
+                f"{sorted(task.linear_features)}"
+            )
         if "w" not in params:
             raise ValueError("linear_q params need 'w'")
         w = np.asarray(params["w"], np.float64)
         if w.shape != (features.n_features,):
-            raise ValueError(f"linear_q w has shape {w.shape}, feature set {name!r} of task "
-                             f"{task.name!r} has {features.n_features} features")  # fmt: skip
+            raise ValueError(
+                f"linear_q w has shape {w.shape}, feature set {name!r} of task "
+                f"{task.name!r} has {features.n_features} features"
+            )
         if not np.all(np.isfinite(w)):
             raise ValueError("linear_q w holds NaN or inf")
         return cls(w, features.phi, features.n_actions, float(meta.get("epsilon", 0.0)))

@@ -28,8 +28,9 @@ from shared.policies.mlp import ACTIVATIONS, _forward, _layers, _positive_int
 from shared.policies.q_table import explore
 
 
-def _number(meta: Mapping[str, Any], key: str, low: float, high: float = math.inf,
-            low_open: bool = False) -> float:  # fmt: skip
+def _number(
+    meta: Mapping[str, Any], key: str, low: float, high: float = math.inf, low_open: bool = False
+) -> float:
     value = meta.get(key)
     if not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value):
         number = float(value)
@@ -77,8 +78,10 @@ class MlpQPolicy:
         raw_stop = meta.get("obs_stop")
         obs_stop = obs_dim if raw_stop is None else _index(raw_stop, "meta['obs_stop']")
         if not obs_start < obs_stop <= obs_dim:
-            raise ValueError(f"meta: slice [{obs_start}:{obs_stop}] is empty or outside an "
-                             f"observation of {obs_dim}")  # fmt: skip
+            raise ValueError(
+                f"meta: slice [{obs_start}:{obs_stop}] is empty or outside an "
+                f"observation of {obs_dim}"
+            )
         hidden = meta.get("hidden_sizes")
         if not isinstance(hidden, list | tuple):
             raise ValueError(f"meta['hidden_sizes'] must be a list of ints, got {hidden!r}")
@@ -100,8 +103,17 @@ class MlpQPolicy:
             raise ValueError(f"params: unexpected Q-net arrays {unexpected}")
         if not all(np.all(np.isfinite(w)) and np.all(np.isfinite(b)) for w, b in layers):
             raise ValueError("params: the Q net holds NaN or inf")
-        return cls(obs_dim, obs_start, obs_stop, layers, str(activation), obs_scale,
-                   reward_scale, epsilon, temperature)  # fmt: skip
+        return cls(
+            obs_dim,
+            obs_start,
+            obs_stop,
+            layers,
+            str(activation),
+            obs_scale,
+            reward_scale,
+            epsilon,
+            temperature,
+        )
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """Q in reward units: float64 [n_actions] for one observation, [batch, n_actions] for
@@ -109,8 +121,9 @@ class MlpQPolicy:
         x = np.asarray(obs, dtype=np.float64)
         single = x.ndim <= 1
         if x.size == 0 or x.size % self.obs_dim or (not single and x.shape[-1] != self.obs_dim):
-            raise ValueError(f"obs has shape {x.shape}, expected ({self.obs_dim},) or "
-                             f"(batch, {self.obs_dim})")  # fmt: skip
+            raise ValueError(
+                f"obs has shape {x.shape}, expected ({self.obs_dim},) or (batch, {self.obs_dim})"
+            )
         x = x.reshape(-1, self.obs_dim)[:, self.obs_start : self.obs_stop] * self.obs_scale
         q = _forward(self._layers, x, self.activation) / self.reward_scale
         return q[0] if single else q

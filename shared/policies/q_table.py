@@ -140,8 +140,9 @@ def check_rows(
     if rows.ndim != 1 or rows.dtype.kind not in "iu":
         raise ValueError(f"q_table rows must be a 1-D integer array, got {rows.dtype}{rows.shape}")
     if values.shape != (len(rows), n_actions):
-        raise ValueError(f"q_table values have shape {values.shape}, expected ({len(rows)}, "
-                         f"{n_actions})")  # fmt: skip
+        raise ValueError(
+            f"q_table values have shape {values.shape}, expected ({len(rows)}, {n_actions})"
+        )
     if len(rows) and (rows.min() < 0 or rows.max() >= n_states):
         raise ValueError(f"q_table rows outside [0, {n_states})")
     if not np.all(np.isfinite(values)):
@@ -213,9 +214,15 @@ class QTablePolicy:
     """
 
     def __init__(
-        self, table: SparseQTable, state_index: StateIndex, epsilon: float, temperature: float,
-        minimize: bool = False, rule: str = "sigmoid", action_mask: ActionMask | None = None,
-    ) -> None:  # fmt: skip
+        self,
+        table: SparseQTable,
+        state_index: StateIndex,
+        epsilon: float,
+        temperature: float,
+        minimize: bool = False,
+        rule: str = "sigmoid",
+        action_mask: ActionMask | None = None,
+    ) -> None:
         if rule not in RULES:
             raise ValueError(f"unknown exploration rule {rule!r}; known: {RULES}")
         self.table, self.state_index = table, state_index
@@ -233,12 +240,16 @@ class QTablePolicy:
             raise ValueError(f"task {task.name!r} has no discrete state for a Q-table")
         n_states, n_actions = int(meta["n_states"]), int(meta["n_actions"])
         if n_states != task.discrete_state.n_states:
-            raise ValueError(f"table has {n_states} states, task {task.name!r} "
-                             f"{task.discrete_state.n_states}")  # fmt: skip
+            raise ValueError(
+                f"table has {n_states} states, task {task.name!r} {task.discrete_state.n_states}"
+            )
         table = SparseQTable(
-            n_states, n_actions, int(meta["init_seed"]),
-            float(meta.get("init_low", -1.0)), float(meta.get("init_high", 1.0)),
-        )  # fmt: skip
+            n_states,
+            n_actions,
+            int(meta["init_seed"]),
+            float(meta.get("init_low", -1.0)),
+            float(meta.get("init_high", 1.0)),
+        )
         table.load(params)
         objective = meta.get("objective", "reward")
         if objective not in ("reward", "cost"):

@@ -1,12 +1,12 @@
 """Emitter figures: the steering-limit mismatch study (the paper's Fig. 10) and trajectory plots.
 
-``python -m services.evaluator.emitter_figures mismatch --out DIR [--limits 5,10,...]
+``zenrl figures emitter mismatch --out DIR [--limits 5,10,...]
 [--episodes 1000] [--seed 0]`` runs the myopic planner believing the steering limit is U while
 the platform turns +-20 deg (see :mod:`shared.tasks.emitter.planners`), and writes
 ``steering_mismatch.csv`` and ``steering_mismatch.png`` (mean steps to localization with 95%
 intervals against U). Every U plays the same seeded episodes.
 
-``python -m services.evaluator.emitter_figures trajectories --out DIR [--policies myopic,rollout]``
+``zenrl figures emitter trajectories --out DIR [--policies myopic,rollout]``
 plots each policy's platform path for two fixed emitter positions, as the paper's Figs. 8-9
 (a policy is a controller name or ``checkpoint:PATH``), into ``trajectories.png``.
 
@@ -19,17 +19,18 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from services.evaluator.figure_files import pyplot, write_csv
+from services.evaluator.contenders import PolicyNotFound, resolve_policy
 from shared.evaluation import ci95_half_width, run_episode
 from shared.tasks.base import Controller, ControllerFactory
 from shared.tasks.emitter import EMITTER
 from shared.tasks.emitter.planners import MyopicController, emitter_env
+from studies.common.figure_files import pyplot, write_csv
 
 PAPER_LIMITS_DEG = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 40.0)
 # Two exemplary emitters inside the prior (the paper does not give Figs. 8-9's positions).
@@ -158,8 +159,14 @@ def plot_trajectories(
         for name, factory in policies.items():
             run = trajectory(factory, target, seed)
             ax.plot(run["path"][:, 0], run["path"][:, 1], lw=1.4, label=f"{name} ({run['steps']})")
-            summary.append({"policy": name, "target": list(target), "steps": run["steps"],
-                            "localized": run["localized"]})  # fmt: skip
+            summary.append(
+                {
+                    "policy": name,
+                    "target": list(target),
+                    "steps": run["steps"],
+                    "localized": run["localized"],
+                }
+            )
         ax.plot(*target, marker="*", color="red", markersize=12, linestyle="none", label="emitter")
         ax.plot(0.0, 0.0, marker="^", color="black", linestyle="none", label="start")
         ax.set_aspect("equal")
@@ -178,9 +185,38 @@ def _floats(text: str) -> list[float]:
     return [float(part) for part in text.split(",") if part.strip()]
 
 
+def mismatch(args: argparse.Namespace) -> int:
+    rows = steering_mismatch_study(args.limits, args.episodes, args.seed)
+    write_csv(rows, args.out / "steering_mismatch.csv")
+    plot_mismatch(rows, args.out / "steering_mismatch.png")
+    print(json.dumps({"figure": "steering_mismatch", "out": str(args.out), "rows": rows}))
+    return 0
+
+
+def trajectories(args: argparse.Namespace) -> int:
+    try:
+        policies = {
+            name: resolve_policy(EMITTER, name)
+            for name in (n.strip() for n in args.policies.split(","))
+            if name
+        }
+    except PolicyNotFound as exc:
+        print(f"zenrl figures emitter: {exc}", file=sys.stderr)
+        return 2
+    summary = plot_trajectories(policies, args.out / "trajectories.png", seed=args.seed)
+    print(json.dumps({"figure": "trajectories", "out": str(args.out), "runs": summary}))
+    return 0
+
+
+FIGURES: dict[str, Callable[[argparse.Namespace], int]] = {
+    "mismatch": mismatch,
+    "trajectories": trajectories,
+}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="emitter_figures",
+        prog="zenrl figures emitter",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -196,28 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("var/figures"))
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-
-    if args.figure == "mismatch":
-        rows = steering_mismatch_study(args.limits, args.episodes, args.seed)
-        write_csv(rows, args.out / "steering_mismatch.csv")
-        plot_mismatch(rows, args.out / "steering_mismatch.png")
-        print(json.dumps({"figure": "steering_mismatch", "out": str(args.out), "rows": rows}))
-        return 0
-
-    from services.evaluator.contenders import PolicyNotFound, resolve_policy
-
-    try:
-        policies = {
-            name: resolve_policy(EMITTER, name)
-            for name in (n.strip() for n in args.policies.split(","))
-            if name
-        }
-    except PolicyNotFound as exc:
-        print(f"emitter_figures: {exc}", file=sys.stderr)
-        return 2
-    summary = plot_trajectories(policies, args.out / "trajectories.png", seed=args.seed)
-    print(json.dumps({"figure": "trajectories", "out": str(args.out), "runs": summary}))
-    return 0
+    return FIGURES[args.figure](args)
 
 
 if __name__ == "__main__":

@@ -30,16 +30,11 @@ from typing import Any
 
 import numpy as np
 
-from services.evaluator.figure_files import pyplot, write_csv
-from services.evaluator.trials import (
-    Trial,
-    controller_trials,
-    greedy_controller,
-    learning_trials,
-)
 from shared.stats import student_t_test
 from shared.sweep import parse_set_items
 from shared.tasks import get_task
+from studies.common.figure_files import pyplot, write_csv
+from studies.common.trials import Trial, controller_trials, greedy_controller, learning_trials
 
 TASK = "khepera"
 # The paper's five learners (Section 3.4): ADP and ARTDP differ in the inner loop, the RTQLs in
@@ -52,9 +47,12 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "RTQL-3": ("rtql", {"schedule": "constant", "learning_rate": 0.25}),
 }
 PAPER_REGRET = {  # Table 3: mean unsuccessful trials of the first 100 (one run where no sd)
-    "ADP": (61, 52, 45, 44), "ARTDP": (36, 29, 50, 24), "RTQL-1": (53, 69, 47, 66),
-    "RTQL-2": (71, 65, 63, 73), "RTQL-3": (83, 79, 65, 61),
-}  # fmt: skip
+    "ADP": (61, 52, 45, 44),
+    "ARTDP": (36, 29, 50, 24),
+    "RTQL-1": (53, 69, 47, 66),
+    "RTQL-2": (71, 65, 63, 73),
+    "RTQL-3": (83, 79, 65, 61),
+}
 PAPER_T0 = (100.0, 50.0, 25.0, 0.0)
 
 
@@ -64,7 +62,9 @@ def _task_args(items: list[str]) -> dict[str, Any]:
     for dotted, value in values.items():
         prefix, _, key = dotted.partition(".")
         if prefix != "task_args" or not key:
-            raise SystemExit(f"khepera_figures: --set takes task_args.NAME=VALUE, got {dotted!r}")
+            raise SystemExit(
+                f"zenrl figures khepera: --set takes task_args.NAME=VALUE, got {dotted!r}"
+            )
         out[key] = value
     return out
 
@@ -72,8 +72,9 @@ def _task_args(items: list[str]) -> dict[str, Any]:
 def _learn(job: tuple[str, float, int, int, dict[str, Any]]) -> list[Trial]:
     variant, t0, seed, trials, task_args = job
     algorithm, config = VARIANTS[variant]
-    results, _ = learning_trials(get_task(TASK), algorithm, dict(config, temperature0=t0), seed,
-                                 trials, task_args)  # fmt: skip
+    results, _ = learning_trials(
+        get_task(TASK), algorithm, dict(config, temperature0=t0), seed, trials, task_args
+    )
     return results
 
 
@@ -89,30 +90,47 @@ def per_ten(trials: Sequence[Trial]) -> list[dict[str, float]]:
     for start in range(0, len(trials), 10):
         block = trials[start : start + 10]
         decisions = float(np.mean([t.decisions for t in block]))
-        rows.append({"trials": start + len(block), "decisions_per_trial": decisions,
-                     "successes_of_10": float(sum(t.success for t in block))})  # fmt: skip
+        rows.append(
+            {
+                "trials": start + len(block),
+                "decisions_per_trial": decisions,
+                "successes_of_10": float(sum(t.success for t in block)),
+            }
+        )
     return rows
 
 
 def fig2(args: argparse.Namespace, task_args: dict[str, Any], out: Path) -> dict:
     task = get_task(TASK)
-    jobs = [(args.algorithm, args.t0, args.seed + r, args.trials, task_args)
-            for r in range(args.runs)]  # fmt: skip
+    jobs = [
+        (args.algorithm, args.t0, args.seed + r, args.trials, task_args) for r in range(args.runs)
+    ]
     learned = [per_ten(runs) for runs in _pool_map(jobs, args.workers)]
-    handcrafted = [per_ten(controller_trials(task, task.controllers["handcrafted"](None),
-                                             args.seed + r, args.trials, task_args))
-                   for r in range(args.runs)]  # fmt: skip
+    handcrafted = [
+        per_ten(
+            controller_trials(
+                task, task.controllers["handcrafted"](None), args.seed + r, args.trials, task_args
+            )
+        )
+        for r in range(args.runs)
+    ]
     rows = []
     for i, block in enumerate(learned[0]):
-        rows.append({
-            "trials": block["trials"],
-            "learned_successes_of_10": float(np.mean([r[i]["successes_of_10"] for r in learned])),
-            "learned_decisions": float(np.mean([r[i]["decisions_per_trial"] for r in learned])),
-            "handcrafted_successes_of_10": float(np.mean([r[i]["successes_of_10"]
-                                                          for r in handcrafted])),
-            "handcrafted_decisions": float(np.mean([r[i]["decisions_per_trial"]
-                                                    for r in handcrafted])),
-        })  # fmt: skip
+        rows.append(
+            {
+                "trials": block["trials"],
+                "learned_successes_of_10": float(
+                    np.mean([r[i]["successes_of_10"] for r in learned])
+                ),
+                "learned_decisions": float(np.mean([r[i]["decisions_per_trial"] for r in learned])),
+                "handcrafted_successes_of_10": float(
+                    np.mean([r[i]["successes_of_10"] for r in handcrafted])
+                ),
+                "handcrafted_decisions": float(
+                    np.mean([r[i]["decisions_per_trial"] for r in handcrafted])
+                ),
+            }
+        )
     write_csv(rows, out / f"{args.tag}_fig2.csv")
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6))
@@ -137,19 +155,32 @@ def regret(args: argparse.Namespace, task_args: dict[str, Any], out: Path) -> di
     variants = [v.strip() for v in args.algorithms.split(",") if v.strip()]
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
-        raise SystemExit(f"khepera_figures: unknown algorithms {unknown}; known {list(VARIANTS)}")
+        raise SystemExit(
+            f"zenrl figures khepera: unknown algorithms {unknown}; known {list(VARIANTS)}"
+        )
     t0s = [float(t) for t in args.t0_list.split(",")]
-    jobs = [(v, t0, args.seed + r, args.trials, task_args)
-            for v in variants for t0 in t0s for r in range(args.runs)]  # fmt: skip
+    jobs = [
+        (v, t0, args.seed + r, args.trials, task_args)
+        for v in variants
+        for t0 in t0s
+        for r in range(args.runs)
+    ]
     results = _pool_map(jobs, args.workers)
     cells: dict[tuple[str, float], list[int]] = {}
     for job, trials in zip(jobs, results, strict=True):
         cells.setdefault((job[0], job[1]), []).append(sum(not t.success for t in trials))
     rows = []
     for (variant, t0), regrets in cells.items():
-        rows.append({"algorithm": variant, "T0": t0, "mean": float(np.mean(regrets)),
-                     "sd": float(np.std(regrets, ddof=1)) if len(regrets) > 1 else 0.0,
-                     "count": len(regrets), "values": " ".join(map(str, regrets))})  # fmt: skip
+        rows.append(
+            {
+                "algorithm": variant,
+                "T0": t0,
+                "mean": float(np.mean(regrets)),
+                "sd": float(np.std(regrets, ddof=1)) if len(regrets) > 1 else 0.0,
+                "count": len(regrets),
+                "values": " ".join(map(str, regrets)),
+            }
+        )
     write_csv(rows, out / f"{args.tag}_regret.csv")
     summary: dict[str, Any] = {"rows": rows}
     if "ADP" in variants and "RTQL-3" in variants:
@@ -161,50 +192,65 @@ def regret(args: argparse.Namespace, task_args: dict[str, Any], out: Path) -> di
     return summary
 
 
-def regret_markdown(rows: list[dict], t0s: list[float], variants: list[str],
-                    summary: Mapping[str, Any]) -> str:  # fmt: skip
+def regret_markdown(
+    rows: list[dict], t0s: list[float], variants: list[str], summary: Mapping[str, Any]
+) -> str:
     by = {(r["algorithm"], r["T0"]): r for r in rows}
     head = "| method | " + " | ".join(f"T0 = {t:g}" for t in t0s) + " | paper (T0 = 100/50/25/0) |"
     lines = [head, "|---|" + "---:|" * (len(t0s) + 1)]
     for v in variants:
-        cells = [f"({by[(v, t)]['mean']:.1f}; {by[(v, t)]['sd']:.1f}; {by[(v, t)]['count']})"
-                 for t in t0s]  # fmt: skip
+        cells = [
+            f"({by[(v, t)]['mean']:.1f}; {by[(v, t)]['sd']:.1f}; {by[(v, t)]['count']})"
+            for t in t0s
+        ]
         paper = " / ".join(str(x) for x in PAPER_REGRET[v])
         lines.append(f"| {v} | " + " | ".join(cells) + f" | {paper} |")
     test = summary.get("t_test_adp_vs_rtql3")
     if test:
-        lines += ["", f"Student's t-test, ADP against RTQL-3 over all T0: t = {test['t']:.2f}, "
-                  f"df = {test['df']:g}, two-sided p = {test['p_two_sided']:.3g} (ADP mean "
-                  f"{test['mean_a']:.1f}, RTQL-3 mean {test['mean_b']:.1f})."]  # fmt: skip
+        lines += [
+            "",
+            f"Student's t-test, ADP against RTQL-3 over all T0: t = {test['t']:.2f}, "
+            f"df = {test['df']:g}, two-sided p = {test['p_two_sided']:.3g} (ADP mean "
+            f"{test['mean_a']:.1f}, RTQL-3 mean {test['mean_b']:.1f}).",
+        ]
     return "\n".join(lines) + "\n"
 
 
 def compare(args: argparse.Namespace, task_args: dict[str, Any], out: Path) -> dict:
     task = get_task(TASK)
     algorithm, config = VARIANTS[args.algorithm]
-    learning, learner = learning_trials(task, algorithm, dict(config, temperature0=args.t0),
-                                        args.seed, args.learn_trials, task_args)  # fmt: skip
+    learning, learner = learning_trials(
+        task, algorithm, dict(config, temperature0=args.t0), args.seed, args.learn_trials, task_args
+    )
     visited = sorted({s for t in learning for s in t.states})
     seed = args.seed + 1000
     learned = controller_trials(task, greedy_controller(learner), seed, args.trials, task_args)
-    handcrafted = controller_trials(task, task.controllers["handcrafted"](None), seed,
-                                    args.trials, task_args)  # fmt: skip
+    handcrafted = controller_trials(
+        task, task.controllers["handcrafted"](None), seed, args.trials, task_args
+    )
 
     def stats(trials: list[Trial]) -> dict[str, float]:
         goals = [t.decisions for t in trials if t.success]
-        return {"success_rate": float(np.mean([t.success for t in trials])),
-                "decisions_to_goal_mean": float(np.mean(goals)) if goals else float("nan"),
-                "decisions_to_goal_sd": float(np.std(goals, ddof=1)) if len(goals) > 1 else 0.0,
-                "trials": len(trials)}  # fmt: skip
+        return {
+            "success_rate": float(np.mean([t.success for t in trials])),
+            "decisions_to_goal_mean": float(np.mean(goals)) if goals else float("nan"),
+            "decisions_to_goal_sd": float(np.std(goals, ddof=1)) if len(goals) > 1 else 0.0,
+            "trials": len(trials),
+        }
 
     greedy = {int(s): learner.greedy_action(int(s)) + 1 for s in visited}
     summary = {
-        "learn_trials": args.learn_trials, "algorithm": args.algorithm, "T0": args.t0,
-        "task_args": task_args, "learned": stats(learned), "handcrafted": stats(handcrafted),
-        "configurations_visited": len(visited), "configurations_possible": 128,
+        "learn_trials": args.learn_trials,
+        "algorithm": args.algorithm,
+        "T0": args.t0,
+        "task_args": task_args,
+        "learned": stats(learned),
+        "handcrafted": stats(handcrafted),
+        "configurations_visited": len(visited),
+        "configurations_possible": 128,
         "learned_module_per_configuration": greedy,
         "regret_while_learning": sum(not t.success for t in learning),
-    }  # fmt: skip
+    }
     (out / f"{args.tag}_compare.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 

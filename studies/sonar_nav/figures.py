@@ -4,7 +4,7 @@
 [--phases 20] [--train-episodes 10] [--eval-episodes 5] [--seed 0] [--set PATH=VALUE ...]
 [--tag NAME] [--out DIR] [--workers 2] [--rule-episodes 100]``
 
-runs the protocol of :mod:`services.evaluator.phases` ``--runs`` times (the thesis's "5
+runs the protocol of :mod:`studies.common.phases` ``--runs`` times (the thesis's "5
 independent experiments", seeds ``seed .. seed+runs-1``) for each experiment file's learner and
 task arguments (``--set`` overrides them all, e.g. ``task_args.randomize=true``), plays the
 RuleNavigation teacher for ``--rule-episodes`` episodes on the same task, and writes into
@@ -31,25 +31,47 @@ from typing import Any
 
 import numpy as np
 
-from services.evaluator.figure_files import pyplot, write_csv
-from services.evaluator.phases import PhaseResult, first_phase_reaching, phase_table, run_experiment
 from shared.evaluation import run_episode
 from shared.experiment import Experiment, parse_experiment
 from shared.sweep import parse_set_items, set_path
 from shared.tasks import get_task
+from studies.common.figure_files import pyplot, write_csv
+from studies.common.phases import PhaseResult, first_phase_reaching, phase_table, run_experiment
 
 TASK = "sonar_nav"
-COLUMNS = (("goal_pct", "Percentage of times goal reached", "fig16_goal"),
-           ("steps_before_collision", "Average steps before collision", "fig17_collision"),
-           ("steps_to_goal", "Average steps to reach goal", "fig18_goal_steps"))  # fmt: skip
+COLUMNS = (
+    ("goal_pct", "Percentage of times goal reached", "fig16_goal"),
+    ("steps_before_collision", "Average steps before collision", "fig17_collision"),
+    ("steps_to_goal", "Average steps to reach goal", "fig18_goal_steps"),
+)
 
 
 # The thesis's Tables 3 (RL alone) and 4 (RL with the teacher): goal-reached % per evaluation.
 THESIS_GOAL_PCT = {
     "rl": (20, 0, 60, 0, 20, 0, 0, 40, 20, 40, 20, 20, 50, 60, 45, 53.33, 66.67, 65, 76, 80),
-    "teacher": (20, 20, 60, 33.33, 60, 40, 100, 53.33, 60, 60, 72, 80, 80, 80, 80, 80, 80, 80, 80,
-                80),
-}  # fmt: skip
+    "teacher": (
+        20,
+        20,
+        60,
+        33.33,
+        60,
+        40,
+        100,
+        53.33,
+        60,
+        60,
+        72,
+        80,
+        80,
+        80,
+        80,
+        80,
+        80,
+        80,
+        80,
+        80,
+    ),
+}
 
 
 def thesis_comparison(tables: Mapping[str, list[dict[str, Any]]], rl: str, teacher: str) -> str:
@@ -58,17 +80,26 @@ def thesis_comparison(tables: Mapping[str, list[dict[str, Any]]], rl: str, teach
     def cell(value: Any) -> str:
         return "na" if value is None else f"{value:.1f}"
 
-    lines = ["| phase | thesis RL goal % | zenrl RL goal % | RL steps before collision | "
-             "RL steps to goal | thesis teacher goal % | zenrl teacher goal % | "
-             "teacher steps before collision | teacher steps to goal |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    lines = [
+        "| phase | thesis RL goal % | zenrl RL goal % | RL steps before collision | "
+        "RL steps to goal | thesis teacher goal % | zenrl teacher goal % | "
+        "teacher steps before collision | teacher steps to goal |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for i, (a, b) in enumerate(zip(tables[rl], tables[teacher], strict=True)):
         if i >= len(THESIS_GOAL_PCT["rl"]):
             break
-        cells = [str(a["phase"]), f"{THESIS_GOAL_PCT['rl'][i]:g}", cell(a["goal_pct"]),
-                 cell(a["steps_before_collision"]), cell(a["steps_to_goal"]),
-                 f"{THESIS_GOAL_PCT['teacher'][i]:g}", cell(b["goal_pct"]),
-                 cell(b["steps_before_collision"]), cell(b["steps_to_goal"])]  # fmt: skip
+        cells = [
+            str(a["phase"]),
+            f"{THESIS_GOAL_PCT['rl'][i]:g}",
+            cell(a["goal_pct"]),
+            cell(a["steps_before_collision"]),
+            cell(a["steps_to_goal"]),
+            f"{THESIS_GOAL_PCT['teacher'][i]:g}",
+            cell(b["goal_pct"]),
+            cell(b["steps_before_collision"]),
+            cell(b["steps_to_goal"]),
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -82,7 +113,7 @@ def load_variant(path: str, overrides: Mapping[str, Any]) -> Experiment:
         set_path(data, dotted, value)
     experiment = parse_experiment(data)
     if experiment.task != TASK:
-        raise SystemExit(f"sonar_figures: {path} is a {experiment.task!r} experiment")
+        raise SystemExit(f"zenrl figures sonar_nav: {path} is a {experiment.task!r} experiment")
     return experiment
 
 
@@ -93,9 +124,15 @@ def _one_run(args: tuple[dict[str, Any], int, int, int, int]) -> list[PhaseResul
     torch.set_num_threads(1)  # one worker per core: small nets only lose by threading
     experiment = parse_experiment(experiment_map)
     return run_experiment(
-        get_task(TASK), experiment.algorithm.name, experiment.algorithm.config, seed,
-        experiment.task_args, phases, train_episodes, eval_episodes,
-    )  # fmt: skip
+        get_task(TASK),
+        experiment.algorithm.name,
+        experiment.algorithm.config,
+        seed,
+        experiment.task_args,
+        phases,
+        train_episodes,
+        eval_episodes,
+    )
 
 
 def rule_navigation_line(task_args: Mapping[str, Any], episodes: int, seed: int) -> dict:
@@ -129,33 +166,60 @@ def _cell(value: Any) -> str:
 def tables_markdown(variants: Mapping[str, list[dict[str, Any]]], summary: Mapping) -> str:
     lines = []
     for name, table in variants.items():
-        lines += [f"### {name}", "",
-                  "| Evaluation No. | Runs | Goal reached (%) | Steps before collision | "
-                  "Steps to goal | Timeouts (%) |",
-                  "|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+        lines += [
+            f"### {name}",
+            "",
+            "| Evaluation No. | Runs | Goal reached (%) | Steps before collision | "
+            "Steps to goal | Timeouts (%) |",
+            "|---:|---:|---:|---:|---:|---:|",
+        ]
         for row in table:
-            lines.append("| " + " | ".join(_cell(row[k]) for k in (
-                "phase", "runs", "goal_pct", "steps_before_collision", "steps_to_goal",
-                "timeout_pct")) + " |")  # fmt: skip
+            lines.append(
+                "| "
+                + " | ".join(
+                    _cell(row[k])
+                    for k in (
+                        "phase",
+                        "runs",
+                        "goal_pct",
+                        "steps_before_collision",
+                        "steps_to_goal",
+                        "timeout_pct",
+                    )
+                )
+                + " |"
+            )
         s = summary["variants"][name]
-        lines += ["", f"Final goal reached: {s['final_goal_pct']:.1f}%; first phase at >= 60%: "
-                  f"{s['first_phase_60'] or 'never'}.", ""]  # fmt: skip
+        lines += [
+            "",
+            f"Final goal reached: {s['final_goal_pct']:.1f}%; first phase at >= 60%: "
+            f"{s['first_phase_60'] or 'never'}.",
+            "",
+        ]
     rule = summary["rule_navigation"]
-    lines.append(f"RuleNavigation over {rule['episodes']} episodes: goal {rule['goal_pct']:.1f}%, "
-                 f"steps to goal {_cell(rule['steps_to_goal'])}.")  # fmt: skip
+    lines.append(
+        f"RuleNavigation over {rule['episodes']} episodes: goal {rule['goal_pct']:.1f}%, "
+        f"steps to goal {_cell(rule['steps_to_goal'])}."
+    )
     return "\n".join(lines) + "\n"
 
 
-def plot_columns(variants: Mapping[str, list[dict[str, Any]]], rule: Mapping[str, Any],
-                 out: Path, tag: str) -> list[Path]:  # fmt: skip
+def plot_columns(
+    variants: Mapping[str, list[dict[str, Any]]], rule: Mapping[str, Any], out: Path, tag: str
+) -> list[Path]:
     plt = pyplot()
     paths = []
     for column, label, stem in COLUMNS:
         fig, ax = plt.subplots(figsize=(6.0, 3.8))
         for name, table in variants.items():
             xs = [r["phase"] for r in table if r[column] is not None]
-            ax.plot(xs, [r[column] for r in table if r[column] is not None], marker="o", ms=3,
-                    label=name)  # fmt: skip
+            ax.plot(
+                xs,
+                [r[column] for r in table if r[column] is not None],
+                marker="o",
+                ms=3,
+                label=name,
+            )
         if rule.get(column) is not None:
             ax.axhline(rule[column], color="k", ls="--", lw=1, label="RuleNavigation")
         if column == "goal_pct":
@@ -178,8 +242,17 @@ def protocol(args: argparse.Namespace) -> int:
     variants = [load_variant(path, overrides) for path in args.experiment]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(v.model_dump(mode="json"), args.seed + run, args.phases, args.train_episodes,
-             args.eval_episodes) for v in variants for run in range(args.runs)]  # fmt: skip
+    jobs = [
+        (
+            v.model_dump(mode="json"),
+            args.seed + run,
+            args.phases,
+            args.train_episodes,
+            args.eval_episodes,
+        )
+        for v in variants
+        for run in range(args.runs)
+    ]
     with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
         results = list(pool.map(_one_run, jobs))
     tables: dict[str, list[dict[str, Any]]] = {}
@@ -189,13 +262,17 @@ def protocol(args: argparse.Namespace) -> int:
         tables[variant.name] = phase_table(runs)
         for run, phases in enumerate(runs):
             for row in phase_table([phases]):
-                run_rows.append({"variant": variant.name, "run": run, "seed": args.seed + run,
-                                 **row})  # fmt: skip
+                run_rows.append(
+                    {"variant": variant.name, "run": run, "seed": args.seed + run, **row}
+                )
     rule = rule_navigation_line(variants[0].task_args, args.rule_episodes, args.seed)
     summary = {
         "command": "zenrl figures sonar_nav " + " ".join(args.argv),
-        "runs": args.runs, "phases": args.phases, "train_episodes": args.train_episodes,
-        "eval_episodes": args.eval_episodes, "task_args": variants[0].task_args,
+        "runs": args.runs,
+        "phases": args.phases,
+        "train_episodes": args.train_episodes,
+        "eval_episodes": args.eval_episodes,
+        "task_args": variants[0].task_args,
         "rule_navigation": rule,
         "variants": {
             name: {
@@ -206,9 +283,10 @@ def protocol(args: argparse.Namespace) -> int:
             }
             for name, table in tables.items()
         },
-    }  # fmt: skip
-    write_csv([{"variant": n, **r} for n, t in tables.items() for r in t],
-              out / f"{args.tag}_phases.csv")  # fmt: skip
+    }
+    write_csv(
+        [{"variant": n, **r} for n, t in tables.items() for r in t], out / f"{args.tag}_phases.csv"
+    )
     write_csv(run_rows, out / f"{args.tag}_runs.csv")
     (out / f"{args.tag}_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / f"{args.tag}_tables.md").write_text(tables_markdown(tables, summary))
@@ -216,8 +294,10 @@ def protocol(args: argparse.Namespace) -> int:
     if args.compare_thesis:
         rl, _, teacher = args.compare_thesis.partition(",")
         if rl not in tables or teacher not in tables:
-            raise SystemExit(f"sonar_figures: --compare-thesis names {rl!r}, {teacher!r}; "
-                             f"variants: {sorted(tables)}")  # fmt: skip
+            raise SystemExit(
+                f"zenrl figures sonar_nav: --compare-thesis names {rl!r}, {teacher!r}; "
+                f"variants: {sorted(tables)}"
+            )
         (out / f"{args.tag}_vs_thesis.md").write_text(thesis_comparison(tables, rl, teacher))
     print(json.dumps(summary["variants"], indent=2))
     print(f"RuleNavigation: {rule}")
@@ -240,9 +320,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--rule-episodes", type=int, default=100)
     p.add_argument(
-        "--compare-thesis", metavar="RL,TEACHER",
+        "--compare-thesis",
+        metavar="RL,TEACHER",
         help="write <tag>_vs_thesis.md: these two variants against Tables 3-4",
-    )  # fmt: skip
+    )
     args = parser.parse_args(argv)
     args.argv = list(argv) if argv is not None else sys.argv[1:]
     return protocol(args)

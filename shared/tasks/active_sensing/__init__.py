@@ -31,8 +31,12 @@ def register_env() -> None:
     """Register both env ids once (importing again must not re-register)."""
     register_once(ENV_ID, "shared.tasks.active_sensing.env:ActiveSensingEnv", MAX_EPISODE_STEPS)
     if HARD_ENV_ID not in gym.registry:
-        gym.register(id=HARD_ENV_ID, entry_point="shared.tasks.active_sensing.env:ActiveSensingEnv",
-                     max_episode_steps=MAX_EPISODE_STEPS, kwargs={"hard": True})  # fmt: skip
+        gym.register(
+            id=HARD_ENV_ID,
+            entry_point="shared.tasks.active_sensing.env:ActiveSensingEnv",
+            max_episode_steps=MAX_EPISODE_STEPS,
+            kwargs={"hard": True},
+        )
 
 
 register_env()

@@ -61,8 +61,16 @@ OBS_BALL_DISTANCE, OBS_BALL_ANGLE, OBS_GOAL_ANGLE = 0, 1, 2
 OBS_H_ROBOT, OBS_H_BALL, OBS_H_GOAL_ANGLE, OBS_PAN = 3, 4, 5, 6
 OBS_BEARINGS = slice(7, 7 + N_TARGETS)
 OBS_DIM = 7 + N_TARGETS
-OBS_NAMES = ("d_b", "theta_b", "theta_p", "H_r", "H_b", "H_bp", "pan",
-             *(f"bearing_{name}" for name in TARGET_NAMES))  # fmt: skip
+OBS_NAMES = (
+    "d_b",
+    "theta_b",
+    "theta_p",
+    "H_r",
+    "H_b",
+    "H_bp",
+    "pan",
+    *(f"bearing_{name}" for name in TARGET_NAMES),
+)
 # With ``opponent=True`` three more: the ball's estimated speed and the opponent features.
 OBS_BALL_SPEED, OBS_OPPONENT_SEEN, OBS_OPPONENT_UNSEEN = OBS_DIM, OBS_DIM + 1, OBS_DIM + 2
 OPPONENT_OBS_NAMES = ("v_b", "o_d", "o_u")
@@ -162,8 +170,9 @@ class ActiveSensingEnv(gym.Env):
     ) -> None:
         if n_particles < 2 or frames_per_decision < 1 or not decision_s > 0:
             raise ValueError("n_particles >= 2, frames_per_decision >= 1, decision_s > 0")
-        if not (lost_timeout_s > 0 and lost_sd_cm > 0 and entropy_cell_cm > 0
-                and entropy_cell_deg > 0):  # fmt: skip
+        if not (
+            lost_timeout_s > 0 and lost_sd_cm > 0 and entropy_cell_cm > 0 and entropy_cell_deg > 0
+        ):
             raise ValueError("lost_timeout_s, lost_sd_cm and the entropy cells must be > 0")
         self.world = world_params(world, HARD_WORLD if hard else None)
         self.n_particles, self.frames = int(n_particles), int(frames_per_decision)
@@ -176,9 +185,12 @@ class ActiveSensingEnv(gym.Env):
         self.opponent, self.opponent_speed = bool(opponent), float(opponent_speed)
         self.render_mode = render_mode
         self.action_space = spaces.Discrete(N_TARGETS)
-        high = np.array([1000.0, math.pi, math.pi, 30.0, 30.0, 30.0, math.pi]
-                        + [math.pi] * N_TARGETS + [1000.0, 500.0, 500.0] * self.opponent,
-                        np.float32)  # fmt: skip
+        high = np.array(
+            [1000.0, math.pi, math.pi, 30.0, 30.0, 30.0, math.pi]
+            + [math.pi] * N_TARGETS
+            + [1000.0, 500.0, 500.0] * self.opponent,
+            np.float32,
+        )
         low = -high
         low[OBS_BALL_DISTANCE] = 0.0
         low[OBS_H_ROBOT] = low[OBS_H_GOAL_ANGLE] = 0.0
@@ -193,8 +205,9 @@ class ActiveSensingEnv(gym.Env):
         )
         self._visible = np.ones(self._truth.shape[0], bool)
         self._estimates = np.vstack([np.zeros((1, 2)), self._landmarks])
-        self._ball_models = est.ball_models(self.dt, self.world.ball_friction, 60.0, 0.3,
-                                            p_stop=0.1, p_start=0.01)  # fmt: skip
+        self._ball_models = est.ball_models(
+            self.dt, self.world.ball_friction, 60.0, 0.3, p_stop=0.1, p_start=0.01
+        )
 
     # -- the gymnasium contract ------------------------------------------------------------------
     def reset(
@@ -202,12 +215,20 @@ class ActiveSensingEnv(gym.Env):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         rng, w = self.np_random, self.world
-        self._pose = np.array([rng.uniform(-w.half_length + 30, w.half_length - 30),
-                               rng.uniform(-w.half_width + 30, w.half_width - 30),
-                               rng.uniform(-math.pi, math.pi)])  # fmt: skip
+        self._pose = np.array(
+            [
+                rng.uniform(-w.half_length + 30, w.half_length - 30),
+                rng.uniform(-w.half_width + 30, w.half_width - 30),
+                rng.uniform(-math.pi, math.pi),
+            ]
+        )
         while True:
-            ball = np.array([rng.uniform(-w.half_length + 20, w.half_length - 20),
-                             rng.uniform(-w.half_width + 20, w.half_width - 20)])  # fmt: skip
+            ball = np.array(
+                [
+                    rng.uniform(-w.half_length + 20, w.half_length - 20),
+                    rng.uniform(-w.half_width + 20, w.half_width - 20),
+                ]
+            )
             if np.hypot(*(ball - self._pose[:2])) >= 50.0:
                 break
         if options is not None and "robot" in options:  # a placed scene, for tests and figures
@@ -219,8 +240,12 @@ class ActiveSensingEnv(gym.Env):
         self._opponent_info = OpponentInfo()
         if self.opponent:
             while True:
-                spot = np.array([rng.uniform(-w.half_length + 20, w.half_length - 20),
-                                 rng.uniform(-w.half_width + 20, w.half_width - 20)])  # fmt: skip
+                spot = np.array(
+                    [
+                        rng.uniform(-w.half_length + 20, w.half_length - 20),
+                        rng.uniform(-w.half_width + 20, w.half_width - 20),
+                    ]
+                )
                 if np.hypot(*(spot - ball)) >= 60.0:
                     break
             self._opponent = Opponent(spot, False)
@@ -264,8 +289,9 @@ class ActiveSensingEnv(gym.Env):
         command, grab = walk_command(w, pose_est, ball_est, options[self._dock])
         if grab:
             return self._grab(self._dock)
-        self._pose, odometry = walk(w, self._pose, clip_command(w, *command), self.dt,
-                                    self._bias, rng)  # fmt: skip
+        self._pose, odometry = walk(
+            w, self._pose, clip_command(w, *command), self.dt, self._bias, rng
+        )
         if self._opponent is not None:
             self._move_opponent_and_ball()
         if self._touching():
@@ -285,8 +311,9 @@ class ActiveSensingEnv(gym.Env):
         if self._opponent is not None:
             truth[OPPONENT] = self._opponent.position
             # The opponent's body hides the ball behind it (the landmarks stand taller).
-            visible[BALL] = not hides(self._pose[:2], self._opponent.position, self._ball,
-                                      w.body_radius)  # fmt: skip
+            visible[BALL] = not hides(
+                self._pose[:2], self._opponent.position, self._ball, w.body_radius
+            )
         self._belief = est.imm_predict(self._belief, self._ball_models)
         if self._opponent is not None:
             self._opponent_info = self._opponent_info.decay(self.opponent_speed, self.dt)
@@ -302,8 +329,9 @@ class ActiveSensingEnv(gym.Env):
             else:
                 landmark = self._landmarks[d.target - 1]
                 # The filter trusts a detection a little less than the camera is worth.
-                particles = est.pf_update(particles, landmark, d.range, d.bearing,
-                                          d.range_sd * 1.5, d.bearing_sd * 1.5)  # fmt: skip
+                particles = est.pf_update(
+                    particles, landmark, d.range, d.bearing, d.range_sd * 1.5, d.bearing_sd * 1.5
+                )
         if est.effective_size(particles) < 0.5 * self.n_particles:
             particles = est.pf_roughen(est.pf_resample(particles, rng), rng)
         self._particles = particles
@@ -319,8 +347,9 @@ class ActiveSensingEnv(gym.Env):
         )
         if kicked is not None:
             self._ball_velocity = kicked
-        self._ball, self._ball_velocity = roll_free(self.world, self._ball, self._ball_velocity,
-                                                    self.dt)  # fmt: skip
+        self._ball, self._ball_velocity = roll_free(
+            self.world, self._ball, self._ball_velocity, self.dt
+        )
 
     def _opponent_features(self, ball_seen: Any, opponent_seen: Any) -> None:
         """o_d from a seen opponent; o_u from a seen ball with no opponent beside it."""
@@ -354,15 +383,21 @@ class ActiveSensingEnv(gym.Env):
             return "failed_grab", {"cause": "missed"}
         to_goal = self.world.goal_centre - self._ball
         aim = self._pose[2] + KICK_OFFSETS[dock] - math.atan2(to_goal[1], to_goal[0])
-        direction = (self._pose[2] + KICK_OFFSETS[dock]
-                     + math.radians(w.kick_direction_noise_deg) * rng.normal())  # fmt: skip
+        direction = (
+            self._pose[2]
+            + KICK_OFFSETS[dock]
+            + math.radians(w.kick_direction_noise_deg) * rng.normal()
+        )
         speed = max(20.0, w.kick_speed + w.kick_speed_noise * rng.normal())
         curve = w.ball_curve * rng.normal()
         kick = roll_kick(w, self._ball, direction, speed, curve)
         self._ball = np.array(kick.end)
-        return kick.outcome, {"miss_distance": kick.miss_distance, "kick": int(dock),
-                              "aim_error_deg": math.degrees(float(est.wrap(aim))),
-                              "kick_distance": float(np.hypot(*to_goal))}  # fmt: skip
+        return kick.outcome, {
+            "miss_distance": kick.miss_distance,
+            "kick": int(dock),
+            "aim_error_deg": math.degrees(float(est.wrap(aim))),
+            "kick_distance": float(np.hypot(*to_goal)),
+        }
 
     def _touching(self) -> bool:
         """A leg or the chest touches the true ball (anywhere but under the chin)."""
@@ -405,8 +440,9 @@ class ActiveSensingEnv(gym.Env):
         obs[OBS_GOAL_ANGLE] = est.wrap(math.atan2(goal[1], goal[0]) - pose[2])
         obs[OBS_H_ROBOT] = est.pose_entropy(self._particles, self.cell_xy, self.cell_theta)
         obs[OBS_H_BALL] = np.clip(est.gaussian_entropy(P[:2, :2]), -30.0, 30.0)
-        obs[OBS_H_GOAL_ANGLE] = est.goal_bearing_entropy(self._particles, self.world.goal_centre,
-                                                         self.cell_theta)  # fmt: skip
+        obs[OBS_H_GOAL_ANGLE] = est.goal_bearing_entropy(
+            self._particles, self.world.goal_centre, self.cell_theta
+        )
         obs[OBS_PAN] = self._pan
         obs[OBS_BEARINGS] = bearings
         if self.opponent:

@@ -60,8 +60,11 @@ def pf_predict(
     n = state.poses.shape[0]
     dx, dy, dth = (float(v) for v in odometry)
     step = math.hypot(dx, dy)
-    sd = (noise * abs(dx) + 0.2, noise * abs(dy) + 0.2,
-          noise * abs(dth) + drift * step / 100.0 + 0.002)  # fmt: skip
+    sd = (
+        noise * abs(dx) + 0.2,
+        noise * abs(dy) + 0.2,
+        noise * abs(dth) + drift * step / 100.0 + 0.002,
+    )
     moves = rng.normal(size=(n, 3))
     moves *= np.array(sd)
     moves += np.array((dx, dy, dth))
@@ -76,9 +79,13 @@ def pf_predict(
 
 
 def pf_update(
-    state: Particles, landmark: np.ndarray, measured_range: float, measured_bearing: float,
-    range_sd: float, bearing_sd: float,
-) -> Particles:  # fmt: skip
+    state: Particles,
+    landmark: np.ndarray,
+    measured_range: float,
+    measured_bearing: float,
+    range_sd: float,
+    bearing_sd: float,
+) -> Particles:
     """Weight by the likelihood of one landmark detection (range, bearing from the body
     heading); Gaussian in both, with a 1% floor so that one wild detection cannot wipe out
     every particle."""
@@ -110,8 +117,9 @@ def pf_resample(state: Particles, rng: np.random.Generator) -> Particles:
     return Particles(state.poses[index].copy(), np.full(n, 1.0 / n))
 
 
-def pf_roughen(state: Particles, rng: np.random.Generator, floor_xy: float = 0.5,
-               floor_theta: float = 0.005) -> Particles:  # fmt: skip
+def pf_roughen(
+    state: Particles, rng: np.random.Generator, floor_xy: float = 0.5, floor_theta: float = 0.005
+) -> Particles:
     """Jitter the particles after resampling (Gordon, Salmond and Smith's roughening, with the
     cloud's spread in place of its range): without it a robot that stands still keeps only
     copies of the few particles that happened to start nearest the truth."""
@@ -195,8 +203,14 @@ class BallModels:
         return np.transpose(self.F, (0, 2, 1))
 
 
-def ball_models(dt: float, friction: float, rolling_accel_sd: float, still_sd: float,
-                p_stop: float, p_start: float) -> BallModels:  # fmt: skip
+def ball_models(
+    dt: float,
+    friction: float,
+    rolling_accel_sd: float,
+    still_sd: float,
+    p_stop: float,
+    p_start: float,
+) -> BallModels:
     """Model 0 rolls (constant velocity slowed by friction, random accelerations); model 1
     stands still (velocity zeroed: at rest or held). ``p_stop`` / ``p_start`` per frame."""
     decay = math.exp(-dt * friction / 100.0)  # friction ~ a decay of speed on the order of 1/s
@@ -219,8 +233,9 @@ class BallBelief:
 H_POS = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
 
 
-def imm_init(position: np.ndarray, position_cov: np.ndarray, speed_sd: float,
-             mu: np.ndarray) -> BallBelief:  # fmt: skip
+def imm_init(
+    position: np.ndarray, position_cov: np.ndarray, speed_sd: float, mu: np.ndarray
+) -> BallBelief:
     m = mu.size
     x = np.zeros((m, 4))
     x[:, :2] = position

@@ -55,14 +55,23 @@ def _features(obs: np.ndarray, opponent: bool) -> np.ndarray:
     obs = np.asarray(obs, np.float64)
     need = OBS_OPPONENT_UNSEEN + 1 if opponent else OBS_BEARINGS.stop
     if obs.ndim != 2 or obs.shape[1] < need:
-        raise ValueError(f"{'eq6_opponent' if opponent else 'eq6'} features need observations "
-                         f"[n, >= {need}], got {obs.shape}")  # fmt: skip
+        raise ValueError(
+            f"{'eq6_opponent' if opponent else 'eq6'} features need observations "
+            f"[n, >= {need}], got {obs.shape}"
+        )
     n = obs.shape[0]
     size = BLOCK + 3 * opponent
     targets = np.clip(obs[:, OBS_BEARINGS], -PAN_LIMIT, PAN_LIMIT)
     neck = np.abs(targets - obs[:, OBS_PAN][:, None])  # [n, 9]
-    common = np.stack([np.abs(obs[:, OBS_BALL_ANGLE]), obs[:, OBS_H_BALL],
-                       obs[:, OBS_H_GOAL_ANGLE], obs[:, OBS_H_ROBOT]], axis=1)  # fmt: skip
+    common = np.stack(
+        [
+            np.abs(obs[:, OBS_BALL_ANGLE]),
+            obs[:, OBS_H_BALL],
+            obs[:, OBS_H_GOAL_ANGLE],
+            obs[:, OBS_H_ROBOT],
+        ],
+        axis=1,
+    )
     block = np.empty((n, N_TARGETS, size))
     block[:, :, :4] = common[:, None, :]
     block[:, :, 4] = neck
@@ -86,7 +95,12 @@ def _place(phi: np.ndarray) -> np.ndarray:
     return out.reshape(n, N_TARGETS, N_TARGETS * N_INTERVALS * size)
 
 
-EQ6 = LinearFeatures(n_actions=N_TARGETS, n_blocks=N_TARGETS * N_INTERVALS, block_size=BLOCK,
-                     phi=eq6_features)  # fmt: skip
-EQ6_OPPONENT = LinearFeatures(n_actions=N_TARGETS, n_blocks=N_TARGETS * N_INTERVALS,
-                              block_size=BLOCK + 3, phi=eq6_opponent_features)  # fmt: skip
+EQ6 = LinearFeatures(
+    n_actions=N_TARGETS, n_blocks=N_TARGETS * N_INTERVALS, block_size=BLOCK, phi=eq6_features
+)
+EQ6_OPPONENT = LinearFeatures(
+    n_actions=N_TARGETS,
+    n_blocks=N_TARGETS * N_INTERVALS,
+    block_size=BLOCK + 3,
+    phi=eq6_opponent_features,
+)

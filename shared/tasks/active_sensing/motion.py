@@ -65,8 +65,9 @@ def choose_dock(pose: np.ndarray, options: list[Dock], current: int | None) -> i
     return best
 
 
-def walk_command(world: WorldParams, pose: np.ndarray, ball: np.ndarray, dock: Dock
-                 ) -> tuple[tuple[float, float, float], bool]:  # fmt: skip
+def walk_command(
+    world: WorldParams, pose: np.ndarray, ball: np.ndarray, dock: Dock
+) -> tuple[tuple[float, float, float], bool]:
     """(forward, side, turn) in the robot frame toward ``dock``, and whether to grab now."""
     x, y, theta = (float(v) for v in pose)
     bx, by = float(ball[0]), float(ball[1])
@@ -99,8 +100,7 @@ def walk_command(world: WorldParams, pose: np.ndarray, ball: np.ndarray, dock: D
     return (c * vx + s * vy, -s * vx + c * vy, 3.0 * wrap_angle(face - theta)), False
 
 
-def head_target(world: WorldParams, pose: np.ndarray, positions: np.ndarray, target: int
-                ) -> float:  # fmt: skip
+def head_target(world: WorldParams, pose: np.ndarray, positions: np.ndarray, target: int) -> float:
     """The pan that points the camera at the estimated position of ``target`` (0 the ball,
     1..8 the landmarks) seen from the estimated pose, within the pan range."""
     rel = positions[target] - pose[:2]
@@ -114,5 +114,13 @@ def relative_bearings(pose: np.ndarray, positions: np.ndarray) -> np.ndarray:
     return np.asarray(wrap(np.arctan2(rel[:, 1], rel[:, 0]) - pose[2]), float)
 
 
-__all__ = ["BALL", "KICK_OFFSETS", "Dock", "choose_dock", "docking_options", "head_target",
-           "relative_bearings", "walk_command"]  # fmt: skip
+__all__ = [
+    "BALL",
+    "KICK_OFFSETS",
+    "Dock",
+    "choose_dock",
+    "docking_options",
+    "head_target",
+    "relative_bearings",
+    "walk_command",
+]

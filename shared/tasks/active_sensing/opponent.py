@@ -31,9 +31,13 @@ class Opponent:
 
 
 def opponent_walk(
-    world: WorldParams, opponent: Opponent, ball: np.ndarray, speed: float, dt: float,
+    world: WorldParams,
+    opponent: Opponent,
+    ball: np.ndarray,
+    speed: float,
+    dt: float,
     rng: np.random.Generator,
-) -> tuple[Opponent, np.ndarray | None]:  # fmt: skip
+) -> tuple[Opponent, np.ndarray | None]:
     """One frame: walk straight at the ball; on reaching it, kick it along the walking
     direction (noisy) and stop. Returns the opponent and the kicked ball's velocity, if any."""
     if opponent.kicked:
@@ -63,8 +67,9 @@ def hides(viewer: np.ndarray, body: np.ndarray, target: np.ndarray, radius: floa
     return abs(to_x * sight_y - to_y * sight_x) / sight < radius
 
 
-def roll_free(world: WorldParams, ball: np.ndarray, velocity: np.ndarray, dt: float
-              ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def roll_free(
+    world: WorldParams, ball: np.ndarray, velocity: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
     """A rolling ball slowed by friction, bouncing off the border walls of the field."""
     speed = float(np.hypot(*velocity))
     if speed < 1.0:
@@ -92,8 +97,9 @@ class OpponentInfo:
     unseen_clearance: float = 0.0  # o_u
 
     def decay(self, speed: float, dt: float) -> OpponentInfo:
-        return OpponentInfo(max(0.0, self.seen_distance - speed * dt),
-                            max(0.0, self.unseen_clearance - speed * dt))  # fmt: skip
+        return OpponentInfo(
+            max(0.0, self.seen_distance - speed * dt), max(0.0, self.unseen_clearance - speed * dt)
+        )
 
     def saw_opponent(self, distance_to_ball: float) -> OpponentInfo:
         return OpponentInfo(min(distance_to_ball, FAR), self.unseen_clearance)

@@ -110,10 +110,22 @@ class WorldParams:
     sensing rule scores fewer goals (docs/results/active_sensing.md)."""
 
     def __post_init__(self) -> None:
-        positive = ("half_length", "half_width", "goal_half_width", "ball_radius", "walk_speed",
-                    "turn_speed_deg", "fov_deg", "vfov_deg", "camera_height", "pan_speed_deg",
-                    "ball_range", "landmark_range",
-                    "ball_friction", "kick_speed")  # fmt: skip
+        positive = (
+            "half_length",
+            "half_width",
+            "goal_half_width",
+            "ball_radius",
+            "walk_speed",
+            "turn_speed_deg",
+            "fov_deg",
+            "vfov_deg",
+            "camera_height",
+            "pan_speed_deg",
+            "ball_range",
+            "landmark_range",
+            "ball_friction",
+            "kick_speed",
+        )
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -150,10 +162,17 @@ class WorldParams:
 
 
 HARD_WORLD = dict(
-    motion_noise=0.2, motion_bias=0.2, turn_bias=0.1, range_noise=0.08, bearing_noise_deg=3.0,
-    bearing_noise_growth=1.0, detect_prob=0.85, ball_curve=30.0, kick_direction_noise_deg=4.0,
+    motion_noise=0.2,
+    motion_bias=0.2,
+    turn_bias=0.1,
+    range_noise=0.08,
+    bearing_noise_deg=3.0,
+    bearing_noise_growth=1.0,
+    detect_prob=0.85,
+    ball_curve=30.0,
+    kick_direction_noise_deg=4.0,
     kick_speed_noise=35.0,
-)  # fmt: skip
+)
 """The harder world standing in for the real robots: uneven ground curves the ball, the walk is
 noisier and more biased, vision noisier and less reliable."""
 
@@ -166,8 +185,10 @@ def world_params(
     if isinstance(value, WorldParams):
         return value
     if value is not None and not isinstance(value, Mapping):
-        raise ValueError(f"world must be a table of parameters (TOML: world = {{kick_speed = "
-                         f"250}}), not {type(value).__name__} {value!r}")  # fmt: skip
+        raise ValueError(
+            f"world must be a table of parameters (TOML: world = {{kick_speed = "
+            f"250}}), not {type(value).__name__} {value!r}"
+        )
     fields = {f.name for f in dataclasses.fields(WorldParams)}
     merged = dict(base or {}, **dict(value or {}))
     unknown = sorted(set(merged) - fields)

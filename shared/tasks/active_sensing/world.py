@@ -31,21 +31,34 @@ class WalkBias:
         turn = math.radians(world.turn_speed_deg)
         g = rng.normal(size=4)
         turn_gain = 1.0 + world.turn_bias * float(g[2])
-        return WalkBias(1.0 + b * float(g[0]), 1.0 + b * float(g[1]), turn_gain,
-                        b * turn / world.walk_speed * 0.1 * float(g[3]))  # fmt: skip
+        return WalkBias(
+            1.0 + b * float(g[0]),
+            1.0 + b * float(g[1]),
+            turn_gain,
+            b * turn / world.walk_speed * 0.1 * float(g[3]),
+        )
 
 
-def clip_command(world: WorldParams, forward: float, side: float, turn: float
-                 ) -> tuple[float, float, float]:  # fmt: skip
+def clip_command(
+    world: WorldParams, forward: float, side: float, turn: float
+) -> tuple[float, float, float]:
     """A walk command (cm/s, cm/s, rad/s) within the robot's speeds."""
     turn_max = math.radians(world.turn_speed_deg)
-    return (clip_scalar(forward, -world.walk_speed / 2, world.walk_speed),
-            clip_scalar(side, -world.side_speed, world.side_speed),
-            clip_scalar(turn, -turn_max, turn_max))  # fmt: skip
+    return (
+        clip_scalar(forward, -world.walk_speed / 2, world.walk_speed),
+        clip_scalar(side, -world.side_speed, world.side_speed),
+        clip_scalar(turn, -turn_max, turn_max),
+    )
 
 
-def walk(world: WorldParams, pose: np.ndarray, command: tuple[float, float, float], dt: float,
-         bias: WalkBias, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def walk(
+    world: WorldParams,
+    pose: np.ndarray,
+    command: tuple[float, float, float],
+    dt: float,
+    bias: WalkBias,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
     """One frame of walking: the new true pose and the odometry (the commanded displacement in
     the robot frame, which is all the robot knows of its motion)."""
     forward, side, turn = command
@@ -86,8 +99,15 @@ def elevation(world: WorldParams, target: int, distance: float) -> float:
     return math.atan2(height - world.camera_height, max(distance, 1.0))
 
 
-def detect(world: WorldParams, pose: np.ndarray, pan: float, tilt: float, positions: np.ndarray,
-           visible: np.ndarray, rng: np.random.Generator) -> list[Detection]:  # fmt: skip
+def detect(
+    world: WorldParams,
+    pose: np.ndarray,
+    pan: float,
+    tilt: float,
+    positions: np.ndarray,
+    visible: np.ndarray,
+    rng: np.random.Generator,
+) -> list[Detection]:
     """One camera frame: every target inside the view (pan and tilt) and range is reported with
     a probability falling with distance, with range and bearing noise growing with distance.
     ``positions`` [n, 2] are the true target positions (the ball first), ``visible`` [n] bool
@@ -125,8 +145,14 @@ class KickResult:
     end: tuple[float, float]  # where the ball crossed the end line or stopped
 
 
-def roll_kick(world: WorldParams, ball: np.ndarray, direction: float, speed: float, curve: float,
-              dt: float = 0.02) -> KickResult:  # fmt: skip
+def roll_kick(
+    world: WorldParams,
+    ball: np.ndarray,
+    direction: float,
+    speed: float,
+    curve: float,
+    dt: float = 0.02,
+) -> KickResult:
     """Roll a kicked ball to its end: friction slows it, ``curve`` (cm/s^2 sideways, the hard
     world's uneven ground) bends it. A goal if it crosses x = +half_length between the posts;
     otherwise the miss distance is measured where it crosses the end line's extension (the

@@ -231,9 +231,14 @@ class SonarNavEnv(gym.Env[np.ndarray, np.int64]):
         self.person_speed, self.move_duration = float(person_speed), float(move_duration_s)
         self.person_yields = bool(person_yields)
         self.sonar = SonarModel(
-            rays_per_sonar, cone_deg, min_range, max_range, specular_deg=specular_deg,
-            specular_prob=specular_prob, dropout_prob=dropout_prob,
-        )  # fmt: skip
+            rays_per_sonar,
+            cone_deg,
+            min_range,
+            max_range,
+            specular_deg=specular_deg,
+            specular_prob=specular_prob,
+            dropout_prob=dropout_prob,
+        )
         self._ray_bearings = self.sonar.ray_bearings()
         self._mount_bearings = np.repeat(np.arange(N_SONARS) * SONAR_SPACING, rays_per_sonar)
 

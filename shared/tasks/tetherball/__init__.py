@@ -75,9 +75,12 @@ def match_side(name: str, factory: Any, env: TetherballEnv, rng: np.random.Gener
 
 
 def tetherball_matches(
-    contenders: Mapping[str, Any], matches: int, seed: int, task_args: Mapping[str, Any],
+    contenders: Mapping[str, Any],
+    matches: int,
+    seed: int,
+    task_args: Mapping[str, Any],
     rules: Mapping[str, Any] | None = None,
-) -> list[dict]:  # fmt: skip
+) -> list[dict]:
     """Table I: ``matches`` full matches between two contenders (the ``analytical`` controller
     or learned policies), swapping court sides every match; ``rules``: fields of
     :class:`~.match.MatchRules` that differ from its defaults."""

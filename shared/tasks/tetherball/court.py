@@ -85,12 +85,14 @@ def wound_rope(world: TetherballParams, windings: float, theta: float) -> RopeSt
     arc = world.pole_radius * depth
     height = max(0.0, world.pole_height - arc / math.tan(theta))
     length = min(arc / math.sin(theta), world.rope_length - 2 * world.ball_radius)
-    return RopeState(math.copysign(depth, windings),
-                     ((0.0, world.pole_height, 0.0), (depth, height, length)))  # fmt: skip
+    return RopeState(
+        math.copysign(depth, windings), ((0.0, world.pole_height, 0.0), (depth, height, length))
+    )
 
 
-def rope_and_ball(world: TetherballParams, windings: float, theta: float, phi: float
-                  ) -> tuple[RopeState, np.ndarray]:  # fmt: skip
+def rope_and_ball(
+    world: TetherballParams, windings: float, theta: float, phi: float
+) -> tuple[RopeState, np.ndarray]:
     """A rope wound about ``windings`` turns and a ball at about azimuth ``phi`` on its taut
     end, ``theta`` out from the vertical, consistent with each other: the wound angle is where
     the rope leaves the pole for that ball, so it is the whole number of turns nearest to
@@ -99,8 +101,9 @@ def rope_and_ball(world: TetherballParams, windings: float, theta: float, phi: f
     if abs(windings) < 1e-9:
         rope = unwound_rope(world)
         tie_point = pivot_point(world, rope)
-        direction = np.array([math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi),
-                              -math.cos(theta)])  # fmt: skip
+        direction = np.array(
+            [math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), -math.cos(theta)]
+        )
         return rope, tie_point + world.rope_length * direction
     sign = math.copysign(1.0, windings)
     rope = wound_rope(world, windings, theta)
@@ -150,8 +153,13 @@ class Court:
         motors, the strokes in play, the clock, the filter and the camera's generator. ``extra``
         (a caller's own state) is copied in the same pass, so that a generator it shares with
         the court stays one generator after :meth:`restore`."""
-        python = copy.deepcopy(({k: getattr(self, k) for k in _COURT_STATE},
-                                {k: getattr(self.sim, k) for k in _SIM_STATE}, extra))  # fmt: skip
+        python = copy.deepcopy(
+            (
+                {k: getattr(self, k) for k in _COURT_STATE},
+                {k: getattr(self.sim, k) for k in _SIM_STATE},
+                extra,
+            )
+        )
         return CourtSnapshot(self.sim.save_physics(), python)
 
     def restore(self, snapshot: CourtSnapshot) -> Any:
@@ -165,8 +173,13 @@ class Court:
         return extra
 
     # -- setting a scene -----------------------------------------------------------------------
-    def throw(self, rng: np.random.Generator, toward: int, windings: float | None = None,
-              settle_s: float = 0.2) -> None:  # fmt: skip
+    def throw(
+        self,
+        rng: np.random.Generator,
+        toward: int,
+        windings: float | None = None,
+        settle_s: float = 0.2,
+    ) -> None:
         """The referee's throw: the ball leaves the other player's side moving round the pole
         (counter-clockwise with probability 0.7 for player 0: as player 1 would hit it; the
         mirror for player 1), on a rope wound ``windings`` turns (random if None). Both arms
@@ -236,15 +249,21 @@ class Court:
 
     def estimate(self) -> BallEstimate:
         assert self.ukf is not None, "the camera has not seen the ball yet"
-        return BallEstimate(self.ukf.position, self.ukf.velocity, self.ukf.pivot_height,
-                            self.ukf.winding.angle)  # fmt: skip
+        return BallEstimate(
+            self.ukf.position, self.ukf.velocity, self.ukf.pivot_height, self.ukf.winding.angle
+        )
 
     def context(self) -> np.ndarray:
         """The turn's context s: the ball's estimated position and velocity, the estimated
         pivot height (the paper's three) and the estimated windings (ours)."""
         assert self.ukf is not None, "the camera has not seen the ball yet"
-        return np.concatenate([self.ukf.position, self.ukf.velocity,
-                               [self.ukf.pivot_height, self.ukf.winding.windings]])  # fmt: skip
+        return np.concatenate(
+            [
+                self.ukf.position,
+                self.ukf.velocity,
+                [self.ukf.pivot_height, self.ukf.winding.windings],
+            ]
+        )
 
     # -- a turn --------------------------------------------------------------------------------
     def play_turn(self, player: int, stroke: TurnPlayer) -> TurnResult:

@@ -83,9 +83,12 @@ def demonstrate_turn(env: Any, context: np.ndarray) -> Demonstration:
 
 
 def record_demonstrations(
-    count: int, seed: int, task_args: Mapping[str, Any], rounds: int = 0,
+    count: int,
+    seed: int,
+    task_args: Mapping[str, Any],
+    rounds: int = 0,
     imitate_policy: Imitation | None = None,
-) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+) -> tuple[np.ndarray, np.ndarray]:
     """The task's ``demonstrations`` hook: ``count`` (context, theta) pairs, [M, d_s] and
     [M, dtheta], from throws seeded by ``seed``; then ``rounds`` more rounds of ``count``
     each (:func:`own_match_round`), each with the policy ``imitate_policy`` fits to all the
@@ -104,10 +107,10 @@ def record_demonstrations(
         rally = TetherballEnv(**{**dict(task_args), "opening": "rally"})
         try:
             for number in range(rounds):
-                stroke = imitate_policy(np.stack([d.context for d in shown]),
-                                        np.stack([d.theta for d in shown]))  # fmt: skip
-                shown += own_match_round(rally, stroke, count,
-                                         ROUND_SEEDS + 1000 * seed + number)  # fmt: skip
+                stroke = imitate_policy(
+                    np.stack([d.context for d in shown]), np.stack([d.theta for d in shown])
+                )
+                shown += own_match_round(rally, stroke, count, ROUND_SEEDS + 1000 * seed + number)
         finally:
             rally.close()
     return np.stack([d.context for d in shown]), np.stack([d.theta for d in shown])

@@ -9,7 +9,6 @@ reward the turn's return R(tau, s) = p1 + p2 + p3 + p4. The env is a thin shell 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import math
 from collections.abc import Iterator, Mapping
 from typing import Any
@@ -18,9 +17,26 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from shared.tasks.tetherball.context import (
+    CONTEXT_FEATURES,
+    CONTEXT_FRAMES,
+    CONTEXT_HIGH,
+    CONTEXT_LOW,
+    CYLINDRICAL_HIGH,
+    CYLINDRICAL_LOW,
+    FAST_BALL,
+    KIND_SPEED_EDGES,
+    SLOW_BALL,
+    TURN_KINDS,
+    RewardWeights,
+    context_by_kind,
+    cylindrical_context,
+    kind_of_turn,
+    turn_return,
+)
 from shared.tasks.tetherball.court import CONTEXT_DIM, Court, TurnResult
 from shared.tasks.tetherball.dmp import DMPParams
-from shared.tasks.tetherball.match import SPEED_BANDS, MatchRules, match_over
+from shared.tasks.tetherball.match import MatchRules, match_over
 from shared.tasks.tetherball.params import TetherballParams, tetherball_params
 from shared.tasks.tetherball.players import (
     TEMPO_LIMIT,
@@ -28,109 +44,37 @@ from shared.tasks.tetherball.players import (
     AnalyticalSettings,
     DMPStroke,
 )
-from shared.tasks.tetherball.world import goes_players_way
+
+# The context helpers are imported from here too.
+__all__ = [
+    "CONTEXT_FEATURES",
+    "CONTEXT_FRAMES",
+    "CONTEXT_HIGH",
+    "CONTEXT_LOW",
+    "CYLINDRICAL_HIGH",
+    "CYLINDRICAL_LOW",
+    "FAST_BALL",
+    "KIND_SPEED_EDGES",
+    "RewardWeights",
+    "SLOW_BALL",
+    "TURN_KINDS",
+    "context_by_kind",
+    "cylindrical_context",
+    "kind_of_turn",
+    "turn_return",
+    "ENV_ID",
+    "MATCH_PREFIX_TURNS",
+    "MATCH_RETHROWS",
+    "OPENINGS",
+    "THETA_LIMIT",
+    "TetherballEnv",
+]
 
 ENV_ID = "zenrl/Tetherball-v0"
 OPENINGS = ("opponent", "throw", "match", "rally")  # how a turn is set up (Starting State)
 MATCH_PREFIX_TURNS = 6  # opening="match": up to this many turns are played before the env's
 MATCH_RETHROWS = 50  # ... and a match that ends first is thrown again, this many times at most
 THETA_LIMIT = 200.0  # |theta| bound of the action box: forcing terms of up to 200 rad/s^2
-
-CONTEXT_LOW = np.array([-2.0, -2.0, -1.0, -15.0, -15.0, -15.0, -1.0, -10.0], np.float32)
-CONTEXT_HIGH = np.array([2.0, 2.0, 3.0, 15.0, 15.0, 15.0, 3.0, 10.0], np.float32)
-# context_frame="cylindrical": the angle still to go to player 0's half-plane, radius, height,
-# radial, tangential and vertical velocity, pivot height, windings (cylindrical_context).
-CYLINDRICAL_LOW = np.array([0.0, 0.0, -1.0, -15.0, -15.0, -15.0, -1.0, -10.0], np.float32)
-CYLINDRICAL_HIGH = np.array([math.tau, 2.0, 3.0, 15.0, 15.0, 15.0, 3.0, 10.0], np.float32)
-CONTEXT_FRAMES = ("cartesian", "cylindrical")
-# context_features="by_kind" (or "by_kind_fine"): the context once per kind of turn, zero for
-# the other kinds, with each kind's indicator: a linear policy over them is one linear map per
-# kind (kind_of_turn). A kind is the ball coming round along the player's hitting way, or
-# against it in one speed band; the bands' edges are those of the match tables.
-FAST_BALL = SPEED_BANDS[-2]  # m/s: 3
-SLOW_BALL = SPEED_BANDS[-3]  # m/s: 2
-KIND_SPEED_EDGES = {"by_kind": (FAST_BALL,), "by_kind_fine": (SLOW_BALL, FAST_BALL)}
-TURN_KINDS = {
-    "by_kind": ("along", "against, < 3 m/s", "against, >= 3 m/s"),
-    "by_kind_fine": ("along", "against, < 2 m/s", "against, 2-3 m/s", "against, >= 3 m/s"),
-}
-CONTEXT_FEATURES = ("plain", *KIND_SPEED_EDGES)
-
-
-def kind_of_turn(context: np.ndarray, speed_edges: tuple[float, ...] = (FAST_BALL,)) -> int:
-    """Which kind of turn player 0's is, from its Cartesian context (the index into
-    :data:`TURN_KINDS`): the ball comes round along player 0's hitting way (after the other
-    player missed: the stroke must push it on), or against it (a return: the stroke turns it
-    back), in the speed band between ``speed_edges``. The strokes these need differ more than
-    a linear map of the context can bend."""
-    if goes_players_way(context[:3], context[3:6], 0):
-        return 0
-    speed = float(np.linalg.norm(context[3:6]))
-    return 1 + sum(speed >= edge for edge in speed_edges)
-
-
-def context_by_kind(context: np.ndarray, kind: int, kinds: int) -> np.ndarray:
-    """[s 1] in the block of ``kind``, zeros in the other ``kinds - 1``: 9 entries per kind."""
-    block = np.concatenate([np.asarray(context, np.float64), [1.0]])
-    out = np.zeros(kinds * len(block))
-    out[kind * len(block) : (kind + 1) * len(block)] = block
-    return out
-
-
-def cylindrical_context(context: np.ndarray) -> np.ndarray:
-    """Player 0's context in cylindrical coordinates about the pole: the same numbers, in the
-    frame the ball's orbit is simple in. The angle is counter-clockwise from the ball to player
-    0's half-plane (azimuth pi), the way the other player's hits send it; the tangential
-    velocity is counter-clockwise positive. The hope was that where and when the ball meets
-    the half-plane is closer to linear in these than in x, y and their rates; in our studies a
-    linear policy over them does no better (docs/results/tetherball.md, "Studies")."""
-    x, y, z, vx, vy, vz, h, windings = (float(v) for v in context)
-    r = math.hypot(x, y)
-    azimuth = math.atan2(y, x)
-    to_go = (math.pi - azimuth) % math.tau
-    c, s = (x / r, y / r) if r > 1e-9 else (1.0, 0.0)
-    return np.array([to_go, r, z, c * vx + s * vy, c * vy - s * vx, vz, h, windings])
-
-
-@dataclasses.dataclass(frozen=True)
-class RewardWeights:
-    """The scales k1..k4 of the paper's four reward terms (it gives no numbers)."""
-
-    distance: float = 1.0
-    """k1: p1 = -k1 (1 - exp(-(d / distance_scale)^2)), d the paddle's closest approach."""
-    distance_scale: float = 0.1
-    """m: the approach at which p1 has reached 63% of its worst."""
-    jerk: float = 1e-7
-    """k2: p2 = -k2 J, J the desired trajectory's integrated squared jerk: a regulariser. (At
-    2e-6 the jerk of exploration noise dominated the return, and REPS learned smoothness
-    instead of hitting.)"""
-    miss: float = 1.0
-    """k3: p3 = -k3 for a miss or a hit in the wrong direction."""
-    own_base: float = 0.5
-    """k4: p4 = -k4 when the arm strikes its own pedestal."""
-    opponent_miss: float = 0.0
-    """k5 (ours, beyond the paper): p5 = +k5 when this turn hit and the other player then
-    missed the return (a point in the match: its score is the opponent's misses). The step
-    plays that return to know it. 0, the default, is the paper's reward."""
-
-
-def turn_return(result: TurnResult, weights: RewardWeights, returned: TurnResult | None = None
-                ) -> tuple[float, dict[str, float]]:  # fmt: skip
-    """R(tau, s) = p1 + p2 + p3 + p4 of one turn, and its terms; with ``weights.opponent_miss``
-    also p5, from ``returned``, the other player's turn after it (None: not played, as when
-    the match was over)."""
-    terms = {
-        "p1_distance": -weights.distance
-        * (1.0 - math.exp(-((result.min_distance / weights.distance_scale) ** 2))),
-        "p2_jerk": -weights.jerk * result.jerk,
-        "p3_miss": -weights.miss if result.outcome != "hit" else 0.0,
-        "p4_own_base": -weights.own_base if result.hit_own_base else 0.0,
-    }
-    if weights.opponent_miss:
-        point = (result.outcome == "hit" and returned is not None
-                 and returned.outcome != "hit")  # fmt: skip
-        terms["p5_opponent_miss"] = weights.opponent_miss if point else 0.0
-    return float(sum(terms.values())), terms
 
 
 class TetherballEnv(gym.Env):
@@ -248,15 +192,20 @@ class TetherballEnv(gym.Env):
         self._theta_high = high.astype(np.float64)
         self.action_space = spaces.Box(-high, high, dtype=np.float32)
         if context_frame not in CONTEXT_FRAMES:
-            raise ValueError(f"context_frame must be one of {CONTEXT_FRAMES}, got "
-                             f"{context_frame!r}")  # fmt: skip
+            raise ValueError(
+                f"context_frame must be one of {CONTEXT_FRAMES}, got {context_frame!r}"
+            )
         self.context_frame = context_frame
         if context_features not in CONTEXT_FEATURES:
-            raise ValueError(f"context_features must be one of {CONTEXT_FEATURES}, got "
-                             f"{context_features!r}")  # fmt: skip
+            raise ValueError(
+                f"context_features must be one of {CONTEXT_FEATURES}, got {context_features!r}"
+            )
         self.context_features = context_features
-        low, high = ((CONTEXT_LOW, CONTEXT_HIGH) if context_frame == "cartesian"
-                     else (CYLINDRICAL_LOW, CYLINDRICAL_HIGH))  # fmt: skip
+        low, high = (
+            (CONTEXT_LOW, CONTEXT_HIGH)
+            if context_frame == "cartesian"
+            else (CYLINDRICAL_LOW, CYLINDRICAL_HIGH)
+        )
         self._context_box = spaces.Box(low, high, (CONTEXT_DIM,), np.float32)
         if context_features != "plain":
             kinds = len(TURN_KINDS[context_features])
@@ -327,8 +276,11 @@ class TetherballEnv(gym.Env):
         over, or no step since the last reset, starts a new one (a throw on an unwound rope at
         a random player, player 1's turn first if it was thrown at)."""
         rules, court = self._rules, self.court
-        if (self._rally_turns and self._rally_turns < rules.max_turns
-                and match_over(court, rules) is None):  # fmt: skip
+        if (
+            self._rally_turns
+            and self._rally_turns < rules.max_turns
+            and match_over(court, rules) is None
+        ):
             return
         rng = self.np_random
         for _ in range(MATCH_RETHROWS):
@@ -364,8 +316,9 @@ class TetherballEnv(gym.Env):
             raise RuntimeError("step() before reset()")
         theta = np.asarray(action, np.float64).reshape(-1)
         if theta.shape != self.action_space.shape or not np.all(np.isfinite(theta)):
-            raise ValueError(f"action must be {self.action_space.shape} finite values, got "
-                             f"{np.shape(action)}")  # fmt: skip
+            raise ValueError(
+                f"action must be {self.action_space.shape} finite values, got {np.shape(action)}"
+            )
         theta = np.clip(theta, -self._theta_high, self._theta_high)
         if self._analytical is not None:
             stroke: Any = AnalyticalPlayer(self.world, 0, self._analytical)
@@ -376,10 +329,15 @@ class TetherballEnv(gym.Env):
         result = self.play_turn(stroke)
         reward, terms = turn_return(result, self.reward_weights, self._returned)
         obs = self._observation()  # the filter's last estimate; the episode is over
-        info = {"outcome": result.outcome, "min_distance": result.min_distance,
-                "jerk": result.jerk, "hit_own_base": result.hit_own_base,
-                "turn_s": result.duration_s, "windings": self.court.sim.rope.windings,
-                **terms}  # fmt: skip
+        info = {
+            "outcome": result.outcome,
+            "min_distance": result.min_distance,
+            "jerk": result.jerk,
+            "hit_own_base": result.hit_own_base,
+            "turn_s": result.duration_s,
+            "windings": self.court.sim.rope.windings,
+            **terms,
+        }
         if self._returned is not None:
             info["opponent_outcome"] = self._returned.outcome
         return obs, reward, True, False, info

@@ -102,13 +102,20 @@ def _tether_step(x: np.ndarray, dt: float, sigma: float, r: float) -> np.ndarray
 class PivotUKF:
     """UKF over (ball position, ball velocity, pivot height, free length)."""
 
-    def __init__(self, world: TetherballParams, position: np.ndarray, pivot_height: float,
-                 length: float, windings: float = 0.0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        world: TetherballParams,
+        position: np.ndarray,
+        pivot_height: float,
+        length: float,
+        windings: float = 0.0,
+    ) -> None:
         self.world = world
         dt = 1.0 / world.camera_rate
         points = MerweScaledSigmaPoints(8, alpha=0.3, beta=2.0, kappa=0.0)
-        self.ukf = UnscentedKalmanFilter(dim_x=8, dim_z=3, dt=dt, hx=lambda x: x[:3],
-                                         fx=_tether_step, points=points)  # fmt: skip
+        self.ukf = UnscentedKalmanFilter(
+            dim_x=8, dim_z=3, dt=dt, hx=lambda x: x[:3], fx=_tether_step, points=points
+        )
         self.ukf.x = np.concatenate([position, np.zeros(3), [pivot_height, length]])
         noise = world.camera_noise
         self._prior = np.diag([noise**2] * 3 + [4.0] * 3 + [0.15**2, 0.15**2])

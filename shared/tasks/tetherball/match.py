@@ -100,8 +100,9 @@ class Side:
 
 
 class AnalyticalSide(Side):
-    def __init__(self, name: str = "analytical", settings: AnalyticalSettings | None = None
-                 ) -> None:  # fmt: skip
+    def __init__(
+        self, name: str = "analytical", settings: AnalyticalSettings | None = None
+    ) -> None:
         self.name, self.settings = name, settings
 
     def stroke(self, court: Court, player: int, context: np.ndarray) -> TurnPlayer:
@@ -113,9 +114,14 @@ class LearnedSide(Side):
     :meth:`~.env.TetherballEnv.observe`: its frame, clipped to its observation box, as in
     training); None passes it on as it is."""
 
-    def __init__(self, name: str, policy: ThetaPolicy, dmp_stroke: DMPStroke,
-                 context_delay_s: float = 0.0,
-                 observe: Callable[[np.ndarray], np.ndarray] | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        name: str,
+        policy: ThetaPolicy,
+        dmp_stroke: DMPStroke,
+        context_delay_s: float = 0.0,
+        observe: Callable[[np.ndarray], np.ndarray] | None = None,
+    ) -> None:
         self.name, self.policy, self.dmp_stroke = name, policy, dmp_stroke
         self.context_delay_s = float(context_delay_s)
         self.observe = observe
@@ -147,8 +153,12 @@ def match_over(court: Court, rules: MatchRules) -> str | None:
     return None
 
 
-def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
-               rules: MatchRules | None = None) -> MatchResult:  # fmt: skip
+def play_match(
+    court: Court,
+    sides: tuple[Side, Side],
+    rng: np.random.Generator,
+    rules: MatchRules | None = None,
+) -> MatchResult:
     """One match between ``sides[0]`` (player 0) and ``sides[1]`` on ``court``."""
     rules = rules or MatchRules()
     active = int(rng.integers(2))
@@ -182,8 +192,15 @@ def play_match(court: Court, sides: tuple[Side, Side], rng: np.random.Generator,
         winner = 0 if windings < 0 else 1  # player 0 winds clockwise
     else:
         winner = None
-    return MatchResult((hits[0], hits[1]), (turns[0], turns[1]), (score[0], score[1]), winner,
-                       windings, ended_by, tuple(log))  # fmt: skip
+    return MatchResult(
+        (hits[0], hits[1]),
+        (turns[0], turns[1]),
+        (score[0], score[1]),
+        winner,
+        windings,
+        ended_by,
+        tuple(log),
+    )
 
 
 def _band_label(low: float, high: float) -> str:
@@ -192,8 +209,7 @@ def _band_label(low: float, high: float) -> str:
     return f"< {high:g} m/s" if low == 0.0 else f"{low:g}-{high:g} m/s"
 
 
-def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]]
-                ) -> list[dict]:  # fmt: skip
+def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]]) -> list[dict]:
     """Table I's rows, one per side: hit rate, matches won, total score, and the hit rate by
     the ball's speed at the turn's context (``by_speed``: band -> [hits, turns], the bands of
     :data:`SPEED_BANDS`) and by the way it came (``by_incoming``: against the player's hitting
@@ -210,8 +226,10 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
     for result, _ in results:
         ended_by[result.ended_by] += 1
     drawn = sum(result.winner is None for result, _ in results)
-    bands = [(lo, hi, _band_label(lo, hi))
-             for lo, hi in zip(SPEED_BANDS[:-1], SPEED_BANDS[1:], strict=True)]  # fmt: skip
+    bands = [
+        (lo, hi, _band_label(lo, hi))
+        for lo, hi in zip(SPEED_BANDS[:-1], SPEED_BANDS[1:], strict=True)
+    ]
     for index, side in enumerate(sides):
         hits = turns = won = score = stopped_after_own_hit = passed = 0
         hit_speeds: list[float] = []
@@ -224,8 +242,12 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
             score += result.score[player]
             won += result.winner == player
             last = result.turn_log[-1] if result.turn_log else None
-            stopped_after_own_hit += (result.ended_by == "stopped" and last is not None
-                                      and last[0] == player and last[1] == "hit")  # fmt: skip
+            stopped_after_own_hit += (
+                result.ended_by == "stopped"
+                and last is not None
+                and last[0] == player
+                and last[1] == "hit"
+            )
             for who, outcome, speed, along, leaving in result.turn_log:
                 if who != player:
                     continue
@@ -240,25 +262,34 @@ def match_table(sides: tuple[Side, Side], results: list[tuple[MatchResult, bool]
                 ):
                     cell[0] += int(hit)
                     cell[1] += 1
-        rows.append({"policy": side.name, "hit_rate": hits / turns if turns else math.nan,
-                     "matches_won": won, "score": score, "matches": len(results),
-                     "turns": turns, "hits": hits, "by_speed": by_speed,
-                     "by_incoming": by_incoming, "matches_drawn": drawn,
-                     "ended_by": dict(ended_by),
-                     "stopped_after_own_hit": stopped_after_own_hit,
-                     "along_passed_untouched": passed,
-                     "hit_speed_median": (float(np.median(hit_speeds)) if hit_speeds
-                                          else math.nan)})  # fmt: skip
+        rows.append(
+            {
+                "policy": side.name,
+                "hit_rate": hits / turns if turns else math.nan,
+                "matches_won": won,
+                "score": score,
+                "matches": len(results),
+                "turns": turns,
+                "hits": hits,
+                "by_speed": by_speed,
+                "by_incoming": by_incoming,
+                "matches_drawn": drawn,
+                "ended_by": dict(ended_by),
+                "stopped_after_own_hit": stopped_after_own_hit,
+                "along_passed_untouched": passed,
+                "hit_speed_median": (float(np.median(hit_speeds)) if hit_speeds else math.nan),
+            }
+        )
     return rows
 
 
-def play_matches(court: Court, sides: tuple[Side, Side], matches: int, seed: int,
-                 rules: MatchRules | None = None) -> list[dict]:  # fmt: skip
+def play_matches(
+    court: Court, sides: tuple[Side, Side], matches: int, seed: int, rules: MatchRules | None = None
+) -> list[dict]:
     """``matches`` seeded matches, the sides swapping court sides every match."""
     results = []
     for i in range(matches):
         swapped = bool(i % 2)
         order = (sides[1], sides[0]) if swapped else sides
-        results.append((play_match(court, order, np.random.default_rng(seed + i), rules),
-                        swapped))  # fmt: skip
+        results.append((play_match(court, order, np.random.default_rng(seed + i), rules), swapped))
     return match_table(sides, results)

@@ -47,8 +47,9 @@ def cartesian(q: np.ndarray) -> np.ndarray:
     """Eq. 1: the ball's position [3] (pole axis at x = y = 0)."""
     theta, phi, length, h = q
     s = math.sin(theta)
-    return np.array([length * s * math.cos(phi), length * s * math.sin(phi),
-                     h - length * math.cos(theta)])  # fmt: skip
+    return np.array(
+        [length * s * math.cos(phi), length * s * math.sin(phi), h - length * math.cos(theta)]
+    )
 
 
 def jacobian(q: np.ndarray) -> np.ndarray:
@@ -77,8 +78,9 @@ def jacobian_dot_qd(q: np.ndarray, qd: np.ndarray) -> np.ndarray:
     ])  # fmt: skip
 
 
-def constraints(q: np.ndarray, qd: np.ndarray, sigma: float, r: float
-                ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def constraints(
+    q: np.ndarray, qd: np.ndarray, sigma: float, r: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 4's rows A [2, 4] (A q' = 0) and A' q' [2]."""
     theta = q[0]
     st, ct = math.sin(theta), math.cos(theta)
@@ -89,8 +91,9 @@ def constraints(q: np.ndarray, qd: np.ndarray, sigma: float, r: float
     return A, A_dot_qd
 
 
-def accelerations(q: np.ndarray, qd: np.ndarray, sigma: float, r: float, mass: float = 1.0
-                  ) -> np.ndarray:  # fmt: skip
+def accelerations(
+    q: np.ndarray, qd: np.ndarray, sigma: float, r: float, mass: float = 1.0
+) -> np.ndarray:
     """q'' [4] from eq. 5 and the differentiated constraints."""
     J = jacobian(q)
     M = mass * J.T @ J
@@ -112,9 +115,14 @@ def _derivative(y: np.ndarray, sigma: float, r: float) -> np.ndarray:
     return np.concatenate([y[4:], accelerations(y[:4], y[4:], sigma, r)])
 
 
-def predict(state: ModelState, r: float, duration: float, dt: float = 1.0 / 240.0,
-            until: Callable[[np.ndarray, np.ndarray], bool] | None = None,
-            winding_angle: float | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def predict(
+    state: ModelState,
+    r: float,
+    duration: float,
+    dt: float = 1.0 / 240.0,
+    until: Callable[[np.ndarray, np.ndarray], bool] | None = None,
+    winding_angle: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """The ball's predicted positions and velocities [n, 3] every ``dt`` over ``duration``,
     stopping early after the first position for which ``until(previous, position)`` holds, or
     where the model leaves its domain (a rope wound to nothing, a non-finite state).
@@ -153,8 +161,9 @@ def predict(state: ModelState, r: float, duration: float, dt: float = 1.0 / 240.
     return positions, velocities
 
 
-def state_from_ball(position: np.ndarray, velocity: np.ndarray, pivot_height: float,
-                    sigma: float, r: float) -> ModelState:  # fmt: skip
+def state_from_ball(
+    position: np.ndarray, velocity: np.ndarray, pivot_height: float, sigma: float, r: float
+) -> ModelState:
     """The model's coordinates for a ball seen at ``position`` moving at ``velocity`` under a
     pivot estimated at ``pivot_height``: q' is the least-squares fit of J q' = velocity under
     the winding constraints (two free rates, theta' and phi')."""

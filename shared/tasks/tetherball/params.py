@@ -93,9 +93,22 @@ class TetherballParams:
     """pybullet's step; the controllers run at this rate too."""
 
     def __post_init__(self) -> None:
-        positive = ("pole_height", "pole_radius", "rope_length", "rope_stiffness", "ball_radius",
-                    "ball_mass", "base_distance", "pedestal_height", "upper_arm", "forearm",
-                    "paddle_length", "paddle_height", "camera_rate", "time_step")  # fmt: skip
+        positive = (
+            "pole_height",
+            "pole_radius",
+            "rope_length",
+            "rope_stiffness",
+            "ball_radius",
+            "ball_mass",
+            "base_distance",
+            "pedestal_height",
+            "upper_arm",
+            "forearm",
+            "paddle_length",
+            "paddle_height",
+            "camera_rate",
+            "time_step",
+        )
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -105,16 +118,27 @@ class TetherballParams:
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"tetherball.{name} must be finite and >= 0, got {value!r}")
         if not 0.0 <= self.ball_restitution <= 1.0:
-            raise ValueError(f"tetherball.ball_restitution must lie in [0, 1], got "
-                             f"{self.ball_restitution}")  # fmt: skip
-        per_joint = ("link_masses", "joint_lower", "joint_upper", "rest_posture",
-                     "spring_stiffness", "spring_damping", "motor_inertia", "kp", "kd",
-                     "torque_limit")  # fmt: skip
+            raise ValueError(
+                f"tetherball.ball_restitution must lie in [0, 1], got {self.ball_restitution}"
+            )
+        per_joint = (
+            "link_masses",
+            "joint_lower",
+            "joint_upper",
+            "rest_posture",
+            "spring_stiffness",
+            "spring_damping",
+            "motor_inertia",
+            "kp",
+            "kd",
+            "torque_limit",
+        )
         for name in per_joint:
             value = getattr(self, name)
             if len(value) != N_JOINTS or not all(math.isfinite(v) for v in value):
-                raise ValueError(f"tetherball.{name} needs {N_JOINTS} finite numbers, got "
-                                 f"{value!r}")  # fmt: skip
+                raise ValueError(
+                    f"tetherball.{name} needs {N_JOINTS} finite numbers, got {value!r}"
+                )
         for name in ("link_masses", "spring_stiffness", "motor_inertia", "torque_limit"):
             if min(getattr(self, name)) <= 0:
                 raise ValueError(f"tetherball.{name} must all be > 0")
@@ -135,12 +159,15 @@ def tetherball_params(
     if isinstance(overrides, TetherballParams):
         return overrides
     if not isinstance(overrides, Mapping):
-        raise ValueError(f"world must be a table of parameters (TOML: world = {{kp = [...]}}), "
-                         f"not {type(overrides).__name__} {overrides!r}")  # fmt: skip
+        raise ValueError(
+            f"world must be a table of parameters (TOML: world = {{kp = [...]}}), "
+            f"not {type(overrides).__name__} {overrides!r}"
+        )
     known = {f.name for f in dataclasses.fields(TetherballParams)}
     unknown = sorted(set(overrides) - known)
     if unknown:
         raise ValueError(f"unknown tetherball world parameters {unknown}; known: {sorted(known)}")
-    values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
-                              for k, v in overrides.items()}  # fmt: skip
+    values: dict[str, Any] = {
+        k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()
+    }
     return TetherballParams(**values)

@@ -67,8 +67,9 @@ def inverse_kinematics(world: TetherballParams, player: int, target: np.ndarray)
     distance = min(max(distance, abs(l1 - l2) + 1e-3), l1 + l2 - 1e-3)
     cos_elbow = (distance**2 - l1 * l1 - l2 * l2) / (2 * l1 * l2)
     elbow = math.acos(max(-1.0, min(1.0, cos_elbow)))
-    shoulder_pitch = math.atan2(drop, reach) - math.atan2(l2 * math.sin(elbow),
-                                                          l1 + l2 * math.cos(elbow))  # fmt: skip
+    shoulder_pitch = math.atan2(drop, reach) - math.atan2(
+        l2 * math.sin(elbow), l1 + l2 * math.cos(elbow)
+    )
     wrist = -(shoulder_pitch + elbow)
     q = np.array([yaw, shoulder_pitch, elbow, wrist])
     return np.clip(q, world.joint_lower, world.joint_upper)
@@ -117,8 +118,9 @@ class AnalyticalSettings:
 class AnalyticalPlayer:
     """Model-based prediction, interception in the fixed plane, IK and minimum-jerk strokes."""
 
-    def __init__(self, world: TetherballParams, player: int,
-                 settings: AnalyticalSettings | None = None) -> None:  # fmt: skip
+    def __init__(
+        self, world: TetherballParams, player: int, settings: AnalyticalSettings | None = None
+    ) -> None:
         self.world, self.player = world, player
         self.settings = settings or AnalyticalSettings()
         self.rest = np.asarray(world.rest_posture, float)
@@ -149,12 +151,14 @@ class AnalyticalPlayer:
         s, w = self.settings, self.world
         self._last_plan = t
         sigma = winding_sense(estimate.winding_angle)
-        state = state_from_ball(estimate.position, estimate.velocity, estimate.pivot_height,
-                                sigma, w.pole_radius)  # fmt: skip
+        state = state_from_ball(
+            estimate.position, estimate.velocity, estimate.pivot_height, sigma, w.pole_radius
+        )
         crossing = functools.partial(crosses_half_plane, self.player)
         with np.errstate(all="ignore"):  # a bad estimate may send the model off its domain
-            positions, _ = predict(state, w.pole_radius, s.horizon_s, s.prediction_dt, crossing,
-                                   estimate.winding_angle)  # fmt: skip
+            positions, _ = predict(
+                state, w.pole_radius, s.horizon_s, s.prediction_dt, crossing, estimate.winding_angle
+            )
         index = hitting_plane_crossing(self.player, positions)
         if index is None:
             return  # nothing to intercept within the horizon: keep the current plan
@@ -183,8 +187,7 @@ class AnalyticalPlayer:
         toward -y."""
         w = self.world
         l1, l2 = w.upper_arm, w.forearm
-        reach = (l1 * math.cos(q_hit[1]) + l2 * math.cos(q_hit[1] + q_hit[2])
-                 + 0.5 * w.paddle_length)  # fmt: skip
+        reach = l1 * math.cos(q_hit[1]) + l2 * math.cos(q_hit[1] + q_hit[2]) + 0.5 * w.paddle_length
         toward_plus_y = 1.0 if self.player == 0 else -1.0
         return toward_plus_y * self.settings.swing_speed / max(reach, 0.2)
 

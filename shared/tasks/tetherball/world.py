@@ -57,8 +57,11 @@ def arm_points(world: TetherballParams, player: int, q: np.ndarray) -> np.ndarra
     shoulder = base_position(world, player) + np.array([0.0, 0.0, world.shoulder_offset])
     points, reach, drop, pitch = [shoulder], 0.0, 0.0, 0.0
     # Pitch about the arm's horizontal axis: positive pitch lowers the link (x toward -z).
-    for length, joint in ((world.upper_arm, q[1]), (world.forearm, q[2]),
-                          (0.5 * world.paddle_length, q[3])):  # fmt: skip
+    for length, joint in (
+        (world.upper_arm, q[1]),
+        (world.forearm, q[2]),
+        (0.5 * world.paddle_length, q[3]),
+    ):
         pitch += joint
         reach += length * math.cos(pitch)
         drop += length * math.sin(pitch)
@@ -92,17 +95,27 @@ class TetherballWorld:
         pybullet.setTimeStep(w.time_step, physicsClientId=c)
         ground = pybullet.createCollisionShape(pybullet.GEOM_PLANE, physicsClientId=c)
         self.ground = pybullet.createMultiBody(0.0, ground, physicsClientId=c)
-        pole = pybullet.createCollisionShape(pybullet.GEOM_CYLINDER, radius=w.pole_radius,
-                                             height=w.pole_height, physicsClientId=c)  # fmt: skip
-        self.pole = pybullet.createMultiBody(0.0, pole, basePosition=[0, 0, w.pole_height / 2],
-                                             physicsClientId=c)  # fmt: skip
-        ball = pybullet.createCollisionShape(pybullet.GEOM_SPHERE, radius=w.ball_radius,
-                                             physicsClientId=c)  # fmt: skip
-        self.ball = pybullet.createMultiBody(w.ball_mass, ball, basePosition=self.hanging_ball(),
-                                             physicsClientId=c)  # fmt: skip
-        pybullet.changeDynamics(self.ball, -1, linearDamping=0.0, angularDamping=0.05,
-                                restitution=w.ball_restitution, lateralFriction=0.3,
-                                physicsClientId=c)  # fmt: skip
+        pole = pybullet.createCollisionShape(
+            pybullet.GEOM_CYLINDER, radius=w.pole_radius, height=w.pole_height, physicsClientId=c
+        )
+        self.pole = pybullet.createMultiBody(
+            0.0, pole, basePosition=[0, 0, w.pole_height / 2], physicsClientId=c
+        )
+        ball = pybullet.createCollisionShape(
+            pybullet.GEOM_SPHERE, radius=w.ball_radius, physicsClientId=c
+        )
+        self.ball = pybullet.createMultiBody(
+            w.ball_mass, ball, basePosition=self.hanging_ball(), physicsClientId=c
+        )
+        pybullet.changeDynamics(
+            self.ball,
+            -1,
+            linearDamping=0.0,
+            angularDamping=0.05,
+            restitution=w.ball_restitution,
+            lateralFriction=0.3,
+            physicsClientId=c,
+        )
         self.arms = [self._build_arm(player) for player in (0, 1)]
         self.pedestals = [self._build_pedestal(player) for player in (0, 1)]
         for arm, pedestal in zip(self.arms, self.pedestals, strict=True):
@@ -114,12 +127,14 @@ class TetherballWorld:
     def _build_pedestal(self, player: int) -> int:
         w, c = self.world, self.client
         half = [0.08, 0.08, w.pedestal_height / 2 - 0.02]
-        shape = pybullet.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half,
-                                              physicsClientId=c)  # fmt: skip
+        shape = pybullet.createCollisionShape(
+            pybullet.GEOM_BOX, halfExtents=half, physicsClientId=c
+        )
         position = base_position(self.world, player) * np.array([1.0, 1.0, 0.0])
         position[2] = half[2]
-        return pybullet.createMultiBody(0.0, shape, basePosition=position.tolist(),
-                                        physicsClientId=c)  # fmt: skip
+        return pybullet.createMultiBody(
+            0.0, shape, basePosition=position.tolist(), physicsClientId=c
+        )
 
     def _build_arm(self, player: int) -> int:
         w, c = self.world, self.client
@@ -128,41 +143,59 @@ class TetherballWorld:
         def capsule(length: float, radius: float) -> int:
             # Along the link's x axis from its joint: a capsule's axis is z, so turn it.
             return pybullet.createCollisionShape(
-                cap, radius=radius, height=max(1e-3, length - 2 * radius),
+                cap,
+                radius=radius,
+                height=max(1e-3, length - 2 * radius),
                 collisionFramePosition=[length / 2, 0, 0],
                 collisionFrameOrientation=pybullet.getQuaternionFromEuler([0, math.pi / 2, 0]),
                 physicsClientId=c,
-            )  # fmt: skip
+            )
 
-        housing = pybullet.createCollisionShape(pybullet.GEOM_SPHERE, radius=0.06,
-                                                physicsClientId=c)  # fmt: skip
+        housing = pybullet.createCollisionShape(
+            pybullet.GEOM_SPHERE, radius=0.06, physicsClientId=c
+        )
         paddle = pybullet.createCollisionShape(
             pybullet.GEOM_BOX,
             halfExtents=[w.paddle_length / 2, 0.012, w.paddle_height / 2],
-            collisionFramePosition=[w.paddle_length / 2, 0, 0], physicsClientId=c,
-        )  # fmt: skip
+            collisionFramePosition=[w.paddle_length / 2, 0, 0],
+            physicsClientId=c,
+        )
         shapes = [housing, capsule(w.upper_arm, 0.03), capsule(w.forearm, 0.025), paddle]
         lengths = (0.0, w.upper_arm, w.forearm, w.paddle_length)
         positions = [[0, 0, 0], [0, 0, w.shoulder_offset], [w.upper_arm, 0, 0], [w.forearm, 0, 0]]
         axes = [[0, 0, 1], [0, 1, 0], [0, 1, 0], [0, 1, 0]]
         body = pybullet.createMultiBody(
-            0.0, -1, basePosition=base_position(w, player).tolist(),
+            0.0,
+            -1,
+            basePosition=base_position(w, player).tolist(),
             baseOrientation=pybullet.getQuaternionFromEuler([0, 0, base_yaw(player)]),
-            linkMasses=list(w.link_masses), linkCollisionShapeIndices=shapes,
-            linkVisualShapeIndices=[-1] * N_JOINTS, linkPositions=positions,
+            linkMasses=list(w.link_masses),
+            linkCollisionShapeIndices=shapes,
+            linkVisualShapeIndices=[-1] * N_JOINTS,
+            linkPositions=positions,
             linkOrientations=[[0, 0, 0, 1]] * N_JOINTS,
             linkInertialFramePositions=[[length / 2, 0, 0] for length in lengths],
             linkInertialFrameOrientations=[[0, 0, 0, 1]] * N_JOINTS,
-            linkParentIndices=[0, 1, 2, 3], linkJointTypes=[pybullet.JOINT_REVOLUTE] * N_JOINTS,
-            linkJointAxis=axes, physicsClientId=c,
-        )  # fmt: skip
+            linkParentIndices=[0, 1, 2, 3],
+            linkJointTypes=[pybullet.JOINT_REVOLUTE] * N_JOINTS,
+            linkJointAxis=axes,
+            physicsClientId=c,
+        )
         for j in range(N_JOINTS):
             # pybullet's default velocity motors would hold the joints: free them for torques.
-            pybullet.setJointMotorControl2(body, j, pybullet.VELOCITY_CONTROL, force=0.0,
-                                           physicsClientId=c)  # fmt: skip
-            pybullet.changeDynamics(body, j, linearDamping=0.0, angularDamping=0.0,
-                                    jointDamping=0.02, restitution=w.ball_restitution,
-                                    lateralFriction=0.5, physicsClientId=c)  # fmt: skip
+            pybullet.setJointMotorControl2(
+                body, j, pybullet.VELOCITY_CONTROL, force=0.0, physicsClientId=c
+            )
+            pybullet.changeDynamics(
+                body,
+                j,
+                linearDamping=0.0,
+                angularDamping=0.0,
+                jointDamping=0.02,
+                restitution=w.ball_restitution,
+                lateralFriction=0.5,
+                physicsClientId=c,
+            )
         return body
 
     def close(self) -> None:
@@ -183,9 +216,11 @@ class TetherballWorld:
     # -- state ---------------------------------------------------------------------------------
     def hanging_ball(self) -> list[float]:
         w = self.world
-        return [3 * w.pole_radius * math.cos(w.tie_azimuth),
-                3 * w.pole_radius * math.sin(w.tie_azimuth),
-                w.pole_height - w.rope_length]  # fmt: skip
+        return [
+            3 * w.pole_radius * math.cos(w.tie_azimuth),
+            3 * w.pole_radius * math.sin(w.tie_azimuth),
+            w.pole_height - w.rope_length,
+        ]
 
     def ball_state(self) -> tuple[np.ndarray, np.ndarray]:
         position, _ = pybullet.getBasePositionAndOrientation(self.ball, physicsClientId=self.client)
@@ -193,26 +228,31 @@ class TetherballWorld:
         return np.array(position), np.array(velocity)
 
     def set_ball(self, position: np.ndarray, velocity: np.ndarray, rope: RopeState) -> None:
-        pybullet.resetBasePositionAndOrientation(self.ball, list(position), [0, 0, 0, 1],
-                                                 physicsClientId=self.client)  # fmt: skip
-        pybullet.resetBaseVelocity(self.ball, list(velocity), [0, 0, 0],
-                                   physicsClientId=self.client)  # fmt: skip
+        pybullet.resetBasePositionAndOrientation(
+            self.ball, list(position), [0, 0, 0, 1], physicsClientId=self.client
+        )
+        pybullet.resetBaseVelocity(
+            self.ball, list(velocity), [0, 0, 0], physicsClientId=self.client
+        )
         self.rope = rope
 
     def joint_state(self, player: int) -> tuple[np.ndarray, np.ndarray]:
-        states = pybullet.getJointStates(self.arms[player], range(N_JOINTS),
-                                         physicsClientId=self.client)  # fmt: skip
+        states = pybullet.getJointStates(
+            self.arms[player], range(N_JOINTS), physicsClientId=self.client
+        )
         return np.array([s[0] for s in states]), np.array([s[1] for s in states])
 
     def set_arm(self, player: int, q: np.ndarray) -> None:
         """Put an arm at rest at ``q``, its motors where the springs hold it against gravity."""
         for j in range(N_JOINTS):
-            pybullet.resetJointState(self.arms[player], j, float(q[j]), 0.0,
-                                     physicsClientId=self.client)  # fmt: skip
+            pybullet.resetJointState(
+                self.arms[player], j, float(q[j]), 0.0, physicsClientId=self.client
+            )
         gravity = self.gravity_torques(player, q)
         stiffness = np.asarray(self.world.spring_stiffness)
-        self.drives[player] = ArmDrive(np.asarray(q, float) + gravity / stiffness,
-                                       np.zeros(N_JOINTS))  # fmt: skip
+        self.drives[player] = ArmDrive(
+            np.asarray(q, float) + gravity / stiffness, np.zeros(N_JOINTS)
+        )
 
     def gravity_torques(self, player: int, q: np.ndarray) -> np.ndarray:
         zeros = [0.0] * N_JOINTS
@@ -222,8 +262,7 @@ class TetherballWorld:
         return np.asarray(torques, float)
 
     def paddle_centre(self, player: int) -> np.ndarray:
-        state = pybullet.getLinkState(self.arms[player], N_JOINTS - 1,
-                                      physicsClientId=self.client)  # fmt: skip
+        state = pybullet.getLinkState(self.arms[player], N_JOINTS - 1, physicsClientId=self.client)
         return np.array(state[0])  # the inertial frame: the paddle's centre
 
     # -- stepping ------------------------------------------------------------------------------
@@ -234,8 +273,14 @@ class TetherballWorld:
         position, velocity = self.ball_state()
         self.rope = advance_rope(w, self.rope, position)
         force = rope_force(w, self.rope, position, velocity) - w.ball_drag * w.ball_mass * velocity
-        pybullet.applyExternalForce(self.ball, -1, force.tolist(), position.tolist(),
-                                    pybullet.WORLD_FRAME, physicsClientId=c)  # fmt: skip
+        pybullet.applyExternalForce(
+            self.ball,
+            -1,
+            force.tolist(),
+            position.tolist(),
+            pybullet.WORLD_FRAME,
+            physicsClientId=c,
+        )
         for player in (0, 1):
             self._drive(player, desired[player])
         pybullet.stepSimulation(physicsClientId=c)
@@ -257,8 +302,11 @@ class TetherballWorld:
             gravity = self.gravity_torques(player, q_des)
             # Feed gravity forward and wind the spring up by what gravity needs at q_des: the
             # arm then comes to rest exactly at q_des.
-            command = (np.asarray(w.kp) * (q_des + gravity / stiffness - drive.motor)
-                       + np.asarray(w.kd) * (qd_des - drive.motor_velocity) + gravity)  # fmt: skip
+            command = (
+                np.asarray(w.kp) * (q_des + gravity / stiffness - drive.motor)
+                + np.asarray(w.kd) * (qd_des - drive.motor_velocity)
+                + gravity
+            )
             limit = np.asarray(w.torque_limit)
             command = np.clip(command, -limit, limit)
             # The motor (reflected inertia J) turns under the command against the spring.
@@ -267,25 +315,34 @@ class TetherballWorld:
             drive.motor = drive.motor + drive.motor_velocity * w.time_step
         else:  # hold: the motors stay where they are
             drive.motor_velocity = np.zeros(N_JOINTS)
-        pybullet.setJointMotorControlArray(self.arms[player], list(range(N_JOINTS)),
-                                           pybullet.TORQUE_CONTROL, forces=spring.tolist(),
-                                           physicsClientId=self.client)  # fmt: skip
+        pybullet.setJointMotorControlArray(
+            self.arms[player],
+            list(range(N_JOINTS)),
+            pybullet.TORQUE_CONTROL,
+            forces=spring.tolist(),
+            physicsClientId=self.client,
+        )
 
     def _contacts(self) -> list[Contact]:
         out = []
         for player in (0, 1):
-            for point in pybullet.getContactPoints(self.ball, self.arms[player],
-                                                   physicsClientId=self.client):  # fmt: skip
+            for point in pybullet.getContactPoints(
+                self.ball, self.arms[player], physicsClientId=self.client
+            ):
                 part = "paddle" if point[4] == N_JOINTS - 1 else "arm"
                 out.append(Contact(player, part))
-            if pybullet.getContactPoints(self.ball, self.pedestals[player],
-                                         physicsClientId=self.client):  # fmt: skip
+            if pybullet.getContactPoints(
+                self.ball, self.pedestals[player], physicsClientId=self.client
+            ):
                 out.append(Contact(player, "pedestal"))
         return out
 
     def arm_hits_pedestal(self, player: int) -> bool:
-        return bool(pybullet.getContactPoints(self.arms[player], self.pedestals[player],
-                                              physicsClientId=self.client))  # fmt: skip
+        return bool(
+            pybullet.getContactPoints(
+                self.arms[player], self.pedestals[player], physicsClientId=self.client
+            )
+        )
 
 
 def angular_momentum_sign(position: np.ndarray, velocity: np.ndarray) -> float:
