@@ -29,6 +29,7 @@ WORKDIR /src
 COPY pyproject.toml ./
 COPY shared ./shared
 COPY services ./services
+COPY studies ./studies
 # The API serves services/api/static/ from its installed package, so the vendor files go into the
 # source tree before the install (pyproject's package-data must list static/vendor/*).
 COPY --from=vendor /build/node_modules/uplot/dist/uPlot.iife.min.js \

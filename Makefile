@@ -8,7 +8,7 @@ UPLOT_VERSION := 1.6.32
 VENDOR := services/api/static/vendor
 SEEDS ?= 0 1 2
 
-.PHONY: demo test lint chaos bench reproduce-cartpole reproduce-sonar reproduce-khepera reproduce-active-sensing reproduce-tetherball up clean vendor tools
+.PHONY: demo test lint chaos bench reproduce-cartpole reproduce-sonar reproduce-khepera reproduce-active-sensing reproduce-tetherball reproduce-mountain-car up clean vendor tools
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -146,6 +146,23 @@ reproduce-tetherball: $(STAMP)
 	$(VENV)/bin/zenrl figures tetherball fig7 --out $(TETHER_OUT)
 	$(VENV)/bin/zenrl figures tetherball table1 --policy $(TETHER_LEARNED) --out $(TETHER_OUT)
 	$(VENV)/bin/zenrl figures tetherball rally --policy $(TETHER_LEARNED) --stride 6 --out $(TETHER_OUT)
+
+# The mountain-car task (docs/extending.md's worked example): LSPI on RBF features trained over
+# the bus by `zenrl train` on a fresh embedded stack, its final policy shipped as
+# policies/mountain_car/mountain_car_lspi_seed0.msgpack, then played against the energy-pumping
+# controller and random on 200 episodes from seed 20,000 (seeds neither training nor the job's
+# own evaluation used). A bus run is not bit-reproducible: a rerun makes a comparable policy.
+MC_VAR = build/reproduce-mountain-car
+MC_LEARNED = policies/mountain_car/mountain_car_lspi_seed0.msgpack
+reproduce-mountain-car: $(STAMP) vendor
+	rm -rf $(MC_VAR)
+	mkdir -p $(MC_VAR)
+	ZENRL_VAR_DIR=$(MC_VAR) $(VENV)/bin/zenrl train experiments/mountain_car/lspi.toml --seed 0 \
+		--json > $(MC_VAR)/job.json
+	mkdir -p $(dir $(MC_LEARNED))
+	cp $(MC_VAR)/checkpoints/mountain_car_lspi-*/policy-final.msgpack $(MC_LEARNED)
+	$(VENV)/bin/zenrl match --task mountain_car \
+		--policies checkpoint:$(MC_LEARNED),energy_pumping,random --episodes 200 --seed 20000
 
 bench: $(STAMP) vendor
 	$(PY) -m pip install --quiet -e '.[dev,bench]'

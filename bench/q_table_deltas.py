@@ -34,8 +34,15 @@ def run(episodes: int = 300, seed: int = 0) -> dict[str, Any]:
         experiment = tomllib.load(handle)
     task = get_task("sonar_nav")
     env = task.make_env()
-    learner = build_learner(task, {}, "replay_q", experiment["algorithm"]["config"], seed,
-                            env.observation_space, env.action_space)  # fmt: skip
+    learner = build_learner(
+        task,
+        {},
+        "replay_q",
+        experiment["algorithm"]["config"],
+        seed,
+        env.observation_space,
+        env.action_space,
+    )
     learner.delta()  # version 0 is pushed whole
     delta_bytes, snapshot_bytes, delta_rows = [], [], []
     seeds = np.random.SeedSequence(seed).generate_state(episodes)
@@ -46,12 +53,35 @@ def run(episodes: int = 300, seed: int = 0) -> dict[str, Any]:
             params, meta = learner.variables()
             delta = learner.delta()
             delta_rows.append(len(delta["rows"]))
-            delta_bytes.append(len(encode_message(WeightsDelta(
-                job_id="bench", learner_id="bench", seq=i + 1, version=i + 1, base_version=i,
-                params=delta, meta=meta))))  # fmt: skip
-            snapshot_bytes.append(len(encode_message(Weights(
-                job_id="bench", learner_id="bench", seq=i + 1, version=i + 1, params=params,
-                meta=meta))))  # fmt: skip
+            delta_bytes.append(
+                len(
+                    encode_message(
+                        WeightsDelta(
+                            job_id="bench",
+                            learner_id="bench",
+                            seq=i + 1,
+                            version=i + 1,
+                            base_version=i,
+                            params=delta,
+                            meta=meta,
+                        )
+                    )
+                )
+            )
+            snapshot_bytes.append(
+                len(
+                    encode_message(
+                        Weights(
+                            job_id="bench",
+                            learner_id="bench",
+                            seq=i + 1,
+                            version=i + 1,
+                            params=params,
+                            meta=meta,
+                        )
+                    )
+                )
+            )
     finally:
         env.close()
     dense = learner.table.dense_nbytes()

@@ -60,9 +60,23 @@ def test_fig3_tiny_budget(tmp_path: Path):
         "[algorithm.config]\nbatch_episodes = 3\n[budget]\nenv_steps = 100\n"
     )
     out = tmp_path / "out"
-    code = figures_main(["fig3", "--experiment", str(experiment), "--episodes", "6",
-                         "--baselines", "pointing,ball", "--baseline-episodes", "2",
-                         "--eval-episodes", "2", "--out", str(out)])  # fmt: skip
+    code = figures_main(
+        [
+            "fig3",
+            "--experiment",
+            str(experiment),
+            "--episodes",
+            "6",
+            "--baselines",
+            "pointing,ball",
+            "--baseline-episodes",
+            "2",
+            "--eval-episodes",
+            "2",
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0
     summary = json.loads((out / "fig3_fig3.json").read_text())
     assert summary["updates"] == 2 and len(summary["batches"]) == 2
@@ -73,13 +87,28 @@ def test_fig3_tiny_budget(tmp_path: Path):
     assert np.isfinite(policy.params["w"]).all() and np.any(policy.params["w"] != 0)
     # The same policy through the other figures, tiny: Fig. 3(c), Table 1 and the looks plot.
     file = f"checkpoint:{out / 'fig3_policy.msgpack'}"
-    opponent = ["opponent", "--experiment", str(experiment), "--policy", file,
-                "--episodes", "6", "--level-episodes", "2", "--out", str(out)]  # fmt: skip
+    opponent = [
+        "opponent",
+        "--experiment",
+        str(experiment),
+        "--policy",
+        file,
+        "--episodes",
+        "6",
+        "--level-episodes",
+        "2",
+        "--out",
+        str(out),
+    ]
     assert figures_main(opponent) == 0
     fig3c = json.loads((out / "fig3c_opponent.json").read_text())
     assert len(fig3c["curves"]["warm start"]) == len(fig3c["curves"]["from scratch"]) == 2
-    assert figures_main(["table1", "--policies", f"{file},ball", "--episodes", "2", "--hard",
-                         "--out", str(out)]) == 0  # fmt: skip
+    assert (
+        figures_main(
+            ["table1", "--policies", f"{file},ball", "--episodes", "2", "--hard", "--out", str(out)]
+        )
+        == 0
+    )
     table = json.loads((out / "table1_table1.json").read_text())
     assert [r["policy"] for r in table["rows"]] == ["fig3_policy", "ball"] and table["hard"]
     assert sum(table["rows"][0][k] for k in ("goal", "miss", "failed_grab", "lost", "timeout")) == 2
@@ -88,8 +117,22 @@ def test_fig3_tiny_budget(tmp_path: Path):
     assert figures_main(["ceiling", "--episodes", "2", "--out", str(out)]) == 0
     oracle = json.loads((out / "oracle_ceiling.json").read_text())
     assert sum(oracle["outcomes"].values()) == 2 and oracle["task_args"] == {}
-    assert figures_main(["ceiling", "--episodes", "1", "--task-arg", "frames_per_decision=2",
-                         "--tag", "two", "--out", str(out)]) == 0  # fmt: skip
+    assert (
+        figures_main(
+            [
+                "ceiling",
+                "--episodes",
+                "1",
+                "--task-arg",
+                "frames_per_decision=2",
+                "--tag",
+                "two",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     two = json.loads((out / "two_ceiling.json").read_text())
     assert two["task_args"] == {"frames_per_decision": 2}
     with pytest.raises(SystemExit, match="--task-arg"):

@@ -104,8 +104,16 @@ def test_rollout_values_match_a_scalar_simulation():
             pose = move_platform(pose, float(MODEL.heading_changes[action]), MODEL.step_length)
             dx, dy = s.x - pose[0], s.y - pose[1]
             c = 1.0 / (SIGMA**2 * (dx * dx + dy * dy) ** 2)
-            s = LocalizerState(s.x, s.y, s.info_xx + c * dy * dy, s.info_xy - c * dx * dy,
-                               s.info_yy + c * dx * dx, EMPTY, EMPTY, EMPTY)  # fmt: skip
+            s = LocalizerState(
+                s.x,
+                s.y,
+                s.info_xx + c * dy * dy,
+                s.info_xy - c * dx * dy,
+                s.info_yy + c * dx * dx,
+                EMPTY,
+                EMPTY,
+                EMPTY,
+            )
             if s.rmse < threshold:
                 reached = t
                 break
@@ -174,11 +182,16 @@ def test_steering_mismatch_study_and_figures_smoke(tmp_path):
     emitter_figures.write_csv(rows, tmp_path / "mismatch.csv")
     assert (tmp_path / "mismatch.csv").read_text().startswith("believed_limit_deg,")
     pytest.importorskip("matplotlib")
-    assert emitter_figures.main(["mismatch", "--limits", "20", "--episodes", "2",
-                                 "--out", str(tmp_path)]) == 0  # fmt: skip
+    assert (
+        emitter_figures.main(
+            ["mismatch", "--limits", "20", "--episodes", "2", "--out", str(tmp_path)]
+        )
+        == 0
+    )
     assert (tmp_path / "steering_mismatch.png").stat().st_size > 0
-    assert emitter_figures.main(["trajectories", "--policies", "myopic", "--out",
-                                 str(tmp_path)]) == 0  # fmt: skip
+    assert (
+        emitter_figures.main(["trajectories", "--policies", "myopic", "--out", str(tmp_path)]) == 0
+    )
     assert (tmp_path / "trajectories.png").stat().st_size > 0
 
 

@@ -72,8 +72,19 @@ def test_sweep_file_expands_to_valid_experiments(path):
 )
 def test_zenrl_eval_names_a_bad_task_argument(task_arg: str, named: str) -> None:
     with pytest.raises(SystemExit) as raised:
-        cli_main(["eval", "--task", "active_sensing", "--policy", "pointing", "--episodes", "1",
-                  "--task-arg", task_arg])  # fmt: skip
+        cli_main(
+            [
+                "eval",
+                "--task",
+                "active_sensing",
+                "--policy",
+                "pointing",
+                "--episodes",
+                "1",
+                "--task-arg",
+                task_arg,
+            ]
+        )
     assert str(raised.value).startswith("zenrl: --task-arg") and named in str(raised.value)
 
 

@@ -36,8 +36,23 @@ def test_figure_commands_write_their_files(tmp_path):
     common = ["--out", str(tmp_path), "--workers", "1", "--tag", "t"]
     assert khepera_figures.main(["fig2", "--runs", "1", "--trials", "2", *common]) == 0
     assert (tmp_path / "t_fig2.csv").stat().st_size > 0 and (tmp_path / "t_fig2.png").exists()
-    assert khepera_figures.main(["regret", "--runs", "2", "--trials", "2", "--algorithms",
-                                 "ADP,RTQL-3", "--t0-list", "100", *common]) == 0  # fmt: skip
+    assert (
+        khepera_figures.main(
+            [
+                "regret",
+                "--runs",
+                "2",
+                "--trials",
+                "2",
+                "--algorithms",
+                "ADP,RTQL-3",
+                "--t0-list",
+                "100",
+                *common,
+            ]
+        )
+        == 0
+    )
     text = (tmp_path / "t_regret.md").read_text()
     assert "| ADP |" in text and "t-test" in text
     assert khepera_figures.main(["compare", "--learn-trials", "2", "--trials", "2", *common]) == 0
@@ -59,7 +74,7 @@ def test_an_adp_job_runs_on_the_bus(tmp_path):
             "episodes": 1,
             "final_episodes": 2,
             "baselines": ["handcrafted"],
-        },  # fmt: skip
+        },
         "checkpoint": {"every_updates": 40},
     }
     # 60 decisions of pybullet foraging and a final match take 60-95 s alone, more under load.

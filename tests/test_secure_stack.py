@@ -3,7 +3,7 @@
 The router carries deploy/zenoh/router-acl.json5 (deny by default); the API, learner, evaluator
 and two actors each sign in with their own role's password and certificate over mutual TLS. The
 rule-by-rule refusals are in tests/test_bus_security.py; this checks that the rules let a real
-job through every path it uses: job specs, rollouts, weights (pushed and queried), status,
+job through every path it uses: job specs, transitions, weights (pushed and queried), status,
 evaluations, episode summaries, and the liveliness watches behind the API's member lists.
 """
 

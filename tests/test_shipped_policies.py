@@ -52,16 +52,26 @@ def evaluation_task_args(path: Path) -> dict:
 
 def test_policies_are_shipped_for_the_paper_tasks():
     assert {path.parent.name for path in SHIPPED} >= {
-        "active_sensing", "emitter", "khepera", "sonar_nav", "tetherball"
-    }  # fmt: skip
+        "active_sensing",
+        "emitter",
+        "khepera",
+        "sonar_nav",
+        "tetherball",
+    }
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: f"{p.parent.name}/{p.name}")
 def test_a_shipped_policy_plays_an_episode_of_its_task(path: Path):
     task = get_task(path.parent.name)
     name = CHECKPOINT_PREFIX + str(path)
-    row = evaluate(task, name, resolve_policy(task, name), episodes=1, seed=0,
-                   task_args=play_task_args([name], {}))  # fmt: skip
+    row = evaluate(
+        task,
+        name,
+        resolve_policy(task, name),
+        episodes=1,
+        seed=0,
+        task_args=play_task_args([name], {}),
+    )
     assert row.episodes == 1 and row.mean_length >= 1
 
 

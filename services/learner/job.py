@@ -246,8 +246,7 @@ class JobLearner:
         self.run_ids[batch.actor_id] = batch.run_id
         rows = len(batch)
         self.env_steps += rows
-        if isinstance(batch, TransitionBatch):
-            self.episodes += int(np.count_nonzero(batch.terminated | batch.truncated))
+        self.episodes += int(np.count_nonzero(batch.terminated | batch.truncated))
         if self.spec.on_policy:
             # On-policy: rows from any other version are dropped and counted (docs/protocol.md).
             current = batch.policy_version == self.version

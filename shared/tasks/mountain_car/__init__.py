@@ -40,8 +40,12 @@ def judge_mountain_car(
     return Outcome("goal", True) if terminated else Outcome("timeout", False)
 
 
-# 5 x 5 centres, width 0.25 of the scaled range (one grid spacing): 26 weights per action.
-RBF5 = rbf_feature_set(grid=5, sigma=0.25)
+# 5 x 5 centres, width 0.2 of the scaled range (a little under the 0.25 spacing): 26 weights per
+# action. Chosen on training seeds only (in-process LSPI, 400 episodes, epsilon 0.1, greedy
+# play from the standard starts on episode seeds 5,000+): width 0.2 reached the goal in 99.75%
+# over seeds 0-7 (none below 98%); width 0.25 fell to 43% on one of seeds 1-7, and a 7 x 7 grid
+# of width 0.15 to 72% on one of seeds 0-7.
+RBF5 = rbf_feature_set(grid=5, sigma=0.2)
 
 MOUNTAIN_CAR = TaskSpec(
     name="mountain_car",

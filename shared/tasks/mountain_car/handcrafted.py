@@ -12,7 +12,7 @@ PUSH_LEFT, NO_PUSH, PUSH_RIGHT = 0, 1, 2
 class EnergyPumping:
     """Push in the direction of the velocity (left at rest): each swing adds the engine's work
     to the car's energy until it clears the right hill. From MountainCar-v0's standard starts it
-    reaches the goal in about 100-120 of the 200 steps."""
+    reaches the goal in about 130 of the 200 steps (128 on average over 100 seeds)."""
 
     def reset(self) -> None:
         pass
