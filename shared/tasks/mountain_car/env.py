@@ -2,9 +2,9 @@
 
 ``starts="standard"`` is MountainCar-v0 itself (position uniform in [-0.6, -0.4], velocity 0,
 the same draws from the same seeded ``np_random``). ``starts="uniform"`` draws the start state
-uniformly over the state space below the goal, as Lagoudakis & Parr sampled the start states of
-their LSPI training episodes: from the valley a random walk rarely reaches the hill top within
-200 steps, so a learner trained only there sees almost no goal and its values stay flat.
+uniformly over the state space below the goal, so that training data covers it (a usual choice
+for batch RL on this problem): from the valley an exploring policy rarely reaches the hill top
+within 200 steps, so a learner trained only there sees almost no goal and its values stay flat.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ class MountainCarStartsEnv(MountainCarEnv):
         if self.starts == "standard":
             return super().reset(seed=seed, options=options)
         super().reset(seed=seed, options=options)  # seeds np_random; its state is replaced
-        position = self.np_random.uniform(self.min_position, self.goal_position)
-        velocity = self.np_random.uniform(-self.max_speed, self.max_speed)
-        self.state = np.array([position, velocity])
+        position = float(self.np_random.uniform(self.min_position, self.goal_position))
+        velocity = float(self.np_random.uniform(-self.max_speed, self.max_speed))
+        self.state = (position, velocity)  # step() unpacks it; its own reset stores an array
         return np.array(self.state, dtype=np.float32), {}
