@@ -31,8 +31,9 @@ class _Stepper:
     """One env stepped with seeded random actions through ``gym.make`` (so the registration's
     wrappers are timed too), episodes reset as they end; steps and time add up over slices."""
 
-    def __init__(self, env_id: str, seed: int, warmup_steps: int, env_kwargs: dict[str, Any]
-                 ) -> None:  # fmt: skip
+    def __init__(
+        self, env_id: str, seed: int, warmup_steps: int, env_kwargs: dict[str, Any]
+    ) -> None:
         import gymnasium as gym
 
         import shared.tasks  # noqa: F401  (registers every zenrl env id)
@@ -112,13 +113,16 @@ def time_shares(seconds: float, seed: int, env_id: str, top: int = 10) -> dict[s
     rows = stats.stats  # type: ignore[attr-defined]
     total = sum(row[2] for row in rows.values())
     ranked = sorted(rows.items(), key=lambda item: item[1][2], reverse=True)[:top]
-    shares = [[f"{Path(file).name}:{line}({name})", round(row[2] / total, 3)]
-              for (file, line, name), row in ranked]  # fmt: skip
+    shares = [
+        [f"{Path(file).name}:{line}({name})", round(row[2] / total, 3)]
+        for (file, line, name), row in ranked
+    ]
     return {"env": env_id, "profiled_steps_per_s": measured["steps_per_s"], "shares": shares}
 
 
-def against_default(seconds: float, seed: int, env_id: str, env_args: dict[str, Any],
-                    rounds: int = 4) -> dict[str, Any]:  # fmt: skip
+def against_default(
+    seconds: float, seed: int, env_id: str, env_args: dict[str, Any], rounds: int = 4
+) -> dict[str, Any]:
     """The env with ``env_args`` and with its defaults, ``seconds`` each, in this process: both
     measurements and the ratio of their steps per second (variant / default).
 
@@ -136,8 +140,13 @@ def against_default(seconds: float, seed: int, env_id: str, env_args: dict[str, 
         second.run_for(slice_s)
         first.run_for(slice_s / 2)
     ref, var = reference.result(), variant.result()
-    return {"env_args": env_args, "reference": ref, "variant": var, "rounds": rounds,
-            "ratio": round(var["steps_per_s"] / ref["steps_per_s"], 3)}  # fmt: skip
+    return {
+        "env_args": env_args,
+        "reference": ref,
+        "variant": var,
+        "rounds": rounds,
+        "ratio": round(var["steps_per_s"] / ref["steps_per_s"], 3),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -147,9 +156,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cpu", type=int, default=None, help="pin to this CPU (default: one)")
     parser.add_argument("--profile", action="store_true", help="where the time goes, instead")
-    parser.add_argument("--env-arg", action="append", default=[], metavar="KEY=VALUE",
-                        help="an env argument (TOML value); with any, the default env is also "
-                             "measured in the same process, and the ratio printed")  # fmt: skip
+    parser.add_argument(
+        "--env-arg",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an env argument (TOML value); with any, the default env is also "
+        "measured in the same process, and the ratio printed",
+    )
     parser.add_argument(
         "--rounds",
         type=int,

@@ -87,8 +87,12 @@ def job_experiment(task: str, actors: int, env_steps: int) -> dict[str, Any]:
     experiment["name"] = "bench-netns"
     experiment["budget"] = {"env_steps": env_steps}
     experiment["actors"] = {"count": actors, "batch_size": experiment["actors"]["batch_size"]}
-    experiment["evaluation"] = {"every_updates": 10_000, "episodes": 1, "final_episodes": 1,
-                                "baselines": []}  # fmt: skip
+    experiment["evaluation"] = {
+        "every_updates": 10_000,
+        "episodes": 1,
+        "final_episodes": 1,
+        "baselines": [],
+    }
     experiment["checkpoint"] = {"every_updates": 10_000}
     return experiment
 
@@ -131,8 +135,14 @@ def actor_main(router: str, actor_id: str, ready: Event, results: Any) -> None:
         actor = SimActor(bus, ActorOptions(actor_id, idle_poll_s=0.2))
         ready.set()
         actor.run(threading.Event(), max_jobs=1)
-        results.put({"role": "actor", "actor_id": actor_id, "env_steps": actor.env_steps,
-                     "seconds": dict(actor.timing.seconds)})  # fmt: skip
+        results.put(
+            {
+                "role": "actor",
+                "actor_id": actor_id,
+                "env_steps": actor.env_steps,
+                "seconds": dict(actor.timing.seconds),
+            }
+        )
     finally:
         bus.close()
 
@@ -146,15 +156,16 @@ def actor_time(
     results = SPAWN.Queue()
     ready = [SPAWN.Event() for _ in range(actors + 1)]
     experiment = job_experiment(task, actors, env_steps)
-    head = process(head_main, (endpoint, experiment, ready[0], results), "bench-head",
-                   placement.head_ns)  # fmt: skip
+    head = process(
+        head_main, (endpoint, experiment, ready[0], results), "bench-head", placement.head_ns
+    )
     sims = [
         process(
             actor_main,
             (endpoint, f"actor-{i}", ready[i + 1], results),
             f"bench-sim-actor-{i}",
             placement.actor(i),
-        )  # fmt: skip
+        )
         for i in range(actors)
     ]
     collected: list[dict[str, Any]] = []
@@ -213,10 +224,16 @@ def run(quick: bool = False, repeats: int = 3) -> dict[str, Any]:
             runs: dict[str, dict[str, Any]] = {where: {"ingest": []} for where in places}
             for _ in range(repeats):  # interleaved: machine noise hits both sides alike
                 for where, placement in places.items():
-                    runs[where]["ingest"].append(ingest.run_once(
-                        "learner", publishers=actors, shm=False, warmup_s=1.0,
-                        window_s=window_s, placement=placement,
-                    ))  # fmt: skip
+                    runs[where]["ingest"].append(
+                        ingest.run_once(
+                            "learner",
+                            publishers=actors,
+                            shm=False,
+                            warmup_s=1.0,
+                            window_s=window_s,
+                            placement=placement,
+                        )
+                    )
             for where, placement in places.items():
                 runs[where]["weights"] = weights_broadcast.run(
                     actors=actors, publishes=publishes, shm=False, placement=placement

@@ -66,8 +66,20 @@ class Lab:
             ns = self.ns(host)
             self._add_namespace(ns)
             # The host's end is its eth0; the switch's end is a bridge port named after the host.
-            ip("-n", self.switch, "link", "add", f"p-{host}", "type", "veth",
-                "peer", "name", "eth0", "netns", ns)  # fmt: skip
+            ip(
+                "-n",
+                self.switch,
+                "link",
+                "add",
+                f"p-{host}",
+                "type",
+                "veth",
+                "peer",
+                "name",
+                "eth0",
+                "netns",
+                ns,
+            )
             ip("-n", self.switch, "link", "set", f"p-{host}", "master", "br0", "up")
             ip("-n", ns, "addr", "add", f"{address}/24", "dev", "eth0")
             ip("-n", ns, "link", "set", "eth0", "up")
@@ -84,9 +96,12 @@ class Lab:
             # `ip netns exec` execs the command, so the Popen's pid is the zenrl process itself.
             process = subprocess.Popen(
                 ["ip", "netns", "exec", self.ns(host), *zenrl_command(service), *args],
-                env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
                 start_new_session=True,
-            )  # fmt: skip
+            )
         self.processes[name] = (self.ns(host), process)
 
     def unplug(self, host: str) -> None:
@@ -137,15 +152,32 @@ class Lab:
         self, host: str, method: str, url: str, body: Any = None, token: str = ""
     ) -> tuple[int, Any]:
         """(HTTP status, decoded JSON or None) of a request made inside ``host``'s namespace."""
-        command = ["ip", "netns", "exec", self.ns(host), "curl", "-sS", "--max-time", "5",
-                   "-X", method, "-H", f"Authorization: Bearer {token}",
-                   "-w", "\n%{http_code}", url]  # fmt: skip
+        command = [
+            "ip",
+            "netns",
+            "exec",
+            self.ns(host),
+            "curl",
+            "-sS",
+            "--max-time",
+            "5",
+            "-X",
+            method,
+            "-H",
+            f"Authorization: Bearer {token}",
+            "-w",
+            "\n%{http_code}",
+            url,
+        ]
         if body is not None:
             command += ["-H", "Content-Type: application/json", "--data-binary", "@-"]
         result = subprocess.run(
-            command, input=None if body is None else json.dumps(body), capture_output=True,
-            text=True, timeout=15,
-        )  # fmt: skip
+            command,
+            input=None if body is None else json.dumps(body),
+            capture_output=True,
+            text=True,
+            timeout=15,
+        )
         text, _, code = result.stdout.rpartition("\n")
         if result.returncode != 0 or not code.isdigit():
             return 0, None  # not listening yet, or timed out

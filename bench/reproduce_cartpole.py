@@ -61,8 +61,12 @@ def run_seed(
     target = float(experiment["stop"]["eval_mean_return"])
     budget = int(experiment["budget"]["env_steps"])
     var_dir = VAR_ROOT / f"{run_tag}-seed{seed}"
-    result: dict[str, Any] = {"seed": seed, "var_dir": str(var_dir), "target": target,
-                              "budget_env_steps": budget}  # fmt: skip
+    result: dict[str, Any] = {
+        "seed": seed,
+        "var_dir": str(var_dir),
+        "target": target,
+        "budget_env_steps": budget,
+    }
     periodic: list[dict[str, Any]] = []  # last_evaluation as seen while polling
 
     def on_update(job: dict[str, Any]) -> None:
@@ -86,8 +90,12 @@ def run_seed(
         finally:
             client.close()
     except Exception as exc:  # one seed failing must not hide the others' results
-        result.update(state="error", error=f"{type(exc).__name__}: {exc}", reached=False,
-                      logs=str(stack.log_dir))  # fmt: skip
+        result.update(
+            state="error",
+            error=f"{type(exc).__name__}: {exc}",
+            reached=False,
+            logs=str(stack.log_dir),
+        )
         return result
     finally:
         stack.stop()
@@ -121,8 +129,17 @@ def run_seed(
 
 
 def format_table(results: list[dict[str, Any]]) -> str:
-    header = ("seed", "state", "reached", "at steps", "env steps", "wall s", "final learned",
-              "final pole_angle", "final random")  # fmt: skip
+    header = (
+        "seed",
+        "state",
+        "reached",
+        "at steps",
+        "env steps",
+        "wall s",
+        "final learned",
+        "final pole_angle",
+        "final random",
+    )
     lines = [header]
     for r in results:
         final = {row.get("policy"): row.get("mean_return") for row in r.get("final_rows", [])}
@@ -170,10 +187,13 @@ def main(argv: list[str] | None = None) -> int:
     for seed in args.seeds:
         print(f"[reproduce] seed {seed} ...", file=sys.stderr, flush=True)
         result = run_seed(seed, experiment, args.actors, timeout, run_tag)
-        print(f"[reproduce] seed {seed}: {result.get('state')} reached={result.get('reached')} "
-              f"env_steps={result.get('env_steps')} wall={result.get('wall_s', 0):.0f} s"
-              + (f" error={result['error']}" if "error" in result else ""),
-              file=sys.stderr, flush=True)  # fmt: skip
+        print(
+            f"[reproduce] seed {seed}: {result.get('state')} reached={result.get('reached')} "
+            f"env_steps={result.get('env_steps')} wall={result.get('wall_s', 0):.0f} s"
+            + (f" error={result['error']}" if "error" in result else ""),
+            file=sys.stderr,
+            flush=True,
+        )
         results.append(result)
     reached = sum(1 for r in results if r.get("reached"))
     report = {
@@ -187,9 +207,11 @@ def main(argv: list[str] | None = None) -> int:
     }
     args.out.write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     print(format_table(results))
-    print(f"\n{reached}/{len(results)} seeds reached mean evaluation return >= "
-          f"{experiment['stop']['eval_mean_return']} within {experiment['budget']['env_steps']} "
-          f"env steps; wrote {args.out}")  # fmt: skip
+    print(
+        f"\n{reached}/{len(results)} seeds reached mean evaluation return >= "
+        f"{experiment['stop']['eval_mean_return']} within {experiment['budget']['env_steps']} "
+        f"env steps; wrote {args.out}"
+    )
     return 0 if reached == len(results) else 1
 
 

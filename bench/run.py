@@ -33,7 +33,7 @@ BENCHMARKS = (
     "q_table_deltas",
     "tetherball_sim",
     "netns_bus",
-)  # fmt: skip  (the *_env ones: ENV_BENCHMARKS)
+)  # the *_env ones: ENV_BENCHMARKS
 DEFAULT_OUT = Path(__file__).resolve().parent / "results.json"
 
 
@@ -133,13 +133,23 @@ def _one_core(command: list[str]) -> dict[str, Any]:
     return dict(json.loads(out.strip().splitlines()[-1]))
 
 
-def env_one_core(seconds: float, env_id: str, target: int | None, profile: bool = False
-                 ) -> dict[str, Any]:  # fmt: skip
+def env_one_core(
+    seconds: float, env_id: str, target: int | None, profile: bool = False
+) -> dict[str, Any]:
     """An env's steps/s with random actions in a fresh process pinned to one core (BLAS
     threads 1), so that the figure is per core whatever else this process holds; with
     ``profile``, also where that core's time goes (a second, profiled run)."""
-    command = [sys.executable, "-m", "bench.env_speed", "--env", env_id,
-               "--seconds", str(seconds), "--cpu", "0"]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "bench.env_speed",
+        "--env",
+        env_id,
+        "--seconds",
+        str(seconds),
+        "--cpu",
+        "0",
+    ]
     result = _one_core(command)
     result["target_steps_per_s"] = target
     if profile:
@@ -149,9 +159,11 @@ def env_one_core(seconds: float, env_id: str, target: int | None, profile: bool 
 
 def tetherball_one_core(seconds: float) -> dict[str, Any]:
     """:mod:`bench.tetherball_sim` in a fresh process pinned to one core (BLAS threads 1)."""
-    code = ("import json, os; os.sched_setaffinity(0, {0}); "
-            "from bench import tetherball_sim; "
-            f"print(json.dumps(tetherball_sim.run(seconds={seconds!r})))")  # fmt: skip
+    code = (
+        "import json, os; os.sched_setaffinity(0, {0}); "
+        "from bench import tetherball_sim; "
+        f"print(json.dumps(tetherball_sim.run(seconds={seconds!r})))"
+    )
     return _one_core([sys.executable, "-c", code])
 
 
@@ -176,20 +188,25 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
         measured = results["benchmarks"].get(key)
         if not measured:
             continue
-        rows.append((f"{bench.env_id}, one core", bench.measure,
-                     _fmt(measured["steps_per_s"], bench.unit)))  # fmt: skip
+        rows.append(
+            (f"{bench.env_id}, one core", bench.measure, _fmt(measured["steps_per_s"], bench.unit))
+        )
         for where, share in measured.get("time_shares", [])[:5]:
             rows.append((f"{bench.env_id}, profiled", where, f"{100 * share:.0f}%"))
     deltas = results["benchmarks"].get("q_table_deltas")
     if deltas:
         name = f"replay-Q table over {deltas['episodes']} episodes"
         rows += [
-            (name, "delta per update, mean / p95", f"{_fmt(deltas['delta_bytes']['mean'])} / "
-             f"{_fmt(deltas['delta_bytes']['p95'], 'B')}"),
+            (
+                name,
+                "delta per update, mean / p95",
+                f"{_fmt(deltas['delta_bytes']['mean'])} / "
+                f"{_fmt(deltas['delta_bytes']['p95'], 'B')}",
+            ),
             (name, "full snapshot at the end", _fmt(float(deltas["final_snapshot_bytes"]), "B")),
             (name, "dense float32 table", _fmt(float(deltas["dense_table_bytes"]), "B")),
             (name, "mean delta / dense", _fmt(deltas["delta_over_dense"])),
-        ]  # fmt: skip
+        ]
     tether = results["benchmarks"].get("tetherball_sim")
     if tether:
         name = "tetherball court, one core"
@@ -197,9 +214,12 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
             (name, "real-time factor, physics (target >= 20)", _fmt(tether["physics_rtf"], "x")),
             (name, "real-time factor, with camera + UKF", _fmt(tether["court_rtf"], "x")),
             (name, "real-time factor, analytical turns", _fmt(tether["analytical_turns_rtf"], "x")),
-            (name, f"analytical hit rate over {tether['turns']} turns",
-             _fmt(tether["analytical_hit_rate"])),
-        ]  # fmt: skip
+            (
+                name,
+                f"analytical hit rate over {tether['turns']} turns",
+                _fmt(tether["analytical_hit_rate"]),
+            ),
+        ]
     for key in sorted(k for k in results["benchmarks"] if k.startswith("weights")):
         weights = results["benchmarks"][key]
         name = f"weights 1 MiB -> {weights['actors']} actors"
@@ -211,7 +231,7 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
                 "ack round trip p50 / p95",
                 f"{_fmt(weights['round_trip_ms']['p50'])} / "
                 f"{_fmt(weights['round_trip_ms']['p95'], 'ms')}",
-            ),  # fmt: skip
+            ),
             (name, "complete publishes", f"{weights['complete_publishes']}/{weights['publishes']}"),
         ]
     rows += netns_rows(results["benchmarks"].get("netns_bus"))
@@ -244,23 +264,40 @@ def netns_rows(netns: dict[str, Any] | None) -> list[tuple[str, str, str]]:
         name = f"netns: {layout['hosts']} actor host(s), {layout['actors']} actors"
         loop, net = layout["loopback"], layout["netns"]
         rows += [
-            (name, "ingest, loopback / netns", pair(loop["ingest_rows_per_s"],
-                                                    net["ingest_rows_per_s"], "rows/s")),
-            (name, "weights 1 MiB all actors p50, loopback / netns",
-             pair(loop["weights_all_actors_ms"]["p50"], net["weights_all_actors_ms"]["p50"], "ms")),
-        ]  # fmt: skip
+            (
+                name,
+                "ingest, loopback / netns",
+                pair(loop["ingest_rows_per_s"], net["ingest_rows_per_s"], "rows/s"),
+            ),
+            (
+                name,
+                "weights 1 MiB all actors p50, loopback / netns",
+                pair(
+                    loop["weights_all_actors_ms"]["p50"], net["weights_all_actors_ms"]["p50"], "ms"
+                ),
+            ),
+        ]
         for task, job in net["jobs"].items():
             there = loop["jobs"][task]
             rows += [
-                (name, f"{task} PPO job, loopback / netns",
-                 pair(there["steps_per_s"], job["steps_per_s"], "steps/s")),
-                (name, f"{task} actor time in bus I/O (of working time)",
-                 f"{100 * there['actor_bus_share_of_working_time']:.1f}% / "
-                 f"{100 * job['actor_bus_share_of_working_time']:.1f}%"),
-                (name, f"{task} actor time waiting for weights",
-                 f"{100 * there['actor_shares']['wait']:.0f}% / "
-                 f"{100 * job['actor_shares']['wait']:.0f}%"),
-            ]  # fmt: skip
+                (
+                    name,
+                    f"{task} PPO job, loopback / netns",
+                    pair(there["steps_per_s"], job["steps_per_s"], "steps/s"),
+                ),
+                (
+                    name,
+                    f"{task} actor time in bus I/O (of working time)",
+                    f"{100 * there['actor_bus_share_of_working_time']:.1f}% / "
+                    f"{100 * job['actor_bus_share_of_working_time']:.1f}%",
+                ),
+                (
+                    name,
+                    f"{task} actor time waiting for weights",
+                    f"{100 * there['actor_shares']['wait']:.0f}% / "
+                    f"{100 * job['actor_shares']['wait']:.0f}%",
+                ),
+            ]
     return rows
 
 
@@ -289,10 +326,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__)
     parser.add_argument("--quick", action="store_true", help="short runs (PPO to 30k steps)")
     parser.add_argument("--only", nargs="+", choices=BENCHMARKS, default=list(BENCHMARKS))
-    parser.add_argument("--shm", choices=("on", "off"), default="on",
-                        help="zenoh shared memory for the bus benchmarks (default on)")  # fmt: skip
-    parser.add_argument("--torch-threads", type=int, default=1,
-                        help="torch threads for both PPO implementations")  # fmt: skip
+    parser.add_argument(
+        "--shm",
+        choices=("on", "off"),
+        default="on",
+        help="zenoh shared memory for the bus benchmarks (default on)",
+    )
+    parser.add_argument(
+        "--torch-threads", type=int, default=1, help="torch threads for both PPO implementations"
+    )
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parser.parse_args(argv)
     shm = args.shm == "on"
@@ -315,8 +357,11 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.monotonic()
         results["benchmarks"][name] = fn(**kwargs)
         results["durations_s"][name] = time.monotonic() - t0
-        print(f"[bench] {name} done in {results['durations_s'][name]:.1f} s",
-              file=sys.stderr, flush=True)  # fmt: skip
+        print(
+            f"[bench] {name} done in {results['durations_s'][name]:.1f} s",
+            file=sys.stderr,
+            flush=True,
+        )
 
     if "ingest" in args.only:
         timed("ingest", ingest.run, quick=args.quick, shm=shm)
@@ -328,8 +373,14 @@ def main(argv: list[str] | None = None) -> int:
         timed("ppo", ppo_wallclock.run, quick=args.quick, torch_threads=args.torch_threads)
     for key, bench in ENV_BENCHMARKS.items():
         if key in args.only:
-            timed(key, env_one_core, seconds=bench.quick_seconds if args.quick else bench.seconds,
-                  env_id=bench.env_id, target=bench.target, profile=bench.profile)  # fmt: skip
+            timed(
+                key,
+                env_one_core,
+                seconds=bench.quick_seconds if args.quick else bench.seconds,
+                env_id=bench.env_id,
+                target=bench.target,
+                profile=bench.profile,
+            )
     if "q_table_deltas" in args.only:
         timed("q_table_deltas", q_table_deltas.run, episodes=50 if args.quick else 300)
     if "tetherball_sim" in args.only:
@@ -342,9 +393,11 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(_jsonable(results), indent=2, sort_keys=True) + "\n")
     print(format_table(table_rows(results)))
-    print(f"\nwrote {args.out} ({command}; {results['duration_s']:.0f} s; "
-          f"shm {'on' if shm else 'off'}; {results['machine']['cpu_model']}, "
-          f"{results['machine']['cores']} cores)")  # fmt: skip
+    print(
+        f"\nwrote {args.out} ({command}; {results['duration_s']:.0f} s; "
+        f"shm {'on' if shm else 'off'}; {results['machine']['cpu_model']}, "
+        f"{results['machine']['cores']} cores)"
+    )
     return 0
 
 

@@ -56,7 +56,11 @@ def run(seconds: float = 10.0) -> dict[str, Any]:
         court.close()
     turns = sum(outcomes.values())
     return {
-        "physics_rtf": physics, "court_rtf": with_camera, "analytical_turns_rtf": turns_rtf,
-        "turns": turns, "outcomes": dict(sorted(outcomes.items())),
-        "analytical_hit_rate": outcomes.get("hit", 0) / turns, "target_rtf": 20.0,
-    }  # fmt: skip
+        "physics_rtf": physics,
+        "court_rtf": with_camera,
+        "analytical_turns_rtf": turns_rtf,
+        "turns": turns,
+        "outcomes": dict(sorted(outcomes.items())),
+        "analytical_hit_rate": outcomes.get("hit", 0) / turns,
+        "target_rtf": 20.0,
+    }

@@ -134,9 +134,13 @@ def cmd_up(args: argparse.Namespace, settings: Settings) -> int:
         # Fresh passwords and certificates per start: nothing long-lived to leak or rotate.
         security = BusSecurity.generate(var_dir / "bus-secrets", tls=not args.no_tls)
     stack = Stack(
-        var_dir=var_dir, actors=args.actors, api_port=args.port,
-        zenoh_port=args.zenoh_port, token=settings.api_token, security=security,
-    )  # fmt: skip
+        var_dir=var_dir,
+        actors=args.actors,
+        api_port=args.port,
+        zenoh_port=args.zenoh_port,
+        token=settings.api_token,
+        security=security,
+    )
     stop = threading.Event()
     stop_on_signals(stop)
     with stack:
@@ -146,8 +150,11 @@ def cmd_up(args: argparse.Namespace, settings: Settings) -> int:
         if security is not None:
             print(f"locked-down bus: credentials in {security.auth_dictionary.parent}", flush=True)
         policy = stack.restart_policy
-        print(f"children supervised: one that exits is restarted after {policy.first_delay_s:g} s,"
-              f" doubling up to {policy.max_delay_s:g} s", flush=True)  # fmt: skip
+        print(
+            f"children supervised: one that exits is restarted after {policy.first_delay_s:g} s,"
+            f" doubling up to {policy.max_delay_s:g} s",
+            flush=True,
+        )
         print("Ctrl-C to stop.", flush=True)
         stop.wait()
     return 0
@@ -201,8 +208,10 @@ def _stack_client(settings: Settings, actors: int) -> Iterator[Any]:
     if not (settings.api_token and client.healthy()):
         client.close()
         stack = Stack(var_dir=Path(settings.var_dir), actors=actors, log_level="WARNING")
-        print(f"starting the embedded stack ({actors} actors, logs in {stack.log_dir})",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"starting the embedded stack ({actors} actors, logs in {stack.log_dir})",
+            file=sys.stderr,
+        )
         stack.start()
         client = ApiClient(stack.api_url, stack.token)
     try:
@@ -241,8 +250,11 @@ def cmd_train(args: argparse.Namespace, settings: Settings) -> int:
         finally:
             bar.close()
     final = (job.get("final_evaluation") or {}).get("rows") or []
-    print(f"job {job['id']}: {job['state']} after {job['env_steps']} env steps, "
-          f"{job['updates']} updates; {job.get('message', '')}", file=sys.stderr)  # fmt: skip
+    print(
+        f"job {job['id']}: {job['state']} after {job['env_steps']} env steps, "
+        f"{job['updates']} updates; {job.get('message', '')}",
+        file=sys.stderr,
+    )
     if final:
         print(format_table(final), file=sys.stderr if args.json else sys.stdout)
     matches = (job.get("final_evaluation") or {}).get("matches") or []
@@ -262,12 +274,18 @@ def cmd_sweep(args: argparse.Namespace, settings: Settings) -> int:
 
     with _stack_client(settings, args.actors) as client:
         results = run_sweep(
-            args.sweep, client, Path(settings.var_dir) / "sweeps", Path(args.out),
-            seeds=args.seeds, set_values=parse_set(args.set),
-        )  # fmt: skip
+            args.sweep,
+            client,
+            Path(settings.var_dir) / "sweeps",
+            Path(args.out),
+            seeds=args.seeds,
+            set_values=parse_set(args.set),
+        )
     failed = [r for r in results if r["state"] != "done"]
-    print(f"{len(results)} runs recorded, {len(failed)} not done; tables in {args.out}",
-          file=sys.stderr)  # fmt: skip
+    print(
+        f"{len(results)} runs recorded, {len(failed)} not done; tables in {args.out}",
+        file=sys.stderr,
+    )
     if args.json:
         print(json.dumps({"runs": len(results), "not_done": len(failed), "out": args.out}))
     return 0
@@ -292,9 +310,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8642, help="API port")
     p.add_argument("--zenoh-port", type=int, default=7447)
     p.add_argument(
-        "--secure", action="store_true",
+        "--secure",
+        action="store_true",
         help="locked-down bus: deploy/zenoh/router-acl.json5, a password per role, mutual TLS",
-    )  # fmt: skip
+    )
     p.add_argument("--no-tls", action="store_true", help="with --secure: plain TCP links")
     p.set_defaults(func=cmd_up)
     p = sub.add_parser("train", help="train an experiment and print its evaluation table")

@@ -38,8 +38,10 @@ def _play_args(policies: list[str], task_args: list[str]) -> dict[str, Any]:
         raise SystemExit(f"zenrl: {exc.args[0]}") from None
     recorded = {key: value for key, value in env_args.items() if key not in given}
     if recorded:
-        print(f"zenrl: task args from the policy file: {recorded} (--task-arg KEY=VALUE "
-              f"overrides)", file=sys.stderr)  # fmt: skip
+        print(
+            f"zenrl: task args from the policy file: {recorded} (--task-arg KEY=VALUE overrides)",
+            file=sys.stderr,
+        )
     return env_args
 
 
@@ -94,13 +96,18 @@ def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
 
         task = get_task(args.task)
         plot_trajectories(
-            {name: resolve_policy(task, name) for name in names}, Path(args.trajectories),
+            {name: resolve_policy(task, name) for name in names},
+            Path(args.trajectories),
             seed=args.seed,
-        )  # fmt: skip
+        )
         print(f"trajectories for two fixed emitters: {args.trajectories}", file=sys.stderr)
     if args.json:
-        print(json.dumps({"task": args.task, "episodes": args.episodes, "seed": args.seed,
-                          "results": rows}, sort_keys=True))  # fmt: skip
+        print(
+            json.dumps(
+                {"task": args.task, "episodes": args.episodes, "seed": args.seed, "results": rows},
+                sort_keys=True,
+            )
+        )
     return 0
 
 
@@ -129,14 +136,19 @@ def _match_two_players(args: argparse.Namespace, names: list[str]) -> int:
         contenders = {
             label: resolve_policy(task, name) for label, name in zip(labels, names, strict=True)
         }
-        rows = task.two_player_matches(contenders, args.episodes, args.seed,
-                                       _play_args(names, args.task_arg))  # fmt: skip
+        rows = task.two_player_matches(
+            contenders, args.episodes, args.seed, _play_args(names, args.task_arg)
+        )
     except (PolicyNotFound, ValueError) as exc:
         raise SystemExit(f"zenrl: {exc.args[0]}") from None
     print(format_match_table(rows), file=sys.stderr if args.json else sys.stdout)
     if args.json:
-        print(json.dumps({"task": args.task, "matches": args.episodes, "seed": args.seed,
-                          "results": rows}, sort_keys=True))  # fmt: skip
+        print(
+            json.dumps(
+                {"task": args.task, "matches": args.episodes, "seed": args.seed, "results": rows},
+                sort_keys=True,
+            )
+        )
     return 0
 
 
@@ -149,25 +161,43 @@ def cmd_tune(args: argparse.Namespace, settings: Settings) -> int:
         task = get_task(args.task)
         grid = parse_grid(args.grid)
         task_args = parse_set(args.task_arg)
-        best, rows = tune(task, args.policy, grid, args.episodes, args.seed, task_args,
-                          args.objective)  # fmt: skip
+        best, rows = tune(
+            task, args.policy, grid, args.episodes, args.seed, task_args, args.objective
+        )
     except (KeyError, ValueError) as exc:
         raise SystemExit(f"zenrl tune: {exc.args[0]}") from None
     out = sys.stderr if args.json else sys.stdout
     for row in rows:
-        print(f"{row['params']}  return {row['mean_return']:+.3f} +- {row['ci95_return']:.3f}  "
-              f"success {row['success_rate']:.0%}  {row['outcomes']}", file=out)  # fmt: skip
+        print(
+            f"{row['params']}  return {row['mean_return']:+.3f} +- {row['ci95_return']:.3f}  "
+            f"success {row['success_rate']:.0%}  {row['outcomes']}",
+            file=out,
+        )
     print(f"best ({args.objective}): {best}", file=out)
-    tuning = {"episodes": args.episodes, "seed": args.seed, "objective": args.objective,
-              "task_args": task_args}  # fmt: skip
+    tuning = {
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "objective": args.objective,
+        "task_args": task_args,
+    }
     if args.out:
         path = Path(args.out)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(encode_message(tuned_weights(task, args.policy, best, rows, tuning)))
         print(f"wrote {path} (use checkpoint:{path})", file=out)
     if args.json:
-        print(json.dumps({"task": args.task, "controller": args.policy, "best": best,
-                          "rows": rows, **tuning}, sort_keys=True))  # fmt: skip
+        print(
+            json.dumps(
+                {
+                    "task": args.task,
+                    "controller": args.policy,
+                    "best": best,
+                    "rows": rows,
+                    **tuning,
+                },
+                sort_keys=True,
+            )
+        )
     return 0
 
 

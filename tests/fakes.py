@@ -84,13 +84,21 @@ class TransitionRows:
         """The rows as the TransitionBatch an actor would send (version 0), dtypes as given."""
         n = int(np.asarray(self.reward).shape[0])
         return TransitionBatch(
-            job_id="job", actor_id="actor", run_id=self.run_id, seq=0,
-            obs=np.asarray(self.obs), action=np.asarray(self.action),
-            reward=np.asarray(self.reward), next_obs=np.asarray(self.next_obs),
-            terminated=np.asarray(self.terminated), truncated=np.asarray(self.truncated),
-            episode_id=np.asarray(self.episode_id), step_index=np.asarray(self.step_index),
-            policy_version=np.zeros(n, np.int64), extras=dict(self.extras),
-        )  # fmt: skip
+            job_id="job",
+            actor_id="actor",
+            run_id=self.run_id,
+            seq=0,
+            obs=np.asarray(self.obs),
+            action=np.asarray(self.action),
+            reward=np.asarray(self.reward),
+            next_obs=np.asarray(self.next_obs),
+            terminated=np.asarray(self.terminated),
+            truncated=np.asarray(self.truncated),
+            episode_id=np.asarray(self.episode_id),
+            step_index=np.asarray(self.step_index),
+            policy_version=np.zeros(n, np.int64),
+            extras=dict(self.extras),
+        )
 
 
 class Fed:

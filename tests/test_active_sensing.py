@@ -12,7 +12,8 @@ from filterpy.kalman import IMMEstimator, KalmanFilter
 
 from shared.tasks.active_sensing import ACTIVE_SENSING, ENV_ID, HARD_ENV_ID
 from shared.tasks.active_sensing import estimators as est
-from shared.tasks.active_sensing.env import OBS_BEARINGS, OBS_DIM, _terminal_reward
+from shared.tasks.active_sensing.contact import terminal_reward
+from shared.tasks.active_sensing.env import OBS_BEARINGS, OBS_DIM
 from shared.tasks.active_sensing.features import (
     EQ6,
     EQ6_OPPONENT,
@@ -149,11 +150,11 @@ def test_curving_ground_bends_the_ball():
 
 
 def test_terminal_rewards():
-    assert _terminal_reward("goal", 0.0) == 4.0
-    assert _terminal_reward("miss", 0.0) == pytest.approx(1.5)
-    assert _terminal_reward("miss", 50.0) == pytest.approx(0.1)
-    assert _terminal_reward("miss", 120.0) == pytest.approx(0.1)
-    assert _terminal_reward("failed_grab", 0.0) == _terminal_reward("lost", 0.0) == -5.0
+    assert terminal_reward("goal", 0.0) == 4.0
+    assert terminal_reward("miss", 0.0) == pytest.approx(1.5)
+    assert terminal_reward("miss", 50.0) == pytest.approx(0.1)
+    assert terminal_reward("miss", 120.0) == pytest.approx(0.1)
+    assert terminal_reward("failed_grab", 0.0) == terminal_reward("lost", 0.0) == -5.0
 
 
 def test_camera_sees_only_inside_the_view_and_a_close_ball_hides_the_landmarks():
@@ -250,8 +251,9 @@ def test_episode_outcomes_are_judged():
 
 
 def test_distance_tiling():
-    np.testing.assert_array_equal(distance_intervals(np.array([10.0, 22.0, 27.0, 70.0])),
-                                  [[0, 0], [1, 0], [1, 1], [5, 5]])  # fmt: skip
+    np.testing.assert_array_equal(
+        distance_intervals(np.array([10.0, 22.0, 27.0, 70.0])), [[0, 0], [1, 0], [1, 1], [5, 5]]
+    )
 
 
 def test_eq6_features_give_each_action_its_own_324_weights():

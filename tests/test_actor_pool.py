@@ -72,8 +72,12 @@ class Pool:
     def learner_and_evaluator(self, name: str, job_id: str) -> None:
         """One learner and one evaluator that take ``job_id`` (started after each other's
         claim, so that two starting at once do not both take the oldest job)."""
-        options = LearnerOptions(learner_id=f"learner-{name}", checkpoint_root=self.tmp_path,
-                                 linger_s=30, idle_poll_s=0.2)  # fmt: skip
+        options = LearnerOptions(
+            learner_id=f"learner-{name}",
+            checkpoint_root=self.tmp_path,
+            linger_s=30,
+            idle_poll_s=0.2,
+        )
         self._start(LearnerService(self.bus, options), max_jobs=1)
         _wait(lambda: self.members(job_id, "learner"), 15, f"a learner on {job_id}")
         evaluator = EvaluatorOptions(evaluator_id=f"evaluator-{name}", idle_poll_s=0.2)
@@ -82,8 +86,9 @@ class Pool:
 
     def actors(self, n: int) -> None:
         for index in range(n):
-            options = ActorOptions(actor_id=f"actor-{index}", sync_wait_s=1.0, idle_poll_s=0.2,
-                                   pool_check_s=0.5)  # fmt: skip
+            options = ActorOptions(
+                actor_id=f"actor-{index}", sync_wait_s=1.0, idle_poll_s=0.2, pool_check_s=0.5
+            )
             self._start(SimActor(self.bus, options))
             time.sleep(0.3)  # actors come up one by one, as on real machines
 
@@ -96,14 +101,20 @@ class Pool:
 
 def _lspi_experiment() -> dict:
     return {
-        "name": "tiny-lspi", "task": "active_sensing", "seed": 1,
+        "name": "tiny-lspi",
+        "task": "active_sensing",
+        "seed": 1,
         "algorithm": {"name": "lspi", "config": {"batch_episodes": 4}},
         "budget": {"env_steps": 1500},
         "actors": {"min": 1, "count": 2, "batch_size": 8},
-        "evaluation": {"every_updates": 100, "episodes": 1, "final_episodes": 2,
-                       "baselines": ["ball"]},
+        "evaluation": {
+            "every_updates": 100,
+            "episodes": 1,
+            "final_episodes": 2,
+            "baselines": ["ball"],
+        },
         "checkpoint": {"every_updates": 100},
-    }  # fmt: skip
+    }
 
 
 def test_two_jobs_share_one_pool_of_three_actors(tmp_path):
@@ -147,9 +158,10 @@ def test_an_actor_moves_to_a_job_below_its_minimum(tmp_path):
         _wait(lambda: len(pool.members("job-1")) == 3, 15, "three actors on job-1")
 
         second = tiny_cartpole_experiment(
-            name="tiny-2", budget={"env_steps": 10**7, "wall_seconds": 8.0},
+            name="tiny-2",
+            budget={"env_steps": 10**7, "wall_seconds": 8.0},
             actors={"min": 2, "count": 2, "batch_size": 64},
-        )  # fmt: skip
+        )
         pool.source.add("job-2", second)
         added = len(pool.samples)
         pool.learner_and_evaluator("two", "job-2")
@@ -212,9 +224,13 @@ def test_pool_rule():
     members = {"old": ["a", "b", "c"], "new": []}
     # Two spare, two wanted: the last two in id order leave, the first stays.
     assert [should_make_room(x, "old", limits, members, [new]) for x in "abc"] == [
-        False, True, True,
-    ]  # fmt: skip
+        False,
+        True,
+        True,
+    ]
     members = {"old": ["a", "b", "c"], "new": ["x"]}
     assert [should_make_room(x, "old", limits, members, [new]) for x in "abc"] == [
-        False, False, True,
-    ]  # fmt: skip
+        False,
+        False,
+        True,
+    ]

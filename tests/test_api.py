@@ -165,8 +165,10 @@ def evaluation(job_id: str, phase: str, seq: int, env_steps: int) -> Evaluation:
     matches: tuple[MatchRow, ...] = ()
     if phase == "final":
         rows.append(EvaluationRow("random", 10, 22.0, 3.0, 22.0, 0.0, {"pole_fell": 10}))
-        matches = (MatchRow("random", "ppo", 5, 1, 2, 0.5, 20),
-                   MatchRow("ppo", "random", 5, 4, 9, 0.8, 20))  # fmt: skip
+        matches = (
+            MatchRow("random", "ppo", 5, 1, 2, 0.5, 20),
+            MatchRow("ppo", "random", 5, 4, 9, 0.8, 20),
+        )
     return Evaluation(job_id, "eval-1", seq, phase, 7, env_steps, tuple(rows), matches)
 
 
@@ -340,8 +342,13 @@ def test_bad_messages_are_counted_and_do_not_break_later_ones(api: Api) -> None:
     job = api.job(job_id)
     assert job["state"] == "running"
     assert job["dropped"] == {
-        "garbage": 2, "version": 1, "nonfinite": 1, "foreign": 1, "sender": 1, "stale": 4,
-    }  # fmt: skip
+        "garbage": 2,
+        "version": 1,
+        "nonfinite": 1,
+        "foreign": 1,
+        "sender": 1,
+        "stale": 4,
+    }
     curve = api.client.get(f"/jobs/{job_id}/curve").json()
     assert [p["episode_return"] for p in curve["episodes"]] == [20.0]
     assert api.client.get("/healthz").json()["status"] == "ok"
@@ -478,9 +485,12 @@ def test_the_api_serves_https_with_its_certificate(tmp_path: Path) -> None:
     certs = BusSecurity.generate(tmp_path / "secrets", tls=True).certs
     assert certs is not None
     settings = Settings(
-        api_token=TOKEN, var_dir=str(tmp_path), api_port=0,
-        api_tls_cert=str(certs / "router.pem"), api_tls_key=str(certs / "router-key.pem"),
-    )  # fmt: skip
+        api_token=TOKEN,
+        var_dir=str(tmp_path),
+        api_port=0,
+        api_tls_cert=str(certs / "router.pem"),
+        api_tls_key=str(certs / "router-key.pem"),
+    )
     server = ApiServer(settings, InMemoryBus()).start()
     url = server.url
     assert url.startswith("https://127.0.0.1:")

@@ -158,8 +158,9 @@ def initial_policy_return(experiment: dict) -> float:
         Weights(job_id="initial", learner_id="test", seq=0, version=0, params=params, meta=meta)
     )
     section = parsed.evaluation
-    row = evaluate(task, "initial", factory, section.episodes, section.seed,
-                   parsed.evaluation_task_args)  # fmt: skip
+    row = evaluate(
+        task, "initial", factory, section.episodes, section.seed, parsed.evaluation_task_args
+    )
     return row.mean_return
 
 

@@ -155,12 +155,18 @@ def rollout(policy, episodes: int, seed: int, steps: int = 20) -> list[Transitio
             obs = next_obs
         truncated = np.zeros(steps, bool)
         truncated[-1] = True
-        batches.append(TransitionRows(
-            obs=np.array(rows["obs"]), action=np.array(rows["action"], np.int64),
-            reward=np.array(rows["reward"], np.float32), next_obs=np.array(rows["next_obs"]),
-            terminated=np.zeros(steps, bool), truncated=truncated,
-            episode_id=np.full(steps, episode, np.int64), step_index=np.arange(steps),
-        ))  # fmt: skip
+        batches.append(
+            TransitionRows(
+                obs=np.array(rows["obs"]),
+                action=np.array(rows["action"], np.int64),
+                reward=np.array(rows["reward"], np.float32),
+                next_obs=np.array(rows["next_obs"]),
+                terminated=np.zeros(steps, bool),
+                truncated=truncated,
+                episode_id=np.full(steps, episode, np.int64),
+                step_index=np.arange(steps),
+            )
+        )
     return batches
 
 
@@ -191,8 +197,7 @@ def test_lstdq_matches_the_exact_q_of_a_policy_closer_with_more_samples():
     policy = np.array([1, 1, 1, 1])  # always right
     q = exact_q(policy)
     sizes = (100, 1000, 10_000)
-    errors = [np.abs(w_as_q(lstdq_of(uniform_samples(m, seed=1), policy)) - q).max()
-              for m in sizes]  # fmt: skip
+    errors = [np.abs(w_as_q(lstdq_of(uniform_samples(m, seed=1), policy)) - q).max() for m in sizes]
     assert errors[0] > errors[1] > errors[2]
     for m, error in zip(sizes, errors, strict=True):
         assert error < 3 / np.sqrt(m)  # the sampling error: Q is 1-3 here
@@ -288,8 +293,10 @@ def test_the_learner_learns_the_chain_and_its_weights_act_as_linear_q(chain_task
     policy = policy_from_weights(params, meta)
     assert isinstance(policy, LinearQPolicy) and policy.epsilon == 0.3
     rng = np.random.default_rng(0)
-    greedy = [policy.select_action(np.array([s], np.float32), rng, deterministic=True)[0]
-              for s in range(N_STATES)]  # fmt: skip
+    greedy = [
+        policy.select_action(np.array([s], np.float32), rng, deterministic=True)[0]
+        for s in range(N_STATES)
+    ]
     assert greedy == list(OPTIMAL)
     with pytest.raises(ValueError, match="features"):
         LinearQPolicy.from_weights({"w": np.zeros(5, np.float32)}, meta)
@@ -401,9 +408,14 @@ def test_warm_start_from_a_policy_file_starts_at_the_old_solution(chain_task, tm
     train(richer, updates=1)  # and it goes on learning from there
     with pytest.raises(ValueError, match="embed"):
         bad = CHAIN.linear_features["rich"]
-        task = TaskSpec(CHAIN.name, ChainWalk, linear_features={
-            "eq6": CHAIN.linear_features["eq6"],
-            "big": LinearFeatures(N_ACTIONS, 1, bad.n_features, rich_phi)})  # fmt: skip
+        task = TaskSpec(
+            CHAIN.name,
+            ChainWalk,
+            linear_features={
+                "eq6": CHAIN.linear_features["eq6"],
+                "big": LinearFeatures(N_ACTIONS, 1, bad.n_features, rich_phi),
+            },
+        )
         config = LSPIConfig(features="big", warm_start=path)
         env = ChainWalk()
         build_lspi(config, env.observation_space, env.action_space, TaskContext(task, {}, 0))

@@ -124,8 +124,9 @@ def test_job_survives_losing_an_actor_host(lab: Lab, bus: str) -> None:
         )
     head = lab.workdir / "head"
     for service in ("router", "api", "learner", "evaluator"):
-        env = _environment(head, service, security, api_host="127.0.0.1", api_port="8642",
-                           api_token=API_TOKEN)  # fmt: skip
+        env = _environment(
+            head, service, security, api_host="127.0.0.1", api_port="8642", api_token=API_TOKEN
+        )
         if service == "learner":
             # Every "host" shares this machine's cores with the others: one torch thread is much
             # faster for a small net on busy cores (services/common/settings.py).
@@ -154,8 +155,12 @@ def test_job_survives_losing_an_actor_host(lab: Lab, bus: str) -> None:
     submitted = time.monotonic()
 
     everyone = dict.fromkeys(ACTOR_HOSTS, ACTORS_PER_HOST)
-    _wait_for(lab, lambda: _hosts(job().get("actors_alive", [])) == everyone, 120,
-              f"actors from both hosts on the job ({everyone})")  # fmt: skip
+    _wait_for(
+        lab,
+        lambda: _hosts(job().get("actors_alive", [])) == everyone,
+        120,
+        f"actors from both hosts on the job ({everyone})",
+    )
     _wait_for(lab, lambda: job().get("env_steps", 0) >= BUDGET_STEPS // 5, 120, "progress")
     before = job()
     assert before["state"] == "running" and before["env_steps"] < BUDGET_STEPS, (
@@ -166,12 +171,20 @@ def test_job_survives_losing_an_actor_host(lab: Lab, bus: str) -> None:
     lab.unplug("a2")
     unplugged = time.monotonic()
     lab.remove("a2")
-    _wait_for(lab, lambda: _hosts(job().get("actors_alive", [])) == {"a1": ACTORS_PER_HOST}, 15,
-              "only host a1's actors to be listed")  # fmt: skip
+    _wait_for(
+        lab,
+        lambda: _hosts(job().get("actors_alive", [])) == {"a1": ACTORS_PER_HOST},
+        15,
+        "only host a1's actors to be listed",
+    )
     gone_after = time.monotonic() - unplugged
 
-    done = _wait_for(lab, lambda: (j := job()).get("state") in ("done", "failed", "stopped") and j,
-                     180, "the job to finish")  # fmt: skip
+    done = _wait_for(
+        lab,
+        lambda: (j := job()).get("state") in ("done", "failed", "stopped") and j,
+        180,
+        "the job to finish",
+    )
     wall = time.monotonic() - submitted
     assert done["state"] == "done", done
     assert done["env_steps"] >= BUDGET_STEPS

@@ -61,8 +61,15 @@ def chain_step(s: int, a: int) -> tuple[int, float, bool]:
 def exact_q() -> np.ndarray:
     v = np.zeros(N_POS)
     for _ in range(200):
-        q = np.array([[r + (0.0 if done else GAMMA * v[n]) for n, r, done in
-                       (chain_step(s, a) for a in (0, 1))] for s in range(GOAL)])  # fmt: skip
+        q = np.array(
+            [
+                [
+                    r + (0.0 if done else GAMMA * v[n])
+                    for n, r, done in (chain_step(s, a) for a in (0, 1))
+                ]
+                for s in range(GOAL)
+            ]
+        )
         v[:GOAL] = q.max(axis=1)
     return q
 
@@ -83,15 +90,31 @@ def chain_episode(rng: np.random.Generator, episode_id: int, max_steps: int = 8)
     truncated = np.zeros(n, bool)
     truncated[-1] = not rows["term"][-1]
     episode, steps = np.full(n, episode_id, np.int64), np.arange(n, dtype=np.int64)
-    return TransitionRows(np.stack(rows["obs"]), np.array(rows["action"], np.int64),
-                          np.array(rows["reward"], np.float32), np.stack(rows["next_obs"]),
-                          np.array(rows["term"], bool), truncated, episode, steps)  # fmt: skip
+    return TransitionRows(
+        np.stack(rows["obs"]),
+        np.array(rows["action"], np.int64),
+        np.array(rows["reward"], np.float32),
+        np.stack(rows["next_obs"]),
+        np.array(rows["term"], bool),
+        truncated,
+        episode,
+        steps,
+    )
 
 
 def chain_config(**overrides: object) -> NeuralQConfig:
-    values: dict = dict(obs_start=0, hidden_sizes=(32,), reward_scale=1.0, learning_rate=3e-3,
-                        batch_size=32, learning_starts=32, gradient_steps=20,
-                        target_update_every=50, buffer_capacity=5000, seed=1)  # fmt: skip
+    values: dict = dict(
+        obs_start=0,
+        hidden_sizes=(32,),
+        reward_scale=1.0,
+        learning_rate=3e-3,
+        batch_size=32,
+        learning_starts=32,
+        gradient_steps=20,
+        target_update_every=50,
+        buffer_capacity=5000,
+        seed=1,
+    )
     values.update(overrides)
     return NeuralQConfig(**values)
 
@@ -115,9 +138,15 @@ def train(learner: NeuralQ, rng: np.random.Generator, episodes: int, first_id: i
 def test_config_rejects_unknown_keys_and_bad_values() -> None:
     with pytest.raises(pydantic.ValidationError):
         NeuralQConfig(learning_rat=1e-3)  # type: ignore[call-arg]
-    for bad in ({"gamma": 1.0}, {"hidden_sizes": (0,)}, {"batch_size": 0},
-                {"obs_start": 5, "obs_stop": 5}, {"lesson_fraction": 1.5},
-                {"reward_scale": 0.0}, {"learning_starts": 0}):  # fmt: skip
+    for bad in (
+        {"gamma": 1.0},
+        {"hidden_sizes": (0,)},
+        {"batch_size": 0},
+        {"obs_start": 5, "obs_stop": 5},
+        {"lesson_fraction": 1.5},
+        {"reward_scale": 0.0},
+        {"learning_starts": 0},
+    ):
         with pytest.raises(pydantic.ValidationError):
             NeuralQConfig(**bad)
     with pytest.raises(ValueError, match="algorithm.config.bogus"):
@@ -227,11 +256,13 @@ def test_td_target_bootstraps_unless_terminated() -> None:
     reward = torch.tensor([1.0, 1.0])
     next_q_target = torch.tensor([[2.0, 3.0], [2.0, 3.0]])
     terminated = torch.tensor([False, True])  # row 0 may be a truncated step: it bootstraps
-    torch.testing.assert_close(td_target(reward, next_q_target, terminated, 0.5),
-                               torch.tensor([2.5, 1.0]))  # fmt: skip
+    torch.testing.assert_close(
+        td_target(reward, next_q_target, terminated, 0.5), torch.tensor([2.5, 1.0])
+    )
     next_q_online = torch.tensor([[5.0, 0.0], [5.0, 0.0]])  # double DQN: online picks action 0
-    torch.testing.assert_close(td_target(reward, next_q_target, terminated, 0.5, next_q_online),
-                               torch.tensor([2.0, 1.0]))  # fmt: skip
+    torch.testing.assert_close(
+        td_target(reward, next_q_target, terminated, 0.5, next_q_online), torch.tensor([2.0, 1.0])
+    )
 
 
 def test_td_loss_is_the_huber_loss() -> None:
@@ -239,8 +270,13 @@ def test_td_loss_is_the_huber_loss() -> None:
     with torch.no_grad():
         net.weight.zero_()
         net.bias.copy_(torch.tensor([0.0, 3.0]))
-    mb = Minibatch(torch.zeros(2, 1), torch.tensor([0, 1]), torch.tensor([0.5, 0.0]),
-                   torch.zeros(2, 1), torch.tensor([True, True]))  # fmt: skip
+    mb = Minibatch(
+        torch.zeros(2, 1),
+        torch.tensor([0, 1]),
+        torch.tensor([0.5, 0.0]),
+        torch.zeros(2, 1),
+        torch.tensor([True, True]),
+    )
     loss, td_error, q = td_loss(net, net, mb, 0.9, huber_delta=1.0, double_q=False)
     # errors 0.5 and -3: 0.5 * 0.5^2 and 1 * (3 - 0.5), averaged
     assert float(loss.detach()) == pytest.approx((0.125 + 2.5) / 2)
@@ -280,22 +316,32 @@ def test_published_policy_matches_the_torch_net(trained_chain: NeuralQ) -> None:
     policy = policy_from_weights(params, meta)
     assert isinstance(policy, MlpQPolicy)
     obs = np.random.default_rng(1).normal(size=(16, N_POS)).astype(np.float32)
-    np.testing.assert_allclose(policy.q_values(obs), trained_chain.q_values(obs), rtol=1e-5,
-                               atol=1e-5)  # fmt: skip
+    np.testing.assert_allclose(
+        policy.q_values(obs), trained_chain.q_values(obs), rtol=1e-5, atol=1e-5
+    )
     for o in obs:
         assert policy.select_action(o, np.random.default_rng(0), deterministic=True) == (
-            trained_chain.greedy_action(o), 0.0)  # fmt: skip
+            trained_chain.greedy_action(o),
+            0.0,
+        )
 
 
 def test_published_policy_scales_and_checks() -> None:
-    learner = NeuralQ(NeuralQConfig(obs_start=2, obs_stop=5, obs_scale=0.5, reward_scale=0.01,
-                                    hidden_sizes=(8, 4)), 7, 3, "t")  # fmt: skip
+    learner = NeuralQ(
+        NeuralQConfig(
+            obs_start=2, obs_stop=5, obs_scale=0.5, reward_scale=0.01, hidden_sizes=(8, 4)
+        ),
+        7,
+        3,
+        "t",
+    )
     params, meta = learner.variables()
     policy = MlpQPolicy.from_weights(params, meta)
     obs = np.random.default_rng(2).normal(size=(5, 7)).astype(np.float32)
     np.testing.assert_allclose(policy.q_values(obs), learner.q_values(obs), rtol=1e-5, atol=1e-3)
-    np.testing.assert_allclose(policy.q_values(obs[0]), learner.q_values(obs[0])[0], rtol=1e-5,
-                               atol=1e-3)  # fmt: skip
+    np.testing.assert_allclose(
+        policy.q_values(obs[0]), learner.q_values(obs[0])[0], rtol=1e-5, atol=1e-3
+    )
     with pytest.raises(ValueError, match="has shape"):
         MlpQPolicy.from_weights({**params, "q/w1": params["q/w1"][:, :2]}, meta)
     with pytest.raises(ValueError, match="unexpected"):
@@ -328,8 +374,10 @@ def test_epsilon_decays_per_finished_episode() -> None:
 def test_lessons_are_pretrained_and_never_evicted() -> None:
     rng = np.random.default_rng(4)
     teach = [chain_episode(rng, i) for i in range(3)]
-    lessons = [Episode(b.obs, b.action, b.reward.astype(np.float64), b.next_obs, b.terminated,
-                       b.truncated) for b in teach]  # fmt: skip
+    lessons = [
+        Episode(b.obs, b.action, b.reward.astype(np.float64), b.next_obs, b.terminated, b.truncated)
+        for b in teach
+    ]
     config = chain_config(buffer_capacity=10, lesson_pretrain_steps=30, lesson_fraction=0.5)
     learner = NeuralQ(config, N_POS, 2, "chain", lessons)
     untaught = NeuralQ(chain_config(buffer_capacity=10), N_POS, 2, "chain")
@@ -352,11 +400,13 @@ def test_save_restore_continues_identically() -> None:
     state = torch.load(buffer, weights_only=True)
     resumed = chain_learner(buffer_capacity=50)
     resumed.restore(state)
-    metrics = [train(learner, np.random.default_rng(6), 5, first_id=100)
-               for learner in (original, resumed)]  # fmt: skip
+    metrics = [
+        train(learner, np.random.default_rng(6), 5, first_id=100) for learner in (original, resumed)
+    ]
     assert metrics[0] == metrics[1]
-    for (k, a), (_, b) in zip(original.variables()[0].items(),
-                              resumed.variables()[0].items(), strict=True):  # fmt: skip
+    for (k, a), (_, b) in zip(
+        original.variables()[0].items(), resumed.variables()[0].items(), strict=True
+    ):
         np.testing.assert_array_equal(a, b, err_msg=k)
     assert original.variables()[1] == resumed.variables()[1]
 

@@ -183,10 +183,19 @@ def test_a_streamed_body_is_read_no_further_than_the_limit(store: Store) -> None
         (b"authorization", AUTH["Authorization"].encode()),
     ]
     scope = {
-        "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
-        "scheme": "http", "path": "/jobs", "raw_path": b"/jobs", "query_string": b"",
-        "root_path": "", "headers": headers, "client": ("client", 1), "server": ("api", 80),
-    }  # fmt: skip
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": "POST",
+        "scheme": "http",
+        "path": "/jobs",
+        "raw_path": b"/jobs",
+        "query_string": b"",
+        "root_path": "",
+        "headers": headers,
+        "client": ("client", 1),
+        "server": ("api", 80),
+    }
     asyncio.run(app(scope, receive, send))
     assert chunks_read == LIMIT // 1000 + 1
     assert sent[0]["status"] == 413
@@ -202,12 +211,22 @@ def test_the_body_limit_is_a_setting() -> None:
 # -- schemathesis ---------------------------------------------------------------------------------
 # Every check schemathesis has, max_response_time included (it needs a limit to run at all).
 ALL_CHECKS = {
-    "not_a_server_error", "status_code_conformance", "content_type_conformance",
-    "response_schema_conformance", "response_headers_conformance", "positive_data_acceptance",
-    "negative_data_rejection", "use_after_free", "ensure_resource_availability",
-    "missing_required_header", "ignored_auth", "object_level_authorization", "unsupported_method",
-    "allow_header_conformance", "max_response_time",
-}  # fmt: skip
+    "not_a_server_error",
+    "status_code_conformance",
+    "content_type_conformance",
+    "response_schema_conformance",
+    "response_headers_conformance",
+    "positive_data_acceptance",
+    "negative_data_rejection",
+    "use_after_free",
+    "ensure_resource_availability",
+    "missing_required_header",
+    "ignored_auth",
+    "object_level_authorization",
+    "unsupported_method",
+    "allow_header_conformance",
+    "max_response_time",
+}
 # negative_data_rejection's default statuses: schemathesis.config._checks, not exported
 REJECTIONS = ["400", "401", "403", "404", "405", "406", "409", "415", "422", "428", "429", "5xx"]
 

@@ -22,9 +22,14 @@ from tests.test_messages import transition_batch
 
 
 def run_job(
-    tmp_path, experiment, job_id="job-1", inject=None, sync_wait_s=0.5, services_out=None,
+    tmp_path,
+    experiment,
+    job_id="job-1",
+    inject=None,
+    sync_wait_s=0.5,
+    services_out=None,
     learner_timeout_s=120.0,
-):  # fmt: skip
+):
     """Run one job on an in-memory bus to its end; ``learner_timeout_s`` bounds the learner's
     run (heavy envs on a loaded 2-core machine need more than the default)."""
     bus = InMemoryBus()
@@ -111,14 +116,20 @@ def test_lspi_batches_are_played_by_the_policy_they_evaluate(tmp_path):
     version and then waits, so every version is played for about one batch of episodes."""
     batch = 4
     experiment = {
-        "name": "tiny-lspi", "task": "active_sensing", "seed": 1,
+        "name": "tiny-lspi",
+        "task": "active_sensing",
+        "seed": 1,
         "algorithm": {"name": "lspi", "config": {"batch_episodes": batch}},
         "budget": {"env_steps": 500},
         "actors": {"count": 2, "batch_size": 8},
-        "evaluation": {"every_updates": 100, "episodes": 1, "final_episodes": 2,
-                       "baselines": ["ball"]},
+        "evaluation": {
+            "every_updates": 100,
+            "episodes": 1,
+            "final_episodes": 2,
+            "baselines": ["ball"],
+        },
         "checkpoint": {"every_updates": 100},
-    }  # fmt: skip
+    }
     episodes: list = []
 
     def watch(bus, statuses):

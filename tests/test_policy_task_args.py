@@ -18,8 +18,12 @@ from shared.policies.loading import TASK_ARGS_META
 
 def controller_file(path: Path, task_args: Any = None) -> str:
     """CartPole's pole_angle controller as a policy file, recording ``task_args`` if given."""
-    meta: dict[str, Any] = {"family": "controller", "task": "cartpole",
-                            "controller": "pole_angle", "params": {}}  # fmt: skip
+    meta: dict[str, Any] = {
+        "family": "controller",
+        "task": "cartpole",
+        "controller": "pole_angle",
+        "params": {},
+    }
     if task_args is not None:
         meta[TASK_ARGS_META] = task_args
     weights = Weights(job_id="test", learner_id="test", seq=0, version=1, params={}, meta=meta)
@@ -50,12 +54,16 @@ def test_eval_plays_a_policy_on_the_task_args_its_file_records(tmp_path, capsys)
 def test_two_files_that_record_different_values_need_the_user_to_choose(tmp_path):
     a = controller_file(tmp_path / "a.msgpack", {"max_episode_steps": 7, "render_mode": None})
     b = controller_file(tmp_path / "b.msgpack", {"max_episode_steps": 9})
-    with pytest.raises(ValueError, match=r"a\.msgpack records task arg max_episode_steps=7 "
-                                         r"and .*b\.msgpack records 9"):  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=r"a\.msgpack records task arg max_episode_steps=7 "
+        r"and .*b\.msgpack records 9",
+    ):
         play_task_args([a, b], {})
     assert play_task_args([a, b, "pole_angle"], {"max_episode_steps": 5}) == {
-        "max_episode_steps": 5, "render_mode": None
-    }  # fmt: skip
+        "max_episode_steps": 5,
+        "render_mode": None,
+    }
     with pytest.raises(SystemExit, match="choose one with --task-arg max_episode_steps="):
         cli_main(["match", "--task", "cartpole", "--policies", f"{a},{b}", "--episodes", "1"])
 

@@ -18,8 +18,8 @@ from services.api.store import Store
 from services.common.jobs import DropCounter, JobEvents, fetch_active_jobs
 from services.common.weights import WeightsFollower
 from services.evaluator.service import EvaluatorOptions, JobEvaluator
-from shared.algorithms.registry import build_algorithm
 from services.learner.service import LearnerOptions, LearnerService
+from shared.algorithms.registry import build_algorithm
 from shared.bus import keys, qos
 from shared.bus.inbox import SequenceTracker
 from shared.bus.memory import InMemoryBus
@@ -332,8 +332,9 @@ def test_an_api_restarted_backfills_the_episodes_it_missed(tmp_path) -> None:
     resume = actor._resume.setdefault("j-1", _Resume())
     handle = bus.serve(keys.episode_log("*", "actor-1"), actor._answer_episode_log)
     for seq in range(5):
-        summary = EpisodeSummary("j-1", "actor-1", "run-1", seq, seq, 1.0, 10, "x", False,
-                                 True, 0, 10 * (seq + 1))  # fmt: skip
+        summary = EpisodeSummary(
+            "j-1", "actor-1", "run-1", seq, seq, 1.0, 10, "x", False, True, 0, 10 * (seq + 1)
+        )
         actor.log_episode(resume, encode_message(summary))
         if seq < 2:  # the API was up for the first two
             store.record_episode(summary)

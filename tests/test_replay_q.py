@@ -65,11 +65,15 @@ def chain_episode(actions: list[int], episode_id: int = 0, start: int = 0) -> Tr
     if not terminated[-1]:
         truncated[-1] = True
     return TransitionRows(
-        np.asarray(obs, np.float32), np.asarray(actions[:n], np.int64),
-        np.asarray(rewards, np.float32), np.asarray(next_obs, np.float32),
-        np.asarray(terminated), np.asarray(truncated),
-        np.full(n, episode_id, np.int64), np.arange(n, dtype=np.int64),
-    )  # fmt: skip
+        np.asarray(obs, np.float32),
+        np.asarray(actions[:n], np.int64),
+        np.asarray(rewards, np.float32),
+        np.asarray(next_obs, np.float32),
+        np.asarray(terminated),
+        np.asarray(truncated),
+        np.full(n, episode_id, np.int64),
+        np.arange(n, dtype=np.int64),
+    )
 
 
 def make_learner(**config) -> ReplayQ:
@@ -139,8 +143,9 @@ def test_backward_replay_carries_the_goal_back_in_one_pass():
         table.set(s, 1, 0.0)
     batch = chain_episode([1] * 5)
     learner = make_learner()
-    episode = learner._to_states(batch.obs, batch.action, batch.reward, batch.next_obs,
-                                 batch.terminated)  # fmt: skip
+    episode = learner._to_states(
+        batch.obs, batch.action, batch.reward, batch.next_obs, batch.terminated
+    )
     replay_backward(table, episode, learning_rate=1.0, gamma=GAMMA)
     exact = [10.0 * GAMMA ** (4 - s) - sum(GAMMA**k for k in range(4 - s)) for s in range(5)]
     np.testing.assert_allclose([table.row(s)[1] for s in range(5)], exact, rtol=1e-9)
@@ -253,9 +258,14 @@ def test_a_nan_reward_is_refused_by_the_decoder():
 
 def test_lessons_seed_the_table_before_learning():
     lesson_batch = chain_episode([1] * 5)
-    lesson = Episode(lesson_batch.obs, lesson_batch.action, lesson_batch.reward.astype(float),
-                     lesson_batch.next_obs, lesson_batch.terminated,
-                     lesson_batch.truncated)  # fmt: skip
+    lesson = Episode(
+        lesson_batch.obs,
+        lesson_batch.action,
+        lesson_batch.reward.astype(float),
+        lesson_batch.next_obs,
+        lesson_batch.terminated,
+        lesson_batch.truncated,
+    )
     cfg = ReplayQConfig(gamma=GAMMA, lessons=1, lesson_replays=20, seed=3)
     learner = ReplayQ(cfg, N, 2, chain_index, "chain", [lesson])
     assert [learner.greedy_action(np.array([s], np.float32)) for s in range(GOAL)] == [1] * GOAL
@@ -299,14 +309,21 @@ def test_sigmoid_rule_prefers_the_best_action_at_any_scale():
 
 
 def _weights(version: int, params: dict, meta: dict) -> Weights:
-    return Weights(job_id="j", learner_id="l", seq=version, version=version, params=params,
-                   meta=meta)  # fmt: skip
+    return Weights(
+        job_id="j", learner_id="l", seq=version, version=version, params=params, meta=meta
+    )
 
 
 def test_delta_message_round_trip_and_validation():
-    delta = WeightsDelta(job_id="j", learner_id="l", seq=3, version=4, base_version=3,
-                         params={"rows": np.array([1, 2]), "values": np.zeros((2, 3), np.float32)},
-                         meta={"family": "q_table"})  # fmt: skip
+    delta = WeightsDelta(
+        job_id="j",
+        learner_id="l",
+        seq=3,
+        version=4,
+        base_version=3,
+        params={"rows": np.array([1, 2]), "values": np.zeros((2, 3), np.float32)},
+        meta={"family": "q_table"},
+    )
     back = decode_message(encode_message(delta), expected=WeightsDelta)
     assert back.base_version == 3 and back.params["rows"].tolist() == [1, 2]
     bad = dataclasses.replace(delta, base_version=4)
@@ -320,8 +337,9 @@ def test_follower_applies_deltas_and_recovers_from_a_missed_one():
     table = SparseQTable(100, 3, init_seed=0)
     table.set(1, 0, 1.0)
     latest = {"payload": encode_message(_weights(0, table.snapshot(), meta))}
-    handle = bus.serve(keys.weights_latest("j"), lambda sel: [(keys.weights_latest("j"),
-                                                               latest["payload"])])  # fmt: skip
+    handle = bus.serve(
+        keys.weights_latest("j"), lambda sel: [(keys.weights_latest("j"), latest["payload"])]
+    )
     pub = bus.publisher(keys.weights("j"), qos.WEIGHTS)
     drops = DropCounter()
     bus.declare_alive(keys.job_member("j", "learner", "l"))  # followers heed the job's learner
@@ -332,8 +350,15 @@ def test_follower_applies_deltas_and_recovers_from_a_missed_one():
     def push(version: int, base: int) -> None:
         table.mark_published()
         table.set(version + 10, 1, float(version))
-        delta = WeightsDelta(job_id="j", learner_id="l", seq=version, version=version,
-                             base_version=base, params=table.delta(), meta=meta)  # fmt: skip
+        delta = WeightsDelta(
+            job_id="j",
+            learner_id="l",
+            seq=version,
+            version=version,
+            base_version=base,
+            params=table.delta(),
+            meta=meta,
+        )
         latest["payload"] = encode_message(_weights(version, table.snapshot(), meta))
         pub.put(encode_message(delta))
 

@@ -109,8 +109,10 @@ def test_the_dual_gradient_matches_central_finite_differences(kind):
         x = np.concatenate([[rng.uniform(0.2, 3.0)], rng.normal(size=Phi.shape[1])])
         _, grad = reps_dual(x, R, Phi, 0.7)
         h = 1e-6
-        numeric = [(reps_dual(x + h * e, R, Phi, 0.7)[0] - reps_dual(x - h * e, R, Phi, 0.7)[0])
-                   / (2 * h) for e in np.eye(len(x))]  # fmt: skip
+        numeric = [
+            (reps_dual(x + h * e, R, Phi, 0.7)[0] - reps_dual(x - h * e, R, Phi, 0.7)[0]) / (2 * h)
+            for e in np.eye(len(x))
+        ]
         np.testing.assert_allclose(grad, numeric, rtol=1e-5, atol=1e-6)
 
 
@@ -147,8 +149,9 @@ def test_kernel_centres_are_seeded_and_the_bandwidth_is_the_median_distance():
 @pytest.mark.parametrize("kind", ["linear", "squared", "kernel"])
 def test_the_update_weights_meet_the_kl_bound(epsilon, kind):
     samples = random_problem(200, 2, seed=3)
-    step = reps_update(samples, REPSConfig(epsilon=epsilon, value_features=kind),
-                       np.random.default_rng(0))  # fmt: skip
+    step = reps_update(
+        samples, REPSConfig(epsilon=epsilon, value_features=kind), np.random.default_rng(0)
+    )
     assert weights_kl(step.weights) == pytest.approx(step.kl)
     assert step.kl <= epsilon + 1e-4
     assert step.kl >= epsilon - 1e-3  # log 200 > epsilon: the bound is active at the optimum
@@ -168,8 +171,9 @@ def test_with_few_samples_the_kl_stays_below_a_bound_it_cannot_reach():
 
 def test_the_dual_value_is_reported_in_return_units():
     samples = random_problem(100, 1, seed=4)
-    scaled = Rollouts(samples.contexts, samples.thetas, 10.0 * samples.returns - 7.0,
-                      samples.iteration)  # fmt: skip
+    scaled = Rollouts(
+        samples.contexts, samples.thetas, 10.0 * samples.returns - 7.0, samples.iteration
+    )
     config = REPSConfig(value_features="squared")
     one = reps_update(samples, config, np.random.default_rng(0))
     ten = reps_update(scaled, config, np.random.default_rng(0))
@@ -207,9 +211,12 @@ def test_reps_within_a_policy_trust_region_still_learns_the_quadratic_and_keeps_
 
 
 def test_the_learner_publishes_one_version_per_iteration_and_its_spaces():
-    learner = make_learner(obs=gym.spaces.Box(-1, 1, (3,), np.float32),
-                           act=gym.spaces.Box(np.float32([0, -2]), np.float32([4, 2])),
-                           rollouts_per_iteration=10, init_sd=0.5)  # fmt: skip
+    learner = make_learner(
+        obs=gym.spaces.Box(-1, 1, (3,), np.float32),
+        act=gym.spaces.Box(np.float32([0, -2]), np.float32([4, 2])),
+        rollouts_per_iteration=10,
+        init_sd=0.5,
+    )
     params, meta = learner.variables()
     assert meta["family"] == "linear_gaussian" and "episodes_per_version" not in meta
     spec = learner.spec
@@ -271,8 +278,7 @@ def test_the_ridge_pulls_toward_zero_or_toward_the_current_policy():
     thetas = a_TRUE + contexts @ A_TRUE.T + 0.01 * rng.normal(size=(50, 3))
     p = np.full(50, 1.0 / 50)
     toward_zero = weighted_ml(contexts, thetas, p, ridge=1.0, min_variance=1e-6)
-    toward_policy = weighted_ml(contexts, thetas, p, ridge=1.0, min_variance=1e-6,
-                                     prior=current)  # fmt: skip
+    toward_policy = weighted_ml(contexts, thetas, p, ridge=1.0, min_variance=1e-6, prior=current)
     assert np.linalg.norm(toward_zero.A) < 0.7 * np.linalg.norm(A_TRUE)
     np.testing.assert_allclose(toward_policy.A, A_TRUE, atol=0.01)
     np.testing.assert_allclose(toward_policy.a, a_TRUE, atol=0.02)
@@ -376,8 +382,9 @@ def test_a_residual_sigma_explores_by_what_the_context_does_not_explain():
 
     task = dataclasses.replace(DEMO_TASK, demonstrations=noisy)
     cov = make_learner(task, DEMO_OBS, DEMO_ACT, demonstrations=400).policy
-    residual = make_learner(task, DEMO_OBS, DEMO_ACT, demonstrations=400,
-                            demonstration_sigma="residual").policy  # fmt: skip
+    residual = make_learner(
+        task, DEMO_OBS, DEMO_ACT, demonstrations=400, demonstration_sigma="residual"
+    ).policy
     np.testing.assert_allclose(residual.A, cov.A)  # the same mean
     np.testing.assert_allclose(np.diag(residual.Sigma), 0.01, rtol=0.2)  # the noise's variance
     assert np.all(np.diag(cov.Sigma) > 5 * np.diag(residual.Sigma))  # + what s explains
@@ -492,8 +499,9 @@ def test_save_restore_gives_an_identical_next_update():
     feed(learner, batch)
     feed(twin, batch)
     assert learner.update() == twin.update()  # the kernel centres too: seeded by update number
-    for (k, mine), theirs in zip(learner.variables()[0].items(),
-                                 twin.variables()[0].values(), strict=True):  # fmt: skip
+    for (k, mine), theirs in zip(
+        learner.variables()[0].items(), twin.variables()[0].values(), strict=True
+    ):
         np.testing.assert_array_equal(mine, theirs, err_msg=k)
     assert learner.variables()[1] == twin.variables()[1]
 
@@ -525,8 +533,7 @@ def test_the_policy_round_trips_and_samples_its_gaussian():
     thetas = np.array([d[0] for d in draws], np.float64)
     sigma = params["Sigma"].astype(np.float64)
     reference = scipy.stats.multivariate_normal(mean, sigma)
-    np.testing.assert_allclose([d[1] for d in draws[:20]], reference.logpdf(thetas[:20]),
-                               rtol=1e-6)  # fmt: skip
+    np.testing.assert_allclose([d[1] for d in draws[:20]], reference.logpdf(thetas[:20]), rtol=1e-6)
     np.testing.assert_allclose(thetas.mean(axis=0), mean, atol=4 * np.sqrt(sigma.max() / 4000))
     np.testing.assert_allclose(np.cov(thetas.T), sigma, rtol=0.1, atol=0.05)
 

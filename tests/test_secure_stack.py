@@ -58,11 +58,14 @@ def test_a_job_runs_to_its_final_match_on_the_locked_down_bus(secure_stack):
     try:
         job = client.submit(experiment)
         running = wait_for(
-            lambda: (j := client.job(job["id"]))
-            and (len(j["actors_alive"]) == 2 or j["state"] in ("done", "failed", "stopped"))
-            and j,
-            120, "two actors on the job",
-        )  # fmt: skip
+            lambda: (
+                (j := client.job(job["id"]))
+                and (len(j["actors_alive"]) == 2 or j["state"] in ("done", "failed", "stopped"))
+                and j
+            ),
+            120,
+            "two actors on the job",
+        )
         assert running["state"] == "running", running  # the forgeries below land mid-job
         assert running["learners_alive"], running  # the API's liveliness watch sees the learner
         _forge_as_an_actor(secure_stack, job["id"])

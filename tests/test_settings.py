@@ -20,9 +20,15 @@ ACL_CONFIG = Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "router-
 
 
 def test_numbers_and_flags_from_the_environment_get_their_types():
-    settings = load_settings({"ZENRL_TORCH_THREADS": "1", "ZENRL_LEASE_MS": "2000",
-                              "ZENRL_API_PORT": "9000", "ZENRL_SHM": "false",
-                              "ZENRL_CONNECT": "tcp/10.0.0.1:7447,tcp/10.0.0.2:7447"})  # fmt: skip
+    settings = load_settings(
+        {
+            "ZENRL_TORCH_THREADS": "1",
+            "ZENRL_LEASE_MS": "2000",
+            "ZENRL_API_PORT": "9000",
+            "ZENRL_SHM": "false",
+            "ZENRL_CONNECT": "tcp/10.0.0.1:7447,tcp/10.0.0.2:7447",
+        }
+    )
     assert settings.torch_threads == 1 and settings.lease_ms == 2000 and settings.api_port == 9000
     assert settings.shm is False
     assert list(settings.connect) == ["tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447"]
@@ -67,9 +73,10 @@ def test_per_host_rules_confine_each_host_to_its_own_actor_ids():
     assert len(ids) == len(set(ids))  # a host named like a rule suffix clashes with nothing
     rules = {rule["id"]: rule for rule in rewritten["rules"]}
     assert rules["actor-publish@a1"]["key_exprs"] == [
-        "zenrl/v1/jobs/*/transitions/actor-a1-$*", "zenrl/v1/jobs/*/episodes/actor-a1-$*",
+        "zenrl/v1/jobs/*/transitions/actor-a1-$*",
+        "zenrl/v1/jobs/*/episodes/actor-a1-$*",
         "zenrl/v1/jobs/*/stats/actor/actor-a1-$*",
-    ]  # fmt: skip
+    ]
     assert rules["actor-serve@a1"]["key_exprs"] == ["zenrl/v1/jobs/*/episode_log/actor-a1-$*"]
     policy = next(p for p in rewritten["policies"] if p["id"] == "actor-a1")
     assert "actor-publish" not in policy["rules"] and "actor-publish@a1" in policy["rules"]

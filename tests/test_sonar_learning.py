@@ -48,8 +48,9 @@ def test_the_teacher_records_successful_lessons():
 def test_lessons_make_the_greedy_table_policy_follow_the_teacher():
     algorithm = _algorithm("q_teacher.toml")
     env = TASK.make_env()
-    learner = build_learner(TASK, {}, "replay_q", algorithm["config"], 0, env.observation_space,
-                            env.action_space)  # fmt: skip
+    learner = build_learner(
+        TASK, {}, "replay_q", algorithm["config"], 0, env.observation_space, env.action_space
+    )
     policy = policy_from_weights(*learner.variables())
     rng = np.random.default_rng(0)
     agree = total = 0
@@ -66,14 +67,17 @@ def test_lessons_make_the_greedy_table_policy_follow_the_teacher():
 @pytest.mark.parametrize("algorithm", ["q_teacher.toml", "neural.toml"])
 def test_protocol_runs_phases_and_tables_them(algorithm):
     section = _algorithm(algorithm)
-    config = dict(section["config"], lessons=2) if "lessons" in section["config"] else section[
-        "config"]  # fmt: skip
-    results = run_experiment(TASK, section["name"], config, seed=1, phases=2, train_episodes=3,
-                             eval_episodes=2)  # fmt: skip
+    config = (
+        dict(section["config"], lessons=2) if "lessons" in section["config"] else section["config"]
+    )
+    results = run_experiment(
+        TASK, section["name"], config, seed=1, phases=2, train_episodes=3, eval_episodes=2
+    )
     assert [r.phase for r in results] == [1, 2]
     assert [r.train_episodes_so_far for r in results] == [3, 6]
-    assert all(len(r.outcomes) == 2 and set(r.outcomes) <= {"goal", "bump", "timeout"}
-               for r in results)  # fmt: skip
+    assert all(
+        len(r.outcomes) == 2 and set(r.outcomes) <= {"goal", "bump", "timeout"} for r in results
+    )
     table = phase_table([results, results])
     assert table[0]["runs"] == 4 and 0.0 <= table[1]["goal_pct"] <= 100.0
 
@@ -87,18 +91,43 @@ def test_protocol_is_reproducible_for_a_seed():
 
 
 def test_figures_command_writes_tables_and_plots(tmp_path):
-    code = sonar_figures.main([
-        "protocol", "--experiment", str(ROOT / "experiments" / "sonar_nav" / "q.toml"),
-        "--experiment", str(ROOT / "experiments" / "sonar_nav" / "q_teacher.toml"),
-        "--runs", "2", "--phases", "2", "--train-episodes", "2", "--eval-episodes", "2",
-        "--rule-episodes", "3", "--workers", "1", "--tag", "t", "--out", str(tmp_path),
-    ])  # fmt: skip
+    code = sonar_figures.main(
+        [
+            "protocol",
+            "--experiment",
+            str(ROOT / "experiments" / "sonar_nav" / "q.toml"),
+            "--experiment",
+            str(ROOT / "experiments" / "sonar_nav" / "q_teacher.toml"),
+            "--runs",
+            "2",
+            "--phases",
+            "2",
+            "--train-episodes",
+            "2",
+            "--eval-episodes",
+            "2",
+            "--rule-episodes",
+            "3",
+            "--workers",
+            "1",
+            "--tag",
+            "t",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert code == 0
     summary = json.loads((tmp_path / "t_summary.json").read_text())
     assert set(summary["variants"]) == {"sonar_nav_q", "sonar_nav_q_teacher"}
     assert summary["rule_navigation"]["episodes"] == 3
-    for stem in ("phases.csv", "runs.csv", "tables.md", "fig16_goal.png", "fig17_collision.png",
-                 "fig18_goal_steps.png"):  # fmt: skip
+    for stem in (
+        "phases.csv",
+        "runs.csv",
+        "tables.md",
+        "fig16_goal.png",
+        "fig17_collision.png",
+        "fig18_goal_steps.png",
+    ):
         assert (tmp_path / f"t_{stem}").stat().st_size > 0
     assert "| Evaluation No." in (tmp_path / "t_tables.md").read_text()
 
@@ -112,10 +141,14 @@ def test_a_replay_q_job_streams_table_deltas_to_actors(tmp_path):
         "algorithm": {"name": "replay_q", "config": {"lessons": 2, "lesson_replays": 3}},
         "budget": {"env_steps": 300},
         "actors": {"count": 2, "batch_size": 16},
-        "evaluation": {"every_updates": 5, "episodes": 2, "final_episodes": 3,
-                       "baselines": ["rule_navigation"]},  # fmt: skip
+        "evaluation": {
+            "every_updates": 5,
+            "episodes": 2,
+            "final_episodes": 3,
+            "baselines": ["rule_navigation"],
+        },
         "checkpoint": {"every_updates": 5},
-    }  # fmt: skip
+    }
 
     def watch(bus, statuses):
         bus.subscribe("zenrl/v1/jobs/job-1/weights", lambda k, p: seen.append(decode_message(p)))

@@ -97,12 +97,23 @@ def test_the_rope_pulls_only_when_taut():
 def test_the_jacobians_match_finite_differences():
     rng = np.random.default_rng(0)
     for _ in range(5):
-        q = np.array([rng.uniform(0.5, 1.3), rng.uniform(-3, 3), rng.uniform(0.4, 1.1),
-                      rng.uniform(1.0, 1.5)])  # fmt: skip
+        q = np.array(
+            [
+                rng.uniform(0.5, 1.3),
+                rng.uniform(-3, 3),
+                rng.uniform(0.4, 1.1),
+                rng.uniform(1.0, 1.5),
+            ]
+        )
         qd = rng.normal(size=4)
         eps = 1e-6
-        numeric = np.stack([(model.cartesian(q + eps * e) - model.cartesian(q - eps * e))
-                            / (2 * eps) for e in np.eye(4)], axis=1)  # fmt: skip
+        numeric = np.stack(
+            [
+                (model.cartesian(q + eps * e) - model.cartesian(q - eps * e)) / (2 * eps)
+                for e in np.eye(4)
+            ],
+            axis=1,
+        )
         assert np.allclose(model.jacobian(q), numeric, atol=1e-6)
         jdot = (model.jacobian(q + eps * qd) - model.jacobian(q - eps * qd)) / (2 * eps) @ qd
         assert np.allclose(model.jacobian_dot_qd(q, qd), jdot, atol=1e-5)
@@ -123,8 +134,9 @@ def test_without_winding_the_model_conserves_energy():
 def test_winding_follows_the_nonholonomic_constraints():
     r, sigma = WORLD.pole_radius, 1.0
     y = np.array([1.0, 0.0, 1.0, 1.5, 0.0, 3.5, 0.0, 0.0])
-    state = model.state_from_ball(model.cartesian(y[:4]), model.jacobian(y[:4]) @ y[4:], 1.5,
-                                  sigma, r)  # fmt: skip
+    state = model.state_from_ball(
+        model.cartesian(y[:4]), model.jacobian(y[:4]) @ y[4:], 1.5, sigma, r
+    )
     accel = model.accelerations(state.q, state.qd, sigma, r)
     A, A_dot_qd = model.constraints(state.q, state.qd, sigma, r)
     assert np.allclose(A @ state.qd, 0.0, atol=1e-9)  # eq. 2 holds for the fitted rates
@@ -136,13 +148,15 @@ def test_a_prediction_that_leaves_the_models_domain_stops_there():
     # A state the analytical player planned from (a ball estimated just above a pivot
     # estimated at the floor, spinning at 270 rad/s): a Runge-Kutta stage sends phi to
     # infinity, where math.sin raises. The prediction ends before it instead.
-    state = model.ModelState(np.array([2.9116250268628203, 0.16031694364659316,
-                                       0.4251609854719105, 0.0]),
-                             np.array([3.2109330267988914, -268.64187654004354, 0.0, 0.0]),
-                             0.0)  # fmt: skip
+    state = model.ModelState(
+        np.array([2.9116250268628203, 0.16031694364659316, 0.4251609854719105, 0.0]),
+        np.array([3.2109330267988914, -268.64187654004354, 0.0, 0.0]),
+        0.0,
+    )
     with np.errstate(all="ignore"):
-        positions, velocities = model.predict(state, WORLD.pole_radius, 1.6, 1.0 / 60.0,
-                                              winding_angle=-1.4104793831483033)  # fmt: skip
+        positions, velocities = model.predict(
+            state, WORLD.pole_radius, 1.6, 1.0 / 60.0, winding_angle=-1.4104793831483033
+        )
     assert len(positions) < round(1.6 * 60)
     assert np.all(np.isfinite(positions)) and np.all(np.isfinite(velocities))
 
@@ -153,8 +167,9 @@ def test_the_model_predicts_the_pybullet_ball(sim):
         sim.step([None, None])
     position, velocity = sim.ball_state()
     sigma = math.copysign(1.0, sim.rope.psi)
-    state = model.state_from_ball(position, velocity, sim.rope.pivot_height, sigma,
-                                  WORLD.pole_radius)  # fmt: skip
+    state = model.state_from_ball(
+        position, velocity, sim.rope.pivot_height, sigma, WORLD.pole_radius
+    )
     predicted, _ = model.predict(state, WORLD.pole_radius, 0.5)
     actual = []
     for _ in range(len(predicted)):
@@ -202,8 +217,12 @@ def test_the_ukf_follows_a_hit_without_losing_the_pivot(sim):
             if k % every == every - 1:
                 ball, velocity = sim.ball_state()
                 ukf.update(ball + WORLD.camera_noise * rng.normal(size=3))
-                errors.append((abs(ukf.pivot_height - sim.rope.pivot_height),
-                               float(np.linalg.norm(ukf.velocity - velocity))))  # fmt: skip
+                errors.append(
+                    (
+                        abs(ukf.pivot_height - sim.rope.pivot_height),
+                        float(np.linalg.norm(ukf.velocity - velocity)),
+                    )
+                )
         return errors
 
     watch(1.0)
@@ -224,8 +243,9 @@ def test_kinematics_match_pybullet_and_ik_inverts_them(sim):
         for _ in range(3):
             q = 0.6 * rng.uniform(WORLD.joint_lower, WORLD.joint_upper)
             sim.set_arm(player, q)
-            assert np.allclose(sim.paddle_centre(player), forward_kinematics(WORLD, player, q),
-                               atol=1e-6)  # fmt: skip
+            assert np.allclose(
+                sim.paddle_centre(player), forward_kinematics(WORLD, player, q), atol=1e-6
+            )
         target = np.array([0.8 if player else -0.8, 0.1, 0.9])
         q = inverse_kinematics(WORLD, player, target)
         assert np.allclose(forward_kinematics(WORLD, player, q), target, atol=1e-6)

@@ -78,9 +78,18 @@ def test_the_opponent_miss_term_scores_a_point_only_after_a_hit():
     weights = RewardWeights(opponent_miss=0.8)
     hit, missed = TurnResult("hit", 0.0, 0.0, False, 0.5), TurnResult("miss", 0.2, 0.0, False, 1)
     wrong = TurnResult("wrong_direction", 0.0, 0.0, False, 1.0)
-    assert turn_return(hit, weights, missed) == (0.8, pytest.approx({
-        "p1_distance": 0.0, "p2_jerk": 0.0, "p3_miss": 0.0, "p4_own_base": 0.0,
-        "p5_opponent_miss": 0.8}))  # fmt: skip
+    assert turn_return(hit, weights, missed) == (
+        0.8,
+        pytest.approx(
+            {
+                "p1_distance": 0.0,
+                "p2_jerk": 0.0,
+                "p3_miss": 0.0,
+                "p4_own_base": 0.0,
+                "p5_opponent_miss": 0.8,
+            }
+        ),
+    )
     assert turn_return(hit, weights, wrong)[1]["p5_opponent_miss"] == 0.8
     assert turn_return(hit, weights, hit)[1]["p5_opponent_miss"] == 0.0
     assert turn_return(hit, weights, None)[1]["p5_opponent_miss"] == 0.0  # the match was over
@@ -207,7 +216,7 @@ def test_a_reps_job_runs_on_the_bus(tmp_path):
                 "demonstrations": 3,
                 "value_features": "linear",
             },
-        },  # fmt: skip
+        },
         "budget": {"env_steps": 30},
         "actors": {"count": 2, "batch_size": 2},
         "evaluation": {
@@ -227,8 +236,9 @@ def test_a_reps_job_runs_on_the_bus(tmp_path):
     # ... and full matches against the baseline: the ones `zenrl match` plays with its file
     matches = final[0].matches
     assert [(m.policy, m.opponent, m.matches) for m in matches] == [
-        ("analytical", "learned", 2), ("learned", "analytical", 2)
-    ]  # fmt: skip
+        ("analytical", "learned", 2),
+        ("learned", "analytical", 2),
+    ]
     task = get_task("tetherball")
     policy = f"checkpoint:{tmp_path / 'job-1' / 'policy-final.msgpack'}"
     opponents = {"analytical": resolve_policy(task, "analytical")}
@@ -277,8 +287,9 @@ def test_matches_are_scored_by_the_opponents_misses():
         # Every turn that is not a hit scores for the other player, but a ball that comes round
         # along the player's own way and goes past it untouched, which winds on its way.
         for player in (0, 1):
-            own = [(outcome, along) for who, outcome, _, along, _ in result.turn_log
-                   if who == player]  # fmt: skip
+            own = [
+                (outcome, along) for who, outcome, _, along, _ in result.turn_log if who == player
+            ]
             assert len(own) == result.turns[player]
             assert sum(outcome == "hit" for outcome, _ in own) == result.hits[player]
             scored = sum(scores_for_opponent(outcome, along) for outcome, along in own)
@@ -293,8 +304,9 @@ def test_matches_are_scored_by_the_opponents_misses():
         # The resting player's misses send the ball round to the analytical player along its
         # way: those it lets pass score for nobody.
         assert rows[1]["along_passed_untouched"] > 0
-        assert rows[0]["score"] == (rows[1]["turns"] - rows[1]["hits"]
-                                    - rows[1]["along_passed_untouched"])  # fmt: skip
+        assert rows[0]["score"] == (
+            rows[1]["turns"] - rows[1]["hits"] - rows[1]["along_passed_untouched"]
+        )
         assert rows[0]["matches_won"] + rows[1]["matches_won"] <= 4
         assert rows[0]["matches_won"] + rows[1]["matches_won"] + rows[0]["matches_drawn"] == 4
         assert rows[0]["ended_by"] == rows[1]["ended_by"]
@@ -422,8 +434,9 @@ def test_demonstration_rounds_are_recorded_in_the_imitating_policys_own_matches(
         mean = thetas.mean(axis=0)
         return lambda context: mean
 
-    contexts, thetas = record_demonstrations(2, 0, task_args, rounds=2,
-                                             imitate_policy=imitate_policy)  # fmt: skip
+    contexts, thetas = record_demonstrations(
+        2, 0, task_args, rounds=2, imitate_policy=imitate_policy
+    )
     assert contexts.shape == (6, 8) and thetas.shape == (6, 16)
     assert fitted_to == [2, 4]  # each round imitates everything recorded before it
     first, _ = record_demonstrations(2, 0, task_args)
@@ -452,8 +465,9 @@ def test_a_context_by_kind_of_turn_is_one_block_per_kind():
     try:
         for features_name, edges in KIND_SPEED_EDGES.items():
             kinds = len(TURN_KINDS[features_name])
-            by_kind = TetherballEnv(opening="match", context_delay_s=0.1,
-                                    context_features=features_name)  # fmt: skip
+            by_kind = TetherballEnv(
+                opening="match", context_delay_s=0.1, context_features=features_name
+            )
             try:
                 assert by_kind.observation_space.shape == (9 * kinds,)
                 seen = set()
@@ -555,8 +569,9 @@ def test_a_learning_run_can_also_play_its_greedy_player_in_its_own_matches():
     run = reps_run(config, {}, 0, 10, eval_every=1, eval_episodes=1, own_match_turns=3)
     assert all(r["own_match_hit_rate"] in (0.0, 1 / 3, 2 / 3, 1.0) for r in run["rows"])
     # the analytical player's returns of those turns: up to 3 (a turn may end the match)
-    assert all(r["opponent_own_match_hit_rate"] in (0.0, 1 / 3, 0.5, 2 / 3, 1.0)
-               for r in run["rows"])  # fmt: skip
+    assert all(
+        r["opponent_own_match_hit_rate"] in (0.0, 1 / 3, 0.5, 2 / 3, 1.0) for r in run["rows"]
+    )
     env = TetherballEnv(opening="rally")
     try:
         env.use_analytical_player()
@@ -604,9 +619,25 @@ def test_fig7_with_own_matches_writes_both_players_rates_in_them(tmp_path):
         'value_features = "linear"\n'
         "[budget]\nenv_steps = 10\n"
     )
-    figures(["fig7", "--experiment", str(experiment), "--episodes", "10", "--eval-every", "1",
-             "--eval-episodes", "1", "--own-match-turns", "2", "--tag", "tiny",
-             "--out", str(tmp_path)])  # fmt: skip
+    figures(
+        [
+            "fig7",
+            "--experiment",
+            str(experiment),
+            "--episodes",
+            "10",
+            "--eval-every",
+            "1",
+            "--eval-episodes",
+            "1",
+            "--own-match-turns",
+            "2",
+            "--tag",
+            "tiny",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     summary = json.loads((tmp_path / "tiny_fig7.json").read_text())
     assert len(summary["learned_own_match_hit_rate"]) == 2  # iterations 0 and 1
     assert all(rate in (0.0, 0.5, 1.0) for rate in summary["learned_own_match_hit_rate"])
@@ -628,14 +659,27 @@ def test_fig7_can_start_reps_from_a_saved_start_policy(tmp_path):
         "[algorithm.config]\nrollouts_per_iteration = 2\ndemonstrations = 2\n"
         'value_features = "linear"\n[budget]\nenv_steps = 2\n'
     )
-    short = ["fig7", "--experiment", str(experiment), "--episodes", "2", "--eval-every", "1",
-             "--eval-episodes", "1", "--out", str(tmp_path)]  # fmt: skip
+    short = [
+        "fig7",
+        "--experiment",
+        str(experiment),
+        "--episodes",
+        "2",
+        "--eval-every",
+        "1",
+        "--eval-episodes",
+        "1",
+        "--out",
+        str(tmp_path),
+    ]
     figures([*short, "--tag", "first"])
     first = decode_policy_file((tmp_path / "first_start_policy.msgpack").read_bytes())
-    experiment.write_text(experiment.read_text().replace("demonstrations = 2",
-                                                         "initial_sd_scale = 0.5"))  # fmt: skip
-    figures([*short, "--start-policy", str(tmp_path / "first_start_policy.msgpack"),
-             "--tag", "again"])  # fmt: skip
+    experiment.write_text(
+        experiment.read_text().replace("demonstrations = 2", "initial_sd_scale = 0.5")
+    )
+    figures(
+        [*short, "--start-policy", str(tmp_path / "first_start_policy.msgpack"), "--tag", "again"]
+    )
     again = decode_policy_file((tmp_path / "again_start_policy.msgpack").read_bytes())
     np.testing.assert_array_equal(again.params["a"], first.params["a"])
     np.testing.assert_array_equal(again.params["A"], first.params["A"])
@@ -653,9 +697,24 @@ def test_fig7_keeps_each_evaluated_policy_and_select_chooses_by_held_out_matches
         "[algorithm.config]\nrollouts_per_iteration = 2\ndemonstrations = 2\n"
         'value_features = "linear"\n[budget]\nenv_steps = 4\n'
     )
-    figures(["fig7", "--experiment", str(experiment), "--episodes", "4", "--eval-every", "1",
-             "--eval-episodes", "1", "--keep-evaluated", "--tag", "tiny",
-             "--out", str(tmp_path)])  # fmt: skip
+    figures(
+        [
+            "fig7",
+            "--experiment",
+            str(experiment),
+            "--episodes",
+            "4",
+            "--eval-every",
+            "1",
+            "--eval-episodes",
+            "1",
+            "--keep-evaluated",
+            "--tag",
+            "tiny",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     # iterations 0 (the start, already start_policy) and 1 were evaluated
     assert sorted(p.name for p in tmp_path.glob("tiny_policy_iter*")) == [
         "tiny_policy_iter001.msgpack"
@@ -666,19 +725,48 @@ def test_fig7_keeps_each_evaluated_policy_and_select_chooses_by_held_out_matches
     assert final.meta["updates"] == 2
     assert not np.array_equal(kept.params["a"], final.params["a"])
 
-    candidates = [str(tmp_path / "tiny_start_policy.msgpack"),
-                  str(tmp_path / "tiny_policy_iter001.msgpack")]  # fmt: skip
-    summary = figures(["select", "--experiment", str(experiment), "--policies", *candidates,
-                       "--matches", "2", "--max-turns", "2", "--workers", "1", "--tag", "tiny",
-                       "--out", str(tmp_path)])  # fmt: skip
+    candidates = [
+        str(tmp_path / "tiny_start_policy.msgpack"),
+        str(tmp_path / "tiny_policy_iter001.msgpack"),
+    ]
+    summary = figures(
+        [
+            "select",
+            "--experiment",
+            str(experiment),
+            "--policies",
+            *candidates,
+            "--matches",
+            "2",
+            "--max-turns",
+            "2",
+            "--workers",
+            "1",
+            "--tag",
+            "tiny",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert summary == 0
     chosen = json.loads((tmp_path / "tiny_select.json").read_text())
     assert [c["policy"] for c in chosen["candidates"]] == candidates
     assert all(c["won"] + c["lost"] + c["drawn"] == 2 for c in chosen["candidates"])
     assert chosen["chosen"] == candidates[best_candidate(chosen["candidates"])]
     assert chosen["seed"] == 5000 and chosen["rules"] == {"max_turns": 2}
-    table = ["table1", "--experiment", str(experiment), "--policy", chosen["chosen"],
-             "--matches", "1", "--tag", "tiny", "--out", str(tmp_path)]  # fmt: skip
+    table = [
+        "table1",
+        "--experiment",
+        str(experiment),
+        "--policy",
+        chosen["chosen"],
+        "--matches",
+        "1",
+        "--tag",
+        "tiny",
+        "--out",
+        str(tmp_path),
+    ]
     figures([*table, "--max-turns", "2"])
     rows = json.loads((tmp_path / "tiny_table1.json").read_text())["rows"]
     assert [r["policy"] for r in rows] == ["analytical", "learned"]
@@ -688,8 +776,18 @@ def test_fig7_keeps_each_evaluated_policy_and_select_chooses_by_held_out_matches
         figures([*table, "--max-turns", "0"])
     absent = str(tmp_path / "absent.msgpack")
     with pytest.raises(SystemExit, match="no policy file at .*absent.msgpack"):
-        figures(["select", "--experiment", str(experiment), "--policies", candidates[0], absent,
-                 "--out", str(tmp_path)])  # fmt: skip
+        figures(
+            [
+                "select",
+                "--experiment",
+                str(experiment),
+                "--policies",
+                candidates[0],
+                absent,
+                "--out",
+                str(tmp_path),
+            ]
+        )
 
     def candidate(won, lost, hit, analytical):
         return {"won": won, "lost": lost, "hit_rate": hit, "analytical_hit_rate": analytical}

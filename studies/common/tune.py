@@ -52,14 +52,18 @@ def tune(
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
     names = list(grid)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for values in itertools.product(*(grid[n] for n in names)):
         params = dict(zip(names, values, strict=True))
         build_controller(task, controller, params)  # a bad name or parameter fails before play
+
+        def make(env: Any, p: dict[str, Any] = params) -> Any:
+            return build_controller(task, controller, p, env)
+
         row: EvaluationRow = evaluate(
             task,
             controller,
-            lambda env, p=params: build_controller(task, controller, p, env),
+            make,
             episodes,
             seed,
             dict(task_args or {}),

@@ -56,6 +56,15 @@ PAPER_REGRET = {  # Table 3: mean unsuccessful trials of the first 100 (one run 
 PAPER_T0 = (100.0, 50.0, 25.0, 0.0)
 
 
+def _handcrafted(task: Any, task_args: Mapping[str, Any]) -> Any:
+    """The task's hand-crafted switching controller (built, as any controller, for an env)."""
+    env = task.make_env(**task_args)
+    try:
+        return task.controllers["handcrafted"](env)
+    finally:
+        env.close()
+
+
 def _task_args(items: list[str]) -> dict[str, Any]:
     values = parse_set_items(items)
     out = {}
@@ -109,7 +118,7 @@ def fig2(args: argparse.Namespace, task_args: dict[str, Any], out: Path) -> dict
     handcrafted = [
         per_ten(
             controller_trials(
-                task, task.controllers["handcrafted"](None), args.seed + r, args.trials, task_args
+                task, _handcrafted(task, task_args), args.seed + r, args.trials, task_args
             )
         )
         for r in range(args.runs)
@@ -226,7 +235,7 @@ def compare(args: argparse.Namespace, task_args: dict[str, Any], out: Path) -> d
     seed = args.seed + 1000
     learned = controller_trials(task, greedy_controller(learner), seed, args.trials, task_args)
     handcrafted = controller_trials(
-        task, task.controllers["handcrafted"](None), seed, args.trials, task_args
+        task, _handcrafted(task, task_args), seed, args.trials, task_args
     )
 
     def stats(trials: list[Trial]) -> dict[str, float]:

@@ -88,11 +88,13 @@ def _save_policies(
             if i > 0
         ]
     for name, params, its_meta in saved:
+        updates = its_meta.get("updates", 0)
+        assert isinstance(updates, int)  # the learner's update count
         weights = Weights(
             job_id=f"figures-{args.tag}",
             learner_id="figures",
             seq=0,
-            version=int(its_meta.get("updates", 0)),
+            version=updates,
             params=params,
             meta=its_meta,
         )

@@ -34,9 +34,10 @@ import json
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
-from shared.algorithms.reps import from_demonstrations
+from shared.algorithms.reps_math import from_demonstrations
 from shared.experiment import load_experiment
 from shared.tasks.tetherball.demonstrations import DEMONSTRATION_SEEDS, demonstrate_turn
 from shared.tasks.tetherball.env import CONTEXT_HIGH, CONTEXT_LOW, TetherballEnv
@@ -60,7 +61,9 @@ def _fit(contexts: np.ndarray, thetas: np.ndarray, ridge: float) -> Any:
 
 
 def _play_mean(env: TetherballEnv, fit: Any, context: np.ndarray) -> bool:
-    low, high = env.action_space.low, env.action_space.high
+    space = env.action_space
+    assert isinstance(space, gym.spaces.Box)
+    low, high = space.low, space.high
     theta = np.clip(fit.a + fit.A @ context, low, high).astype(np.float32)
     return bool(env.step(theta)[4]["outcome"] == "hit")
 
@@ -71,7 +74,7 @@ def _analytical_hits(task_args: dict[str, Any], seeds: list[int], commit_s: floa
         env.use_analytical_player(
             None if commit_s is None else AnalyticalSettings(commit_s=commit_s)
         )
-        rest = np.zeros(env.action_space.shape, np.float32)
+        rest = np.zeros(env.action_space.shape or (), np.float32)
         hits = 0
         for seed in seeds:
             env.reset(seed=seed)

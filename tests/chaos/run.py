@@ -64,9 +64,14 @@ def main(argv: list[str] | None = None) -> int:
                     except Exception as exc:  # recorded, and the next scenario runs
                         figures, error = {}, f"{type(exc).__name__}: {exc}"
                         traceback.print_exc()
-                    row = {"round": round_index, "scenario": name, "ok": not error,
-                           "error": error[:500], "seconds": round(time.monotonic() - t0, 1),
-                           **figures}  # fmt: skip
+                    row = {
+                        "round": round_index,
+                        "scenario": name,
+                        "ok": not error,
+                        "error": error[:500],
+                        "seconds": round(time.monotonic() - t0, 1),
+                        **figures,
+                    }
                     print(json.dumps(row), flush=True)
                     results.append(row)
         finally:
@@ -89,15 +94,24 @@ def api_fuzzer() -> dict[str, Any]:
     command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", API_FUZZER_TEST]
     done = subprocess.run(command, capture_output=True, text=True, timeout=900)
     tail = done.stdout.strip().splitlines()[-1:] or [""]
-    row = {"round": 0, "scenario": "API fuzzer (schemathesis, every check)",
-           "ok": done.returncode == 0, "error": "" if done.returncode == 0 else done.stdout[-500:],
-           "seconds": round(time.monotonic() - t0, 1), "pytest": tail[0]}  # fmt: skip
+    row = {
+        "round": 0,
+        "scenario": "API fuzzer (schemathesis, every check)",
+        "ok": done.returncode == 0,
+        "error": "" if done.returncode == 0 else done.stdout[-500:],
+        "seconds": round(time.monotonic() - t0, 1),
+        "pytest": tail[0],
+    }
     print(json.dumps(row), flush=True)
     return row
 
 
-def report(results: list[dict[str, Any]], restarts: dict[str, int], args: argparse.Namespace,
-           seconds: float) -> str:  # fmt: skip
+def report(
+    results: list[dict[str, Any]],
+    restarts: dict[str, int],
+    args: argparse.Namespace,
+    seconds: float,
+) -> str:
     ok = [r for r in results if r["ok"]]
     by = lambda name: [r for r in ok if r["scenario"] == name]  # noqa: E731
     fuzz = by("bus fuzz")
@@ -143,11 +157,14 @@ def report(results: list[dict[str, Any]], restarts: dict[str, int], args: argpar
         "|---|---|---|---|---|",
     ]
     for r in results:
-        figures = {k: v for k, v in r.items()
-                   if k not in ("round", "scenario", "ok", "seconds", "error")}  # fmt: skip
+        figures = {
+            k: v for k, v in r.items() if k not in ("round", "scenario", "ok", "seconds", "error")
+        }
         detail = r["error"] or json.dumps(figures, sort_keys=True)
-        lines.append(f"| {r['round']} | {r['scenario']} | {'yes' if r['ok'] else 'NO'} | "
-                     f"{r['seconds']} | {detail.replace('|', '/')} |")  # fmt: skip
+        lines.append(
+            f"| {r['round']} | {r['scenario']} | {'yes' if r['ok'] else 'NO'} | "
+            f"{r['seconds']} | {detail.replace('|', '/')} |"
+        )
     lines += [
         "",
         f"The API fuzzer is `{API_FUZZER_TEST}` (also in `make test`): schemathesis against the "

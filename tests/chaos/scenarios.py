@@ -56,7 +56,7 @@ def chaos_experiment(env_steps: int = 10_000, name: str = "chaos") -> dict[str, 
             "episodes": 2,
             "final_episodes": 3,
             "baselines": ["random"],
-        },  # fmt: skip
+        },
     }
 
 
@@ -91,21 +91,24 @@ class Client:
         assert response.status_code == 200, response.text
         return dict(response.json())
 
-    def wait(self, job_id: str, until: Callable[[dict[str, Any]], bool], timeout: float,
-             what: str) -> dict[str, Any]:  # fmt: skip
+    def wait(
+        self, job_id: str, until: Callable[[dict[str, Any]], bool], timeout: float, what: str
+    ) -> dict[str, Any]:
         deadline = time.monotonic() + timeout
         while True:
             job = self.job(job_id)
             if until(job):
                 return job
             if time.monotonic() > deadline:
-                raise AssertionError(f"job {job_id}: not {what} within {timeout:.0f} s: "
-                                     f"{json.dumps(job)[:2000]}")  # fmt: skip
+                raise AssertionError(
+                    f"job {job_id}: not {what} within {timeout:.0f} s: {json.dumps(job)[:2000]}"
+                )
             time.sleep(0.25)
 
     def finished(self, job_id: str, timeout: float = JOB_TIMEOUT_S) -> dict[str, Any]:
-        return self.wait(job_id, lambda j: j["state"] in ("done", "failed", "stopped"), timeout,
-                         "finished")  # fmt: skip
+        return self.wait(
+            job_id, lambda j: j["state"] in ("done", "failed", "stopped"), timeout, "finished"
+        )
 
     def close(self) -> None:
         self.http.close()
@@ -125,8 +128,11 @@ def curve_gap(client: Client, job_id: str, timeout: float = 15.0) -> int:
     actor's last stats may lag its last episodes, which then count as on the curve."""
     deadline = time.monotonic() + timeout
     while True:
-        sent = {s["instance_id"]: s["episodes_sent"] for s in client.job(job_id)["services"]
-                if s["role"] == "actor"}  # fmt: skip
+        sent = {
+            s["instance_id"]: s["episodes_sent"]
+            for s in client.job(job_id)["services"]
+            if s["role"] == "actor"
+        }
         curve = client.request("GET", f"/jobs/{job_id}/curve").json()["episodes"]
         on_curve = collections.Counter(point["actor_id"] for point in curve)
         missing = sum(max(0, n - on_curve[actor]) for actor, n in sent.items())
@@ -139,10 +145,16 @@ def running_with_everyone(client: Client, job_id: str) -> dict[str, Any]:
     """Wait until the job trains with its learner, evaluator and both actors on it."""
     return client.wait(
         job_id,
-        lambda j: j["state"] == "running" and j["env_steps"] > 0 and len(j["actors_alive"]) == 2
-        and j["learners_alive"] and j["evaluators_alive"],
-        90.0, "running with every service",
-    )  # fmt: skip
+        lambda j: (
+            j["state"] == "running"
+            and j["env_steps"] > 0
+            and len(j["actors_alive"]) == 2
+            and j["learners_alive"]
+            and j["evaluators_alive"]
+        ),
+        90.0,
+        "running with every service",
+    )
 
 
 def bus_client(stack: Stack) -> Any:
@@ -157,9 +169,15 @@ def bus_client(stack: Stack) -> Any:
 
 def malformed_payloads(job_id: str, key: str, count: int) -> list[bytes]:
     """``count`` payloads that every receiver must drop, cycling through the ways to be bad."""
-    kind = {"transitions": "transitions", "episodes": "episode", "weights": "weights",
-            "status": "status", "evaluations": "evaluation", "control": "control",
-            "stats": "stats"}[_channel(key)]  # fmt: skip
+    kind = {
+        "transitions": "transitions",
+        "episodes": "episode",
+        "weights": "weights",
+        "status": "status",
+        "evaluations": "evaluation",
+        "control": "control",
+        "stats": "stats",
+    }[_channel(key)]
     payloads: list[bytes] = []
     for i in range(count):
         way = i % 6
@@ -188,14 +206,25 @@ def _nan_or_foreign(job_id: str, key: str, kind: str, i: int) -> bytes:
     if kind == "transitions":
         n = 4
         batch = TransitionBatch(
-            job_id, "fuzzer", "fuzz-run", i, np.zeros((n, 4), np.float32), np.zeros(n, np.int64),
-            np.full(n, np.nan, np.float32), np.zeros((n, 4), np.float32), np.zeros(n, bool),
-            np.zeros(n, bool), np.zeros(n, np.int64), np.arange(n), np.zeros(n, np.int64),
-        )  # fmt: skip
+            job_id,
+            "fuzzer",
+            "fuzz-run",
+            i,
+            np.zeros((n, 4), np.float32),
+            np.zeros(n, np.int64),
+            np.full(n, np.nan, np.float32),
+            np.zeros((n, 4), np.float32),
+            np.zeros(n, bool),
+            np.zeros(n, bool),
+            np.zeros(n, np.int64),
+            np.arange(n),
+            np.zeros(n, np.int64),
+        )
         return encode_message(batch)
     if kind == "episode":
-        return encode_message(EpisodeSummary(job_id, "fuzzer", "fuzz-run", i, i, math.nan, 5,
-                                             "x", False, True, 0, 5))  # fmt: skip
+        return encode_message(
+            EpisodeSummary(job_id, "fuzzer", "fuzz-run", i, i, math.nan, 5, "x", False, True, 0, 5)
+        )
     # A well-formed message for another job on this job's key: "foreign".
     return encode_message(Control(job_id="another-job", command="stop", reason="fuzz"))
 
@@ -208,10 +237,14 @@ def bus_fuzz(stack: Stack, client: Client, per_key: int = 60) -> dict[str, Any]:
     running_with_everyone(client, job_id)
     before = client.job(job_id)["dropped"]
     fuzz_keys = [
-        keys.transitions(job_id, "fuzzer"), keys.episodes(job_id, "fuzzer"),
-        keys.weights(job_id), keys.status(job_id), keys.evaluations(job_id),
-        keys.control(job_id), keys.stats(job_id, "actor", "fuzzer"),
-    ]  # fmt: skip
+        keys.transitions(job_id, "fuzzer"),
+        keys.episodes(job_id, "fuzzer"),
+        keys.weights(job_id),
+        keys.status(job_id),
+        keys.evaluations(job_id),
+        keys.control(job_id),
+        keys.stats(job_id, "actor", "fuzzer"),
+    ]
     bus = bus_client(stack)
     sent = 0
     started = time.monotonic()
@@ -245,8 +278,14 @@ def bus_fuzz(stack: Stack, client: Client, per_key: int = 60) -> dict[str, Any]:
     assert counted() == sent, (sent, client.job(job_id)["dropped"], before)
     gap = curve_gap(client, job_id)
     assert gap == 0
-    return {"job": job_id, "sent": sent, "counted": counted(), "fuzz_s": round(fuzz_s, 1),
-            "curve_missing": gap, "dropped": client.job(job_id)["dropped"]}  # fmt: skip
+    return {
+        "job": job_id,
+        "sent": sent,
+        "counted": counted(),
+        "fuzz_s": round(fuzz_s, 1),
+        "curve_missing": gap,
+        "dropped": client.job(job_id)["dropped"],
+    }
 
 
 def hostile_messages(stack: Stack, client: Client) -> dict[str, Any]:
@@ -262,8 +301,14 @@ def hostile_messages(stack: Stack, client: Client) -> dict[str, Any]:
         real = decode_message(latest[0][1], expected=Weights)
         weights_pub = bus.publisher(keys.weights(job_id), qos.WEIGHTS)
         weights_pub.wait_for_subscribers(5.0)
-        unbuildable = Weights(job_id, learner_id, 10**6, real.version + 1000, real.params,
-                              {**real.meta, "family": "no-such-family"})  # fmt: skip
+        unbuildable = Weights(
+            job_id,
+            learner_id,
+            10**6,
+            real.version + 1000,
+            real.params,
+            {**real.meta, "family": "no-such-family"},
+        )
         weights_pub.put(encode_message(unbuildable))
         huge = Weights(job_id, "forger", 10**6 + 1, 2**62, real.params, real.meta)
         weights_pub.put(encode_message(huge))
@@ -293,8 +338,12 @@ def hostile_messages(stack: Stack, client: Client) -> dict[str, Any]:
     # job's stop (learner): each counted once.
     assert dropped.get("unusable") == 1 and dropped.get("sender") == 2, dropped
     assert dropped.get("foreign") == 1, dropped
-    return {"job": job_id, "actors_after": len(actors_after), "dropped": dropped,
-            "curve_missing": gap}  # fmt: skip
+    return {
+        "job": job_id,
+        "actors_after": len(actors_after),
+        "dropped": dropped,
+        "curve_missing": gap,
+    }
 
 
 def kill_role(stack: Stack, client: Client, name: str) -> dict[str, Any]:
@@ -307,11 +356,18 @@ def kill_role(stack: Stack, client: Client, name: str) -> dict[str, Any]:
     killed_at = time.monotonic()
     stack.kill(name)
     back = _wait(lambda: stack.restarts.get(name, 0) > restarts, 60.0, f"{name} restarted")
-    figures: dict[str, Any] = {"job": job_id, "role": name,
-                               "restarted_s": round(back - killed_at, 1)}  # fmt: skip
+    figures: dict[str, Any] = {
+        "job": job_id,
+        "role": name,
+        "restarted_s": round(back - killed_at, 1),
+    }
     if name == "evaluator":
-        job = client.wait(job_id, lambda j: bool(j["evaluators_alive"]) or j["state"] == "done",
-                          30.0, "taken over by an evaluator")  # fmt: skip
+        job = client.wait(
+            job_id,
+            lambda j: bool(j["evaluators_alive"]) or j["state"] == "done",
+            30.0,
+            "taken over by an evaluator",
+        )
         figures["taken_over_s"] = round(time.monotonic() - killed_at, 1)
     job = client.finished(job_id)
     check_done(job)
@@ -354,11 +410,12 @@ def poisoned_requests(stack: Stack, client: Client) -> dict[str, Any]:
         "NaN stop target": {"experiment": _with(base, "stop", {"eval_mean_return": math.nan})},
         "inf wall_seconds": {"experiment": _with(base, "budget.wall_seconds", math.inf)},
         "task_args 300 deep": {"experiment": _with(base, "task_args", deep)},
-    }  # fmt: skip
+    }
     statuses = {}
     for what, body in bodies.items():
-        response = client.request("POST", "/jobs", content=json.dumps(body),
-                                  headers={"content-type": "application/json"})  # fmt: skip
+        response = client.request(
+            "POST", "/jobs", content=json.dumps(body), headers={"content-type": "application/json"}
+        )
         statuses[what] = response.status_code
     big = b'{"experiment": {"name": "' + b"x" * (2 * 1024 * 1024) + b'"}}'
     statuses["2 MiB body"] = client.request(

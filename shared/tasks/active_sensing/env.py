@@ -17,8 +17,8 @@ import numpy as np
 from gymnasium import spaces
 
 from shared.tasks.active_sensing import estimators as est
+from shared.tasks.active_sensing.contact import grab_and_kick, terminal_reward, touches_ball
 from shared.tasks.active_sensing.motion import (
-    KICK_OFFSETS,
     choose_dock,
     docking_options,
     head_target,
@@ -47,7 +47,6 @@ from shared.tasks.active_sensing.world import (
     detect,
     elevation,
     move_pan,
-    roll_kick,
     walk,
 )
 
@@ -276,7 +275,7 @@ class ActiveSensingEnv(gym.Env):
                 break
         if outcome == "running" and self._lost():
             outcome = "lost"
-        reward = -0.05 + _terminal_reward(outcome, extra.get("miss_distance", 0.0))
+        reward = -0.05 + terminal_reward(outcome, extra.get("miss_distance", 0.0))
         return self._obs(), reward, outcome != "running", False, self._info(outcome, **extra)
 
     # -- one camera frame ------------------------------------------------------------------------
@@ -375,44 +374,15 @@ class ActiveSensingEnv(gym.Env):
 
     def _grab(self, dock: int) -> tuple[str, dict[str, Any]]:
         """Lower the chin: the true ball must sit in the mouth; then kick."""
-        w, rng = self.world, self.np_random
-        rel = self._ball - self._pose[:2]
-        c, s = math.cos(self._pose[2]), math.sin(self._pose[2])
-        ahead, aside = c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]
-        if abs(ahead - w.mouth_distance) > w.mouth_depth or abs(aside) > w.mouth_half_width:
-            return "failed_grab", {"cause": "missed"}
-        to_goal = self.world.goal_centre - self._ball
-        aim = self._pose[2] + KICK_OFFSETS[dock] - math.atan2(to_goal[1], to_goal[0])
-        direction = (
-            self._pose[2]
-            + KICK_OFFSETS[dock]
-            + math.radians(w.kick_direction_noise_deg) * rng.normal()
+        outcome, info, ball = grab_and_kick(
+            self.world, self._pose, self._ball, dock, self.np_random
         )
-        speed = max(20.0, w.kick_speed + w.kick_speed_noise * rng.normal())
-        curve = w.ball_curve * rng.normal()
-        kick = roll_kick(w, self._ball, direction, speed, curve)
-        self._ball = np.array(kick.end)
-        return kick.outcome, {
-            "miss_distance": kick.miss_distance,
-            "kick": int(dock),
-            "aim_error_deg": math.degrees(float(est.wrap(aim))),
-            "kick_distance": float(np.hypot(*to_goal)),
-        }
+        if ball is not None:
+            self._ball = ball
+        return outcome, info
 
     def _touching(self) -> bool:
-        """A leg or the chest touches the true ball (anywhere but under the chin)."""
-        w = self.world
-        rel = self._ball - self._pose[:2]
-        if float(np.hypot(*rel)) >= w.body_radius + w.ball_radius:
-            return False
-        if float(np.hypot(*self._ball_velocity)) > 20.0:  # a ball kicked by the opponent
-            return False  # rolls past: only the robot's own approach can fumble it
-        c, s = math.cos(self._pose[2]), math.sin(self._pose[2])
-        ahead, aside = c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]
-        in_mouth = (
-            abs(ahead - w.mouth_distance) <= w.mouth_depth and abs(aside) <= w.mouth_half_width
-        )
-        return not in_mouth
+        return touches_ball(self.world, self._pose, self._ball, self._ball_velocity)
 
     def _lost(self) -> bool:
         _, P = est.imm_estimate(self._belief)
@@ -462,13 +432,3 @@ class ActiveSensingEnv(gym.Env):
             "opponent_kicked": bool(self._opponent is not None and self._opponent.kicked),
             **extra,
         }
-
-
-def _terminal_reward(outcome: str, miss_distance: float) -> float:
-    if outcome == "goal":
-        return 4.0
-    if outcome == "miss":
-        return 1.5 - 1.4 * min(miss_distance, 50.0) / 50.0
-    if outcome in ("failed_grab", "lost"):
-        return -5.0
-    return 0.0
