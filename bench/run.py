@@ -180,7 +180,7 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
             (name, "learner inbox overflow (per run)", str(ingest["learner_inbox_overflow"])),
             (
                 name,
-                "_ingest alone, one thread",
+                "JobLearner.ingest alone, one thread",
                 _fmt(ingest["single_thread_cost"]["ingest_rows_per_s_ceiling"], "rows/s"),
             ),
         ]
