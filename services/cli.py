@@ -20,8 +20,9 @@ from typing import Any
 from pydantic import ValidationError
 
 from services.cli_offline import cmd_eval, cmd_figures, cmd_match, cmd_tune, parse_set
-from services.common.jobs import new_instance_id, stop_on_signals
+from services.common.jobs import stop_on_signals
 from services.common.settings import Settings, load_settings
+from services.ray_stack import commands as ray_commands
 
 PLAY_TASK_ARG_HELP = (
     "KEY=VALUE env argument (TOML value), over those a checkpoint's policy "
@@ -73,57 +74,32 @@ def cmd_api(args: argparse.Namespace, settings: Settings) -> int:
     return 0
 
 
-def _run_service(service: Any, max_jobs: int | None) -> int:
+def _run_role(role: str, args: argparse.Namespace, settings: Settings) -> int:
+    """Run one service until SIGTERM/SIGINT (services/roles.py: the Ray backend's way too)."""
+    from services.roles import start_role
+
     stop = threading.Event()
     stop_on_signals(stop)
-    try:
-        service.run(stop, max_jobs=max_jobs)
-    finally:
-        service.bus.close()
-    return 0
+    running = start_role(role, settings, instance_id=args.id, max_jobs=args.max_jobs)
+    return running.wait(stop)
 
 
 def cmd_learner(args: argparse.Namespace, settings: Settings) -> int:
-    from services.learner.service import LearnerOptions, LearnerService
-
-    if settings.torch_threads > 0:
-        import torch
-
-        torch.set_num_threads(settings.torch_threads)
-
-    options = LearnerOptions(
-        learner_id=args.id or new_instance_id("learner", settings.host_label),
-        checkpoint_root=settings.checkpoint_root,
-    )
-    return _run_service(LearnerService(_open_bus(settings), options), args.max_jobs)
+    return _run_role("learner", args, settings)
 
 
 def cmd_evaluator(args: argparse.Namespace, settings: Settings) -> int:
-    from services.evaluator.service import EvaluatorOptions, EvaluatorService
-
-    options = EvaluatorOptions(
-        evaluator_id=args.id or new_instance_id("evaluator", settings.host_label)
-    )
-    return _run_service(EvaluatorService(_open_bus(settings), options), args.max_jobs)
+    return _run_role("evaluator", args, settings)
 
 
 def cmd_actor(args: argparse.Namespace, settings: Settings) -> int:
-    from services.sim_actor.actor import ActorOptions, SimActor
-
-    actor_id = args.id or new_instance_id("actor", settings.host_label)
-    if settings.user.startswith("actor-") and not actor_id.startswith(f"{settings.user}-"):
-        # A per-host identity may only use ids actor-<host>-*: the router would drop every put
-        # and token of this actor without a word, and it would idle on the job.
-        raise SystemExit(
-            f"zenrl: actor id {actor_id!r} is not one that user {settings.user!r} may use; "
-            f"set ZENRL_HOST_LABEL={settings.user.removeprefix('actor-')} (docs/scale-out.md)"
-        )
-    options = ActorOptions(actor_id=actor_id)
-    return _run_service(SimActor(_open_bus(settings), options), args.max_jobs)
+    return _run_role("actor", args, settings)
 
 
 # -- the embedded stack -----------------------------------------------------------------------
 def cmd_up(args: argparse.Namespace, settings: Settings) -> int:
+    if args.ray is not None:
+        return ray_commands.cmd_up_ray(args, settings)
     from services.launcher import BusSecurity, Stack
 
     var_dir = Path(settings.var_dir)
@@ -315,7 +291,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="locked-down bus: deploy/zenoh/router-acl.json5, a password per role, mutual TLS",
     )
     p.add_argument("--no-tls", action="store_true", help="with --secure: plain TCP links")
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="start every process as a Ray actor on the Ray cluster at ADDRESS (none: a new "
+        "local Ray head) and return; docs/scale-out.md",
+    )
     p.set_defaults(func=cmd_up)
+    ray_commands.add_parsers(sub)
     p = sub.add_parser("train", help="train an experiment and print its evaluation table")
     p.add_argument("experiment")
     p.add_argument("--actors", type=int, default=None)

@@ -169,15 +169,10 @@ def test_build_checks_spaces_and_obs_slice() -> None:
 # -- ingesting -------------------------------------------------------------------------------
 
 
-def test_the_spec_asks_for_whole_episodes() -> None:
+def test_the_spec_takes_transitions_as_they_come_unpaced() -> None:
     spec = chain_learner().spec
-    assert (spec.name, spec.on_policy, spec.data_kind, spec.deltas) == (
-        "neural_q",
-        False,
-        "episodes",
-        False,
-    )
-    assert spec.pacing is None and spec.pacing_meta() == {}
+    assert spec.data_kind == "transitions" and not spec.on_policy and spec.pacing is None
+    assert not spec.deltas and spec.extras == ()
 
 
 def test_batches_that_do_not_fit_the_spaces_are_refused_and_nothing_is_kept() -> None:
@@ -195,7 +190,7 @@ def test_batches_that_do_not_fit_the_spaces_are_refused_and_nothing_is_kept() ->
     for batch in bad_batches:
         with pytest.raises(ValueError):
             feed(batch)
-    assert len(learner.buffer) == 0 and not learner.ready() and len(feed.feed.episodes) == 0
+    assert len(learner.buffer) == 0 and not learner.ready()
     assert feed(good) == n and len(learner.buffer) == n and learner.ready()
 
 
@@ -216,7 +211,7 @@ def test_malformed_messages_are_refused_by_the_decoder() -> None:
         assert refused.value.reason == reason
 
 
-def test_only_whole_episodes_are_stored() -> None:
+def test_rows_are_stored_as_they_come_and_an_episode_cut_over_batches_counts_once() -> None:
     learner = chain_learner()
     feed = fed(learner)
     episode = chain_episode(np.random.default_rng(2), 0)
@@ -225,10 +220,12 @@ def test_only_whole_episodes_are_stored() -> None:
     arrays = [f.name for f in dataclasses.fields(episode) if f.name not in ("run_id", "extras")]
     head = dataclasses.replace(episode, **{k: getattr(episode, k)[:2] for k in arrays})
     tail = dataclasses.replace(episode, **{k: getattr(episode, k)[2:] for k in arrays})
-    assert feed(head) == 0 and len(learner.buffer) == 0 and not learner.ready()
-    assert feed(tail) == n and len(learner.buffer) == n and learner.ready()
+    assert feed(head) == 2 and len(learner.buffer) == 2 and not learner.ready()
+    assert feed(tail) == n - 2 and len(learner.buffer) == n and learner.ready()
     np.testing.assert_array_equal(learner.buffer.data.obs[:n], episode.obs)
-    assert learner.update()["charts/train_length"] == n
+    metrics = learner.update()
+    assert metrics["charts/train_length"] == n
+    assert metrics["charts/train_return"] == pytest.approx(float(episode.reward.sum()))
 
 
 def test_truncated_rows_are_stored_as_bootstrapping() -> None:

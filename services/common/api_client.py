@@ -48,6 +48,12 @@ class ApiClient:
             raise ApiError(f"job refused ({response.status_code}): {response.text}")
         return dict(response.json())
 
+    def jobs(self) -> list[dict[str, Any]]:
+        response = self._http.get("/jobs")
+        if response.status_code >= 400:
+            raise ApiError(f"GET /jobs failed ({response.status_code}): {response.text}")
+        return [dict(job) for job in response.json()]
+
     def job(self, job_id: str) -> dict[str, Any]:
         response = self._http.get(f"/jobs/{job_id}")
         if response.status_code >= 400:

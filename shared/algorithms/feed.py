@@ -155,6 +155,37 @@ class EpisodeAssembler:
         )
 
 
+class EpisodeReturns:
+    """Each episode's return and length, summed over the batches that carry its rows, for a
+    transitions learner that reports them (its rows it learns from as they come). At most
+    ``max_partial`` episodes are open; past that the one silent longest is given up."""
+
+    def __init__(self, max_partial: int = MAX_PARTIAL_EPISODES) -> None:
+        self.max_partial = max_partial
+        self._open: dict[tuple[str, int], list[float]] = {}  # (run, episode) -> [return, length]
+
+    def add(self, batch: TransitionBatch) -> list[tuple[float, int]]:
+        """(return, length) of each episode this batch ends."""
+        finished: list[tuple[float, int]] = []
+        ends = batch.terminated | batch.truncated
+        for episode_id in np.unique(batch.episode_id):
+            rows = batch.episode_id == episode_id
+            key = (str(batch.run_id), int(episode_id))
+            tally = self._open.pop(key, [0.0, 0.0])
+            tally[0] += float(batch.reward[rows].sum())
+            tally[1] += float(rows.sum())
+            if ends[rows].any():
+                finished.append((tally[0], int(tally[1])))
+            else:
+                self._open[key] = tally  # moved to the end: the oldest is the longest silent
+        while len(self._open) > self.max_partial:
+            self._open.pop(next(iter(self._open)))
+        return finished
+
+    def clear(self) -> None:
+        self._open.clear()
+
+
 class LearnerFeed:
     """Checks each batch once, assembles episodes for a learner that takes them, observes."""
 

@@ -39,6 +39,7 @@ from torch import nn
 
 from shared.algorithms.base import LearnerSpec, Params
 from shared.algorithms.dqn_math import Minibatch, td_loss
+from shared.algorithms.feed import EpisodeReturns
 from shared.algorithms.nets import orthogonal_mlp
 from shared.algorithms.replay_buffer import COLUMNS, ReplayBuffer, Transitions, sample_indices
 from shared.bus.messages import TransitionBatch
@@ -179,6 +180,7 @@ class NeuralQ:
             raise ValueError(f"neural_q: a lesson's action is outside [0, {n_actions})")
         self.updates = self.episodes_trained = self.total_gradient_steps = 0
         self.pending_episodes = 0  # finished since the last update
+        self._returns = EpisodeReturns()  # the training episodes' returns, for the metrics
         self._finished: list[list[float]] = []
         self.pretrain_loss = self._train(
             config.lesson_pretrain_steps if len(self.lessons) else 0, lessons_only=True
@@ -203,11 +205,12 @@ class NeuralQ:
     # -- ingesting --------------------------------------------------------------------------
     @property
     def spec(self) -> LearnerSpec:
-        # Whole episodes: learning happens per finished episode, and its return is a metric.
-        return LearnerSpec(name=self.name, on_policy=False, data_kind="episodes")
+        # Transitions as they come (into the replay buffer at once); learning happens per
+        # finished episode, whose return is a metric.
+        return LearnerSpec(name=self.name, on_policy=False)
 
     def observe(self, batch: TransitionBatch) -> int:
-        """Store one whole, checked episode (the host assembles it); its rows."""
+        """Store one checked batch (:class:`~shared.algorithms.feed.BatchCheck`); its rows."""
         n = len(batch)
         if n == 0:
             return 0
@@ -215,7 +218,7 @@ class NeuralQ:
             self._rows(batch.obs, batch.action, batch.reward, batch.next_obs, batch.terminated)
         )
         self.pending_episodes += int(np.count_nonzero(batch.terminated | batch.truncated))
-        self._finished.append([float(batch.reward.sum()), float(n)])
+        self._finished.extend([ret, float(length)] for ret, length in self._returns.add(batch))
         return n
 
     def ready(self) -> bool:
@@ -372,6 +375,7 @@ class NeuralQ:
         self.pending_episodes = int(state["pending_episodes"])
         self._generator.set_state(state["torch_rng"])
         self._np_rng.bit_generator.state = copy.deepcopy(state["numpy_rng"])
+        self._returns.clear()
         self._finished.clear()
 
 

@@ -56,6 +56,7 @@ def _save_policy(learner: Any, experiment: Any, seed: int, args: argparse.Namesp
     params, meta = learner.variables()
     meta = dict(
         meta,
+        **learner.spec.pacing_meta(),  # as the learner service publishes it
         experiment=experiment.name,
         seed=seed,
         episodes=args.episodes,

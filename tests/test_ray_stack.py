@@ -1,0 +1,175 @@
+"""zenrl on a real Ray cluster (services/ray_stack): a Ray head started here, every service a
+named, detached Ray actor, experience and weights over zenoh as everywhere else.
+
+One node for now: the job trains to done, a SIGKILLed actor process is restarted by Ray and
+rejoins, and ``zenrl scale`` grows and shrinks the pool while a job runs. Every test cleans up
+its Ray processes (the head is started in its own session and stopped with it).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from services.common.api_client import ApiClient
+from services.launcher import free_port
+from tests.fakes import tiny_cartpole_experiment
+
+ray = pytest.importorskip("ray")
+
+from services.ray_stack import cluster  # noqa: E402 (after the skip: it needs ray)
+from services.ray_stack.commands import status_rows  # noqa: E402
+
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(600)]
+
+
+def _ray_cli() -> str:
+    return shutil.which("ray") or str(Path(sys.executable).with_name("ray"))
+
+
+@pytest.fixture(scope="module")
+def ray_head() -> Iterator[str]:
+    """A Ray head on this machine in its own session; its address. Token auth is off: the
+    cluster is on loopback, for this test's processes only."""
+    os.environ["RAY_AUTH_MODE"] = "disabled"
+    temp = tempfile.mkdtemp(prefix="zr-", dir="/tmp")  # Ray's socket paths must stay short
+    port = free_port()
+    head = subprocess.Popen(
+        [
+            _ray_cli(),
+            "start",
+            "--head",
+            "--block",
+            "--node-ip-address=127.0.0.1",
+            f"--port={port}",
+            "--num-cpus=8",
+            f"--resources={json.dumps({cluster.HEAD_RESOURCE: 1})}",
+            "--include-dashboard=false",
+            "--disable-usage-stats",
+            f"--temp-dir={temp}",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    address = f"127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                cluster.connect(address)
+                break
+            except ConnectionError:
+                if time.monotonic() > deadline or head.poll() is not None:
+                    raise
+                time.sleep(1.0)
+        yield address
+    finally:
+        ray.shutdown()
+        os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+            head.wait(10)
+        subprocess.run(["pkill", "-9", "-f", temp], check=False)  # any worker left behind
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+@pytest.fixture()
+def stack(ray_head: str, tmp_path: Path) -> Iterator[tuple[str, ApiClient]]:
+    """zenrl up on the Ray head: 2 actors; the address and an API client."""
+    plan = cluster.ClusterPlan(actors=2, zenoh_port=free_port(), api_port=free_port())
+    started = time.monotonic()
+    infos = cluster.up(ray_head, plan, {"ZENRL_VAR_DIR": str(tmp_path), "ZENRL_LOG_LEVEL": "INFO"})
+    print(f"\nzenrl up on Ray: {len(infos)} processes in {time.monotonic() - started:.1f} s")
+    url, token = cluster.api_access(ray_head)
+    client = ApiClient(url, token)
+    assert cluster.wait_until(client.healthy, 30)
+    try:
+        yield ray_head, client
+    finally:
+        client.close()
+        cluster.down(ray_head)
+
+
+def long_job(actors: int = 2, env_steps: int = 40_000) -> dict[str, Any]:
+    return tiny_cartpole_experiment(
+        budget={"env_steps": env_steps},
+        actors={"count": actors, "batch_size": 64},
+    )
+
+
+def wait_for(predicate: Any, timeout_s: float) -> float:
+    """Seconds until ``predicate()`` held; fails the test past ``timeout_s``."""
+    started = time.monotonic()
+    assert cluster.wait_until(predicate, timeout_s), f"not within {timeout_s} s"
+    return time.monotonic() - started
+
+
+def test_every_process_is_a_named_ray_actor_and_a_job_trains_to_done(
+    stack: tuple[str, ApiClient],
+) -> None:
+    address, client = stack
+    hosts = cluster.status(address)["hosts"]
+    assert sorted(h["role"] for h in hosts.values()) == sorted(
+        ["router", "api", "learner", "evaluator", "actor", "actor"]
+    )
+    assert all(h["alive"] and h["pid"] > 0 and h["node_id"] for h in hosts.values())
+    job = client.submit(tiny_cartpole_experiment())
+    final = client.wait(job["id"], timeout=240)
+    assert final["state"] == "done", final
+    assert final["final_evaluation"] is not None
+
+
+def test_a_sigkilled_actor_is_restarted_by_ray_and_rejoins_its_job(
+    stack: tuple[str, ApiClient],
+) -> None:
+    address, client = stack
+    job = client.submit(long_job())
+    wait_for(lambda: len(client.job(job["id"])["actors_alive"]) == 2, 60)
+    victim = cluster.status(address)["hosts"]["zenrl-actor-0"]
+    os.kill(victim["pid"], signal.SIGKILL)
+
+    def restarted() -> bool:
+        host = cluster.status(address, timeout_s=2)["hosts"]["zenrl-actor-0"]
+        return bool(host.get("alive")) and host.get("pid") != victim["pid"]
+
+    restart_s = wait_for(restarted, 30)
+    again = cluster.status(address)["hosts"]["zenrl-actor-0"]
+    assert again["restarts"] == victim["restarts"] + 1
+    rejoin_s = wait_for(lambda: again["instance_id"] in client.job(job["id"])["actors_alive"], 10)
+    print(f"\nRay restart {restart_s:.1f} s; rejoined the job {rejoin_s:.1f} s later")
+    assert client.wait(job["id"], timeout=300)["state"] == "done"
+
+
+def test_zenrl_scale_grows_and_shrinks_the_pool_while_a_job_runs(
+    stack: tuple[str, ApiClient],
+) -> None:
+    address, client = stack
+    job = client.submit(long_job(actors=8, env_steps=60_000))
+    wait_for(lambda: len(client.job(job["id"])["actors_alive"]) == 2, 60)
+    started = time.monotonic()
+    assert len(cluster.scale(address, 6)) == 6
+    wait_for(lambda: len(client.job(job["id"])["actors_alive"]) == 6, 10)
+    grow_s = time.monotonic() - started
+    started = time.monotonic()
+    assert len(cluster.scale(address, 2)) == 2
+    wait_for(lambda: len(client.job(job["id"])["actors_alive"]) == 2, 10)
+    shrink_s = time.monotonic() - started
+    print(f"\nscale 2 -> 6: the API saw 6 after {grow_s:.1f} s; 6 -> 2: {shrink_s:.1f} s")
+    rows = status_rows(address)
+    serving = [r for r in rows if r["role"] == "actor" and r["job"] == job["id"]]
+    assert len(serving) == 2 and all(r["alive"] for r in serving)
+    assert client.wait(job["id"], timeout=300)["state"] == "done"
