@@ -35,9 +35,11 @@ COPY studies ./studies
 COPY --from=vendor /build/node_modules/uplot/dist/uPlot.iife.min.js \
                    /build/node_modules/uplot/dist/uPlot.min.css \
                    ./services/api/static/vendor/
+# ZENRL_EXTRAS=ray: the image for a Ray cluster (deploy/ray/raycluster.yaml).
+ARG ZENRL_EXTRAS=
 # Fail the build, rather than ship a dashboard without charts, when the vendor files did not make
 # it into the installed package.
-RUN pip install . \
+RUN pip install ".${ZENRL_EXTRAS:+[${ZENRL_EXTRAS}]}" \
  && cd / \
  && python -c "import importlib.resources as r, sys; \
 vendor = r.files('services.api') / 'static' / 'vendor'; \

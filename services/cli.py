@@ -168,10 +168,19 @@ def _raise_system_exit(signum: int, frame: object) -> None:
 
 
 @contextlib.contextmanager
-def _stack_client(settings: Settings, actors: int) -> Iterator[Any]:
-    """A client of the running stack (``ZENRL_API_URL`` + token), else of an embedded one."""
+def _stack_client(settings: Settings, actors: int, ray: str | None = None) -> Iterator[Any]:
+    """A client of the running stack (``ZENRL_API_URL`` + token, or the zenrl cluster on the
+    Ray cluster at ``ray``), else of an embedded one."""
     from services.common.api_client import ApiClient, ApiError
     from services.launcher import Stack
+
+    if ray is not None:
+        from services.ray_stack import cluster
+
+        url, token = cluster.api_access(None if ray == "auto" else ray)
+        with contextlib.closing(ApiClient(url, token)) as on_ray:
+            yield on_ray
+        return
 
     # SIGTERM (a timeout, a supervisor) must unwind through ``finally`` and stop the embedded
     # stack's processes, which run in their own sessions and would otherwise be left behind.
@@ -205,7 +214,7 @@ def cmd_train(args: argparse.Namespace, settings: Settings) -> int:
 
     data = _load_toml(args.experiment)
     experiment = _validate_experiment(data, args.experiment)
-    with _stack_client(settings, args.actors or experiment.actors.count) as client:
+    with _stack_client(settings, args.actors or experiment.actors.count, args.ray) as client:
         job = client.submit(data, seed=args.seed, actors=args.actors)
         print(f"job {job['id']} submitted", file=sys.stderr)
         total = experiment.budget.env_steps
@@ -307,6 +316,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--actors", type=int, default=None)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="auto",
+        default=None,
+        metavar="ADDRESS",
+        help="on the zenrl cluster that `zenrl up --ray` started (default: this machine's Ray)",
+    )
     p.set_defaults(func=cmd_train)
     p = sub.add_parser("sweep", help="run a sweep of experiments (resumable) and write tables")
     p.add_argument("sweep")

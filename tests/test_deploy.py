@@ -249,7 +249,7 @@ def test_commented_mtls_blocks_admit_only_certificates_from_the_ca(tmp_path: Pat
 def test_dockerfile_installs_the_cpu_torch_pin_before_the_package() -> None:
     runs = [args for instruction, args in _dockerfile() if instruction == "RUN"]
     torch_run = next(i for i, args in enumerate(runs) if "torch==" in args)
-    package_run = next(i for i, args in enumerate(runs) if re.search(r"pip install \.(\s|$)", args))
+    package_run = next(i for i, args in enumerate(runs) if re.search(r"pip install \"?\.", args))
     assert torch_run < package_run
     assert "torch==2.13.0" in runs[torch_run].split()
     assert "--index-url https://download.pytorch.org/whl/cpu" in runs[torch_run]

@@ -111,10 +111,12 @@ def long_job(actors: int = 2, env_steps: int = 40_000) -> dict[str, Any]:
     )
 
 
-def wait_for(predicate: Any, timeout_s: float) -> float:
-    """Seconds until ``predicate()`` held; fails the test past ``timeout_s``."""
+def wait_for(predicate: Any, timeout_s: float, describe: Any = None) -> float:
+    """Seconds until ``predicate()`` held; fails the test past ``timeout_s``, with what
+    ``describe()`` says of the state then."""
     started = time.monotonic()
-    assert cluster.wait_until(predicate, timeout_s), f"not within {timeout_s} s"
+    held = cluster.wait_until(predicate, timeout_s)
+    assert held, f"not within {timeout_s} s: {describe() if describe else ''}"
     return time.monotonic() - started
 
 
@@ -149,7 +151,18 @@ def test_a_sigkilled_actor_is_restarted_by_ray_and_rejoins_its_job(
     restart_s = wait_for(restarted, 30)
     again = cluster.status(address)["hosts"]["zenrl-actor-0"]
     assert again["restarts"] == victim["restarts"] + 1
-    rejoin_s = wait_for(lambda: again["instance_id"] in client.job(job["id"])["actors_alive"], 10)
+
+    def rejoined() -> bool:
+        state = client.job(job["id"])
+        assert state["state"] == "running", state  # the job must still need its actors
+        return again["instance_id"] in state["actors_alive"]
+
+    def seen() -> str:
+        state = client.job(job["id"])
+        hosts = cluster.status(address, timeout_s=2)["hosts"]
+        return f"job {state['state']}, actors {state['actors_alive']}, hosts {hosts}"
+
+    rejoin_s = wait_for(rejoined, 10, seen)
     print(f"\nRay restart {restart_s:.1f} s; rejoined the job {rejoin_s:.1f} s later")
     assert client.wait(job["id"], timeout=300)["state"] == "done"
 
@@ -173,3 +186,44 @@ def test_zenrl_scale_grows_and_shrinks_the_pool_while_a_job_runs(
     serving = [r for r in rows if r["role"] == "actor" and r["job"] == job["id"]]
     assert len(serving) == 2 and all(r["alive"] for r in serving)
     assert client.wait(job["id"], timeout=300)["state"] == "done"
+
+
+def test_the_cli_trains_lists_and_scales_the_cluster_on_ray(
+    stack: tuple[str, ApiClient], tmp_path: Path
+) -> None:
+    address, _ = stack
+    experiment = tmp_path / "tiny.toml"
+    experiment.write_text(_toml(tiny_cartpole_experiment()))
+    env = dict(os.environ, RAY_AUTH_MODE="disabled")
+
+    def zenrl(*argv: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "services.cli", *argv],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            check=False,
+        )
+
+    trained = zenrl("train", str(experiment), "--ray", address, "--json")
+    assert trained.returncode == 0, trained.stderr[-2000:]
+    assert json.loads(trained.stdout.strip().splitlines()[-1])["state"] == "done"
+    scaled = zenrl("scale", "--actors", "3", "--address", address)
+    assert scaled.returncode == 0, scaled.stderr[-2000:]
+    listed = zenrl("cluster", "status", "--address", address, "--json")
+    assert listed.returncode == 0, listed.stderr[-2000:]
+    rows = json.loads(listed.stdout.strip().splitlines()[-1])
+    assert sum(r["role"] == "actor" and r["alive"] for r in rows) == 3
+    assert {"name", "role", "node_ip", "pid", "restarts", "job"} <= set(rows[0])
+
+
+def _toml(table: dict[str, Any], prefix: str = "") -> str:
+    """A TOML file of nested tables of plain values (the test experiment)."""
+    scalars = {k: v for k, v in table.items() if not isinstance(v, dict)}
+    lines = [f"[{prefix}]"] if prefix and scalars else []
+    lines += [f"{k} = {json.dumps(v)}" for k, v in scalars.items()]
+    for key, sub in table.items():
+        if isinstance(sub, dict):
+            lines.append(_toml(sub, f"{prefix}.{key}" if prefix else key))
+    return "\n".join(lines) + "\n"
