@@ -104,6 +104,34 @@ class Lab:
             )
         self.processes[name] = (self.ns(host), process)
 
+    def start(self, host: str, name: str, argv: list[str], env: dict[str, str]) -> None:
+        """Run ``argv`` in ``host``'s namespace until the lab closes (its output in the logs)."""
+        log_dir = self.workdir / "logs"
+        log_dir.mkdir(parents=True, exist_ok=True)
+        with open(log_dir / f"{name}.log", "ab") as log:
+            process = subprocess.Popen(
+                ["ip", "netns", "exec", self.ns(host), *argv],
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+            )
+        self.processes[name] = (self.ns(host), process)
+
+    def run(
+        self, host: str, argv: list[str], env: dict[str, str], timeout: float = 120.0
+    ) -> subprocess.CompletedProcess[str]:
+        """Run ``argv`` to its end in ``host``'s namespace."""
+        return subprocess.run(
+            ["ip", "netns", "exec", self.ns(host), *argv],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            check=False,
+        )
+
     def unplug(self, host: str) -> None:
         """Pull the host's cable: deleting the switch's end of the veth pair deletes both ends."""
         ip("-n", self.switch, "link", "del", f"p-{host}")

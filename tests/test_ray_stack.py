@@ -8,6 +8,7 @@ its Ray processes (the head is started in its own session and stopped with it).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -24,6 +25,7 @@ import pytest
 
 from services.common.api_client import ApiClient
 from services.launcher import free_port
+from services.launcher_security import BusSecurity
 from tests.fakes import tiny_cartpole_experiment
 
 ray = pytest.importorskip("ray")
@@ -227,3 +229,22 @@ def _toml(table: dict[str, Any], prefix: str = "") -> str:
         if isinstance(sub, dict):
             lines.append(_toml(sub, f"{prefix}.{key}" if prefix else key))
     return "\n".join(lines) + "\n"
+
+
+def test_the_locked_down_bus_works_on_ray(ray_head: str, tmp_path: Path) -> None:
+    """Passwords per role, the router's access-control config and mutual TLS, as `zenrl up
+    --secure` gives the embedded stack; the router's certificate names the head's address."""
+    ip = cluster.head_ip(ray_head)
+    security = BusSecurity.generate(tmp_path / "secrets", tls=True, router_names=[f"IP:{ip}"])
+    plan = cluster.ClusterPlan(actors=2, zenoh_port=free_port(), api_port=free_port())
+    cluster.up(ray_head, plan, {"ZENRL_VAR_DIR": str(tmp_path / "var")}, security)
+    try:
+        assert cluster.status(ray_head)["plan"]["router_endpoint"].startswith(f"tls/{ip}:")
+        url, token = cluster.api_access(ray_head)
+        with contextlib.closing(ApiClient(url, token)) as client:
+            assert cluster.wait_until(client.healthy, 30)
+            job = client.submit(tiny_cartpole_experiment())
+            final = client.wait(job["id"], timeout=240)
+        assert final["state"] == "done", final
+    finally:
+        cluster.down(ray_head)

@@ -17,11 +17,13 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from services.launcher_security import BusSecurity
 from services.ray_stack.hosts import NAMESPACE, REGISTRY_NAME, Backoff, Registry, ServiceHost
 
 HEAD_RESOURCE = "zenrl_head"  # a custom resource `zenrl up --ray` gives a head it starts
 RAY_HEAD_RESOURCE = "node:__internal_head__"  # what Ray gives any head node
 PINNED = ("router", "api", "learner", "evaluator")
+SECURITY_SERVICE = {"actor": "sim_actor"}
 STOP_TIMEOUT_S = 30.0
 
 
@@ -118,30 +120,47 @@ def _start_host(registry: Any, name: str, role: str, environment: dict[str, str]
     return host
 
 
+def head_ip(address: str | None) -> str:
+    """The address the Ray head joined with: the router's and the API's address."""
+    connect(address)
+    return str(_head_node()["NodeManagerAddress"])
+
+
 def up(
     address: str | None,
     plan: ClusterPlan,
     environment: dict[str, str],
+    security: BusSecurity | None = None,
     ready_timeout_s: float = 120.0,
 ) -> dict[str, Any]:
-    """Start the router, API, learner, evaluator and ``plan.actors`` actors; their infos."""
+    """Start the router, API, learner, evaluator and ``plan.actors`` actors; their infos.
+
+    With ``security`` (:class:`~services.launcher_security.BusSecurity`) every process signs in
+    with its role's password, the router enforces the access-control config, and with its
+    certificates every link is mutual TLS. Its files must be readable on every node at the same
+    path (one machine, or a shared file system); its passwords travel in the runtime env."""
     import ray
 
     connect(address)
     head = _head_node()
-    head_ip = str(head["NodeManagerAddress"])
-    token = environment.get("ZENRL_API_TOKEN") or secrets.token_urlsafe(24)
-    scheme = "tls" if environment.get("ZENRL_TLS_CERT") else "tcp"
-    router_endpoint = f"{scheme}/{head_ip}:{plan.zenoh_port}"
+    ip = str(head["NodeManagerAddress"])
+    scheme = security.scheme if security is not None else "tcp"
+    router_endpoint = f"{scheme}/{ip}:{plan.zenoh_port}"
     base = dict(environment)
     base.update(
-        ZENRL_API_TOKEN=token,
+        ZENRL_API_TOKEN=environment.get("ZENRL_API_TOKEN") or secrets.token_urlsafe(24),
         ZENRL_API_HOST="0.0.0.0",
         ZENRL_API_PORT=str(plan.api_port),
-        ZENRL_API_URL=f"http://{head_ip}:{plan.api_port}",
+        ZENRL_API_URL=f"http://{ip}:{plan.api_port}",
         ZENRL_SHM="false",  # Ray's workers share no zenoh shared-memory setup across nodes
         PYTHONUNBUFFERED="1",
     )
+    environments = {}
+    for role in ("router", "api", "learner", "evaluator", "actor"):
+        environments[role] = role_environment(base, role, router_endpoint)
+        if security is not None:
+            # The embedded stack's service names: the actor's is its package, sim_actor.
+            environments[role].update(security.environment(SECURITY_SERVICE.get(role, role)))
     registry_plan = {
         "actors": plan.actors,
         "cpus": dict(plan.cpus),
@@ -150,23 +169,20 @@ def up(
         "pin": _pin_resources(),
         "head_id": head["NodeID"],
         "router_endpoint": router_endpoint,
-        "api_url": f"http://{head_ip}:{plan.api_port}",
+        "api_url": f"http://{ip}:{plan.api_port}",
     }
     registry = (
         ray.remote(Registry)
         .options(name=REGISTRY_NAME, namespace=NAMESPACE, lifetime="detached", num_cpus=0)
-        .remote(base, registry_plan)
+        .remote(environments, registry_plan)
     )
-    router_env = role_environment(base, "router", router_endpoint)
-    hosts = {"router": _start_host(registry, "zenrl-router", "router", router_env)}
+    hosts = {"router": _start_host(registry, "zenrl-router", "router", environments["router"])}
     ray.get(hosts["router"].info.remote(), timeout=ready_timeout_s)  # listening before clients
     for role in ("api", "learner", "evaluator"):
-        hosts[role] = _start_host(
-            registry, f"zenrl-{role}", role, role_environment(base, role, router_endpoint)
-        )
+        hosts[role] = _start_host(registry, f"zenrl-{role}", role, environments[role])
     for i in range(plan.actors):
         hosts[f"actor-{i}"] = _start_host(
-            registry, f"zenrl-actor-{i}", "actor", role_environment(base, "actor", router_endpoint)
+            registry, f"zenrl-actor-{i}", "actor", environments["actor"]
         )
     return {name: ray.get(h.info.remote(), timeout=ready_timeout_s) for name, h in hosts.items()}
 
@@ -187,11 +203,7 @@ def scale(address: str | None, actors: int, timeout_s: float = 120.0) -> list[st
     registry = _registry()
     snapshot = ray.get(registry.snapshot.remote(), timeout=30)
     names = _actor_names(snapshot)
-    environment = role_environment(
-        ray.get(registry.settings_environment.remote(), timeout=30),
-        "actor",
-        snapshot["plan"]["router_endpoint"],
-    )
+    environment = ray.get(registry.environment.remote("actor"), timeout=30)
     started = []
     next_index = max((int(n.rsplit("-", 1)[1]) for n in names), default=-1) + 1
     while len(names) < actors:
@@ -248,7 +260,7 @@ def api_access(address: str | None) -> tuple[str, str]:
     connect(address)
     registry = _registry()
     plan = ray.get(registry.snapshot.remote(), timeout=30)["plan"]
-    token = ray.get(registry.settings_environment.remote(), timeout=30)["ZENRL_API_TOKEN"]
+    token = ray.get(registry.environment.remote("api"), timeout=30)["ZENRL_API_TOKEN"]
     return str(plan["api_url"]), str(token)
 
 

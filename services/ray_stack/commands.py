@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 from typing import Any
 
 from services.common.settings import Settings
@@ -48,17 +49,25 @@ def start_local_head(cpus: int | None = None) -> str:
 
 
 def cmd_up_ray(args: argparse.Namespace, settings: Settings) -> int:
+    from services.launcher_security import BusSecurity
     from services.ray_stack import cluster
 
-    if args.secure:
-        raise SystemExit("zenrl: --secure on Ray is not built yet (docs/scale-out.md)")
     address = start_local_head() if args.ray == LOCAL else args.ray
+    security = None
+    if args.no_tls and not args.secure:
+        raise SystemExit("zenrl: --no-tls goes with --secure")
+    if args.secure:
+        # Fresh passwords and certificates per start, the router's naming the head's address.
+        # Every node must read them at this path: one machine, or a shared file system.
+        ip = cluster.head_ip(address)
+        directory = Path(settings.var_dir).resolve() / "bus-secrets"
+        security = BusSecurity.generate(directory, tls=not args.no_tls, router_names=[f"IP:{ip}"])
     plan = cluster.ClusterPlan(
         actors=args.actors,
         zenoh_port=args.zenoh_port or 7447,
         api_port=args.port or 8642,
     )
-    infos = cluster.up(address, plan, forwarded_environment())
+    infos = cluster.up(address, plan, forwarded_environment(), security)
     url, _ = cluster.api_access(address)
     print(f"zenrl on Ray at {address}: {len(infos)} processes; API {url}", file=sys.stderr)
     print("`zenrl cluster status` lists them, `zenrl cluster down` stops them.", file=sys.stderr)

@@ -68,7 +68,11 @@ class ServiceHost:
         time.sleep(backoff.delay_s(self.restarts))
         context = ray.get_runtime_context()
         self.node_id = context.get_node_id()
-        self.node_ip = ray.util.get_node_ip_address()
+        # The address the node joined Ray with (the one its peers reach it on).
+        self.node_ip = next(
+            (str(n["NodeManagerAddress"]) for n in ray.nodes() if n["NodeID"] == self.node_id),
+            ray.util.get_node_ip_address(),
+        )
         settings = load_settings()
         if role != "router" and not settings.host_label:
             # Service ids name the Ray node's host, as they name a compose machine's.
@@ -102,8 +106,8 @@ class ServiceHost:
 class Registry:
     """The cluster's plan: the settings hosts start from, each host's role and starts."""
 
-    def __init__(self, environment: dict[str, str], plan: dict[str, Any]) -> None:
-        self.environment = dict(environment)
+    def __init__(self, environments: dict[str, dict[str, str]], plan: dict[str, Any]) -> None:
+        self.environments = {role: dict(env) for role, env in environments.items()}
         self.plan = dict(plan)
         self.hosts: dict[str, str] = {}  # name -> role
         self.starts: dict[str, int] = {}
@@ -122,6 +126,6 @@ class Registry:
     def snapshot(self) -> dict[str, Any]:
         return {"hosts": dict(self.hosts), "starts": dict(self.starts), "plan": dict(self.plan)}
 
-    def settings_environment(self) -> dict[str, str]:
-        """The ``ZENRL_*`` variables a new host starts with (for ``zenrl scale``)."""
-        return dict(self.environment)
+    def environment(self, role: str) -> dict[str, str]:
+        """The ``ZENRL_*`` variables a new host of ``role`` starts with (``zenrl scale``)."""
+        return dict(self.environments[role])
