@@ -33,6 +33,7 @@ BENCHMARKS = (
     "q_table_deltas",
     "tetherball_sim",
     "netns_bus",
+    "ray_stack",
 )  # the *_env ones: ENV_BENCHMARKS
 DEFAULT_OUT = Path(__file__).resolve().parent / "results.json"
 
@@ -167,6 +168,26 @@ def tetherball_one_core(seconds: float) -> dict[str, Any]:
     return _one_core([sys.executable, "-c", code])
 
 
+def ray_rows(ray: dict[str, Any] | None) -> list[tuple[str, str, str]]:
+    if not ray:
+        return []
+    name = f"emitter PPO job, {ray['actors']} actors, one node"
+    plain, on_ray = ray["plain"], ray["ray"]
+    return [
+        (
+            name,
+            "start-up to first env steps, plain / Ray",
+            f"{plain['startup_s']:.1f} / {on_ray['startup_s']:.1f} s (x{ray['startup_ratio']:.2f})",
+        ),
+        (
+            name,
+            f"env steps/s over {ray['window_s']:.0f} s, plain / Ray",
+            f"{plain['env_steps_per_s']:,.0f} / {on_ray['env_steps_per_s']:,.0f} "
+            f"(x{ray['steps_ratio']:.2f})",
+        ),
+    ]
+
+
 def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
     """``(benchmark, measure, value)`` rows for the printed table."""
     rows: list[tuple[str, str, str]] = []
@@ -235,6 +256,7 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
             (name, "complete publishes", f"{weights['complete_publishes']}/{weights['publishes']}"),
         ]
     rows += netns_rows(results["benchmarks"].get("netns_bus"))
+    rows += ray_rows(results["benchmarks"].get("ray_stack"))
     ppo = results["benchmarks"].get("ppo")
     if ppo:
         name = f"ppo cartpole {ppo['budget_env_steps'] // 1000}k steps"
@@ -339,7 +361,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     shm = args.shm == "on"
 
-    from bench import ingest, netns_bus, ppo_wallclock, q_table_deltas, weights_broadcast
+    from bench import (
+        ingest,
+        netns_bus,
+        ppo_wallclock,
+        q_table_deltas,
+        ray_stack,
+        weights_broadcast,
+    )
 
     command = shlex.join(getattr(sys, "orig_argv", [sys.executable, *sys.argv]))
     started = time.monotonic()
@@ -387,6 +416,8 @@ def main(argv: list[str] | None = None) -> int:
         timed("tetherball_sim", tetherball_one_core, seconds=3.0 if args.quick else 30.0)
     if "netns_bus" in args.only:
         timed("netns_bus", netns_bus.run, quick=args.quick)
+    if "ray_stack" in args.only:
+        timed("ray_stack", ray_stack.run, quick=args.quick)
     results["duration_s"] = time.monotonic() - started
     results["machine"]["load_average_at_end"] = list(os.getloadavg())
 

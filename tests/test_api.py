@@ -542,3 +542,12 @@ def test_sigterm_ends_serve_cleanly(tmp_path: Path) -> None:
     )
     assert done.returncode == 0, done.stderr
     assert "serve returned" in done.stdout
+
+
+def test_an_actors_node_is_the_host_label_its_id_names() -> None:
+    from services.api.routes.jobs import node_of
+
+    assert node_of("actor-10-214-9-2-1a2b3c4d") == "10-214-9-2"
+    assert node_of("actor-gpu3-1a2b3c4d") == "gpu3"
+    assert node_of("actor-1a2b3c4d") == ""
+    assert node_of("actor-custom") == ""  # `zenrl actor --id` names no machine

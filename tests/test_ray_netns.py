@@ -163,6 +163,10 @@ def test_a_job_trains_with_actors_on_both_nodes_and_survives_losing_one(
         return bool(job and job["state"] == "running" and serving == {HEAD_IP, NODE_IP})
 
     _wait(both_nodes_serving, 90, "actors of both nodes on the job", lab)
+    job = _job(lab)
+    assert job is not None
+    labels = {ip.replace(".", "-") for ip in (HEAD_IP, NODE_IP)}
+    assert set(job["actor_nodes"].values()) == labels, job["actor_nodes"]  # the API's view
     on_node2 = {r["instance_id"] for r in _status(lab, env) if r["node_ip"] == NODE_IP}
     lab.remove("node2")  # the machine goes: every process of it killed, its link gone
     gone_at = time.monotonic()

@@ -11,11 +11,9 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,6 +21,7 @@ from typing import Any
 
 import pytest
 
+from bench.ray_head import RayHead
 from services.common.api_client import ApiClient
 from services.launcher import free_port
 from services.launcher_security import BusSecurity
@@ -36,57 +35,11 @@ from services.ray_stack.commands import status_rows  # noqa: E402
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(600)]
 
 
-def _ray_cli() -> str:
-    return shutil.which("ray") or str(Path(sys.executable).with_name("ray"))
-
-
 @pytest.fixture(scope="module")
 def ray_head() -> Iterator[str]:
-    """A Ray head on this machine in its own session; its address. Token auth is off: the
-    cluster is on loopback, for this test's processes only."""
-    os.environ["RAY_AUTH_MODE"] = "disabled"
-    temp = tempfile.mkdtemp(prefix="zr-", dir="/tmp")  # Ray's socket paths must stay short
-    port = free_port()
-    head = subprocess.Popen(
-        [
-            _ray_cli(),
-            "start",
-            "--head",
-            "--block",
-            "--node-ip-address=127.0.0.1",
-            f"--port={port}",
-            "--num-cpus=8",
-            f"--resources={json.dumps({cluster.HEAD_RESOURCE: 1})}",
-            "--include-dashboard=false",
-            "--disable-usage-stats",
-            f"--temp-dir={temp}",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    address = f"127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                cluster.connect(address)
-                break
-            except ConnectionError:
-                if time.monotonic() > deadline or head.poll() is not None:
-                    raise
-                time.sleep(1.0)
-        yield address
-    finally:
-        ray.shutdown()
-        os.killpg(head.pid, signal.SIGTERM)
-        try:
-            head.wait(30)
-        except subprocess.TimeoutExpired:
-            os.killpg(head.pid, signal.SIGKILL)
-            head.wait(10)
-        subprocess.run(["pkill", "-9", "-f", temp], check=False)  # any worker left behind
-        shutil.rmtree(temp, ignore_errors=True)
+    """A Ray head on this machine (bench/ray_head.py), stopped with all its processes."""
+    with RayHead() as head:
+        yield head.address
 
 
 @pytest.fixture()

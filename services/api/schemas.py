@@ -276,6 +276,11 @@ class JobPublic(BaseModel):
     updates: int
     weights_version: int
     actors_alive: list[str]
+    actor_nodes: dict[str, str] = Field(
+        default_factory=dict,
+        description="actor id -> the machine it runs on: the host label its id names "
+        "(actor-<label>-<hex>; on Ray the node's address, docs/scale-out.md)",
+    )
     learners_alive: list[str]
     evaluators_alive: list[str]
     dropped: dict[str, int] = Field(

@@ -75,8 +75,9 @@ class ServiceHost:
         )
         settings = load_settings()
         if role != "router" and not settings.host_label:
-            # Service ids name the Ray node's host, as they name a compose machine's.
-            settings = settings.with_overrides(host_label=socket.gethostname())
+            # Service ids name the Ray node, as they name a compose machine: by its address,
+            # the one name that tells apart every node of any cluster (the API's actor_nodes).
+            settings = settings.with_overrides(host_label=self.node_ip.replace(".", "-"))
         self.running = start_role(role, settings)
         self.started_at = time.time()
         log.info("%s: %s %s on node %s", name, role, self.running.instance_id, self.node_ip)

@@ -57,6 +57,13 @@ def create_job(
     return to_public(job, bridge)
 
 
+def node_of(instance_id: str) -> str:
+    """The host label an instance id names (``<role>-<label>-<8 hex>``; no label: "")."""
+    role, _, rest = instance_id.partition("-")
+    label, _, suffix = rest.rpartition("-")
+    return label if len(suffix) == 8 else ""
+
+
 @router.get("", response_model=list[JobPublic], summary="List jobs")
 def list_jobs(store: StoreDep, bridge: BridgeDep) -> list[JobPublic]:
     """All jobs, newest first."""
@@ -126,6 +133,7 @@ def to_public(job: JobRecord, bridge: Bridge) -> JobPublic:
             updates=job.updates,
             weights_version=job.weights_version,
             actors_alive=members["actor"],
+            actor_nodes={actor: node_of(actor) for actor in members["actor"]},
             learners_alive=members["learner"],
             evaluators_alive=members["evaluator"],
             dropped=bridge.dropped_total(job.id),

@@ -1,0 +1,97 @@
+"""Ray's overhead against plain processes (issue 25): the same job on the embedded stack's
+processes (``services/launcher.py``, as ``zenrl up`` starts them) and on a Ray head with
+``zenrl up --ray``'s processes, one run of each in this benchmark.
+
+For each: start-up, from starting the stack to the job's first env steps; and the emitter PPO
+job's steady-state env steps per second over a window after a warm-up (the learner's pace and the
+actors' together, as the job runs). Ray's head itself is started before its clock starts: it is
+the cluster the user already has. ``python -m bench.run --only ray_stack``.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from bench.netns_bus import job_experiment
+from services.common.api_client import ApiClient
+
+ACTORS = 2
+
+
+def _measure(client: ApiClient, started: float, warm_s: float, window_s: float) -> dict[str, Any]:
+    job = client.submit(job_experiment("emitter", ACTORS, 10_000_000))
+
+    def steps() -> int:
+        return int(client.job(job["id"])["env_steps"])
+
+    while steps() == 0:
+        if time.monotonic() - started > 300:
+            raise RuntimeError("the job took no env step in 300 s")
+        time.sleep(0.1)
+    startup_s = time.monotonic() - started
+    time.sleep(warm_s)
+    t0, s0 = time.monotonic(), steps()
+    time.sleep(window_s)
+    t1, s1 = time.monotonic(), steps()
+    client.stop(job["id"])
+    return {"startup_s": startup_s, "env_steps_per_s": (s1 - s0) / (t1 - t0)}
+
+
+def plain(warm_s: float, window_s: float) -> dict[str, Any]:
+    from services.launcher import Stack
+
+    with tempfile.TemporaryDirectory(prefix="zenrl-bench-ray-") as var:
+        started = time.monotonic()
+        stack = Stack(var_dir=Path(var), actors=ACTORS, log_level="WARNING")
+        stack.start()
+        try:
+            client = ApiClient(stack.api_url, stack.token)
+            try:
+                return _measure(client, started, warm_s, window_s)
+            finally:
+                client.close()
+        finally:
+            stack.stop()
+
+
+def on_ray(warm_s: float, window_s: float) -> dict[str, Any]:
+    from bench.ray_head import RayHead
+    from services.launcher import free_port
+    from services.ray_stack import cluster
+
+    with RayHead() as head, tempfile.TemporaryDirectory(prefix="zenrl-bench-ray-") as var:
+        plan = cluster.ClusterPlan(actors=ACTORS, zenoh_port=free_port(), api_port=free_port())
+        started = time.monotonic()
+        cluster.up(head.address, plan, {"ZENRL_VAR_DIR": var, "ZENRL_LOG_LEVEL": "WARNING"})
+        try:
+            url, token = cluster.api_access(head.address)
+            client = ApiClient(url, token)
+            try:
+                while not client.healthy():
+                    time.sleep(0.1)
+                return _measure(client, started, warm_s, window_s)
+            finally:
+                client.close()
+        finally:
+            cluster.down(head.address)
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    warm_s, window_s = (5.0, 10.0) if quick else (10.0, 30.0)
+    layouts: dict[str, Callable[[float, float], dict[str, Any]]] = {
+        "plain": plain,
+        "ray": on_ray,
+    }
+    results = {name: measure(warm_s, window_s) for name, measure in layouts.items()}
+    return {
+        "actors": ACTORS,
+        "warm_s": warm_s,
+        "window_s": window_s,
+        **results,
+        "startup_ratio": results["ray"]["startup_s"] / results["plain"]["startup_s"],
+        "steps_ratio": results["ray"]["env_steps_per_s"] / results["plain"]["env_steps_per_s"],
+    }
