@@ -87,6 +87,8 @@ def run(quick: bool = False) -> dict[str, Any]:
         "ray": on_ray,
     }
     results = {name: measure(warm_s, window_s) for name, measure in layouts.items()}
+    from bench import ray_netns
+
     return {
         "actors": ACTORS,
         "warm_s": warm_s,
@@ -94,4 +96,5 @@ def run(quick: bool = False) -> dict[str, Any]:
         **results,
         "startup_ratio": results["ray"]["startup_s"] / results["plain"]["startup_s"],
         "steps_ratio": results["ray"]["env_steps_per_s"] / results["plain"]["env_steps_per_s"],
+        "two_nodes": ray_netns.run(quick=quick),  # one actor on each of two namespace nodes
     }

@@ -168,12 +168,15 @@ def tetherball_one_core(seconds: float) -> dict[str, Any]:
     return _one_core([sys.executable, "-c", code])
 
 
-def ray_rows(ray: dict[str, Any] | None) -> list[tuple[str, str, str]]:
+def ray_rows(ray: dict[str, Any] | None, where: str = "one node") -> list[tuple[str, str, str]]:
     if not ray:
         return []
-    name = f"emitter PPO job, {ray['actors']} actors, one node"
+    name = f"emitter PPO job, {ray.get('actors', 2)} actors, {where}"
+    if "skipped" in ray:
+        return [(name, "plain / Ray", f"skipped: {ray['skipped']}")]
     plain, on_ray = ray["plain"], ray["ray"]
-    return [
+    more = ray_rows(ray["two_nodes"], "two namespace nodes") if "two_nodes" in ray else []
+    return more + [
         (
             name,
             "start-up to first env steps, plain / Ray",
