@@ -61,10 +61,7 @@ def cmd_router(args: argparse.Namespace, settings: Settings) -> int:
 
 def cmd_api(args: argparse.Namespace, settings: Settings) -> int:
     from services.api.main import run_api
-    from shared.algorithms.registry import validate_algorithm
-
-    def check_algorithm(name: str, config: dict[str, Any]) -> None:
-        validate_algorithm(name, config)
+    from services.roles import check_algorithm
 
     bus = _open_bus(settings)
     try:

@@ -91,6 +91,13 @@ def check_actor_id(settings: Settings, actor_id: str) -> None:
         )
 
 
+def check_algorithm(name: str, config: dict[str, Any]) -> None:
+    """The API refuses a job whose algorithm section no learner could build (422)."""
+    from shared.algorithms.registry import validate_algorithm
+
+    validate_algorithm(name, config)
+
+
 def start_role(
     role: str,
     settings: Settings,
@@ -114,7 +121,7 @@ def start_role(
         from services.api.main import ApiServer
 
         bus = _open_bus(settings)
-        server = ApiServer(settings, bus, algorithm_check).start()
+        server = ApiServer(settings, bus, algorithm_check or check_algorithm).start()
 
         def close_api() -> None:
             server.stop()

@@ -120,8 +120,10 @@ def _lspi_experiment() -> dict:
 def test_two_jobs_share_one_pool_of_three_actors(tmp_path):
     pool = Pool(tmp_path)
     try:
+        # Long enough to overlap the LSPI job however slowly its learner starts (at 4,000
+        # steps a loaded machine once saw PPO done before all three actors were ever busy).
         ppo = tiny_cartpole_experiment(
-            budget={"env_steps": 4000}, actors={"min": 1, "count": 2, "batch_size": 64}
+            budget={"env_steps": 8000}, actors={"min": 1, "count": 2, "batch_size": 64}
         )
         pool.source.add("job-ppo", ppo)
         pool.source.add("job-lspi", _lspi_experiment())

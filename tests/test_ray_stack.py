@@ -22,7 +22,7 @@ from typing import Any
 import pytest
 
 from bench.ray_head import RayHead
-from services.common.api_client import ApiClient
+from services.common.api_client import ApiClient, ApiError
 from services.launcher import free_port
 from services.launcher_security import BusSecurity
 from tests.fakes import tiny_cartpole_experiment
@@ -84,6 +84,11 @@ def test_every_process_is_a_named_ray_actor_and_a_job_trains_to_done(
         ["router", "api", "learner", "evaluator", "actor", "actor"]
     )
     assert all(h["alive"] and h["pid"] > 0 and h["node_id"] for h in hosts.values())
+    with pytest.raises(RuntimeError, match="already runs"):  # one zenrl per Ray cluster
+        cluster.up(address, cluster.ClusterPlan(actors=1), {})
+    bad = tiny_cartpole_experiment(algorithm={"name": "ppo", "config": {"n_steps": -1}})
+    with pytest.raises(ApiError, match="422"):  # the API on Ray checks algorithms as zenrl api
+        client.submit(bad)
     job = client.submit(tiny_cartpole_experiment())
     final = client.wait(job["id"], timeout=240)
     assert final["state"] == "done", final

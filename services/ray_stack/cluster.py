@@ -142,6 +142,12 @@ def up(
     import ray
 
     connect(address)
+    try:
+        _registry()
+    except ValueError:
+        pass  # no zenrl on this Ray cluster yet
+    else:
+        raise RuntimeError("zenrl already runs on this Ray cluster: `zenrl cluster down` first")
     head = _head_node()
     ip = str(head["NodeManagerAddress"])
     scheme = security.scheme if security is not None else "tcp"
@@ -212,25 +218,29 @@ def scale(address: str | None, actors: int, timeout_s: float = 120.0) -> list[st
         names.append(name)
         next_index += 1
     ray.get([h.info.remote() for h in started], timeout=timeout_s)
-    for name in names[actors:]:
-        _stop_host(registry, name)
+    _stop_hosts(registry, names[actors:])
     return names[:actors]
 
 
-def _stop_host(registry: Any, name: str) -> None:
+def _stop_hosts(registry: Any, names: list[str]) -> None:
+    """Stop the hosts together (each leaves its job and drops its tokens), then kill them."""
     import ray
 
-    try:
-        host = ray.get_actor(name, namespace=NAMESPACE)
-    except ValueError:  # already gone
+    hosts = {}
+    for name in names:
+        try:
+            hosts[name] = ray.get_actor(name, namespace=NAMESPACE)
+        except ValueError:  # already gone
+            pass
+    stopping: dict[str, Any] = {name: host.stop.remote() for name, host in hosts.items()}
+    for name, ref in stopping.items():
+        try:
+            ray.get(ref, timeout=STOP_TIMEOUT_S)
+        except Exception:  # a host that cannot stop cleanly is killed all the same
+            pass
+        ray.kill(hosts[name], no_restart=True)
+    for name in names:
         ray.get(registry.remove.remote(name), timeout=30)
-        return
-    try:
-        ray.get(host.stop.remote(), timeout=STOP_TIMEOUT_S)
-    except Exception:  # a host that cannot stop cleanly is killed all the same
-        pass
-    ray.kill(host, no_restart=True)
-    ray.get(registry.remove.remote(name), timeout=30)
 
 
 def status(address: str | None, timeout_s: float = 10.0) -> dict[str, Any]:
@@ -277,11 +287,12 @@ def down(address: str | None) -> list[str]:
     order = _actor_names(snapshot) + [f"zenrl-{role}" for role in ("evaluator", "learner", "api")]
     order += [n for n in snapshot["hosts"] if n not in order and n != "zenrl-router"]
     order.append("zenrl-router")
-    stopped = []
-    for name in order:
-        if name in snapshot["hosts"]:
-            _stop_host(registry, name)
-            stopped.append(name)
+    stopped = [name for name in order if name in snapshot["hosts"]]
+    actors = [name for name in stopped if snapshot["hosts"][name] == "actor"]
+    _stop_hosts(registry, actors)  # together, then the head's services one by one
+    for name in stopped:
+        if name not in actors:
+            _stop_hosts(registry, [name])
     ray.kill(registry, no_restart=True)
     return stopped
 

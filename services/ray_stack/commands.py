@@ -67,7 +67,10 @@ def cmd_up_ray(args: argparse.Namespace, settings: Settings) -> int:
         zenoh_port=args.zenoh_port or 7447,
         api_port=args.port or 8642,
     )
-    infos = cluster.up(address, plan, forwarded_environment(), security)
+    try:
+        infos = cluster.up(address, plan, forwarded_environment(), security)
+    except RuntimeError as exc:
+        raise SystemExit(f"zenrl: {exc}") from None
     url, _ = cluster.api_access(address)
     print(f"zenrl on Ray at {address}: {len(infos)} processes; API {url}", file=sys.stderr)
     print("`zenrl cluster status` lists them, `zenrl cluster down` stops them.", file=sys.stderr)
