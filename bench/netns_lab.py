@@ -90,25 +90,15 @@ class Lab:
         ip("-n", ns, "link", "set", "lo", "up")
 
     def spawn(self, host: str, name: str, service: str, env: dict[str, str], *args: str) -> None:
-        log_dir = self.workdir / "logs"
-        log_dir.mkdir(parents=True, exist_ok=True)
-        with open(log_dir / f"{name}.log", "ab") as log:
-            # `ip netns exec` execs the command, so the Popen's pid is the zenrl process itself.
-            process = subprocess.Popen(
-                ["ip", "netns", "exec", self.ns(host), *zenrl_command(service), *args],
-                env=env,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                start_new_session=True,
-            )
-        self.processes[name] = (self.ns(host), process)
+        """Run ``zenrl <service>`` in ``host``'s namespace until the lab closes."""
+        self.start(host, name, [*zenrl_command(service), *args], env)
 
     def start(self, host: str, name: str, argv: list[str], env: dict[str, str]) -> None:
         """Run ``argv`` in ``host``'s namespace until the lab closes (its output in the logs)."""
         log_dir = self.workdir / "logs"
         log_dir.mkdir(parents=True, exist_ok=True)
         with open(log_dir / f"{name}.log", "ab") as log:
+            # `ip netns exec` execs the command, so the Popen's pid is the command itself.
             process = subprocess.Popen(
                 ["ip", "netns", "exec", self.ns(host), *argv],
                 env=env,

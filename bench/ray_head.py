@@ -13,6 +13,7 @@ import tempfile
 import time
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 from services.launcher import free_port
 
@@ -87,3 +88,41 @@ class RayHead:
         self, kind: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.stop()
+
+
+def start_ray_nodes(
+    lab: Any, head_ip: str, node_ip: str, temp: str, env: dict[str, str], timeout_s: float = 90.0
+) -> str:
+    """A Ray head in the lab's ``head`` namespace and a Ray worker node in ``node2``
+    (:class:`bench.netns_lab.Lab`), both running until the lab closes; returns once both are
+    live, the head's address. ``temp`` is the head's (short) session directory."""
+    from services.ray_stack.cluster import HEAD_RESOURCE
+
+    address = f"{head_ip}:6379"
+    ray_start = [ray_cli(), "start", "--disable-usage-stats", "--block"]
+    head = [
+        *ray_start,
+        "--head",
+        f"--node-ip-address={head_ip}",
+        "--port=6379",
+        "--num-cpus=6",
+        f"--resources={json.dumps({HEAD_RESOURCE: 1})}",
+        "--include-dashboard=false",
+        f"--temp-dir={temp}",
+    ]
+    lab.start("head", "ray-head", head, env)
+    time.sleep(5)  # the worker's first dial must find the head's GCS listening
+    worker = [*ray_start, f"--address={address}", f"--node-ip-address={node_ip}", "--num-cpus=4"]
+    lab.start("node2", "ray-node2", worker, env)
+    count = (
+        f"import ray; ray.init(address='{address}', logging_level='ERROR'); "
+        "print(sum(1 for n in ray.nodes() if n['Alive']))"
+    )
+    deadline = time.monotonic() + timeout_s
+    while not lab.run("head", [sys.executable, "-c", count], env).stdout.strip().endswith("2"):
+        if time.monotonic() > deadline:
+            raise RuntimeError(
+                f"the two Ray nodes did not meet in {timeout_s} s\n{lab.log_tails()}"
+            )
+        time.sleep(1.0)
+    return address

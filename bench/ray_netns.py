@@ -20,9 +20,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench.job_pace import ACTORS, compared, measure_job
 from bench.netns_bus import job_experiment
 from bench.netns_lab import Lab, netns_refusal
-from bench.ray_head import ray_cli
+from bench.ray_head import start_ray_nodes
 
 SUBNET = "10.214.11"  # neither tests/test_netns.py's nor tests/test_ray_netns.py's
 HEAD_IP, NODE_IP = f"{SUBNET}.1", f"{SUBNET}.2"
@@ -45,7 +46,7 @@ def _env(workdir: Path, **zenrl: str) -> dict[str, str]:
 
 
 def _measure(lab: Lab, started: float, warm_s: float, window_s: float) -> dict[str, Any]:
-    body = {"experiment": job_experiment("emitter", 2, 10_000_000)}
+    body = {"experiment": job_experiment("emitter", ACTORS, 10_000_000)}
     deadline = time.monotonic() + 120
     while True:
         status, job = lab.curl("head", "POST", f"{API}/jobs", body, token=TOKEN)
@@ -59,17 +60,10 @@ def _measure(lab: Lab, started: float, warm_s: float, window_s: float) -> dict[s
         status, state = lab.curl("head", "GET", f"{API}/jobs/{job['id']}", token=TOKEN)
         return int(state["env_steps"]) if status == 200 and state else 0
 
-    while steps() == 0:
-        if time.monotonic() - started > 300:
-            raise RuntimeError(f"the job took no env step in 300 s\n{lab.log_tails()}")
-        time.sleep(0.2)
-    startup_s = time.monotonic() - started
-    time.sleep(warm_s)
-    t0, s0 = time.monotonic(), steps()
-    time.sleep(window_s)
-    t1, s1 = time.monotonic(), steps()
-    lab.curl("head", "POST", f"{API}/jobs/{job['id']}/stop", token=TOKEN)
-    return {"startup_s": startup_s, "env_steps_per_s": (s1 - s0) / (t1 - t0)}
+    def stop() -> None:
+        lab.curl("head", "POST", f"{API}/jobs/{job['id']}/stop", token=TOKEN)
+
+    return measure_job(steps, stop, started, warm_s, window_s, poll_s=0.2)
 
 
 def plain(warm_s: float, window_s: float) -> dict[str, Any]:
@@ -98,50 +92,20 @@ def on_ray(warm_s: float, window_s: float) -> dict[str, Any]:
         temp = tempfile.mkdtemp(prefix="zr-", dir="/tmp")  # Ray's socket paths stay short
         lab = Lab(workdir)
         env = _env(workdir)
-        address = f"{HEAD_IP}:6379"
         try:
             lab.build({"head": HEAD_IP, "node2": NODE_IP})
-            ray_start = [ray_cli(), "start", "--disable-usage-stats", "--block"]
-            lab.start(
-                "head",
-                "ray-head",
-                [
-                    *ray_start,
-                    "--head",
-                    f"--node-ip-address={HEAD_IP}",
-                    "--port=6379",
-                    "--num-cpus=6",
-                    '--resources={"zenrl_head": 1}',
-                    "--include-dashboard=false",
-                    f"--temp-dir={temp}",
-                ],
-                env,
-            )
-            time.sleep(5)
-            lab.start(
-                "node2",
-                "ray-node2",
-                [
-                    *ray_start,
-                    f"--address={address}",
-                    f"--node-ip-address={NODE_IP}",
-                    "--num-cpus=4",
-                ],
-                env,
-            )
-            count = (
-                f"import ray; ray.init(address='{address}', logging_level='ERROR'); "
-                "print(sum(1 for n in ray.nodes() if n['Alive']))"
-            )
-            deadline = time.monotonic() + 90
-            while (
-                not lab.run("head", [sys.executable, "-c", count], env).stdout.strip().endswith("2")
-            ):
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"the Ray nodes did not meet\n{lab.log_tails()}")
-                time.sleep(1.0)
+            address = start_ray_nodes(lab, HEAD_IP, NODE_IP, temp, env)
             started = time.monotonic()
-            up = [sys.executable, "-m", "services.cli", "up", "--ray", address, "--actors", "2"]
+            up = [
+                sys.executable,
+                "-m",
+                "services.cli",
+                "up",
+                "--ray",
+                address,
+                "--actors",
+                str(ACTORS),
+            ]
             done = lab.run("head", up, env, timeout=180)
             if done.returncode != 0:
                 raise RuntimeError(f"zenrl up --ray failed: {done.stderr[-2000:]}")
@@ -157,11 +121,4 @@ def run(quick: bool = False) -> dict[str, Any]:
         return {"skipped": reason}
     warm_s, window_s = (5.0, 10.0) if quick else (10.0, 30.0)
     results = {"plain": plain(warm_s, window_s), "ray": on_ray(warm_s, window_s)}
-    return {
-        "actors": 2,
-        "warm_s": warm_s,
-        "window_s": window_s,
-        **results,
-        "startup_ratio": results["ray"]["startup_s"] / results["plain"]["startup_s"],
-        "steps_ratio": results["ray"]["env_steps_per_s"] / results["plain"]["env_steps_per_s"],
-    }
+    return compared(results, warm_s, window_s)

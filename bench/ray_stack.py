@@ -16,29 +16,21 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from bench import ray_netns
+from bench.job_pace import ACTORS, compared, measure_job
 from bench.netns_bus import job_experiment
 from services.common.api_client import ApiClient
-
-ACTORS = 2
 
 
 def _measure(client: ApiClient, started: float, warm_s: float, window_s: float) -> dict[str, Any]:
     job = client.submit(job_experiment("emitter", ACTORS, 10_000_000))
-
-    def steps() -> int:
-        return int(client.job(job["id"])["env_steps"])
-
-    while steps() == 0:
-        if time.monotonic() - started > 300:
-            raise RuntimeError("the job took no env step in 300 s")
-        time.sleep(0.1)
-    startup_s = time.monotonic() - started
-    time.sleep(warm_s)
-    t0, s0 = time.monotonic(), steps()
-    time.sleep(window_s)
-    t1, s1 = time.monotonic(), steps()
-    client.stop(job["id"])
-    return {"startup_s": startup_s, "env_steps_per_s": (s1 - s0) / (t1 - t0)}
+    return measure_job(
+        lambda: int(client.job(job["id"])["env_steps"]),
+        lambda: client.stop(job["id"]),
+        started,
+        warm_s,
+        window_s,
+    )
 
 
 def plain(warm_s: float, window_s: float) -> dict[str, Any]:
@@ -87,14 +79,5 @@ def run(quick: bool = False) -> dict[str, Any]:
         "ray": on_ray,
     }
     results = {name: measure(warm_s, window_s) for name, measure in layouts.items()}
-    from bench import ray_netns
-
-    return {
-        "actors": ACTORS,
-        "warm_s": warm_s,
-        "window_s": window_s,
-        **results,
-        "startup_ratio": results["ray"]["startup_s"] / results["plain"]["startup_s"],
-        "steps_ratio": results["ray"]["env_steps_per_s"] / results["plain"]["env_steps_per_s"],
-        "two_nodes": ray_netns.run(quick=quick),  # one actor on each of two namespace nodes
-    }
+    # Then the same with one actor on each of two namespace nodes.
+    return {**compared(results, warm_s, window_s), "two_nodes": ray_netns.run(quick=quick)}

@@ -22,6 +22,7 @@ from typing import Any
 import pytest
 
 from bench.netns_lab import Lab, netns_refusal
+from bench.ray_head import start_ray_nodes
 
 pytest.importorskip("ray")
 
@@ -32,10 +33,6 @@ HEAD_IP, NODE_IP = f"{SUBNET}.1", f"{SUBNET}.2"
 RAY_ADDRESS = f"{HEAD_IP}:6379"
 API_PORT, ZENOH_PORT = 8642, 7447
 TOKEN = "test-ray-netns-token"
-
-
-def _ray() -> str:
-    return shutil.which("ray") or str(Path(sys.executable).with_name("ray"))
 
 
 def _zenrl(*argv: str) -> list[str]:
@@ -68,55 +65,11 @@ def ray_lab(tmp_path: Path) -> Iterator[tuple[Lab, dict[str, str]]]:
     )
     try:
         lab.build({"head": HEAD_IP, "node2": NODE_IP})
-        common = ["--include-dashboard=false", "--disable-usage-stats", "--block"]
-        lab.start(
-            "head",
-            "ray-head",
-            [
-                _ray(),
-                "start",
-                "--head",
-                f"--node-ip-address={HEAD_IP}",
-                "--port=6379",
-                "--num-cpus=6",
-                '--resources={"zenrl_head": 1}',
-                f"--temp-dir={temp}",
-                *common,
-            ],
-            env,
-        )
-        time.sleep(5)
-        lab.start(
-            "node2",
-            "ray-node2",
-            [
-                _ray(),
-                "start",
-                f"--address={RAY_ADDRESS}",
-                f"--node-ip-address={NODE_IP}",
-                "--num-cpus=4",
-                "--disable-usage-stats",
-                "--block",
-            ],
-            env,
-        )
-        count = [sys.executable, "-c", _COUNT_NODES]
-        _wait(
-            lambda: lab.run("head", count, env, 60).stdout.strip().endswith("2"),
-            90,
-            "two live Ray nodes",
-            lab,
-        )
+        assert start_ray_nodes(lab, HEAD_IP, NODE_IP, temp, env) == RAY_ADDRESS
         yield lab, env
     finally:
         lab.close()
         shutil.rmtree(temp, ignore_errors=True)
-
-
-_COUNT_NODES = (
-    "import ray; ray.init(address='" + RAY_ADDRESS + "', logging_level='ERROR'); "
-    "print(sum(1 for n in ray.nodes() if n['Alive']))"
-)
 
 
 def _status(lab: Lab, env: dict[str, str]) -> list[dict[str, Any]]:

@@ -10,7 +10,9 @@ in-process loop alike, so each algorithm's ``observe`` keeps only its own logic.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Generic, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -101,85 +103,128 @@ def _rows(batch: TransitionBatch, rows: np.ndarray) -> dict[str, np.ndarray]:
     return columns
 
 
+Key = tuple[str, int]  # (run id, episode id): an episode of one actor's run
+T = TypeVar("T")
+
+
+def episode_pieces(batch: TransitionBatch) -> Iterator[tuple[Key, np.ndarray, bool]]:
+    """Each episode a batch carries rows of: its key, those rows, and whether they end it."""
+    ends = batch.terminated | batch.truncated
+    for episode_id in np.unique(batch.episode_id):
+        rows = batch.episode_id == episode_id
+        yield (str(batch.run_id), int(episode_id)), rows, bool(ends[rows].any())
+
+
+class OpenEpisodes(Generic[T]):
+    """What is kept of each episode under way. At most ``max_open`` are open; past that the one
+    silent longest is given up (its actor has gone, and would otherwise hold it for ever)."""
+
+    def __init__(self, max_open: int) -> None:
+        self.max_open = max_open
+        self._open: dict[Key, T] = {}
+        self.abandoned = 0  # episodes given up, unfinished
+
+    def __len__(self) -> int:
+        return len(self._open)
+
+    def get(self, key: Key) -> T | None:
+        return self._open.get(key)
+
+    def touch(self, key: Key, new: Callable[[], T]) -> T:
+        """The episode's value (``new()`` for a new one), moved to the end: the newest piece."""
+        value = self._open.pop(key) if key in self._open else new()
+        self._open[key] = value
+        return value
+
+    def close(self, key: Key) -> T:
+        return self._open.pop(key)
+
+    def trim(self) -> None:
+        while len(self._open) > self.max_open:
+            self._open.pop(next(iter(self._open)))
+            self.abandoned += 1
+
+    def clear(self) -> None:
+        self._open.clear()
+
+
+@dataclass
+class _Partial:
+    sender: tuple[str, str, str]  # job, actor and run of the latest piece
+    pieces: list[dict[str, np.ndarray]] = field(default_factory=list)
+
+
 class EpisodeAssembler:
     """Joins the pieces of each episode, keyed by (run, episode id), from batches that may cut
     episodes anywhere; hands out each episode, in step order, once its last row has come."""
 
     def __init__(self, max_partial: int = MAX_PARTIAL_EPISODES) -> None:
-        self.max_partial = max_partial
-        self._partial: dict[tuple[str, int], list[dict[str, np.ndarray]]] = {}
-        self._senders: dict[tuple[str, int], tuple[str, str, str]] = {}
-        self.abandoned = 0  # episodes given up, unfinished
+        self._partial: OpenEpisodes[_Partial] = OpenEpisodes(max_partial)
 
     def __len__(self) -> int:
         return len(self._partial)
+
+    @property
+    def max_partial(self) -> int:
+        return self._partial.max_open
+
+    @property
+    def abandoned(self) -> int:
+        return self._partial.abandoned
 
     def add(self, batch: TransitionBatch) -> list[TransitionBatch]:
         """The episodes this batch completes, each one batch of one whole episode."""
         if not len(batch):
             return []
-        episode_ids = np.unique(batch.episode_id)
-        keys = [(str(batch.run_id), int(episode_id)) for episode_id in episode_ids]
+        pieces = list(episode_pieces(batch))
         extras = {f"extras.{k}" for k in batch.extras}
-        for key in keys:  # refuse before keeping anything: pieces must join column for column
+        for key, _, _ in pieces:  # refuse before keeping anything: pieces join column for column
             held = self._partial.get(key)
-            if held and {k for k in held[0] if k.startswith("extras.")} != extras:
+            if held and {k for k in held.pieces[0] if k.startswith("extras.")} != extras:
                 raise ValueError(f"episode {key[1]} of run {key[0]}: a piece with other extras")
+        sender = (batch.job_id, batch.actor_id, batch.run_id)
         done: list[TransitionBatch] = []
-        ends = batch.terminated | batch.truncated
-        for key, episode_id in zip(keys, episode_ids, strict=True):
-            rows = batch.episode_id == episode_id
-            # Moved to the end on every piece: the oldest is then the longest silent.
-            pieces = self._partial.pop(key, [])
-            pieces.append(_rows(batch, rows))
-            self._partial[key] = pieces
-            self._senders[key] = (batch.job_id, batch.actor_id, batch.run_id)
-            if ends[rows].any():
-                done.append(self._assemble(key, batch.seq))
-        while len(self._partial) > self.max_partial:
-            oldest = next(iter(self._partial))
-            del self._partial[oldest], self._senders[oldest]
-            self.abandoned += 1
+        for key, rows, ends in pieces:
+            partial = self._partial.touch(key, lambda: _Partial(sender))
+            partial.sender = sender
+            partial.pieces.append(_rows(batch, rows))
+            if ends:
+                done.append(_assemble(self._partial.close(key), batch.seq))
+        self._partial.trim()
         return done
 
-    def _assemble(self, key: tuple[str, int], seq: int) -> TransitionBatch:
-        pieces = self._partial.pop(key)
-        job_id, actor_id, run_id = self._senders.pop(key)
-        joined = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
-        order = np.argsort(joined["step_index"], kind="stable")
-        ordered = {k: v[order] for k, v in joined.items()}
-        extras = {k[len("extras.") :]: v for k, v in ordered.items() if k.startswith("extras.")}
-        arrays = {name: ordered[name] for name in TransitionBatch.ARRAYS}
-        return TransitionBatch(
-            job_id=job_id, actor_id=actor_id, run_id=run_id, seq=seq, extras=extras, **arrays
-        )
+
+def _assemble(partial: _Partial, seq: int) -> TransitionBatch:
+    pieces = partial.pieces
+    job_id, actor_id, run_id = partial.sender
+    joined = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
+    order = np.argsort(joined["step_index"], kind="stable")
+    ordered = {k: v[order] for k, v in joined.items()}
+    extras = {k[len("extras.") :]: v for k, v in ordered.items() if k.startswith("extras.")}
+    arrays = {name: ordered[name] for name in TransitionBatch.ARRAYS}
+    return TransitionBatch(
+        job_id=job_id, actor_id=actor_id, run_id=run_id, seq=seq, extras=extras, **arrays
+    )
 
 
 class EpisodeReturns:
     """Each episode's return and length, summed over the batches that carry its rows, for a
-    transitions learner that reports them (its rows it learns from as they come). At most
-    ``max_partial`` episodes are open; past that the one silent longest is given up."""
+    transitions learner that reports them (it learns from the rows as they come)."""
 
     def __init__(self, max_partial: int = MAX_PARTIAL_EPISODES) -> None:
-        self.max_partial = max_partial
-        self._open: dict[tuple[str, int], list[float]] = {}  # (run, episode) -> [return, length]
+        self._open: OpenEpisodes[list[float]] = OpenEpisodes(max_partial)  # [return, length]
 
     def add(self, batch: TransitionBatch) -> list[tuple[float, int]]:
         """(return, length) of each episode this batch ends."""
         finished: list[tuple[float, int]] = []
-        ends = batch.terminated | batch.truncated
-        for episode_id in np.unique(batch.episode_id):
-            rows = batch.episode_id == episode_id
-            key = (str(batch.run_id), int(episode_id))
-            tally = self._open.pop(key, [0.0, 0.0])
+        for key, rows, ends in episode_pieces(batch):
+            tally = self._open.touch(key, lambda: [0.0, 0.0])
             tally[0] += float(batch.reward[rows].sum())
             tally[1] += float(rows.sum())
-            if ends[rows].any():
+            if ends:
+                self._open.close(key)
                 finished.append((tally[0], int(tally[1])))
-            else:
-                self._open[key] = tally  # moved to the end: the oldest is the longest silent
-        while len(self._open) > self.max_partial:
-            self._open.pop(next(iter(self._open)))
+        self._open.trim()
         return finished
 
     def clear(self) -> None:
