@@ -40,30 +40,16 @@ def _configure_logging(settings: Settings) -> None:
     logging.getLogger("httpx").setLevel(logging.WARNING)
 
 
-def _open_bus(settings: Settings) -> Any:
-    from services.common.zenoh_bus import open_bus
-
-    return open_bus(settings, wait_s=60.0)
-
-
 # -- services ---------------------------------------------------------------------------------
 def cmd_router(args: argparse.Namespace, settings: Settings) -> int:
-    if not settings.listen:
-        settings = settings.with_overrides(listen=("tcp/127.0.0.1:7447",))
-    bus = _open_bus(settings.with_overrides(mode="router"))
-    stop = threading.Event()
-    stop_on_signals(stop)
-    logging.getLogger("zenrl.router").info("router listening on %s", ", ".join(settings.listen))
-    stop.wait()
-    bus.close()
-    return 0
+    return _run_role("router", args, settings)
 
 
 def cmd_api(args: argparse.Namespace, settings: Settings) -> int:
     from services.api.main import run_api
-    from services.roles import check_algorithm
+    from services.roles import check_algorithm, open_service_bus
 
-    bus = _open_bus(settings)
+    bus = open_service_bus(settings)
     try:
         run_api(settings, bus, algorithm_check=check_algorithm)
     finally:
@@ -77,7 +63,8 @@ def _run_role(role: str, args: argparse.Namespace, settings: Settings) -> int:
 
     stop = threading.Event()
     stop_on_signals(stop)
-    running = start_role(role, settings, instance_id=args.id, max_jobs=args.max_jobs)
+    instance_id, max_jobs = getattr(args, "id", None), getattr(args, "max_jobs", None)
+    running = start_role(role, settings, instance_id=instance_id, max_jobs=max_jobs)
     return running.wait(stop)
 
 

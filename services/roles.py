@@ -50,7 +50,8 @@ class RunningRole:
         return 1 if self.failure else 0
 
 
-def _open_bus(settings: Settings) -> Any:
+def open_service_bus(settings: Settings) -> Any:
+    """The service's zenoh bus; a client retries for a router up to ``BUS_WAIT_S``."""
     from services.common.zenoh_bus import open_bus
 
     return open_bus(settings, wait_s=BUS_WAIT_S)
@@ -66,17 +67,17 @@ def _build(role: str, settings: Settings, instance_id: str) -> tuple[Any, Any]:
 
             torch.set_num_threads(settings.torch_threads)
         options = LearnerOptions(learner_id=instance_id, checkpoint_root=settings.checkpoint_root)
-        bus = _open_bus(settings)
+        bus = open_service_bus(settings)
         return LearnerService(bus, options), bus
     if role == "evaluator":
         from services.evaluator.service import EvaluatorOptions, EvaluatorService
 
-        bus = _open_bus(settings)
+        bus = open_service_bus(settings)
         return EvaluatorService(bus, EvaluatorOptions(evaluator_id=instance_id)), bus
     if role == "actor":
         from services.sim_actor.actor import ActorOptions, SimActor
 
-        bus = _open_bus(settings)
+        bus = open_service_bus(settings)
         return SimActor(bus, ActorOptions(actor_id=instance_id)), bus
     raise ValueError(f"unknown role {role!r}; known: {ROLES}")
 
@@ -112,7 +113,7 @@ def start_role(
     if role == "router":
         if not settings.listen:
             settings = settings.with_overrides(listen=("tcp/127.0.0.1:7447",))
-        bus = _open_bus(settings.with_overrides(mode="router"))
+        bus = open_service_bus(settings.with_overrides(mode="router"))
         log.info("router listening on %s", ", ".join(settings.listen))
         thread = threading.Thread(target=stop.wait, name="router", daemon=True)
         thread.start()
@@ -120,7 +121,7 @@ def start_role(
     if role == "api":
         from services.api.main import ApiServer
 
-        bus = _open_bus(settings)
+        bus = open_service_bus(settings)
         server = ApiServer(settings, bus, algorithm_check or check_algorithm).start()
 
         def close_api() -> None:
