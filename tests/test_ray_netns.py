@@ -110,16 +110,16 @@ def test_a_job_trains_with_actors_on_both_nodes_and_survives_losing_one(
     experiment.write_text(_JOB_TOML)
     lab.start("head", "train", _zenrl("train", str(experiment), "--ray", RAY_ADDRESS), env)
 
-    def both_nodes_serving() -> bool:
+    labels = {ip.replace(".", "-") for ip in (HEAD_IP, NODE_IP)}
+
+    def both_nodes_serving() -> dict[str, Any] | None:
         job = _job(lab)
         serving = {r["node_ip"] for r in _status(lab, env) if r["job"] and r["alive"]}
-        return bool(job and job["state"] == "running" and serving == {HEAD_IP, NODE_IP})
+        both = bool(job and job["state"] == "running" and serving == {HEAD_IP, NODE_IP})
+        # ... and in the API's own view: each actor's machine, named by its id.
+        return job if both and job and set(job["actor_nodes"].values()) == labels else None
 
-    _wait(both_nodes_serving, 90, "actors of both nodes on the job", lab)
-    job = _job(lab)
-    assert job is not None
-    labels = {ip.replace(".", "-") for ip in (HEAD_IP, NODE_IP)}
-    assert set(job["actor_nodes"].values()) == labels, job["actor_nodes"]  # the API's view
+    _wait(both_nodes_serving, 90, "actors of both nodes on the job, in the API's actor_nodes", lab)
     on_node2 = {r["instance_id"] for r in _status(lab, env) if r["node_ip"] == NODE_IP}
     lab.remove("node2")  # the machine goes: every process of it killed, its link gone
     gone_at = time.monotonic()
@@ -150,7 +150,7 @@ batch_size = 128
 n_epochs = 2
 
 [budget]
-env_steps = 40_000
+env_steps = 80_000  # still running when the second node goes
 
 [actors]
 count = 4
