@@ -3,8 +3,9 @@
 The lab (``bench/netns_lab.py``) makes a head and a second host, each a namespace on one bridge.
 A Ray head runs in the first, a Ray worker node in the second; everything else is what a user
 types there: ``zenrl up --ray``, ``zenrl train --ray``, ``zenrl cluster status``. Actors run on
-both nodes; the job trains to done; then the second node is stopped mid-job, its actors leave
-the API, and the job finishes on the head's. Needs root for ``ip netns`` (skips otherwise).
+both nodes; an actor on the second node is SIGKILLed, restarted by Ray and rejoins; the pool
+grows with ``zenrl scale``; then the second node is stopped mid-job, its actors leave the API,
+and the job finishes on the head's. Needs root for ``ip netns`` (skips otherwise).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -120,7 +122,41 @@ def test_a_job_trains_with_actors_on_both_nodes_and_survives_losing_one(
         return job if both and job and set(job["actor_nodes"].values()) == labels else None
 
     _wait(both_nodes_serving, 90, "actors of both nodes on the job, in the API's actor_nodes", lab)
+
+    # SIGKILL of an actor's worker on the second node: Ray restarts it there, and it rejoins.
+    victim = next(r for r in _status(lab, env) if r["role"] == "actor" and r["node_ip"] == NODE_IP)
+    os.kill(victim["pid"], signal.SIGKILL)  # one pid namespace: only the network is split
+    killed_at = time.monotonic()
+
+    def restarted() -> dict[str, Any] | None:
+        row = next((r for r in _status(lab, env) if r["name"] == victim["name"]), None)
+        fresh = row and row["alive"] and row["pid"] != victim["pid"]
+        return row if fresh else None
+
+    again = _wait(restarted, 30, "the killed actor restarted by Ray", lab)
+    restart_s = time.monotonic() - killed_at
+    assert again["restarts"] == victim["restarts"] + 1
+
+    def rejoined() -> bool:
+        job = _job(lab)
+        return bool(job and again["instance_id"] in job["actors_alive"])
+
+    _wait(rejoined, 10, "the restarted actor back in the job", lab)
+    rejoin_s = time.monotonic() - killed_at - restart_s
+
+    # `zenrl scale` across the two nodes: 4 -> 6, and the API follows.
+    scaled_at = time.monotonic()
+    scale = lab.run("head", _zenrl("scale", "--actors", "6", "--address", RAY_ADDRESS), env)
+    assert scale.returncode == 0, scale.stderr[-2000:]
+    _wait(lambda: len((_job(lab) or {}).get("actors_alive", [])) == 6, 10, "6 actors on it", lab)
+    grow_s = time.monotonic() - scaled_at
+    print(
+        f"\ntwo nodes: Ray restart {restart_s:.1f} s, rejoined {rejoin_s:.1f} s later; "
+        f"scale 4 -> 6 seen by the API after {grow_s:.1f} s"
+    )
     on_node2 = {r["instance_id"] for r in _status(lab, env) if r["node_ip"] == NODE_IP}
+    serving = _job(lab)
+    assert serving and serving["state"] == "running" and on_node2 & set(serving["actors_alive"])
     lab.remove("node2")  # the machine goes: every process of it killed, its link gone
     gone_at = time.monotonic()
 
@@ -150,10 +186,10 @@ batch_size = 128
 n_epochs = 2
 
 [budget]
-env_steps = 80_000  # still running when the second node goes
+env_steps = 200_000  # still running when the second node goes, after a restart and a resize
 
 [actors]
-count = 4
+count = 6
 batch_size = 64
 
 [evaluation]

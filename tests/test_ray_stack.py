@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -191,17 +192,23 @@ def _toml(table: dict[str, Any], prefix: str = "") -> str:
 
 def test_the_locked_down_bus_works_on_ray(ray_head: str, tmp_path: Path) -> None:
     """Passwords per role, the router's access-control config and mutual TLS, as `zenrl up
-    --secure` gives the embedded stack; the router's certificate names the head's address."""
+    --secure` gives the embedded stack; the router's certificate names the head's address.
+    The files travel by value (bus_files): with the originals deleted after `up`, an actor
+    started later still signs in over TLS and serves the job."""
     ip = cluster.head_ip(ray_head)
     security = BusSecurity.generate(tmp_path / "secrets", tls=True, router_names=[f"IP:{ip}"])
     plan = cluster.ClusterPlan(actors=2, zenoh_port=free_port(), api_port=free_port())
     cluster.up(ray_head, plan, {"ZENRL_VAR_DIR": str(tmp_path / "var")}, security)
     try:
         assert cluster.status(ray_head)["plan"]["router_endpoint"].startswith(f"tls/{ip}:")
+        shutil.rmtree(tmp_path / "secrets")  # as on a node that never had them
         url, token = cluster.api_access(ray_head)
         with contextlib.closing(ApiClient(url, token)) as client:
             assert cluster.wait_until(client.healthy, 30)
-            job = client.submit(tiny_cartpole_experiment())
+            job = client.submit(long_job(actors=3, env_steps=60_000))
+            wait_for(lambda: len(client.job(job["id"])["actors_alive"]) == 2, 60)
+            assert len(cluster.scale(ray_head, 3)) == 3
+            wait_for(lambda: len(client.job(job["id"])["actors_alive"]) == 3, 10)
             final = client.wait(job["id"], timeout=240)
         assert final["state"] == "done", final
     finally:

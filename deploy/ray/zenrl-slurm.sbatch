@@ -26,7 +26,14 @@ for node in "${nodes[@]:1}"; do
   srun --nodes=1 --ntasks=1 -w "$node" \
     ray start --address="$head_ip:$port" --num-cpus="$SLURM_CPUS_PER_TASK" --block &
 done
-sleep 15
+# Every node in the cluster before zenrl places its actors (bounded: 5 minutes, then give up).
+for _ in $(seq 150); do
+  alive=$(python -c "import ray; ray.init(address='$head_ip:$port', log_to_driver=False); \
+print(sum(n['Alive'] for n in ray.nodes()))" 2>/dev/null || echo 0)
+  [ "$alive" -ge "$SLURM_JOB_NUM_NODES" ] && break
+  sleep 2
+done
+[ "$alive" -ge "$SLURM_JOB_NUM_NODES" ] || { echo "only $alive Ray nodes joined" >&2; exit 1; }
 
 export ZENRL_VAR_DIR=${ZENRL_VAR_DIR:-$PWD/var/slurm-$SLURM_JOB_ID}
 zenrl up --ray "$head_ip:$port" --actors "$ACTORS"

@@ -4,9 +4,9 @@ Every service is a named, detached Ray actor (:class:`~services.ray_stack.hosts.
 in the ``zenrl`` namespace, so a later command finds it by name. The router, the API, the
 learner and the evaluator are pinned to the head node (the router is the address everyone
 dials; the learner's checkpoints and the API's store stay on one disk); the actors are spread
-over the nodes. Bus settings - the router's endpoint, credentials, TLS files - reach each
-process through Ray's runtime environment (``env_vars``), never through a command line or a
-log line.
+over the nodes. Bus settings - the router's endpoint, credentials, the TLS files' contents -
+reach each process through Ray's runtime environment (``env_vars``), never through a command
+line or a log line.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from services.launcher_security import BusSecurity
+from services.ray_stack import bus_files
 from services.ray_stack.hosts import NAMESPACE, REGISTRY_NAME, Backoff, Registry, ServiceHost
 
 HEAD_RESOURCE = "zenrl_head"  # a custom resource `zenrl up --ray` gives a head it starts
@@ -137,8 +138,8 @@ def up(
 
     With ``security`` (:class:`~services.launcher_security.BusSecurity`) every process signs in
     with its role's password, the router enforces the access-control config, and with its
-    certificates every link is mutual TLS. Its files must be readable on every node at the same
-    path (one machine, or a shared file system); its passwords travel in the runtime env."""
+    certificates every link is mutual TLS. Its passwords, and the files every ``ZENRL_*`` path
+    variable names (:mod:`services.ray_stack.bus_files`), travel in the runtime env."""
     import ray
 
     connect(address)
@@ -167,6 +168,7 @@ def up(
         if security is not None:
             # The embedded stack's service names: the actor's is its package, sim_actor.
             environments[role].update(security.environment(SECURITY_SERVICE.get(role, role)))
+        environments[role] = bus_files.pack(environments[role])  # no node needs our disk
     registry_plan = {
         "actors": plan.actors,
         "cpus": dict(plan.cpus),

@@ -58,7 +58,7 @@ def cmd_up_ray(args: argparse.Namespace, settings: Settings) -> int:
         raise SystemExit("zenrl: --no-tls goes with --secure")
     if args.secure:
         # Fresh passwords and certificates per start, the router's naming the head's address.
-        # Every node must read them at this path: one machine, or a shared file system.
+        # They travel to every node in the runtime env (bus_files): no shared disk needed.
         ip = cluster.head_ip(address)
         directory = Path(settings.var_dir).resolve() / "bus-secrets"
         security = BusSecurity.generate(directory, tls=not args.no_tls, router_names=[f"IP:{ip}"])

@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import socket
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
 
 from services.common.settings import load_settings
+from services.ray_stack import bus_files
 from services.roles import start_role
 
 log = logging.getLogger(__name__)
@@ -73,6 +75,9 @@ class ServiceHost:
             (str(n["NodeManagerAddress"]) for n in ray.nodes() if n["NodeID"] == self.node_id),
             ray.util.get_node_ip_address(),
         )
+        # The bus's files came by value (bus_files.pack): onto this node's disk before the
+        # settings name them.
+        self.files = bus_files.unpack(os.environ, name)
         settings = load_settings()
         if role != "router" and not settings.host_label:
             # Service ids name the Ray node, as they name a compose machine: by its address,
@@ -101,6 +106,8 @@ class ServiceHost:
     def stop(self) -> bool:
         """End the service cleanly (an actor leaves its job and drops its tokens)."""
         self.running.stop()
+        if self.files is not None:
+            shutil.rmtree(self.files, ignore_errors=True)
         return True
 
 
