@@ -37,12 +37,20 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check shared services studies tests bench
 	$(VENV)/bin/mypy
 
-# docker-compose (Debian's package) validates deploy/docker-compose.yml; its test skips with a
-# reason where the tool cannot be installed.
+# Debian's packages the tests drive for real: docker-compose and podman (the compose stack in
+# containers, tests/test_compose_podman.py), debootstrap (its local base image), chromium (the
+# dashboard in a browser, tests/test_dashboard_browser.py). A fresh machine has none of them;
+# where they cannot be installed, their tests skip with the reason.
+DEBIAN_TOOLS := docker-compose podman debootstrap chromium
 tools:
-	@command -v docker-compose >/dev/null 2>&1 || \
-	  (command -v apt-get >/dev/null 2>&1 && apt-get install -y -qq docker-compose >/dev/null 2>&1) || \
-	  echo "note: docker-compose not installed; the compose test will skip"
+	@missing=$$(for p in $(DEBIAN_TOOLS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  if command -v apt-get >/dev/null 2>&1; then \
+	    echo "installing Debian packages: $$missing"; \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing) \
+	      >/dev/null 2>&1 || echo "note: could not install $$missing; their tests will skip"; \
+	  else echo "note: no apt-get; the tests that need $$missing will skip"; fi; \
+	fi
 
 test: $(STAMP) vendor tools lint
 	$(VENV)/bin/pytest -q
