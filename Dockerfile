@@ -2,14 +2,30 @@
 # argument, e.g. `docker run zenrl:latest router`. deploy/docker-compose.yml runs them all.
 #
 #   docker build -t zenrl:latest .
+#
+# Where no image registry is reachable (deploy/README.md, "Building without a registry"):
+#   sh deploy/build-base-image.sh          # localhost/zenrl-base:bookworm, from Debian's packages
+#   cp torch-2.13.0+cpu-*.whl deploy/wheels/
+#   podman build --build-arg BASE_IMAGE=localhost/zenrl-base:bookworm \
+#                --build-arg NODE_IMAGE=localhost/zenrl-base:bookworm -t zenrl:latest .
+ARG BASE_IMAGE=python:3.11-slim
+ARG NODE_IMAGE=node:22-slim
 
 # --- The dashboard's chart library, from the npm registry at a pinned version (never a CDN) ---
-FROM node:22-slim AS vendor
+FROM ${NODE_IMAGE} AS vendor
+# An image without npm (the local Debian base) takes Debian's. The system trust store is npm's
+# too where there is one, so a base that trusts a proxy's CA reaches the registry through it.
+RUN command -v npm >/dev/null 2>&1 \
+ || (apt-get update -qq \
+     && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends npm >/dev/null \
+     && rm -rf /var/lib/apt/lists/*)
 WORKDIR /build
-RUN npm install --no-audit --no-fund --no-save uplot@1.6.32
+RUN if [ -f /etc/ssl/certs/ca-certificates.crt ]; then \
+      export NODE_EXTRA_CA_CERTS=/etc/ssl/certs/ca-certificates.crt; fi \
+ && npm install --no-audit --no-fund --no-save uplot@1.6.32
 
 # --- The image ---
-FROM python:3.11-slim
+FROM ${BASE_IMAGE}
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
@@ -17,11 +33,25 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_ROOT_USER_ACTION=ignore
 
-# torch first, pinned, from the CPU-only index: never a CUDA build. PyPI's Linux torch wheel pulls
-# gigabytes of CUDA libraries that no zenrl service uses. Once 2.13.0+cpu is installed, the
-# `torch==2.13.0` in pyproject.toml is already satisfied (a local "+cpu" label matches it), so
-# `pip install .` below leaves it alone.
-RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+# zenrl lives in its own venv: a Debian base's python3 refuses system-wide pip installs (PEP 668),
+# and the official base is happy either way. `python` and `zenrl` on PATH are the venv's.
+RUN python3 -m venv /opt/zenrl
+ENV PATH=/opt/zenrl/bin:$PATH
+
+# torch first, pinned, CPU only: never a CUDA build (PyPI's Linux torch wheel pulls gigabytes of
+# CUDA libraries that no zenrl service uses). From the CPU index by default; from a wheel in
+# deploy/wheels/ where one is there (bind-mounted, so it adds nothing to the image). Once
+# 2.13.0+cpu is installed, pyproject's `torch==2.13.0` is satisfied (a local "+cpu" label matches
+# it), so `pip install .` below leaves it alone. pip trusts the system store, as npm does above.
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+RUN --mount=type=bind,source=deploy/wheels,target=/wheels \
+    if [ -f /etc/ssl/certs/ca-certificates.crt ]; then \
+      export PIP_CERT=/etc/ssl/certs/ca-certificates.crt; fi \
+ && if ls /wheels/torch-2.13.0+cpu-*.whl >/dev/null 2>&1; then \
+      pip install --find-links /wheels torch==2.13.0+cpu; \
+    else \
+      pip install --index-url ${TORCH_INDEX_URL} torch==2.13.0; \
+    fi
 
 # Install from a throwaway copy of the source: only the installed package is left, so neither
 # `zenrl` nor `python -c` run in /app can import a stray source tree instead.
@@ -39,7 +69,9 @@ COPY --from=vendor /build/node_modules/uplot/dist/uPlot.iife.min.js \
 ARG ZENRL_EXTRAS=
 # Fail the build, rather than ship a dashboard without charts, when the vendor files did not make
 # it into the installed package.
-RUN pip install ".${ZENRL_EXTRAS:+[${ZENRL_EXTRAS}]}" \
+RUN if [ -f /etc/ssl/certs/ca-certificates.crt ]; then \
+      export PIP_CERT=/etc/ssl/certs/ca-certificates.crt; fi \
+ && pip install ".${ZENRL_EXTRAS:+[${ZENRL_EXTRAS}]}" \
  && cd / \
  && python -c "import importlib.resources as r, sys; \
 vendor = r.files('services.api') / 'static' / 'vendor'; \

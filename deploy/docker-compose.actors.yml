@@ -13,7 +13,7 @@ version: "3.8"
 services:
   # Scaled with `--scale sim_actor=N`: so no container_name and no host ports here.
   sim_actor:
-    image: zenrl:latest
+    image: ${ZENRL_IMAGE:-zenrl:latest}
     build:
       context: ..
       dockerfile: Dockerfile
@@ -40,15 +40,7 @@ services:
     # Healthy = an established TCP link to port 7447 (0x1D17) on the head, read from the
     # container's own /proc/net/tcp{,6}: the same check as docker-compose.yml's clients.
     healthcheck:
-      test:
-        - CMD
-        - python
-        - -c
-        - >-
-          import glob, sys;
-          rows = [line.split() for name in glob.glob('/proc/net/tcp*')
-          for line in open(name).read().splitlines()[1:]];
-          sys.exit(0 if any(r[2].endswith(':1D17') and r[3] == '01' for r in rows) else 1)
+      test: ["CMD", "zenrl", "healthcheck", "client"]
       interval: 10s
       timeout: 5s
       retries: 3

@@ -12,7 +12,7 @@ version: "3.8"
 # One image for all services. Building it per service costs nothing after the first: the layers
 # are cached.
 x-zenrl: &zenrl
-  image: zenrl:latest
+  image: ${ZENRL_IMAGE:-zenrl:latest}  # ZENRL_IMAGE: another tag or registry
   build:
     context: ..
     dockerfile: Dockerfile
@@ -32,18 +32,12 @@ x-client-environment: &client-environment
 x-client-volume: &client-config
   ./zenoh/client.json5:/etc/zenrl/zenoh/client.json5:ro
 
-# Healthy = this container holds an established TCP link to the router's port 7447 (0x1D17),
-# i.e. its zenoh session is connected, read from the container's own /proc/net/tcp{,6}.
+# Healthy = this container holds an established TCP link to the router's port, i.e. its zenoh
+# session is connected (`zenrl healthcheck client`, services/healthcheck.py: read from the
+# container's own /proc/net/tcp{,6}). One command with no spaces in its arguments: podman's
+# Docker API splits a healthcheck's arguments at spaces.
 x-client-healthcheck: &client-healthcheck
-  test:
-    - CMD
-    - python
-    - -c
-    - >-
-      import glob, sys;
-      rows = [line.split() for name in glob.glob('/proc/net/tcp*')
-      for line in open(name).read().splitlines()[1:]];
-      sys.exit(0 if any(r[2].endswith(':1D17') and r[3] == '01' for r in rows) else 1)
+  test: ["CMD", "zenrl", "healthcheck", "client"]
   interval: 10s
   timeout: 5s
   retries: 3
@@ -73,11 +67,7 @@ services:
       # other hosts set ZENRL_PUBLISH_ROUTER=0.0.0.0:7447, with auth or mTLS on (deploy/README.md).
       - "${ZENRL_PUBLISH_ROUTER:-127.0.0.1:7447}:7447"
     healthcheck:
-      test:
-        - CMD
-        - python
-        - -c
-        - import socket; socket.create_connection(('127.0.0.1', 7447), timeout=3).close()
+      test: ["CMD", "zenrl", "healthcheck", "router"]
       interval: 10s
       timeout: 5s
       retries: 3
@@ -102,11 +92,7 @@ services:
       - "${ZENRL_PUBLISH_API:-127.0.0.1:8642}:8642"
     depends_on: *after-router
     healthcheck:
-      test:
-        - CMD
-        - python
-        - -c
-        - import urllib.request; urllib.request.urlopen('http://127.0.0.1:8642/healthz', timeout=3)
+      test: ["CMD", "zenrl", "healthcheck", "api"]
       interval: 10s
       timeout: 5s
       retries: 3

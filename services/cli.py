@@ -260,6 +260,12 @@ def cmd_sweep(args: argparse.Namespace, settings: Settings) -> int:
     return 0
 
 
+def cmd_healthcheck(args: argparse.Namespace, settings: Settings) -> int:
+    from services.healthcheck import healthy
+
+    return 0 if healthy(args.role, settings) else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="zenrl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -274,6 +280,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--id", help="instance id (default: generated)")
         p.add_argument("--max-jobs", type=int, default=None, help="exit after this many jobs")
         p.set_defaults(func=func)
+    p = sub.add_parser("healthcheck", help="exit 0 if this container's service works (compose)")
+    p.add_argument("role", choices=("router", "api", "client"))
+    p.set_defaults(func=cmd_healthcheck)
     p = sub.add_parser("up", help="embedded stack until Ctrl-C")
     p.add_argument("--actors", type=int, default=2)
     p.add_argument("--port", type=int, default=8642, help="API port")

@@ -25,6 +25,7 @@ from typing import Any
 import pytest
 import zenoh
 
+from services.cli import build_parser
 from services.launcher_commands import SERVICE_COMMANDS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -168,27 +169,53 @@ def test_every_service_restarts_and_has_a_real_healthcheck(
 ) -> None:
     service = services[name]
     assert service["restart"] == "unless-stopped"
-    test = service["healthcheck"]["test"]
-    assert test[:3] == ["CMD", "python", "-c"], test
-    compile(test[3], f"{name} healthcheck", "exec")
-    if name == "api":
-        assert "http://127.0.0.1:8642/healthz" in test[3]
+    role = {"router": "router", "api": "api"}.get(name, "client")
+    # One command, no spaces in an argument: podman's Docker API splits them (services/healthcheck).
+    assert service["healthcheck"]["test"] == ["CMD", "zenrl", "healthcheck", role]
+    assert build_parser().parse_args(service["healthcheck"]["test"][2:]).role == role
 
 
 def test_healthchecks_tell_a_connected_client_from_an_unconnected_one(
     services: dict[str, dict[str, Any]],
 ) -> None:
-    # Run the compose healthchecks here against a router on a free port: their port swapped for it.
+    # The compose healthchecks, run here against a router on a free port.
     port = _free_port()
-    router_check = _retarget(services["router"]["healthcheck"]["test"][3], port)
-    client_check = _retarget(services["sim_actor"]["healthcheck"]["test"][3], port)
-    assert _passes(router_check) is False
+    router_check = (services["router"]["healthcheck"]["test"][1:], f"tcp/0.0.0.0:{port}")
+    client_check = (services["sim_actor"]["healthcheck"]["test"][1:], f"tcp/127.0.0.1:{port}")
+    assert _passes(*router_check, variable="ZENRL_LISTEN") is False
     with _session(_router_config(port)) as router:
         assert router is not None
-        assert _passes(router_check) is True
-        assert _passes(client_check) is False
+        assert _passes(*router_check, variable="ZENRL_LISTEN") is True
+        assert _passes(*client_check, variable="ZENRL_CONNECT") is False
         with _session(_client_config(port)):
-            assert _passes(client_check) is True
+            assert _passes(*client_check, variable="ZENRL_CONNECT") is True
+
+
+def test_the_api_healthcheck_wants_a_200_from_healthz(tmp_path: Path) -> None:
+    import http.server
+    import threading
+
+    codes = [503]
+
+    class Health(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:  # noqa: N802 (the stdlib's name)
+            self.send_response(codes[0] if self.path == "/healthz" else 404)
+            self.end_headers()
+
+        def log_message(self, *_: object) -> None:
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Health)
+    port = server.server_address[1]
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        check = ["zenrl", "healthcheck", "api"]
+        assert _passes(check, str(port), variable="ZENRL_API_PORT") is False  # 503: no bridge
+        codes[0] = 200
+        assert _passes(check, str(port), variable="ZENRL_API_PORT") is True
+    finally:
+        server.shutdown()
+    assert _passes(check, str(port), variable="ZENRL_API_PORT") is False  # nothing listens
 
 
 # --- zenoh configs -----------------------------------------------------------------------------
@@ -251,8 +278,13 @@ def test_dockerfile_installs_the_cpu_torch_pin_before_the_package() -> None:
     torch_run = next(i for i, args in enumerate(runs) if "torch==" in args)
     package_run = next(i for i, args in enumerate(runs) if re.search(r"pip install \"?\.", args))
     assert torch_run < package_run
-    assert "torch==2.13.0" in runs[torch_run].split()
-    assert "--index-url https://download.pytorch.org/whl/cpu" in runs[torch_run]
+    words = runs[torch_run].replace(";", " ").split()
+    assert "torch==2.13.0" in words  # from the index: the plain pin, CPU by the index
+    assert "torch==2.13.0+cpu" in words  # from a local wheel: the CPU build by name
+    assert "--index-url ${TORCH_INDEX_URL}" in runs[torch_run]
+    args = [args for instruction, args in _dockerfile() if instruction == "ARG"]
+    assert "TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu" in args  # users' default
+    assert "BASE_IMAGE=python:3.11-slim" in args and "NODE_IMAGE=node:22-slim" in args
     pyproject = (ROOT / "pyproject.toml").read_text()
     assert '"torch==2.13.0"' in pyproject  # the same pin as the package's
 
@@ -338,16 +370,14 @@ def _free_port() -> int:
         return probe.getsockname()[1]
 
 
-def _retarget(check: str, port: int) -> str:
-    """A healthcheck's code with the router port replaced (decimal and /proc/net/tcp's hex)."""
-    assert str(ROUTER_PORT) in check or f":{ROUTER_PORT:04X}" in check, check
-    return check.replace(str(ROUTER_PORT), str(port)).replace(f":{ROUTER_PORT:04X}", f":{port:04X}")
-
-
-def _passes(check: str) -> bool:
-    # A child process shares this process's network namespace, so it sees these sockets.
-    result = subprocess.run([sys.executable, "-c", check], capture_output=True, timeout=30)
-    return result.returncode == 0
+def _passes(argv: list[str], value: str, variable: str) -> bool:
+    """Run ``zenrl healthcheck ...`` as the container would, with ``variable`` set to ``value``.
+    A child process shares this process's network namespace, so it sees these sockets."""
+    assert argv[0] == "zenrl", argv
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ZENRL_")}
+    env[variable] = value
+    command = [sys.executable, "-m", "services.cli", *argv[1:]]
+    return subprocess.run(command, capture_output=True, timeout=30, env=env).returncode == 0
 
 
 def _config(text: str | None, name: str, directory: Path | None) -> zenoh.Config:
