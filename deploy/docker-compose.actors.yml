@@ -1,7 +1,7 @@
 # zenrl on an actor machine: only simulated actors, each a zenoh client of the router on the head
 # machine (the one running deploy/docker-compose.yml). Nothing here listens: actors dial out.
 #
-#   HEAD=head.example.org docker compose -f deploy/docker-compose.actors.yml up -d --build \
+#   HEAD=head.example.org [HEAD_PORT=7447] docker compose -f deploy/docker-compose.actors.yml up -d --build \
 #       --scale sim_actor=8
 #
 # The actor runs exactly the command in services/launcher_commands.py, as in docker-compose.yml
@@ -22,7 +22,7 @@ services:
     command: ["actor"]
     environment:
       ZENRL_MODE: client
-      ZENRL_CONNECT: tcp/${HEAD:?set HEAD to the head machine's host name or address}:7447
+      ZENRL_CONNECT: tcp/${HEAD:?set HEAD to the head machine's host name or address}:${HEAD_PORT:-7447}
       ZENRL_LEASE_MS: "2000"
       # Containers do not share /dev/shm, and every byte goes to another host over TCP anyway.
       ZENRL_SHM: "false"

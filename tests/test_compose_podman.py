@@ -34,6 +34,7 @@ from typing import Any
 
 import pytest
 
+from bench.netns_lab import ip, netns_refusal
 from services.common.api_client import ApiClient
 from services.launcher import free_port
 from tests.fakes import tiny_cartpole_experiment
@@ -43,6 +44,7 @@ BASE_IMAGE = "localhost/zenrl-base:bookworm"
 TORCH_WHEEL_DIRS = (Path("/opt/wheels"),)  # where this machine keeps the torch CPU wheel
 TOKEN = "test-compose-podman-token"
 SERVICES = ("router", "api", "learner", "evaluator", "sim_actor")
+ACTORS_FILE = "deploy/docker-compose.actors.yml"
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(1500)]
 
@@ -88,7 +90,7 @@ class Podman:
         self.env = dict(os.environ, CONTAINERS_CONF=str(conf))
         self.socket = workdir / "podman.sock"
         self.project = f"zenrl-test-{os.getpid()}"
-        self.service: subprocess.Popen[bytes] | None = None
+        self.services: list[subprocess.Popen[bytes]] = []
         self.image = ""  # the zenrl image this test builds
 
     def run(self, *args: str, timeout: float = 120, check: bool = True) -> str:
@@ -104,25 +106,37 @@ class Podman:
             raise AssertionError(f"podman {' '.join(args)}: {done.stderr[-3000:]}")
         return done.stdout
 
-    def start_socket(self) -> None:
-        """podman's Docker API, for docker-compose; ended by :meth:`close`."""
-        self.service = subprocess.Popen(
-            ["podman", "system", "service", "--time=0", f"unix://{self.socket}"],
-            env=self.env,
-            stdout=subprocess.DEVNULL,
-            stderr=open(self.workdir / "podman-service.log", "wb"),  # noqa: SIM115
-            start_new_session=True,
+    def start_socket(self, socket: Path, netns: str = "") -> None:
+        """podman's Docker API on ``socket``, for docker-compose; ended by :meth:`close`. With
+        ``netns`` the service runs in that network namespace, so the containers it starts are
+        that "machine's" (nsenter, not ``ip netns exec``: that remounts /sys, and runc then
+        finds no cgroup mount)."""
+        enter = ["nsenter", f"--net=/run/netns/{netns}"] if netns else []
+        self.services.append(
+            subprocess.Popen(
+                [*enter, "podman", "system", "service", "--time=0", f"unix://{socket}"],
+                env=self.env,
+                stdout=subprocess.DEVNULL,
+                stderr=open(socket.with_suffix(".log"), "wb"),  # noqa: SIM115
+                start_new_session=True,
+            )
         )
         deadline = time.monotonic() + 30
-        while not self.socket.exists():
+        while not socket.exists():
             assert time.monotonic() < deadline, "podman's API socket did not appear in 30 s"
             time.sleep(0.2)
 
     def compose(
-        self, *args: str, extra_env: dict[str, str], timeout: float = 300
+        self,
+        *args: str,
+        extra_env: dict[str, str],
+        timeout: float = 300,
+        file: str = "deploy/docker-compose.yml",
+        socket: Path | None = None,
+        project: str = "",
     ) -> subprocess.CompletedProcess[str]:
-        env = dict(self.env, DOCKER_HOST=f"unix://{self.socket}", **extra_env)
-        command = ["docker-compose", "-p", self.project, "-f", "deploy/docker-compose.yml"]
+        env = dict(self.env, DOCKER_HOST=f"unix://{socket or self.socket}", **extra_env)
+        command = ["docker-compose", "-p", project or self.project, "-f", file]
         return subprocess.run(
             [*command, *args],
             cwd=REPO,
@@ -133,10 +147,11 @@ class Podman:
             check=False,
         )
 
-    def containers(self) -> list[dict[str, Any]]:
-        """This project's containers: name, service, state, health, pid."""
+    def containers(self, project: str = "") -> list[dict[str, Any]]:
+        """A compose project's containers (default: the head's): name, service, state, health,
+        pid."""
         out = self.run(
-            "ps", "-a", "--filter", f"label=com.docker.compose.project={self.project}",
+            "ps", "-a", "--filter", f"label=com.docker.compose.project={project or self.project}",
             "--format", "json",
         )  # fmt: skip
         rows = []
@@ -159,11 +174,11 @@ class Podman:
         return rows
 
     def close(self) -> None:
-        if self.service is not None:
+        for service in self.services:
             with contextlib.suppress(ProcessLookupError):
-                os.killpg(self.service.pid, signal.SIGTERM)
+                os.killpg(service.pid, signal.SIGTERM)
             with contextlib.suppress(subprocess.TimeoutExpired):
-                self.service.wait(timeout=10)
+                service.wait(timeout=10)
 
 
 class HealthcheckDriver:
@@ -171,15 +186,15 @@ class HealthcheckDriver:
     systemd timers; a machine without systemd (this one, most CI runners) needs someone to run
     them, or every health stays ``starting`` and compose's ``service_healthy`` waits forever."""
 
-    def __init__(self, podman: Podman, period_s: float = 3.0) -> None:
-        self.podman, self.period_s = podman, period_s
+    def __init__(self, podman: Podman, projects: list[str], period_s: float = 3.0) -> None:
+        self.podman, self.projects, self.period_s = podman, projects, period_s
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._loop, name="healthchecks", daemon=True)
 
     def _loop(self) -> None:
         while not self.stop.wait(self.period_s):
             with contextlib.suppress(Exception):
-                for row in self.podman.containers():
+                for row in [r for p in self.projects for r in self.podman.containers(p)]:
                     if row["running"]:
                         self.podman.run("healthcheck", "run", row["name"], check=False, timeout=20)
 
@@ -190,6 +205,35 @@ class HealthcheckDriver:
     def __exit__(self, *_: object) -> None:
         self.stop.set()
         self.thread.join(timeout=30)
+
+
+class ActorHost:
+    """A second machine: a network namespace joined to this one by a veth pair, this side
+    ``{subnet}.1`` (where the head publishes its router), that side ``{subnet}.2``."""
+
+    def __init__(self, subnet: str = "10.217.5") -> None:
+        tag = f"{os.getpid() % 100000}"
+        self.netns, self.link = f"zr-ah-{tag}", f"zrah{tag}"
+        self.head_ip, self.ip = f"{subnet}.1", f"{subnet}.2"
+
+    def __enter__(self) -> ActorHost:
+        ip("netns", "add", self.netns)
+        try:
+            peer = ("peer", "name", "eth0", "netns", self.netns)
+            ip("link", "add", self.link, "type", "veth", *peer)
+            ip("addr", "add", f"{self.head_ip}/24", "dev", self.link)
+            ip("link", "set", self.link, "up")
+            for args in (("addr", "add", f"{self.ip}/24", "dev", "eth0"),
+                         ("link", "set", "eth0", "up"), ("link", "set", "lo", "up")):  # fmt: skip
+                ip("-n", self.netns, *args)
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        ip("netns", "del", self.netns, check=False)  # takes the veth pair with it
+        ip("link", "del", self.link, check=False)
 
 
 def _build_context(workdir: Path, wheel: Path) -> Path:
@@ -251,23 +295,46 @@ def podman(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Podman]:
         )  # fmt: skip
         print(f"zenrl image built in {time.monotonic() - started:.0f} s")
         shutil.rmtree(context, ignore_errors=True)
-        engine.start_socket()
+        engine.start_socket(engine.socket)
         yield engine
     finally:
         engine.close()
 
 
 def test_the_compose_stack_runs_in_containers(podman: Podman) -> None:
+    with contextlib.ExitStack() as stack:
+        refusal = netns_refusal()
+        host = None if refusal else stack.enter_context(ActorHost())
+        if host is None:
+            print(f"no second host: {refusal}")
+        _run_the_stack(podman, host)
+
+
+def _run_the_stack(podman: Podman, host: ActorHost | None) -> None:
     api_port, router_port = free_port(), free_port()
+    # The router is published where the second host reaches it; this machine reaches it too.
+    router_ip = host.head_ip if host is not None else "127.0.0.1"
     env = {
         "ZENRL_IMAGE": podman.image,
         "ZENRL_API_TOKEN": TOKEN,
         "ZENRL_PUBLISH_API": f"127.0.0.1:{api_port}",
-        "ZENRL_PUBLISH_ROUTER": f"127.0.0.1:{router_port}",
+        "ZENRL_PUBLISH_ROUTER": f"{router_ip}:{router_port}",
+    }
+    remote = f"{podman.project}-host2"
+    remote_socket = podman.workdir / "host2.sock"
+    remote_env = {
+        "ZENRL_IMAGE": podman.image,
+        "HEAD": router_ip,
+        "HEAD_PORT": str(router_port),
+        "ZENRL_HOST_LABEL": "host2",
     }
 
-    def compose(*args: str) -> str:
-        done = podman.compose(*args, extra_env=env)
+    def compose(*args: str, on_host2: bool = False) -> str:
+        if on_host2:
+            file, socket, project, extra = ACTORS_FILE, remote_socket, remote, remote_env
+        else:
+            file, socket, project, extra = "deploy/docker-compose.yml", podman.socket, "", env
+        done = podman.compose(*args, extra_env=extra, file=file, socket=socket, project=project)
         assert done.returncode == 0, f"docker-compose {' '.join(args)}:\n{done.stderr[-4000:]}"
         return done.stdout
 
@@ -275,7 +342,7 @@ def test_the_compose_stack_runs_in_containers(podman: Podman) -> None:
         return podman.compose("logs", "--tail", "30", extra_env=env).stdout[-6000:]
 
     client = ApiClient(f"http://127.0.0.1:{api_port}", TOKEN)
-    with HealthcheckDriver(podman):
+    with HealthcheckDriver(podman, [podman.project, remote]):
         try:
             started = time.monotonic()
             compose("up", "-d", "--no-build", "--scale", "sim_actor=2")
@@ -295,8 +362,8 @@ def test_the_compose_stack_runs_in_containers(podman: Podman) -> None:
             job = client.submit(
                 tiny_cartpole_experiment(
                     name="compose_podman",
-                    budget={"env_steps": 40_000},
-                    actors={"count": 3, "batch_size": 64},
+                    budget={"env_steps": 150_000},  # still running after every step below
+                    actors={"count": 5, "batch_size": 64},
                 )
             )
 
@@ -322,6 +389,18 @@ def test_the_compose_stack_runs_in_containers(podman: Podman) -> None:
             restarted = next(r for r in podman.containers() if r["name"] == victim["name"])
             assert restarted["running"] and restarted["pid"] != victim["pid"]
 
+            if host is not None:  # deploy/docker-compose.actors.yml on a second machine
+                podman.start_socket(remote_socket, netns=host.netns)
+                started = time.monotonic()
+                compose("up", "-d", "--no-build", "--scale", "sim_actor=2", on_host2=True)
+                joined_s = _wait(lambda: len(alive()) == 5, 90, "the second host's 2 actors")
+                nodes = client.job(job["id"])["actor_nodes"]
+                assert sorted(nodes.values()).count("host2") == 2, nodes
+                print(f"second host: its 2 actors on the job {joined_s:.1f} s after `up`")
+                compose("down", on_host2=True)
+                _wait(lambda: len(alive()) == 3, 5, "the second host's actors gone")
+                assert client.job(job["id"])["state"] == "running"
+
             final = client.wait(job["id"], timeout=400)
             assert final["state"] == "done", final
             _check_final_match(final)
@@ -333,15 +412,19 @@ def test_the_compose_stack_runs_in_containers(podman: Podman) -> None:
             compose("up", "-d", "--no-build", "--scale", "sim_actor=1")
             _wait(client.healthy, 120, "the API back after down and up")
             again = client.job(job["id"])
-            assert (
-                again["state"] == "done" and again["final_evaluation"] == final["final_evaluation"]
-            )
+            assert again["state"] == "done", again
+            assert again["final_evaluation"] == final["final_evaluation"]
             assert _curve(client, job["id"]) == curve  # the volume kept the store
             print(f"down, up: job {job['id']} and its {len(curve['episodes'])} episodes kept")
         except AssertionError as failure:
             raise AssertionError(f"{failure}\n--- compose logs ---\n{logs()}") from None
         finally:
             client.close()
+            if host is not None and remote_socket.exists():
+                podman.compose(
+                    "down", "--remove-orphans", extra_env=remote_env, file=ACTORS_FILE,
+                    socket=remote_socket, project=remote, timeout=180,
+                )  # fmt: skip
             podman.compose("down", "--volumes", "--remove-orphans", extra_env=env, timeout=180)
             podman.run("rmi", "-f", podman.image, check=False, timeout=120)
 
