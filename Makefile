@@ -8,14 +8,14 @@ UPLOT_VERSION := 1.6.32
 VENDOR := services/api/static/vendor
 SEEDS ?= 0 1 2
 
-.PHONY: demo test lint chaos bench reproduce-cartpole reproduce-sonar reproduce-khepera reproduce-active-sensing reproduce-tetherball reproduce-mountain-car up clean vendor tools
+.PHONY: demo test lint screenshot chaos bench reproduce-cartpole reproduce-sonar reproduce-khepera reproduce-active-sensing reproduce-tetherball reproduce-mountain-car up clean vendor tools
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	# torch first and pinned: 2.13.0 is the CPU wheel; anything looser may pull a CUDA build.
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[dev,ray]'
+	$(PY) -m pip install --quiet -e '.[dev,ray,tensorboard]'
 	touch $@
 
 # The dashboard's chart library, from the npm registry at a pinned version (never a CDN).
@@ -54,6 +54,11 @@ tools:
 
 test: $(STAMP) vendor tools lint
 	$(VENV)/bin/pytest -q
+
+# The README's picture of the dashboard (docs/images/dashboard.png), taken by the browser test
+# on a real stack; `make test` saves its own under build/screenshots/.
+screenshot: $(STAMP) vendor tools
+	ZENRL_SCREENSHOT=docs $(VENV)/bin/pytest -q tests/test_dashboard_browser.py
 
 # The chaos suite, longer than `make test`'s one run of each scenario: bus fuzz, hostile
 # messages, SIGKILL of every role, a stop with a frozen learner, poisoned requests; writes

@@ -260,6 +260,35 @@ def cmd_sweep(args: argparse.Namespace, settings: Settings) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace, settings: Settings) -> int:
+    import httpx
+
+    from services.common.api_client import ApiClient, ApiError
+    from services.export_tensorboard import write_job
+
+    job_id, directory = args.tensorboard
+    client = ApiClient(
+        args.api or settings.base_url, settings.api_token, verify=settings.api_verify
+    )
+    try:
+        job = client.job(job_id)
+        written = write_job(
+            job, client.curve(job_id), client.learner_metrics(job_id), Path(directory)
+        )
+    except ApiError as exc:
+        raise SystemExit(
+            f"zenrl: {exc}\n(the API serves the store: `zenrl up` for var/, or set ZENRL_API_URL)"
+        ) from None
+    except httpx.HTTPError as exc:  # refused or timed out: no API at that address
+        raise SystemExit(f"zenrl: no API at {args.api or settings.base_url}: {exc}") from None
+    finally:
+        client.close()
+    run = Path(directory) / job_id
+    counts = ", ".join(f"{n} {group}" for group, n in written.items())
+    print(f"wrote {run} ({counts} scalars); open it with: tensorboard --logdir {directory}")
+    return 0
+
+
 def cmd_healthcheck(args: argparse.Namespace, settings: Settings) -> int:
     from services.healthcheck import healthy
 
@@ -280,6 +309,16 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--id", help="instance id (default: generated)")
         p.add_argument("--max-jobs", type=int, default=None, help="exit after this many jobs")
         p.set_defaults(func=func)
+    p = sub.add_parser("export", help="a job's curve and learner metrics for other tools")
+    p.add_argument(
+        "--tensorboard",
+        nargs=2,
+        metavar=("JOB", "DIR"),
+        required=True,
+        help="TensorBoard event files under DIR/JOB (pip install 'zenrl[tensorboard]')",
+    )
+    p.add_argument("--api", help="the API's URL (default: ZENRL_API_URL, else the local one)")
+    p.set_defaults(func=cmd_export)
     p = sub.add_parser("healthcheck", help="exit 0 if this container's service works (compose)")
     p.add_argument("role", choices=("router", "api", "client"))
     p.set_defaults(func=cmd_healthcheck)

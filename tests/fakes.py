@@ -1,11 +1,13 @@
 """Small fakes shared by the tests: a job source standing in for the API on a bus, hand-built
-transition batches, and a strict check_env."""
+transition batches, a strict check_env, and a bounded wait."""
 
 from __future__ import annotations
 
 import dataclasses
+import time
 import warnings
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -15,6 +17,8 @@ from shared.algorithms.feed import LearnerFeed
 from shared.bus import keys, qos
 from shared.bus.interface import Bus
 from shared.bus.messages import Control, JobSpec, TransitionBatch, encode_message
+
+T = TypeVar("T")
 
 
 class FakeJobSource:
@@ -123,3 +127,14 @@ def check_env_without_warnings(env_id: str, allow: tuple[str, ...] = (), **kwarg
     messages = [str(w.message) for w in caught]
     assert not [m for m in messages if not any(phrase in m for phrase in allow)], messages
     env.close()
+
+
+def wait_for(predicate: Callable[[], T], timeout: float, what: str, period: float = 0.1) -> T:
+    """``predicate()``'s first truthy value, polled every ``period``; fails past ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(period)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")

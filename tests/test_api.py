@@ -142,12 +142,12 @@ def status(job_id: str, state: str, seq: int, **changes: Any) -> LearnerStatus:
 
 
 def episode(
-    job_id: str, seq: int, episode_return: float = 20.0, length: int = 20
+    job_id: str, seq: int, episode_return: float = 20.0, length: int = 20, actor_id: str = "a1"
 ) -> EpisodeSummary:
     return EpisodeSummary(
         job_id=job_id,
-        actor_id="a1",
-        run_id="run-a1",
+        actor_id=actor_id,
+        run_id=f"run-{actor_id}",
         seq=seq,
         episode_id=seq,
         episode_return=episode_return,

@@ -21,20 +21,10 @@ from shared.evaluation import evaluate
 from shared.experiment import parse_experiment
 from shared.policies.loading import learned_controller_factory
 from shared.tasks import get_task
-from tests.fakes import tiny_cartpole_experiment
+from tests.fakes import tiny_cartpole_experiment, wait_for
 
 pytestmark = pytest.mark.e2e
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def wait_for(predicate, timeout: float, what: str, period: float = 0.1):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(period)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 def small_job(**budget) -> dict:

@@ -73,6 +73,10 @@ def test_the_document_declares_what_each_route_answers(client: TestClient) -> No
         ("GET", "/jobs"): {"200"},
         ("GET", "/jobs/{job_id}"): {"200", "404"},
         ("GET", "/jobs/{job_id}/curve"): {"200", "404", "422"},
+        ("GET", "/jobs/{job_id}/metrics"): {"200", "404"},
+        ("GET", "/jobs/{job_id}/actors"): {"200", "404"},
+        ("GET", "/jobs/{job_id}/policy"): {"200", "404"},
+        ("GET", "/curves/aggregate"): {"200", "404", "422"},
         ("POST", "/jobs/{job_id}/stop"): {"200", "401", "404", "409", "413"},
         ("GET", "/healthz"): {"200", "503"},
     }
@@ -91,6 +95,8 @@ def test_the_document_declares_what_each_route_answers(client: TestClient) -> No
     curve = document["paths"]["/jobs/{job_id}/curve"]["get"]["responses"]["200"]["content"]
     assert curve["application/json"]["schema"] == {"$ref": "#/components/schemas/CurvePublic"}
     assert curve["text/csv"]["schema"] == {"type": "string"}
+    policy = document["paths"]["/jobs/{job_id}/policy"]["get"]["responses"]["200"]["content"]
+    assert policy == {"application/octet-stream": {"schema": {"type": "string"}}}
 
     schemas = document["components"]["schemas"]
     submitted = schemas["JobCreate"]["properties"]["experiment"]
@@ -277,6 +283,15 @@ def test_schemathesis_finds_nothing_that_the_document_does_not_say(store: Store)
                 "negative_data_rejection": {"expected-statuses": [*REJECTIONS, "413"]},
             },
             "cache": {"enabled": False},  # nothing written to the working tree
+            # A job that exists has no policy file until its learner checkpoints: that 404 is
+            # the documented answer, not a created job gone missing, which this check takes
+            # every 404 after a POST /jobs for.
+            "operations": [
+                {
+                    "include-path": "/jobs/{job_id}/policy",
+                    "checks": {"ensure_resource_availability": {"enabled": False}},
+                }
+            ],
         }
     )
     schema = schemathesis.openapi.from_asgi("/openapi.json", app, config=config)

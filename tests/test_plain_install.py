@@ -56,9 +56,7 @@ def plain_venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
     # torch first, pinned, as the Makefile and the Dockerfile do: never a CUDA build.
     pip = [str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet"]
     for args in (["torch==2.13.0"], [str(REPO)]):
-        done = subprocess.run(
-            pip + args, capture_output=True, text=True, timeout=480, check=False
-        )
+        done = subprocess.run(pip + args, capture_output=True, text=True, timeout=480, check=False)
         assert done.returncode == 0, done.stderr[-3000:]
     return venv
 

@@ -18,7 +18,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from services.api.bridge import Bridge
 from services.api.deps import AlgorithmCheck
-from services.api.routes import dashboard, health, jobs
+from services.api.routes import actors, curves, dashboard, health, jobs, policies
 from services.api.schemas import ErrorPublic, describe_request_errors
 from services.api.store import Store
 from services.common.settings import Settings
@@ -59,6 +59,9 @@ def create_app(
     app.state.bridge = bridge
     app.state.algorithm_check = algorithm_check
     app.include_router(jobs.router)
+    app.include_router(actors.router)
+    app.include_router(policies.router)
+    app.include_router(curves.router)
     app.include_router(health.router)
     app.include_router(dashboard.router)
     app.mount("/static", StaticFiles(directory=dashboard.STATIC_DIR), name="static")

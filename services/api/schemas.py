@@ -263,6 +263,15 @@ class ServiceStatsPublic(BaseModel):
     updated_at: datetime
 
 
+class PolicyFilePublic(BaseModel):
+    """The policy file ``GET /jobs/{id}/policy`` serves: an encoded ``weights`` message, the
+    same bytes as on the bus (``zenrl eval --policy checkpoint:FILE`` plays it)."""
+
+    name: str = Field(description="policy-final.msgpack, or policy-v<version>.msgpack")
+    final: bool = Field(description="the learner's final weights; else its latest checkpoint's")
+    size_bytes: int = Field(ge=0)
+
+
 class JobPublic(BaseModel):
     id: str
     name: str
@@ -294,6 +303,11 @@ class JobPublic(BaseModel):
     last_evaluation: EvaluationPublic | None
     final_evaluation: EvaluationPublic | None
     message: str
+    policy_file: PolicyFilePublic | None = Field(
+        default=None,
+        description="the job's policy file where the API can read it (ZENRL_VAR_DIR/checkpoints,"
+        " beside its store); null: none yet, or the learner's files are on another machine",
+    )
     experiment: Annotated[dict[str, Any], _ExperimentSchema()] = Field(
         description="the experiment as validated, every default filled in"
     )
@@ -301,8 +315,16 @@ class JobPublic(BaseModel):
     updated_at: datetime
 
 
+_WALL_TIME = (
+    "seconds from the API's receipt of the job's first result (episode or evaluation) to its "
+    "receipt of this one: training time, the same for a job that waited in the queue (one "
+    "taken from a service's log after an API restart counts from that restart)"
+)
+
+
 class EpisodePoint(BaseModel):
     env_steps: int = Field(description="sum of the lengths of the job's episodes up to this one")
+    wall_time_s: float = Field(description=_WALL_TIME)
     episode_return: float
     length: int
     actor_id: str
@@ -313,6 +335,7 @@ class EpisodePoint(BaseModel):
 
 class EvaluationPoint(BaseModel):
     env_steps: int
+    wall_time_s: float = Field(description=_WALL_TIME)
     weights_version: int
     phase: Literal["periodic", "final"]
     mean_return: float
@@ -324,6 +347,64 @@ class EvaluationPoint(BaseModel):
 class CurvePublic(BaseModel):
     episodes: list[EpisodePoint]
     evaluations: list[EvaluationPoint]
+
+
+class LearnerMetricsPoint(BaseModel):
+    """The learner's metrics after one update, as its status reported them."""
+
+    updates: int = Field(ge=0)
+    env_steps: int = Field(ge=0)
+    wall_time_s: float = Field(description=_WALL_TIME)
+    received_at: datetime
+    metrics: dict[str, float | None] = Field(
+        description="namespaced, e.g. `losses/value`; null where the learner reported NaN or inf"
+    )
+
+
+ACTOR_RATE_WINDOW_S = 30.0  # long enough to span several episodes, short enough to be "now"
+
+
+class ActorPublic(BaseModel):
+    """One actor on a job: from its membership token, the episodes it sent and its counts."""
+
+    actor_id: str
+    node: str = Field(description="the host label its id names, as in JobPublic.actor_nodes")
+    alive: bool = Field(description="holds the job's actor token now")
+    episodes: int = Field(ge=0, description="its episodes on the job's curve")
+    env_steps: int = Field(ge=0, description="the sum of their lengths")
+    steps_per_s: float | None = Field(
+        ge=0.0,
+        description=f"env steps per second over its last {ACTOR_RATE_WINDOW_S:.0f} s of episodes "
+        "(at least its last two): the steps of all but the first of them over the time from the "
+        "first to the last; null with fewer than two episodes",
+    )
+    last_seen: datetime | None = Field(
+        description="its last episode or counts that the API received; null: none yet"
+    )
+
+
+XAxis = Literal["env_steps", "wall_time_s"]
+
+
+class RunCurvePublic(BaseModel):
+    job_id: str
+    values: list[float] = Field(description="its smoothed episode return at each x")
+
+
+class AggregatePublic(BaseModel):
+    """Several jobs' curves on one x grid, their mean and its bootstrap 95% band."""
+
+    x_axis: XAxis
+    window: int = Field(description="episodes in each job's running mean")
+    resamples: int = Field(description="bootstrap resamples of the jobs behind the band")
+    x: list[float] = Field(
+        description="evenly spaced over the span that every job covers; empty while one has no "
+        "episodes, or their spans do not meet"
+    )
+    runs: list[RunCurvePublic] = Field(description="each job as asked for, repeats left out")
+    mean: list[float] = Field(description="the mean over the jobs at each x")
+    ci95_low: list[float] = Field(description="the percentile bootstrap band, resampling jobs")
+    ci95_high: list[float]
 
 
 class HealthPublic(BaseModel):

@@ -163,6 +163,19 @@ class Store:
                     status.job_id,
                 ),
             )
+            if status.updates > 0 and status.metrics:
+                # One row per update: a status repeated before the next update is not a new one.
+                self._db.execute(
+                    "INSERT OR IGNORE INTO learner_metrics"
+                    " (job_id, updates, env_steps, metrics, received_at) VALUES (?, ?, ?, ?, ?)",
+                    (
+                        status.job_id,
+                        status.updates,
+                        status.env_steps,
+                        json.dumps(finite_or_none(status.metrics)),
+                        now,
+                    ),
+                )
         # The learner is the counting receiver of every channel its status reports.
         self.record_service_stats(
             status.job_id, status.learner_id, "learner", {"learner": status.dropped}, status.dropped
@@ -354,6 +367,16 @@ class Store:
                 (job_id,),
             )
             return [{**dict(row), "rows": json.loads(row["rows"])} for row in rows.fetchall()]
+
+    def learner_metrics(self, job_id: str) -> list[dict[str, Any]]:
+        """The learner's metrics after each reported update, in update order."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT updates, env_steps, metrics, received_at FROM learner_metrics"
+                " WHERE job_id = ? ORDER BY updates",
+                (job_id,),
+            )
+            return [{**dict(row), "metrics": json.loads(row["metrics"])} for row in rows]
 
     def _get(self, job_id: str) -> JobRecord | None:
         row = self._db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()

@@ -54,6 +54,15 @@ CREATE TABLE IF NOT EXISTS evaluations (
     received_at REAL NOT NULL
 );
 CREATE INDEX IF NOT EXISTS evaluations_by_job ON evaluations (job_id);
+-- The learner's metrics after each update it reported (its status carries the latest only).
+CREATE TABLE IF NOT EXISTS learner_metrics (
+    job_id TEXT NOT NULL REFERENCES jobs (id),
+    updates INTEGER NOT NULL,
+    env_steps INTEGER NOT NULL,
+    metrics TEXT NOT NULL,
+    received_at REAL NOT NULL,
+    PRIMARY KEY (job_id, updates)
+);
 CREATE TABLE IF NOT EXISTS api_drops (
     job_id TEXT NOT NULL,
     reason TEXT NOT NULL,

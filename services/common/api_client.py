@@ -60,6 +60,23 @@ class ApiClient:
             raise ApiError(f"GET /jobs/{job_id} failed ({response.status_code}): {response.text}")
         return dict(response.json())
 
+    def curve(self, job_id: str) -> dict[str, Any]:
+        """The job's episodes and evaluations (``GET /jobs/{id}/curve``)."""
+        return dict(self._get_json(f"/jobs/{job_id}/curve"))
+
+    def learner_metrics(self, job_id: str) -> list[dict[str, Any]]:
+        """The learner's metrics after each update (``GET /jobs/{id}/metrics``)."""
+        return [dict(point) for point in self._get_json(f"/jobs/{job_id}/metrics")]
+
+    def _get_json(self, path: str) -> Any:
+        try:
+            response = self._http.get(path)
+        except httpx.HTTPError as exc:
+            raise ApiError(f"GET {path}: no answer from the API ({exc})") from None
+        if response.status_code >= 400:
+            raise ApiError(f"GET {path} failed ({response.status_code}): {response.text}")
+        return response.json()
+
     def stop(self, job_id: str) -> None:
         self._http.post(f"/jobs/{job_id}/stop")
 

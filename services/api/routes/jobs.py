@@ -6,7 +6,8 @@ import csv
 import io
 import secrets
 from datetime import UTC, datetime
-from typing import Annotated, Literal
+from pathlib import Path
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
 from pydantic import ValidationError
@@ -18,14 +19,18 @@ from services.api.deps import (
     Authorized,
     BridgeDep,
     JobDep,
+    SettingsDep,
     StoreDep,
 )
+from services.api.policies import FINAL, policy_file
 from services.api.schemas import (
     CurvePublic,
     EpisodePoint,
     EvaluationPoint,
     JobCreate,
     JobPublic,
+    LearnerMetricsPoint,
+    PolicyFilePublic,
     describe_errors,
     error_responses,
 )
@@ -46,7 +51,12 @@ CSV_HEADER = ("series", "env_steps", "value", "ci95", "weights_version", "actor_
     summary="Submit a job",
 )
 def create_job(
-    _: Authorized, body: JobCreate, store: StoreDep, bridge: BridgeDep, check: AlgorithmCheckDep
+    _: Authorized,
+    body: JobCreate,
+    store: StoreDep,
+    bridge: BridgeDep,
+    check: AlgorithmCheckDep,
+    settings: SettingsDep,
 ) -> JobPublic:
     experiment = _validate(body, check)
     # 55 + 1 + 8 characters keeps the id within the 64 that a key segment allows.
@@ -54,7 +64,7 @@ def create_job(
     spec = experiment.model_dump(mode="json")
     job = store.create_job(job_id, experiment.name, spec)
     bridge.send_control(Control(job_id=job.id, command="start", spec=JobSpec(job.id, spec)))
-    return to_public(job, bridge)
+    return to_public(job, bridge, settings.checkpoint_root)
 
 
 def node_of(instance_id: str) -> str:
@@ -65,16 +75,16 @@ def node_of(instance_id: str) -> str:
 
 
 @router.get("", response_model=list[JobPublic], summary="List jobs")
-def list_jobs(store: StoreDep, bridge: BridgeDep) -> list[JobPublic]:
+def list_jobs(store: StoreDep, bridge: BridgeDep, settings: SettingsDep) -> list[JobPublic]:
     """All jobs, newest first."""
-    return [to_public(job, bridge) for job in store.list_jobs()]
+    return [to_public(job, bridge, settings.checkpoint_root) for job in store.list_jobs()]
 
 
 @router.get(
     "/{job_id}", response_model=JobPublic, responses=error_responses(404), summary="Get a job"
 )
-def get_job(job: JobDep, bridge: BridgeDep) -> JobPublic:
-    return to_public(job, bridge)
+def get_job(job: JobDep, bridge: BridgeDep, settings: SettingsDep) -> JobPublic:
+    return to_public(job, bridge, settings.checkpoint_root)
 
 
 @router.get(
@@ -101,22 +111,47 @@ def get_curve(
     return Response(_csv(curve), media_type="text/csv", headers=headers)
 
 
+@router.get(
+    "/{job_id}/metrics",
+    response_model=list[LearnerMetricsPoint],
+    responses=error_responses(404),
+    summary="Get a job's learner metrics, update by update",
+)
+def get_learner_metrics(job: JobDep, store: StoreDep) -> list[LearnerMetricsPoint]:
+    """The learner's metrics after each update it reported, in update order (what `zenrl
+    export --tensorboard` writes as the `learner/...` scalars)."""
+    start = first_received(store.episodes(job.id), store.evaluations(job.id))
+    return [
+        LearnerMetricsPoint(
+            updates=row["updates"],
+            env_steps=row["env_steps"],
+            wall_time_s=row["received_at"] - start if start else 0.0,
+            received_at=datetime.fromtimestamp(row["received_at"], UTC),
+            metrics=row["metrics"],
+        )
+        for row in store.learner_metrics(job.id)
+    ]
+
+
 @router.post(
     "/{job_id}/stop",
     response_model=JobPublic,
     responses=error_responses(401, 404, 409, 413),
     summary="Stop a job",
 )
-def stop_job(_: Authorized, job: JobDep, store: StoreDep, bridge: BridgeDep) -> JobPublic:
+def stop_job(
+    _: Authorized, job: JobDep, store: StoreDep, bridge: BridgeDep, settings: SettingsDep
+) -> JobPublic:
     """A queued job stops at once; a running one when its learner confirms."""
     if job.state in TERMINAL_STATES:
         raise HTTPException(status.HTTP_409_CONFLICT, detail=f"job {job.id!r} is {job.state}")
     bridge.send_control(Control(job_id=job.id, command="stop", reason="stopped through the API"))
-    return to_public(store.request_stop(job.id) or job, bridge)
+    return to_public(store.request_stop(job.id) or job, bridge, settings.checkpoint_root)
 
 
-def to_public(job: JobRecord, bridge: Bridge) -> JobPublic:
-    """A job as clients see it: the stored record plus what the bridge knows live."""
+def to_public(job: JobRecord, bridge: Bridge, checkpoint_root: Path) -> JobPublic:
+    """A job as clients see it: the stored record plus what the bridge knows live, and the
+    policy file the learner wrote where the API can read it."""
     members = bridge.members(job.id)
     budget = job.spec["budget"]["env_steps"]
     return JobPublic.model_validate(
@@ -145,10 +180,20 @@ def to_public(job: JobRecord, bridge: Bridge) -> JobPublic:
             last_evaluation=job.last_evaluation,
             final_evaluation=job.final_evaluation,
             message=job.message,
+            policy_file=_policy_public(checkpoint_root, job.id),
             experiment=job.spec,
             created_at=datetime.fromtimestamp(job.created_at, UTC),
             updated_at=datetime.fromtimestamp(job.updated_at, UTC),
         )
+    )
+
+
+def _policy_public(checkpoint_root: Path, job_id: str) -> PolicyFilePublic | None:
+    path = policy_file(checkpoint_root, job_id)
+    if path is None:
+        return None
+    return PolicyFilePublic(
+        name=path.name, final=path.name == FINAL, size_bytes=path.stat().st_size
     )
 
 
@@ -183,18 +228,29 @@ def _validate(body: JobCreate, check: AlgorithmCheck | None) -> Experiment:
     return experiment
 
 
+def first_received(*results: list[dict[str, Any]]) -> float:
+    """When the API received the first of a job's results (rows with ``received_at``): where
+    its wall time starts, so that a job that waited in the queue compares with one that did
+    not. 0.0 when there are none."""
+    return min((row["received_at"] for rows in results for row in rows), default=0.0)
+
+
 def _curve(store: Store, job_id: str) -> CurvePublic:
+    rows, evaluations_received = store.episodes(job_id), store.evaluations(job_id)
+    start = first_received(rows, evaluations_received)
     episodes = [
-        EpisodePoint(env_steps=row["cum_env_steps"], **row) for row in store.episodes(job_id)
+        EpisodePoint(env_steps=row["cum_env_steps"], wall_time_s=row["received_at"] - start, **row)
+        for row in rows
     ]
     evaluations = [
         EvaluationPoint(
             env_steps=evaluation["env_steps"],
+            wall_time_s=evaluation["received_at"] - start,
             weights_version=evaluation["weights_version"],
             phase=evaluation["phase"],
             **{k: row[k] for k in ("mean_return", "ci95_return", "success_rate", "policy")},
         )
-        for evaluation in store.evaluations(job_id)
+        for evaluation in evaluations_received
         for row in evaluation["rows"]
     ]
     return CurvePublic(episodes=episodes, evaluations=evaluations)
