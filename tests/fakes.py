@@ -117,13 +117,22 @@ class Fed:
         return self.feed(batch.as_batch() if isinstance(batch, TransitionRows) else batch)
 
 
-def check_env_without_warnings(env_id: str, allow: tuple[str, ...] = (), **kwargs: Any) -> None:
-    """gymnasium's check_env on the unwrapped env, failing on any warning it raises except
-    those containing one of the ``allow`` phrases."""
+def check_env_without_warnings(
+    env_id: str,
+    allow: tuple[str, ...] = (),
+    registered: bool = False,
+    skip_render_check: bool = False,
+    **kwargs: Any,
+) -> None:
+    """gymnasium's check_env on the unwrapped env (``registered``: on the env as ``gym.make``
+    returns it, its registered wrappers and time limit included), failing on any warning it
+    raises except those containing one of the ``allow`` phrases."""
     env = gym.make(env_id, **kwargs)
+    if registered:  # the point here: gymnasium's advice to check the raw env is heard
+        allow = (*allow, "is different from the unwrapped version")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        check_env(env.unwrapped)
+        check_env(env if registered else env.unwrapped, skip_render_check=skip_render_check)
     messages = [str(w.message) for w in caught]
     assert not [m for m in messages if not any(phrase in m for phrase in allow)], messages
     env.close()

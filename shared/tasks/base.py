@@ -21,9 +21,10 @@ class Controller(Protocol):
 ControllerFactory = Callable[[gym.Env], Controller]
 
 
-def register_once(env_id: str, entry_point: str, max_episode_steps: int) -> None:
+def register_once(env_id: str, entry_point: str, max_episode_steps: int | None) -> None:
     """Register a zenrl env id with its time limit, once: importing a task package again (or
-    two test modules importing it) must not re-register."""
+    two test modules importing it) must not re-register. ``None``: no TimeLimit wrapper, for an
+    env that ends every episode itself (one whose limit would truncate what it terminates)."""
     if env_id not in gym.registry:
         gym.register(id=env_id, entry_point=entry_point, max_episode_steps=max_episode_steps)
 

@@ -19,7 +19,10 @@ from shared.tasks.tetherball.demonstrations import record_demonstrations
 from shared.tasks.tetherball.env import ENV_ID, TetherballEnv
 from shared.tasks.tetherball.players import AnalyticalSettings
 
-MAX_EPISODE_STEPS = 1  # one turn
+# No time limit: the env terminates every turn after its one step itself. A TimeLimit of 1 would
+# also truncate that step, so every turn came back both terminated and truncated (check_env on
+# the registered id failed: "truncates after 1 step").
+MAX_EPISODE_STEPS = None
 
 
 def register_env() -> None:
