@@ -3,11 +3,14 @@
 #
 #   docker build -t zenrl:latest .
 #
-# Where no image registry is reachable (deploy/README.md, "Building without a registry"):
+# Where no image registry is reachable (deploy/README.md, "Building the image"):
 #   sh deploy/build-base-image.sh          # localhost/zenrl-base:bookworm, from Debian's packages
 #   cp torch-2.13.0+cpu-*.whl deploy/wheels/
 #   podman build --build-arg BASE_IMAGE=localhost/zenrl-base:bookworm \
 #                --build-arg NODE_IMAGE=localhost/zenrl-base:bookworm -t zenrl:latest .
+#
+# The torch step bind-mounts deploy/wheels (RUN --mount): BuildKit, which Docker 23 and later,
+# `docker compose` and podman use; Docker 20.10 (Debian 12's docker.io) needs DOCKER_BUILDKIT=1.
 ARG BASE_IMAGE=python:3.11-slim
 ARG NODE_IMAGE=node:22-slim
 

@@ -37,11 +37,12 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check shared services studies tests bench
 	$(VENV)/bin/mypy
 
-# Debian's packages the tests drive for real: docker-compose, podman and catatonit (the compose
-# stack in containers; catatonit is podman's `init: true`), debootstrap (their local base image),
-# chromium (the dashboard in a browser). A fresh machine has none of them; where they cannot be
-# installed, their tests skip with the reason.
-DEBIAN_TOOLS := docker-compose podman catatonit debootstrap chromium
+# Debian's packages the tests drive for real: docker-compose, podman, runc and catatonit (the
+# compose stack in containers; runc is the runtime that works here, catatonit podman's
+# `init: true`), debootstrap (their local base image), chromium (the dashboard in a browser),
+# iproute2 and curl (the network-namespace hosts). A fresh machine has none of them; where they
+# cannot be installed, their tests skip with the reason.
+DEBIAN_TOOLS := docker-compose podman runc catatonit debootstrap chromium iproute2 curl
 tools:
 	@missing=$$(for p in $(DEBIAN_TOOLS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
 	if [ -n "$$missing" ]; then \

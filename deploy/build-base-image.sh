@@ -19,7 +19,8 @@ if [ "${FORCE:-0}" != 1 ] && "$ENGINE" image exists "$IMAGE" 2>/dev/null; then
   exit 0
 fi
 ROOT=$(mktemp -d /tmp/zenrl-base.XXXXXX)
-trap 'rm -rf "$ROOT"' EXIT INT TERM
+trap 'rm -rf "$ROOT"' EXIT
+trap 'exit 1' INT TERM  # a signal ends the script, and the EXIT trap removes the root
 # minbase: essential packages and apt; python3 with venv and pip; ca-certificates for pip's
 # HTTPS; passwd for useradd; the zenrl services need nothing else from the system.
 debootstrap --variant=minbase \

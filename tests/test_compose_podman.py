@@ -112,15 +112,16 @@ class Podman:
         that "machine's" (nsenter, not ``ip netns exec``: that remounts /sys, and runc then
         finds no cgroup mount)."""
         enter = ["nsenter", f"--net=/run/netns/{netns}"] if netns else []
-        self.services.append(
-            subprocess.Popen(
-                [*enter, "podman", "system", "service", "--time=0", f"unix://{socket}"],
-                env=self.env,
-                stdout=subprocess.DEVNULL,
-                stderr=open(socket.with_suffix(".log"), "wb"),  # noqa: SIM115
-                start_new_session=True,
+        with open(socket.with_suffix(".log"), "wb") as log:  # the child keeps its own copy
+            self.services.append(
+                subprocess.Popen(
+                    [*enter, "podman", "system", "service", "--time=0", f"unix://{socket}"],
+                    env=self.env,
+                    stdout=subprocess.DEVNULL,
+                    stderr=log,
+                    start_new_session=True,
+                )
             )
-        )
         deadline = time.monotonic() + 30
         while not socket.exists():
             assert time.monotonic() < deadline, "podman's API socket did not appear in 30 s"
@@ -174,11 +175,11 @@ class Podman:
         return rows
 
     def close(self) -> None:
+        """End the API services (SIGTERM, then SIGKILL past 10 s) and remove the test's image."""
         for service in self.services:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(service.pid, signal.SIGTERM)
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                service.wait(timeout=10)
+            _end_group(service, grace_s=10)
+        if self.image:
+            self.run("rmi", "-f", self.image, check=False, timeout=120)
 
 
 class HealthcheckDriver:
@@ -195,8 +196,10 @@ class HealthcheckDriver:
         while not self.stop.wait(self.period_s):
             with contextlib.suppress(Exception):
                 for row in [r for p in self.projects for r in self.podman.containers(p)]:
+                    if self.stop.is_set():
+                        return
                     if row["running"]:
-                        self.podman.run("healthcheck", "run", row["name"], check=False, timeout=20)
+                        self.podman.run("healthcheck", "run", row["name"], check=False, timeout=10)
 
     def __enter__(self) -> HealthcheckDriver:
         self.thread.start()
@@ -204,7 +207,7 @@ class HealthcheckDriver:
 
     def __exit__(self, *_: object) -> None:
         self.stop.set()
-        self.thread.join(timeout=30)
+        self.thread.join(timeout=60)  # one healthcheck run at most (10 s) after the stop
 
 
 class ActorHost:
@@ -234,6 +237,31 @@ class ActorHost:
     def __exit__(self, *_: object) -> None:
         ip("netns", "del", self.netns, check=False)  # takes the veth pair with it
         ip("link", "del", self.link, check=False)
+
+
+def _end_group(process: subprocess.Popen[Any], grace_s: float) -> None:
+    """SIGTERM to the process's group, SIGKILL to it past ``grace_s``."""
+    for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 10.0)):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, sig)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            process.wait(timeout=wait_s)
+            return
+
+
+def _run_group(argv: list[str], env: dict[str, str], timeout_s: float) -> tuple[int, str]:
+    """Run ``argv`` in its own process group; past ``timeout_s`` the whole group is ended
+    (debootstrap's children too, not only the shell), and the script's trap cleans up."""
+    with subprocess.Popen(
+        argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        start_new_session=True,
+    ) as process:  # fmt: skip
+        try:
+            _, errors = process.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            _end_group(process, grace_s=30)
+            raise AssertionError(f"{' '.join(argv)}: not done within {timeout_s:.0f} s") from None
+    return process.returncode, errors
 
 
 def _build_context(workdir: Path, wheel: Path) -> Path:
@@ -269,15 +297,14 @@ def podman(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Podman]:
         pytest.skip(reason)
     wheel = _torch_wheel()
     if wheel is None:
-        pytest.skip("no torch 2.13.0 CPU wheel on this machine and no reachable CPU index")
+        pytest.skip(f"no torch 2.13.0 CPU wheel in {', '.join(map(str, TORCH_WHEEL_DIRS))}")
     engine = Podman(tmp_path_factory.mktemp("podman"))
     try:
         started = time.monotonic()
-        built = subprocess.run(
-            ["sh", str(REPO / "deploy" / "build-base-image.sh"), BASE_IMAGE],
-            env=engine.env, capture_output=True, text=True, timeout=900, check=False,
-        )  # fmt: skip
-        assert built.returncode == 0, built.stderr[-3000:]
+        code, errors = _run_group(
+            ["sh", str(REPO / "deploy" / "build-base-image.sh"), BASE_IMAGE], engine.env, 900
+        )
+        assert code == 0, errors[-3000:]
         smoke = subprocess.run(
             ["podman", "run", "--rm", BASE_IMAGE, "true"],
             env=engine.env, capture_output=True, text=True, timeout=120, check=False,
@@ -362,7 +389,7 @@ def _run_the_stack(podman: Podman, host: ActorHost | None) -> None:
             job = client.submit(
                 tiny_cartpole_experiment(
                     name="compose_podman",
-                    budget={"env_steps": 150_000},  # still running after every step below
+                    budget={"env_steps": 300_000},  # still running after every step below
                     actors={"count": 5, "batch_size": 64},
                 )
             )
@@ -401,7 +428,7 @@ def _run_the_stack(podman: Podman, host: ActorHost | None) -> None:
                 _wait(lambda: len(alive()) == 3, 5, "the second host's actors gone")
                 assert client.job(job["id"])["state"] == "running"
 
-            final = client.wait(job["id"], timeout=400)
+            final = client.wait(job["id"], timeout=900)
             assert final["state"] == "done", final
             _check_final_match(final)
             curve = _curve(client, job["id"])
@@ -426,7 +453,6 @@ def _run_the_stack(podman: Podman, host: ActorHost | None) -> None:
                     socket=remote_socket, project=remote, timeout=180,
                 )  # fmt: skip
             podman.compose("down", "--volumes", "--remove-orphans", extra_env=env, timeout=180)
-            podman.run("rmi", "-f", podman.image, check=False, timeout=120)
 
 
 def _curve(client: ApiClient, job_id: str) -> dict[str, Any]:

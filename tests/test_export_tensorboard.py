@@ -109,3 +109,15 @@ def test_export_without_an_api_says_where_it_looked(capsys: pytest.CaptureFixtur
     with pytest.raises(SystemExit) as stopped:
         main(["export", "--tensorboard", "some-job", "out", "--api", url])
     assert f"no API at {url}" in str(stopped.value)
+
+
+def test_wall_time_counts_from_the_first_result_even_a_learner_update(api: Api) -> None:
+    # The learner's first update reaches the API before any episode: the wall time of every
+    # series counts from it, so none is negative and the metrics start at 0.
+    job_id = api.submit()["id"]
+    api.publish(keys.status(job_id), status(job_id, "running", 0, updates=1, metrics={"a": 1.0}))
+    api.publish(keys.episodes(job_id, "a1"), episode(job_id, 0))
+    metrics = api.client.get(f"/jobs/{job_id}/metrics").json()
+    curve = api.client.get(f"/jobs/{job_id}/curve").json()
+    assert metrics[0]["wall_time_s"] == 0.0
+    assert curve["episodes"][0]["wall_time_s"] >= 0.0

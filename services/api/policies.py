@@ -19,14 +19,17 @@ def policy_file(checkpoint_root: Path, job_id: str) -> Path | None:
     """The job's final policy once the learner wrote it, else its newest checkpointed one;
     None when there is neither (or ``job_id`` would lead out of ``checkpoint_root``)."""
     directory = checkpoint_root / job_id
-    if directory.resolve().parent != checkpoint_root.resolve() or not directory.is_dir():
+    try:
+        if directory.resolve().parent != checkpoint_root.resolve() or not directory.is_dir():
+            return None
+        final = directory / FINAL
+        if final.is_file():
+            return final
+        versions = [
+            (int(match.group(1)), path)
+            for path in directory.iterdir()
+            if (match := _CHECKPOINT.fullmatch(path.name)) and path.is_file()
+        ]
+    except OSError:  # unreadable (permissions, a volume gone): no file the API can serve
         return None
-    final = directory / FINAL
-    if final.is_file():
-        return final
-    versions = [
-        (int(match.group(1)), path)
-        for path in directory.iterdir()
-        if (match := _CHECKPOINT.fullmatch(path.name)) and path.is_file()
-    ]
     return max(versions)[1] if versions else None

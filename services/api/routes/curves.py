@@ -56,7 +56,9 @@ def aggregate_curves(
         if x == "env_steps":
             xs = [e["cum_env_steps"] for e in episodes]
         else:  # as on the job's own curve
-            start = first_received(episodes, store.evaluations(job_id))
+            start = first_received(
+                episodes, store.evaluations(job_id), store.learner_metrics(job_id)
+            )
             xs = [e["received_at"] - start for e in episodes]
         curves.append((xs, [e["episode_return"] for e in episodes]))
     result = aggregate(

@@ -120,16 +120,17 @@ def get_curve(
 def get_learner_metrics(job: JobDep, store: StoreDep) -> list[LearnerMetricsPoint]:
     """The learner's metrics after each update it reported, in update order (what `zenrl
     export --tensorboard` writes as the `learner/...` scalars)."""
-    start = first_received(store.episodes(job.id), store.evaluations(job.id))
+    updates = store.learner_metrics(job.id)
+    start = first_received(store.episodes(job.id), store.evaluations(job.id), updates)
     return [
         LearnerMetricsPoint(
             updates=row["updates"],
             env_steps=row["env_steps"],
-            wall_time_s=row["received_at"] - start if start else 0.0,
+            wall_time_s=row["received_at"] - start,
             received_at=datetime.fromtimestamp(row["received_at"], UTC),
             metrics=row["metrics"],
         )
-        for row in store.learner_metrics(job.id)
+        for row in updates
     ]
 
 
@@ -190,11 +191,13 @@ def to_public(job: JobRecord, bridge: Bridge, checkpoint_root: Path) -> JobPubli
 
 def _policy_public(checkpoint_root: Path, job_id: str) -> PolicyFilePublic | None:
     path = policy_file(checkpoint_root, job_id)
-    if path is None:
+    try:
+        size = path.stat().st_size if path is not None else None
+    except OSError:  # replaced or removed since it was found
+        size = None
+    if path is None or size is None:
         return None
-    return PolicyFilePublic(
-        name=path.name, final=path.name == FINAL, size_bytes=path.stat().st_size
-    )
+    return PolicyFilePublic(name=path.name, final=path.name == FINAL, size_bytes=size)
 
 
 def _validate(body: JobCreate, check: AlgorithmCheck | None) -> Experiment:
@@ -229,7 +232,8 @@ def _validate(body: JobCreate, check: AlgorithmCheck | None) -> Experiment:
 
 
 def first_received(*results: list[dict[str, Any]]) -> float:
-    """When the API received the first of a job's results (rows with ``received_at``): where
+    """When the API received the first of a job's results (episodes, evaluations, learner
+    updates: rows with ``received_at``): where
     its wall time starts, so that a job that waited in the queue compares with one that did
     not. 0.0 when there are none."""
     return min((row["received_at"] for rows in results for row in rows), default=0.0)
@@ -237,7 +241,9 @@ def first_received(*results: list[dict[str, Any]]) -> float:
 
 def _curve(store: Store, job_id: str) -> CurvePublic:
     rows, evaluations_received = store.episodes(job_id), store.evaluations(job_id)
-    start = first_received(rows, evaluations_received)
+    # The learner's updates too: its first status may reach the API before the first episode,
+    # and the metrics' wall times (GET /jobs/{id}/metrics) count from the same start.
+    start = first_received(rows, evaluations_received, store.learner_metrics(job_id))
     episodes = [
         EpisodePoint(env_steps=row["cum_env_steps"], wall_time_s=row["received_at"] - start, **row)
         for row in rows

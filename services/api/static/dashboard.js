@@ -19,7 +19,7 @@
   const state = new URLSearchParams(location.hash.slice(1));
   let picked = state.get("job"); // null: follow the newest
   const compared = new Set((state.get("compare") || "").split(",").filter(Boolean));
-  let xAxis = state.get("x") in AXES ? state.get("x") : "env_steps";
+  let xAxis = Object.hasOwn(AXES, state.get("x") ?? "") ? state.get("x") : "env_steps";
 
   let chart = null;
   let chartKey = null; // job id + x axis of the chart on screen
