@@ -295,6 +295,12 @@ def cmd_healthcheck(args: argparse.Namespace, settings: Settings) -> int:
     return 0 if healthy(args.role, settings) else 1
 
 
+PLAY_SEED_HELP = (
+    "the first episode's seed (default: the first report seed, 2000000; shared/seeds.py)"
+)
+TUNE_SEED_HELP = "the first episode's seed (default: the first select seed, 1000000; never report)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="zenrl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -374,7 +380,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="the task's controller, e.g. pointing")
     p.add_argument("--grid", action="append", default=[], help="NAME=V1,V2,... (repeatable)")
     p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help=TUNE_SEED_HELP)
     p.add_argument("--objective", choices=("return", "success"), default="return")
     p.add_argument("--task-arg", action="append", default=[], help="KEY=VALUE env argument")
     p.add_argument("--out", help="write the tuned controller as a policy file here")
@@ -384,7 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", required=True)
     p.add_argument("--policy", required=True, help="controller name or checkpoint:PATH")
     p.add_argument("--episodes", type=int, default=25)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help=PLAY_SEED_HELP)
     p.add_argument("--task-arg", action="append", default=[], help=PLAY_TASK_ARG_HELP)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
@@ -393,7 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policies", required=True, help="comma-separated policies")
     p.add_argument("--trajectories", metavar="PNG", help="emitter: also plot Figs. 8-9 paths")
     p.add_argument("--episodes", type=int, default=25)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help=PLAY_SEED_HELP)
     p.add_argument("--task-arg", action="append", default=[], help=PLAY_TASK_ARG_HELP)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_match)

@@ -65,14 +65,29 @@ def _evaluate_rows(
     return match(task, contenders, episodes, seed, env_args)
 
 
+def _play_seed(args: argparse.Namespace) -> str:
+    """Fill in ``args.seed`` (report seeds by default) and say on stderr which role they have:
+    the role goes into the --json result too."""
+    from shared.seeds import SeedRole, first_seed, role_of
+
+    if args.seed is None:
+        args.seed = first_seed(SeedRole.REPORT)
+    role = role_of(args.seed, args.episodes)
+    label = role.value if role is not None else "none"
+    last = args.seed + max(args.episodes, 1) - 1
+    print(f"zenrl: seeds {args.seed}..{last} ({label} seeds; shared/seeds.py)", file=sys.stderr)
+    return label
+
+
 def cmd_eval(args: argparse.Namespace, settings: Settings) -> int:
     from services.common.report import format_table, row_json
 
+    seed_role = _play_seed(args)
     [row] = _evaluate_rows(args.task, [args.policy], args.episodes, args.seed, args.task_arg)
     result = row_json(args.task, row)
     print(format_table([result]), file=sys.stderr if args.json else sys.stdout)
     if args.json:
-        print(json.dumps(result, sort_keys=True))
+        print(json.dumps({**result, "seed": args.seed, "seed_role": seed_role}, sort_keys=True))
     return 0
 
 
@@ -82,8 +97,9 @@ def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
     names = [p.strip() for p in args.policies.split(",") if p.strip()]
     if not names:
         raise SystemExit("zenrl: --policies needs at least one policy")
+    seed_role = _play_seed(args)
     if _two_player(args.task):
-        return _match_two_players(args, names)
+        return _match_two_players(args, names, seed_role)
     played = _evaluate_rows(args.task, names, args.episodes, args.seed, args.task_arg)
     rows = [row_json(args.task, r) for r in played]
     print(format_table(rows), file=sys.stderr if args.json else sys.stdout)
@@ -104,7 +120,13 @@ def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
     if args.json:
         print(
             json.dumps(
-                {"task": args.task, "episodes": args.episodes, "seed": args.seed, "results": rows},
+                {
+                    "task": args.task,
+                    "episodes": args.episodes,
+                    "seed": args.seed,
+                    "seed_role": seed_role,
+                    "results": rows,
+                },
                 sort_keys=True,
             )
         )
@@ -120,7 +142,7 @@ def _two_player(task_name: str) -> bool:
         raise SystemExit(f"zenrl: {exc.args[0]}") from None
 
 
-def _match_two_players(args: argparse.Namespace, names: list[str]) -> int:
+def _match_two_players(args: argparse.Namespace, names: list[str], seed_role: str) -> int:
     """A two-player task: ``--episodes`` full matches between the two policies."""
     from services.common.report import format_match_table
     from services.evaluator.contenders import PolicyNotFound, resolve_policy
@@ -145,7 +167,13 @@ def _match_two_players(args: argparse.Namespace, names: list[str]) -> int:
     if args.json:
         print(
             json.dumps(
-                {"task": args.task, "matches": args.episodes, "seed": args.seed, "results": rows},
+                {
+                    "task": args.task,
+                    "matches": args.episodes,
+                    "seed": args.seed,
+                    "seed_role": seed_role,
+                    "results": rows,
+                },
                 sort_keys=True,
             )
         )
@@ -154,9 +182,16 @@ def _match_two_players(args: argparse.Namespace, names: list[str]) -> int:
 
 def cmd_tune(args: argparse.Namespace, settings: Settings) -> int:
     from shared.bus.messages import encode_message
+    from shared.seeds import SeedRole, check_choice_seeds, first_seed
     from shared.tasks import get_task
     from studies.common.tune import parse_grid, tune, tuned_weights
 
+    if args.seed is None:
+        args.seed = first_seed(SeedRole.SELECT)
+    try:  # a choice: never on report seeds, and the role is recorded with the tuned file
+        seed_role = check_choice_seeds(args.seed, args.episodes, "zenrl tune")
+    except ValueError as exc:
+        raise SystemExit(f"zenrl tune: {exc}") from None
     try:
         task = get_task(args.task)
         grid = parse_grid(args.grid)
@@ -177,6 +212,7 @@ def cmd_tune(args: argparse.Namespace, settings: Settings) -> int:
     tuning = {
         "episodes": args.episodes,
         "seed": args.seed,
+        "seed_role": seed_role.value,
         "objective": args.objective,
         "task_args": task_args,
     }

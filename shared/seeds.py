@@ -1,0 +1,71 @@
+"""Seed roles: which episodes a number may be used for (issue 27, "never choose on the episodes
+you report").
+
+Every seeded evaluation plays episodes ``seed, seed + 1, ..., seed + n - 1`` (shared/evaluation).
+Each role owns one disjoint range of those numbers:
+
+- ``train``, 0 to 999,999: anything that shapes a policy, or is shown only as a training figure;
+- ``select``, 1,000,000 to 1,999,999: every choice (``zenrl tune``, choosing among runs or
+  variants);
+- ``report``, 2,000,000 to 2,999,999: the figures a result table reports (``zenrl eval`` and
+  ``zenrl match`` play them by default).
+
+A choice refuses ``report`` seeds; a report says which role its seeds had.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+
+class SeedRole(StrEnum):
+    TRAIN = "train"
+    SELECT = "select"
+    REPORT = "report"
+
+
+RANGES: dict[SeedRole, range] = {
+    SeedRole.TRAIN: range(0, 1_000_000),
+    SeedRole.SELECT: range(1_000_000, 2_000_000),
+    SeedRole.REPORT: range(2_000_000, 3_000_000),
+}
+
+
+def first_seed(role: SeedRole) -> int:
+    """Where a command playing ``role`` seeds starts by default."""
+    return RANGES[role].start
+
+
+def role_of(seed: int, episodes: int) -> SeedRole | None:
+    """The role whose range holds every seed of ``seed .. seed + episodes - 1``; None where they
+    lie outside every range or straddle two."""
+    last = seed + max(episodes, 1) - 1
+    for role, seeds in RANGES.items():
+        if seed in seeds and last in seeds:
+            return role
+    return None
+
+
+def _describe(role: SeedRole) -> str:
+    seeds = RANGES[role]
+    return f"{role.value} seeds are {seeds.start}..{seeds.stop - 1}"
+
+
+def check_choice_seeds(seed: int, episodes: int, what: str) -> SeedRole:
+    """The role of the seeds a choice (``what``) plays; ``ValueError`` naming the ranges where
+    any of them is a ``report`` seed, or they lie in no single role's range."""
+    role = role_of(seed, episodes)
+    last = seed + max(episodes, 1) - 1
+    report = RANGES[SeedRole.REPORT]
+    if role is SeedRole.REPORT or (seed <= report.stop - 1 and last >= report.start):
+        raise ValueError(
+            f"{what} chooses, and seeds {seed}..{last} include report seeds "
+            f"({_describe(SeedRole.REPORT)}): choose on select seeds, e.g. --seed "
+            f"{first_seed(SeedRole.SELECT)}"
+        )
+    if role is None:
+        raise ValueError(
+            f"{what}: seeds {seed}..{last} lie in no one role's range "
+            f"({'; '.join(_describe(r) for r in SeedRole)})"
+        )
+    return role

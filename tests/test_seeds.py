@@ -1,0 +1,67 @@
+"""Seed roles (shared/seeds.py): disjoint ranges, a role per evaluation, choices refused on
+report seeds, and the commands' defaults."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from shared.seeds import RANGES, SeedRole, check_choice_seeds, first_seed, role_of
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_ranges_are_disjoint_and_ordered() -> None:
+    ordered = [RANGES[role] for role in (SeedRole.TRAIN, SeedRole.SELECT, SeedRole.REPORT)]
+    for earlier, later in zip(ordered, ordered[1:], strict=False):
+        assert earlier.stop <= later.start
+    assert role_of(0, 100) is SeedRole.TRAIN
+    assert role_of(first_seed(SeedRole.SELECT), 500) is SeedRole.SELECT
+    assert role_of(first_seed(SeedRole.REPORT), 1000) is SeedRole.REPORT
+    assert role_of(999_990, 20) is None  # straddles train and select
+    assert role_of(3_000_000, 1) is None
+
+
+def test_a_choice_refuses_report_seeds_and_names_the_ranges() -> None:
+    assert check_choice_seeds(1_000_000, 200, "zenrl tune") is SeedRole.SELECT
+    assert check_choice_seeds(0, 200, "zenrl tune") is SeedRole.TRAIN
+    with pytest.raises(ValueError, match=r"include report seeds.*--seed 1000000"):
+        check_choice_seeds(2_000_000, 10, "zenrl tune")
+    with pytest.raises(ValueError, match="include report seeds"):
+        check_choice_seeds(1_999_990, 20, "zenrl tune")  # the last ten are report seeds
+    with pytest.raises(ValueError, match="no one role"):
+        check_choice_seeds(999_990, 20, "zenrl tune")
+
+
+def _zenrl(*argv: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *argv],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+
+
+def test_eval_plays_report_seeds_by_default_and_says_so() -> None:
+    done = _zenrl(
+        "eval", "--task", "cartpole", "--policy", "pole_angle", "--episodes", "2", "--json"
+    )
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["seed"] == first_seed(SeedRole.REPORT) and result["seed_role"] == "report"
+    given = _zenrl("eval", "--task", "cartpole", "--policy", "random", "--episodes", "2",
+                   "--seed", "5", "--json")  # fmt: skip
+    assert json.loads(given.stdout.strip().splitlines()[-1])["seed_role"] == "train"
+
+
+def test_tune_refuses_report_seeds(tmp_path: Path) -> None:
+    done = _zenrl("tune", "--task", "cartpole", "--policy", "pole_angle", "--grid", "gain=1.0",
+                  "--episodes", "2", "--seed", str(first_seed(SeedRole.REPORT)))  # fmt: skip
+    assert done.returncode != 0
+    assert "include report seeds" in done.stderr
