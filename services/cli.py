@@ -388,7 +388,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_tune)
     p = sub.add_parser("eval", help="evaluate one policy")
     p.add_argument("--task", required=True)
-    p.add_argument("--policy", required=True, help="controller name or checkpoint:PATH")
+    p.add_argument(
+        "--policy",
+        required=True,
+        help="controller name, checkpoint:PATH, or shipped (the task's, policies/index.toml)",
+    )
     p.add_argument("--episodes", type=int, default=25)
     p.add_argument("--seed", type=int, default=None, help=PLAY_SEED_HELP)
     p.add_argument("--task-arg", action="append", default=[], help=PLAY_TASK_ARG_HELP)

@@ -65,6 +65,17 @@ def _evaluate_rows(
     return match(task, contenders, episodes, seed, env_args)
 
 
+def _shipped(task: str, names: list[str]) -> list[str]:
+    """``shipped`` as the task's shipped file (policies/index.toml); other names as given."""
+    from services.evaluator.contenders import PolicyNotFound
+    from services.evaluator.shipped import resolve_shipped
+
+    try:
+        return [resolve_shipped(task, name) for name in names]
+    except PolicyNotFound as exc:
+        raise SystemExit(f"zenrl: {exc.args[0]}") from None
+
+
 def _play_seed(args: argparse.Namespace) -> str:
     """Fill in ``args.seed`` (report seeds by default) and say on stderr which role they have:
     the role goes into the --json result too."""
@@ -83,7 +94,8 @@ def cmd_eval(args: argparse.Namespace, settings: Settings) -> int:
     from services.common.report import format_table, row_json
 
     seed_role = _play_seed(args)
-    [row] = _evaluate_rows(args.task, [args.policy], args.episodes, args.seed, args.task_arg)
+    [policy] = _shipped(args.task, [args.policy])
+    [row] = _evaluate_rows(args.task, [policy], args.episodes, args.seed, args.task_arg)
     result = row_json(args.task, row)
     print(format_table([result]), file=sys.stderr if args.json else sys.stdout)
     if args.json:
@@ -94,7 +106,7 @@ def cmd_eval(args: argparse.Namespace, settings: Settings) -> int:
 def cmd_match(args: argparse.Namespace, settings: Settings) -> int:
     from services.common.report import format_table, row_json
 
-    names = [p.strip() for p in args.policies.split(",") if p.strip()]
+    names = _shipped(args.task, [p.strip() for p in args.policies.split(",") if p.strip()])
     if not names:
         raise SystemExit("zenrl: --policies needs at least one policy")
     seed_role = _play_seed(args)
