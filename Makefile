@@ -8,7 +8,7 @@ UPLOT_VERSION := 1.6.32
 VENDOR := services/api/static/vendor
 SEEDS ?= 0 1 2
 
-.PHONY: demo test lint screenshot chaos bench reproduce-cartpole reproduce-sonar reproduce-khepera reproduce-active-sensing reproduce-tetherball reproduce-mountain-car up clean vendor tools
+.PHONY: demo test lint screenshot report record-runs chaos bench reproduce-cartpole reproduce-sonar reproduce-khepera reproduce-active-sensing reproduce-tetherball reproduce-mountain-car up clean vendor tools
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -60,6 +60,15 @@ test: $(STAMP) vendor tools lint
 # on a real stack; `make test` saves its own under build/screenshots/.
 screenshot: $(STAMP) vendor tools
 	ZENRL_SCREENSHOT=docs $(VENV)/bin/pytest -q tests/test_dashboard_browser.py
+
+# The cross-task results table on report seeds (docs/results/README.md; studies/report.py) from
+# the shipped files and the recorded runs in docs/results/report.toml; `record-runs` trains the
+# recorded runs that are missing (minutes each), as `zenrl train EXPERIMENT --seed SEED`.
+report: $(STAMP)
+	$(VENV)/bin/zenrl report --json docs/results/report.json
+
+record-runs: $(STAMP)
+	$(PY) -m studies.record_runs
 
 # The chaos suite, longer than `make test`'s one run of each scenario: bus fuzz, hostile
 # messages, SIGKILL of every role, a stop with a frozen learner, poisoned requests; writes

@@ -19,7 +19,15 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from services.cli_offline import cmd_eval, cmd_figures, cmd_match, cmd_tune, parse_set
+from services.cli_offline import (
+    cmd_eval,
+    cmd_figures,
+    cmd_match,
+    cmd_report,
+    cmd_tune,
+    parse_set,
+    run_report,
+)
 from services.common.jobs import stop_on_signals
 from services.common.settings import Settings, load_settings
 from services.ray_stack import commands as ray_commands
@@ -375,6 +383,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("task")
     p.add_argument("rest", nargs=argparse.REMAINDER, help="the figure command and its options")
     p.set_defaults(func=cmd_figures)
+    p = sub.add_parser(
+        "report", help="the cross-task results table on report seeds", add_help=False
+    )
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="zenrl report --help")
+    p.set_defaults(func=cmd_report)
     p = sub.add_parser("tune", help="grid-search a hand-crafted controller's parameters")
     p.add_argument("--task", required=True)
     p.add_argument("--policy", required=True, help="the task's controller, e.g. pointing")
@@ -411,6 +424,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    given = sys.argv[1:] if argv is None else argv
+    if given[:1] == ["report"]:  # its own parser: argparse's REMAINDER drops leading options
+        return run_report(given[1:])
     args = build_parser().parse_args(argv)
     try:
         settings = load_settings()

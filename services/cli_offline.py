@@ -257,3 +257,14 @@ def cmd_figures(args: argparse.Namespace, settings: Settings) -> int:
     except KeyError as exc:
         raise SystemExit(f"zenrl: {exc.args[0]}") from None
     return int(figures(args.rest) or 0)
+
+
+def run_report(argv: list[str]) -> int:
+    """``zenrl report ...``: the cross-task table on report seeds (studies/report.py)."""
+    from studies.report import main as report_main
+
+    return report_main(argv)
+
+
+def cmd_report(args: argparse.Namespace, settings: Settings) -> int:
+    return run_report(args.rest)  # reached only without options: main() takes those first

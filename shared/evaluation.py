@@ -83,13 +83,24 @@ def evaluate(
     task_args: dict[str, Any] | None = None,
 ) -> EvaluationRow:
     """Evaluate one policy over ``episodes`` seeded episodes on a fresh env."""
+    return summarize(policy, play_episodes(task, make_controller, episodes, seed, task_args))
+
+
+def play_episodes(
+    task: TaskSpec,
+    make_controller: Callable[[gym.Env], Controller],
+    episodes: int,
+    seed: int,
+    task_args: dict[str, Any] | None = None,
+) -> list[EpisodeResult]:
+    """Every episode's result, episode ``i`` on seed ``seed + i``, on a fresh env: what paired
+    comparisons need (two policies on the same seeds face the same episodes)."""
     env = task.make_env(**(task_args or {}))
     try:
         controller = make_controller(env)
-        results = [run_episode(task, env, controller, seed + i) for i in range(episodes)]
+        return [run_episode(task, env, controller, seed + i) for i in range(episodes)]
     finally:
         env.close()
-    return summarize(policy, results)
 
 
 def match(

@@ -87,7 +87,35 @@ def tetherball_matches(
     """Table I: ``matches`` full matches between two contenders (the ``analytical`` controller
     or learned policies), swapping court sides every match; ``rules``: fields of
     :class:`~.match.MatchRules` that differ from its defaults."""
-    from shared.tasks.tetherball.match import MatchRules, play_matches
+    from shared.tasks.tetherball.match import match_table
+
+    sides, results = _played_matches(contenders, matches, seed, task_args, rules)
+    return match_table(sides, results)
+
+
+def tetherball_match_outcomes(
+    contenders: Mapping[str, Any],
+    matches: int,
+    seed: int,
+    task_args: Mapping[str, Any],
+    rules: Mapping[str, Any] | None = None,
+) -> list[int]:
+    """The same matches as :func:`tetherball_matches`, each for the first contender: +1 won,
+    0 drawn, -1 lost (what paired statistics over matches need)."""
+    from shared.tasks.tetherball.match import match_outcomes
+
+    _, results = _played_matches(contenders, matches, seed, task_args, rules)
+    return match_outcomes(results, 0)
+
+
+def _played_matches(
+    contenders: Mapping[str, Any],
+    matches: int,
+    seed: int,
+    task_args: Mapping[str, Any],
+    rules: Mapping[str, Any] | None,
+) -> tuple[Any, list[Any]]:
+    from shared.tasks.tetherball.match import MatchRules, play_match_results
 
     try:
         match_rules = MatchRules(**dict(rules or {}))
@@ -98,8 +126,8 @@ def tetherball_matches(
     env = TetherballEnv(**dict(task_args))
     rng = np.random.default_rng(seed)
     try:
-        first, second = (match_side(name, f, env, rng) for name, f in contenders.items())
-        return play_matches(env.court, (first, second), matches, seed, match_rules)
+        sides = tuple(match_side(name, f, env, rng) for name, f in contenders.items())
+        return sides, play_match_results(env.court, sides, matches, seed, match_rules)
     finally:
         env.close()
 

@@ -287,9 +287,26 @@ def play_matches(
     court: Court, sides: tuple[Side, Side], matches: int, seed: int, rules: MatchRules | None = None
 ) -> list[dict]:
     """``matches`` seeded matches, the sides swapping court sides every match."""
+    return match_table(sides, play_match_results(court, sides, matches, seed, rules))
+
+
+def play_match_results(
+    court: Court, sides: tuple[Side, Side], matches: int, seed: int, rules: MatchRules | None = None
+) -> list[tuple[MatchResult, bool]]:
+    """Each seeded match (match ``i`` on ``seed + i``) and whether the sides were swapped in it
+    (they swap every match)."""
     results = []
     for i in range(matches):
         swapped = bool(i % 2)
         order = (sides[1], sides[0]) if swapped else sides
         results.append((play_match(court, order, np.random.default_rng(seed + i), rules), swapped))
-    return match_table(sides, results)
+    return results
+
+
+def match_outcomes(results: list[tuple[MatchResult, bool]], side: int) -> list[int]:
+    """Per match, for ``sides[side]``: +1 won, 0 drawn, -1 lost."""
+    outcomes = []
+    for result, swapped in results:
+        player = side ^ int(swapped)
+        outcomes.append(0 if result.winner is None else (1 if result.winner == player else -1))
+    return outcomes
