@@ -43,13 +43,16 @@ class TaskEntry(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     task: str
+    label: str | None = Field(None, description="the row's name (default: the task's)")
     paper: str
     headline: str
     metric: Metric = Field(
-        description="success rate, episode length (lower is better), return, or match: won "
-        "minus lost over full two-player matches against each baseline"
+        description="success rate, episode length (lower is better), return, or match: the "
+        "share of full two-player matches won (the paired comparison: won minus lost)"
     )
-    target: float | None = Field(None, description="the paper's figure the mean must reach")
+    target: float | None = Field(
+        None, description="what the mean must reach: the paper's figure, or the issue's bar"
+    )
     learned: list[str] = Field(
         min_length=1,
         description="one policy file per training seed; the first: the one McNemar compares",
@@ -62,6 +65,7 @@ class TaskEntry(BaseModel):
     )
     episodes: int = Field(gt=0, description="report episodes (matches) per policy")
     task_args: dict[str, Any] = Field(default_factory=dict)
+    note: str = Field("", description="said under the task's section: how it is scored, say")
 
 
 class RecordedRun(BaseModel):
@@ -94,7 +98,7 @@ class Comparison:
 
 @dataclass(frozen=True)
 class TaskResult:
-    task: str
+    task: str  # the row's label
     paper: str
     headline: str
     metric: str
@@ -108,6 +112,9 @@ class TaskResult:
     comparisons: list[Comparison]
     holds: bool
     verdict: str
+    # match: each training seed's share of the matches won, drawn and lost (first baseline)
+    match_record: list[dict[str, float]] | None = None
+    note: str = ""
 
 
 def _higher_is_better(metric: Metric) -> bool:
@@ -155,7 +162,15 @@ def evaluate_task(entry: TaskEntry, seed: int, resamples: int = 2000) -> TaskRes
             for b in entry.baselines
         }
         first = per_baseline[entry.baselines[0]]
-        scores = first.mean(axis=1)  # won minus lost per match, against the first baseline
+        scores = np.mean(first == 1, axis=1)  # the share of matches won, against the first
+        record = [
+            {
+                "won": float(np.mean(o == 1)),
+                "drawn": float(np.mean(o == 0)),
+                "lost": float(np.mean(o == -1)),
+            }
+            for o in first
+        ]
         for baseline, outcomes in per_baseline.items():
             zero = np.zeros(outcomes.shape[1])
             comparisons.append(
@@ -170,6 +185,7 @@ def evaluate_task(entry: TaskEntry, seed: int, resamples: int = 2000) -> TaskRes
                 )
             )
     else:
+        record = None
         learned = np.stack([_per_episode(entry.task, p, entry, seed, args) for p in entry.learned])
         scores = learned.mean(axis=1)
         for baseline in entry.baselines:
@@ -194,8 +210,9 @@ def evaluate_task(entry: TaskEntry, seed: int, resamples: int = 2000) -> TaskRes
     iqm = st.stratified_bootstrap_ci(scores, st.iqm, rng, resamples)
     holds, verdict = _verdict(entry, mean, comparisons, len(scores))
     return TaskResult(
-        entry.task, entry.paper, entry.headline, entry.metric, entry.target, len(scores),
-        entry.episodes, seed, [float(s) for s in scores], mean, iqm, comparisons, holds, verdict,
+        entry.label or entry.task, entry.paper, entry.headline, entry.metric, entry.target,
+        len(scores), entry.episodes, seed, [float(s) for s in scores], mean, iqm, comparisons,
+        holds, verdict, record, entry.note,
     )  # fmt: skip
 
 
@@ -207,7 +224,7 @@ def _verdict(
         gap = mean.estimate - entry.target
         if (gap < 0) if _higher_is_better(metric) else (gap > 0):
             misses.append(
-                f"the mean, {_value(mean.estimate, metric)}, misses the paper's "
+                f"the mean, {_value(mean.estimate, metric)}, misses the target of "
                 f"{_value(entry.target, metric)} by {_value(abs(gap), metric)}"
             )
     claimed = entry.baselines if entry.must_beat is None else entry.must_beat
@@ -231,7 +248,7 @@ def _label(policy: str) -> str:
 
 
 def _value(value: float, metric: str) -> str:
-    return f"{100 * value:.1f}%" if metric == "success" else f"{value:.2f}"
+    return f"{100 * value:.1f}%" if metric in ("success", "match") else f"{value:.2f}"
 
 
 def _interval(interval: st.Interval, metric: str) -> str:
@@ -250,7 +267,8 @@ used to train, tune or choose. Intervals are 95% bootstrap intervals: over the t
 for the mean and IQM (stratified), over the episodes for the paired differences (the learned
 policies' per-episode metric, averaged over the seeds, minus the baseline's; for a length,
 the other way round, so that above zero is always better). *P(better)*: the probability that a
-training seed scores better than the baseline. *match*: won minus lost, per full match.
+training seed scores better than the baseline. *match*: the share of full matches won; its
+paired comparison is matches won minus matches lost, as a share of the matches.
 
 | task | paper's headline | metric | training seeds | mean [95%] | IQM [95%] | verdict |
 |---|---|---|---|---|---|---|
@@ -260,6 +278,16 @@ training seed scores better than the baseline. *match*: won minus lost, per full
 _COMPARISON_HEADER = """\
 | against | its score | learned minus it, paired [95%] | P(better) [95%] | McNemar p |
 |---|---|---|---|---|"""
+
+
+def _record(result: TaskResult) -> str:
+    if not result.match_record:
+        return ""
+    shares = ", ".join(
+        f"{100 * r['won']:.0f}/{100 * r['drawn']:.0f}/{100 * r['lost']:.0f}%"
+        for r in result.match_record
+    )
+    return f" Matches won/drawn/lost per training seed: {shares}."
 
 
 def markdown(results: Sequence[TaskResult], command: str) -> str:
@@ -273,13 +301,13 @@ def markdown(results: Sequence[TaskResult], command: str) -> str:
     for r in results:
         played = "matches" if r.metric == "match" else "episodes"
         seeds = ", ".join(_value(score, r.metric) for score in r.per_seed)
-        target = "" if r.target is None else f"; the paper's figure: {_value(r.target, r.metric)}"
+        target = "" if r.target is None else f"; the target: {_value(r.target, r.metric)}"
         lines += [
             "",
             f"## {r.task} ({r.paper})",
             "",
             f"{r.episodes} report {played} from seed {r.first_seed}; per training seed: "
-            f"{seeds}{target}.",
+            f"{seeds}{target}.{_record(r)}",
             "",
             _COMPARISON_HEADER,
         ]
@@ -292,6 +320,8 @@ def markdown(results: Sequence[TaskResult], command: str) -> str:
                 f"| {better.estimate:.2f} [{better.low:.2f}, {better.high:.2f}] | {p} |"
             )
         lines += ["", f"Verdict: {r.verdict}."]
+        if r.note:
+            lines += ["", r.note]
     return "\n".join(lines) + "\n"
 
 

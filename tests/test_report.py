@@ -24,6 +24,8 @@ target = {target}
 learned = ["pole_angle", "pole_angle"]
 baselines = ["random"]
 episodes = 12
+label = "cartpole, smoke"
+note = "A note under the section."
 """
 
 
@@ -48,7 +50,7 @@ def test_a_policy_that_beats_its_baseline_and_its_target_holds() -> None:
 
 def test_the_verdict_names_every_miss_with_its_size() -> None:
     missed = evaluate_task(entry(target=1.5), 2_000_000, resamples=200)
-    assert "misses the paper's 150.0% by 50.0%" in missed.verdict
+    assert "misses the target of 150.0% by 50.0%" in missed.verdict
     lost = evaluate_task(
         entry(learned=["random"] * 3, baselines=["pole_angle"]), 2_000_000, resamples=200
     )
@@ -62,7 +64,7 @@ def test_the_verdict_names_every_miss_with_its_size() -> None:
     length = evaluate_task(entry(metric="length", target=400.0), 2_000_000, resamples=200)
     # Lower is better for a length: 500 steps "miss" a target of 400, and beat random only
     # the other way round (random falls fast, so its episodes are shorter).
-    assert "misses the paper's 400.00 by 100.00" in length.verdict
+    assert "misses the target of 400.00 by 100.00" in length.verdict
     assert length.comparisons[0].difference.estimate < 0
 
 
@@ -82,9 +84,10 @@ def test_zenrl_report_writes_the_table_and_its_json(tmp_path: Path) -> None:
     assert main(["report", "--spec", str(spec), "--out", str(out), "--json", str(figures),
                  "--resamples", "100"]) == 0  # fmt: skip
     text = out.read_text()
-    assert (
-        "| cartpole | the hand-written rule balances | return | 2 | 500.00 [500.00, 500.00]" in text
+    row = (
+        "| cartpole, smoke | the hand-written rule balances | return | 2 | 500.00 [500.00, 500.00]"
     )
+    assert row in text and "\nA note under the section.\n" in text
     assert "`zenrl report`" in text and "report episodes from seed 2000000" in text
     [result] = json.loads(figures.read_text())
     assert result["per_seed"] == [500.0, 500.0] and result["comparisons"][0]["baseline"] == "random"
