@@ -9,8 +9,9 @@ per training seed: the shipped one and the recorded runs) and every baseline pla
 - per baseline: the paired difference on the same episodes (per-episode metric, averaged over
   the seeds; bootstrap over episodes), McNemar's exact test on success for the shipped file,
   and the probability of improvement of a training seed over the baseline;
-- the verdict: the headline holds where the mean meets the paper's target and every paired
-  interval lies on the better side of zero; otherwise by how much it misses.
+- the verdict: the headline holds where the mean meets the target (the paper's figure, or the
+  issue's bar) and every claimed paired interval lies on the better side of zero, over at least
+  three training seeds; otherwise it says by how much it misses.
 
 Nothing here chooses: it plays fixed files on fixed seeds.
 """
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import tomllib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -27,9 +27,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from services.evaluator.contenders import play_task_args, resolve_policy
+from services.evaluator.contenders import PolicyNotFound, play_task_args, resolve_policy
 from shared import aggregate_stats as st
 from shared.evaluation import play_episodes
 from shared.seeds import SeedRole, first_seed, role_of
@@ -83,7 +83,7 @@ class ReportSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     seed: int = first_seed(SeedRole.REPORT)
-    tasks: list[TaskEntry]
+    tasks: list[TaskEntry] = Field(min_length=1)
     runs: list[RecordedRun] = Field(default_factory=list)
 
 
@@ -333,7 +333,10 @@ def main(argv: Sequence[str]) -> int:
     parser.add_argument("--task", action="append", default=[], help="only these tasks")
     parser.add_argument("--resamples", type=int, default=2000)
     args = parser.parse_args(argv)
-    spec = ReportSpec.model_validate(tomllib.loads(Path(args.spec).read_text()))
+    try:
+        spec = ReportSpec.model_validate(tomllib.loads(Path(args.spec).read_text()))
+    except (OSError, tomllib.TOMLDecodeError, ValidationError) as exc:
+        raise SystemExit(f"zenrl report: {args.spec}: {exc}") from None
     seed = spec.seed
     last = max(e.episodes for e in spec.tasks)
     if role_of(seed, last) is not SeedRole.REPORT:
@@ -341,7 +344,13 @@ def main(argv: Sequence[str]) -> int:
     entries = [e for e in spec.tasks if not args.task or e.task in args.task]
     results = []
     for entry in entries:
-        result = evaluate_task(entry, seed, args.resamples)
+        try:
+            result = evaluate_task(entry, seed, args.resamples)
+        except (PolicyNotFound, KeyError, ValueError) as exc:
+            raise SystemExit(
+                f"zenrl report: {entry.label or entry.task}: {exc.args[0]} "
+                "(`make record-runs` trains the recorded runs that are missing)"
+            ) from None
         print(f"{entry.task}: {result.verdict}", flush=True)
         results.append(result)
     command = (
@@ -349,12 +358,6 @@ def main(argv: Sequence[str]) -> int:
     )
     Path(args.out).write_text(markdown(results, command))
     if args.json:
-        Path(args.json).write_text(
-            json.dumps([asdict(r) for r in results], indent=1, default=_finite)
-        )
+        Path(args.json).write_text(json.dumps([asdict(r) for r in results], indent=1))
     print(f"wrote {args.out}")
     return 0
-
-
-def _finite(value: Any) -> Any:
-    return None if isinstance(value, float) and not math.isfinite(value) else value

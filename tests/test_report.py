@@ -75,6 +75,15 @@ def test_the_spec_refuses_unknown_keys_and_report_refuses_other_seeds(tmp_path: 
     spec.write_text(SPEC.format(metric="success", target=0.9).replace("2_000_000", "0"))
     with pytest.raises(SystemExit, match="not report seeds"):
         main(["report", "--spec", str(spec), "--out", str(tmp_path / "out.md")])
+    spec.write_text(
+        SPEC.format(metric="success", target=0.9).replace(
+            '"pole_angle", ', '"checkpoint:nope.msgpack", '
+        )
+    )
+    with pytest.raises(SystemExit, match="nope.msgpack.*make record-runs"):
+        main(["report", "--spec", str(spec), "--out", str(tmp_path / "out.md")])
+    with pytest.raises(SystemExit, match="report.toml"):
+        main(["report", "--spec", str(tmp_path / "missing" / "report.toml")])
 
 
 def test_zenrl_report_writes_the_table_and_its_json(tmp_path: Path) -> None:
