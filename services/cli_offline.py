@@ -79,13 +79,13 @@ def _shipped(task: str, names: list[str]) -> list[str]:
 def _play_seed(args: argparse.Namespace) -> str:
     """Fill in ``args.seed`` (report seeds by default) and say on stderr which role they have:
     the role goes into the --json result too."""
-    from shared.seeds import SeedRole, first_seed, role_of
+    from shared.seeds import SeedRole, first_seed, last_seed, role_of
 
     if args.seed is None:
         args.seed = first_seed(SeedRole.REPORT)
     role = role_of(args.seed, args.episodes)
     label = role.value if role is not None else "none"
-    last = args.seed + max(args.episodes, 1) - 1
+    last = last_seed(args.seed, args.episodes)
     print(f"zenrl: seeds {args.seed}..{last} ({label} seeds; shared/seeds.py)", file=sys.stderr)
     return label
 

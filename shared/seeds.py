@@ -36,10 +36,15 @@ def first_seed(role: SeedRole) -> int:
     return RANGES[role].start
 
 
+def last_seed(seed: int, episodes: int) -> int:
+    """The last seed ``episodes`` episodes from ``seed`` play (the first, for none)."""
+    return seed + max(episodes, 1) - 1
+
+
 def role_of(seed: int, episodes: int) -> SeedRole | None:
     """The role whose range holds every seed of ``seed .. seed + episodes - 1``; None where they
     lie outside every range or straddle two."""
-    last = seed + max(episodes, 1) - 1
+    last = last_seed(seed, episodes)
     for role, seeds in RANGES.items():
         if seed in seeds and last in seeds:
             return role
@@ -55,7 +60,7 @@ def check_choice_seeds(seed: int, episodes: int, what: str) -> SeedRole:
     """The role of the seeds a choice (``what``) plays; ``ValueError`` naming the ranges where
     any of them is a ``report`` seed, or they lie in no single role's range."""
     role = role_of(seed, episodes)
-    last = seed + max(episodes, 1) - 1
+    last = last_seed(seed, episodes)
     report = RANGES[SeedRole.REPORT]
     if role is SeedRole.REPORT or (seed <= report.stop - 1 and last >= report.start):
         raise ValueError(

@@ -61,11 +61,16 @@ def plain_venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return venv
 
 
-def _clean_environment(tmp_path: Path) -> dict[str, str]:
-    """No PYTHONPATH, no ZENRL_* of the test run, no source tree on the path."""
+def _run_in(tmp_path: Path, argv: list[str], timeout: float) -> subprocess.CompletedProcess[str]:
+    """``argv`` run in ``tmp_path``, far from the source tree, with no PYTHONPATH and none of the
+    test run's ZENRL_* settings; it must exit 0."""
     env = {k: v for k, v in os.environ.items() if not k.startswith(("ZENRL_", "PYTHON"))}
     env["ZENRL_VAR_DIR"] = str(tmp_path / "var")
-    return env
+    done = subprocess.run(
+        argv, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=timeout, check=False
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done
 
 
 def test_every_task_imports_from_the_plain_install(plain_venv: Path, tmp_path: Path) -> None:
@@ -77,16 +82,7 @@ def test_every_task_imports_from_the_plain_install(plain_venv: Path, tmp_path: P
         "import services.sim_actor.actor\n"
         "print(t.__file__, len(names))\n"
     )
-    done = subprocess.run(
-        [str(plain_venv / "bin" / "python"), "-c", code],
-        cwd=tmp_path,
-        env=_clean_environment(tmp_path),
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
+    done = _run_in(tmp_path, [str(plain_venv / "bin" / "python"), "-c", code], timeout=120)
     location, count = done.stdout.split()
     assert str(plain_venv) in location  # the installed package, not the source tree
     assert int(count) >= 6
@@ -96,16 +92,8 @@ def test_the_plain_install_trains_a_job_through_every_service(
     plain_venv: Path, tmp_path: Path
 ) -> None:
     (tmp_path / "tiny.toml").write_text(_EXPERIMENT)
-    done = subprocess.run(
-        [str(plain_venv / "bin" / "zenrl"), "train", "tiny.toml", "--actors", "1", "--json"],
-        cwd=tmp_path,
-        env=_clean_environment(tmp_path),
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
+    argv = [str(plain_venv / "bin" / "zenrl"), "train", "tiny.toml", "--actors", "1", "--json"]
+    done = _run_in(tmp_path, argv, timeout=300)
     job = json.loads(done.stdout.strip().splitlines()[-1])
     assert job["state"] == "done", job
     roles = {service["role"] for service in job["services"]}
