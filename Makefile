@@ -121,9 +121,9 @@ checkpoint:$(ACTIVE_POLICIES)/pointing_tuned.msgpack,$\
 checkpoint:$(ACTIVE_POLICIES)/panning_tuned.msgpack,ball
 reproduce-active-sensing: $(STAMP)
 	$(VENV)/bin/zenrl tune --task active_sensing --policy pointing --grid $(THRESHOLDS) \
-		--episodes 200 --seed 0 --out $(ACTIVE_POLICIES)/pointing_tuned.msgpack
+		--episodes 200 --out $(ACTIVE_POLICIES)/pointing_tuned.msgpack
 	$(VENV)/bin/zenrl tune --task active_sensing --policy panning --grid $(THRESHOLDS) \
-		--episodes 200 --seed 0 --out $(ACTIVE_POLICIES)/panning_tuned.msgpack
+		--episodes 200 --out $(ACTIVE_POLICIES)/panning_tuned.msgpack
 	$(VENV)/bin/zenrl figures active_sensing fig3 --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing fig3 --seed 1 --tag fig3_seed1 --out $(ACTIVE_OUT)
 	$(VENV)/bin/zenrl figures active_sensing fig3 --seed 2 --tag fig3_seed2 --out $(ACTIVE_OUT)
@@ -160,7 +160,7 @@ TETHER_OUT = docs/results/tetherball
 TETHER_LEARNED = policies/tetherball/tetherball_reps_seed0.msgpack
 reproduce-tetherball: $(STAMP)
 	$(VENV)/bin/zenrl tune --task tetherball --policy analytical --grid swing_speed=1.5,2,2.5,3 \
-		--grid commit_s=0.15,0.25 --episodes 60 --seed 0 --objective success \
+		--grid commit_s=0.15,0.25 --episodes 60 --objective success \
 		--out policies/tetherball/analytical_tuned.msgpack
 	$(VENV)/bin/zenrl figures tetherball fig3 --seeds 2 --out $(TETHER_OUT)
 	$(VENV)/bin/zenrl figures tetherball fig4 --seeds 1 --out $(TETHER_OUT)

@@ -52,6 +52,13 @@ class ActorsSection(_Strict):
         description="most actors the job takes from the pool (and the launcher starts)",
     )
     batch_size: int = Field(default=256, ge=1, le=65536, description="transitions per message")
+    envs_per_actor: int = Field(
+        default=1,
+        ge=1,
+        le=256,
+        description="envs one actor process steps side by side, choosing their actions in one "
+        "batched policy call (a vectorised actor)",
+    )
 
     @model_validator(mode="after")
     def _min_within_count(self) -> ActorsSection:
@@ -64,7 +71,12 @@ class EvaluationSection(_Strict):
     every_updates: int = Field(default=5, ge=1, description="evaluate current weights every K")
     episodes: int = Field(default=10, ge=1, description="episodes per periodic evaluation")
     final_episodes: int = Field(default=25, ge=1, description="episodes per policy, final match")
-    seed: int = Field(default=10_000, ge=0, description="first evaluation episode seed")
+    seed: int = Field(
+        default=10_000,
+        ge=0,
+        description="first evaluation episode seed: train (or select) seeds, never report "
+        "ones (shared/seeds.py)",
+    )
     baselines: tuple[str, ...] = Field(
         default=(), description="hand-crafted controllers the final match plays against"
     )
@@ -80,6 +92,16 @@ class EvaluationSection(_Strict):
         description="a two-player task's full matches the final weights play against each "
         "baseline after the final episodes (tetherball: Table I's matches), from seed",
     )
+
+    @model_validator(mode="after")
+    def _no_report_seeds(self) -> EvaluationSection:
+        # A job's evaluation steers its training (stop targets) and is shown as a training
+        # figure, so it plays train (or select) seeds, never those a results table reports.
+        from shared.seeds import check_choice_seeds
+
+        played = max(self.episodes, self.final_episodes, self.final_matches)
+        check_choice_seeds(self.seed, played, "a job's evaluation (evaluation.seed)")
+        return self
 
 
 class CheckpointSection(_Strict):

@@ -10,12 +10,16 @@ Each role owns one disjoint range of those numbers:
 - ``report``, 2,000,000 to 2,999,999: the figures a result table reports (``zenrl eval`` and
   ``zenrl match`` play them by default).
 
-A choice refuses ``report`` seeds; a report says which role its seeds had.
+A choice refuses ``report`` seeds; a report says which role its seeds had. A job's actors seed
+their first training episode with a 32-bit draw (:func:`training_env_seed`) that skips the
+``select`` and ``report`` ranges, so no training episode starts as a chosen or reported one.
 """
 
 from __future__ import annotations
 
 from enum import StrEnum
+
+import numpy as np
 
 
 class SeedRole(StrEnum):
@@ -74,3 +78,16 @@ def check_choice_seeds(seed: int, episodes: int, what: str) -> SeedRole:
             f"({'; '.join(_describe(r) for r in SeedRole)})"
         )
     return role
+
+
+def training_env_seed(seed_seq: np.random.SeedSequence) -> int:
+    """A 32-bit env seed for an actor's training episodes, drawn from ``seed_seq``: its first
+    draw that lies in neither the select nor the report range (the draws are the same on a
+    rerun, so a job stays reproducible)."""
+    held_out = range(RANGES[SeedRole.SELECT].start, RANGES[SeedRole.REPORT].stop)
+    draws = 1
+    while True:  # each draw lands in the held-out 2M of 2**32 with p < 0.0005
+        seed = int(seed_seq.generate_state(draws)[-1])
+        if seed not in held_out:
+            return seed
+        draws += 1

@@ -34,6 +34,12 @@ from shared import aggregate_stats as st
 from shared.evaluation import play_episodes
 from shared.seeds import SeedRole, first_seed, role_of
 from shared.tasks import get_task
+from studies.report_secondary import (
+    SecondaryEntry,
+    SecondaryResult,
+    evaluate_secondary,
+    secondary_markdown,
+)
 
 Metric = Literal["success", "length", "return", "match"]
 BOOTSTRAP_SEED = 27  # the intervals' resamples: fixed, so the table is the same on a rerun
@@ -84,6 +90,7 @@ class ReportSpec(BaseModel):
 
     seed: int = first_seed(SeedRole.REPORT)
     tasks: list[TaskEntry] = Field(min_length=1)
+    secondary: list[SecondaryEntry] = Field(default_factory=list)
     runs: list[RecordedRun] = Field(default_factory=list)
 
 
@@ -290,7 +297,9 @@ def _record(result: TaskResult) -> str:
     return f" Matches won/drawn/lost per training seed: {shares}."
 
 
-def markdown(results: Sequence[TaskResult], command: str) -> str:
+def markdown(
+    results: Sequence[TaskResult], command: str, secondary: Sequence[SecondaryResult] = ()
+) -> str:
     lines = [_INTRO.format(command=command).rstrip("\n")]
     for r in results:
         verdict = "**holds**" if r.holds else r.verdict
@@ -322,6 +331,7 @@ def markdown(results: Sequence[TaskResult], command: str) -> str:
         lines += ["", f"Verdict: {r.verdict}."]
         if r.note:
             lines += ["", r.note]
+    lines += secondary_markdown(secondary)
     return "\n".join(lines) + "\n"
 
 
@@ -338,10 +348,11 @@ def main(argv: Sequence[str]) -> int:
     except (OSError, tomllib.TOMLDecodeError, ValidationError) as exc:
         raise SystemExit(f"zenrl report: {args.spec}: {exc}") from None
     seed = spec.seed
-    last = max(e.episodes for e in spec.tasks)
+    last = max(e.episodes for e in [*spec.tasks, *spec.secondary])
     if role_of(seed, last) is not SeedRole.REPORT:
         raise SystemExit(f"zenrl report: seeds {seed}..{seed + last - 1} are not report seeds")
     entries = [e for e in spec.tasks if not args.task or e.task in args.task]
+    extras = [e for e in spec.secondary if not args.task or e.task in args.task]
     results = []
     for entry in entries:
         try:
@@ -353,11 +364,22 @@ def main(argv: Sequence[str]) -> int:
             ) from None
         print(f"{entry.task}: {result.verdict}", flush=True)
         results.append(result)
+    secondary = []
+    for extra in extras:
+        try:
+            secondary.append(evaluate_secondary(extra, seed, args.resamples))
+        except (PolicyNotFound, KeyError, ValueError) as exc:
+            raise SystemExit(f"zenrl report: {extra.label}: {exc.args[0]}") from None
+        print(f"{extra.label}: {secondary[-1].figure.estimate:.4g}", flush=True)
     command = (
         "make report" if not args.task else f"zenrl report --task {' --task '.join(args.task)}"
     )
-    Path(args.out).write_text(markdown(results, command))
+    Path(args.out).write_text(markdown(results, command, secondary))
     if args.json:
-        Path(args.json).write_text(json.dumps([asdict(r) for r in results], indent=1))
+        figures = {
+            "tasks": [asdict(r) for r in results],
+            "secondary": [asdict(r) for r in secondary],
+        }
+        Path(args.json).write_text(json.dumps(figures, indent=1))
     print(f"wrote {args.out}")
     return 0

@@ -26,6 +26,26 @@ baselines = ["random"]
 episodes = 12
 label = "cartpole, smoke"
 note = "A note under the section."
+
+[[secondary]]
+label = "pole_angle alone"
+task = "cartpole"
+paper = "balances all 500 steps"
+paper_value = 480.0
+metric = "length"
+policy = "pole_angle"
+episodes = 12
+note = "Why the gap."
+
+[[secondary]]
+label = "pole_angle against random"
+task = "cartpole"
+paper = "always balances, random never"
+paper_value = 1.0
+metric = "success"
+policy = "pole_angle"
+versus = "random"
+episodes = 12
 """
 
 
@@ -98,5 +118,16 @@ def test_zenrl_report_writes_the_table_and_its_json(tmp_path: Path) -> None:
     )
     assert row in text and "\nA note under the section.\n" in text
     assert "`zenrl report`" in text and "report episodes from seed 2000000" in text
-    [result] = json.loads(figures.read_text())
+    written = json.loads(figures.read_text())
+    [result] = written["tasks"]
     assert result["per_seed"] == [500.0, 500.0] and result["comparisons"][0]["baseline"] == "random"
+    # The secondary rows: a policy's own score against the paper's figure, and a paired one.
+    alone, paired = written["secondary"]
+    assert alone["figure"]["estimate"] == 500.0 and alone["gap"] == pytest.approx(20.0)
+    assert alone["versus"] is None and alone["first_seed"] == 2_000_000
+    assert paired["figure"]["estimate"] == 1.0 and paired["versus_score"]["estimate"] == 0.0
+    assert paired["gap"] == pytest.approx(0.0)
+    alone_row = "| pole_angle alone | balances all 500 steps | pole_angle | 12 |"
+    assert f"{alone_row} 500.00 [500.00, 500.00] | +20.00 |" in text
+    assert "| pole_angle vs random | 12 | +100.0 pts [+100.0 pts, +100.0 pts] | +0.0 pts |" in text
+    assert "- **pole_angle alone** (pole_angle 500.00 [500.00, 500.00]). Why the gap." in text

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from shared.seeds import RANGES, SeedRole, check_choice_seeds, first_seed, role_of
@@ -35,6 +36,39 @@ def test_a_choice_refuses_report_seeds_and_names_the_ranges() -> None:
         check_choice_seeds(1_999_990, 20, "zenrl tune")  # the last ten are report seeds
     with pytest.raises(ValueError, match="no one role"):
         check_choice_seeds(999_990, 20, "zenrl tune")
+
+
+def test_a_jobs_evaluation_never_plays_report_seeds() -> None:
+    from pydantic import ValidationError
+
+    from shared.experiment import EvaluationSection
+
+    assert EvaluationSection().seed in RANGES[SeedRole.TRAIN]
+    EvaluationSection(seed=first_seed(SeedRole.SELECT), final_matches=75)
+    with pytest.raises(ValidationError, match=r"evaluation\.seed.*include report seeds"):
+        EvaluationSection(seed=first_seed(SeedRole.REPORT))
+    # the final matches count too: 25 episodes fit below the report range, 75 matches do not
+    EvaluationSection(seed=1_999_970, episodes=5, final_episodes=25)
+    with pytest.raises(ValidationError, match="include report seeds"):
+        EvaluationSection(seed=1_999_970, episodes=5, final_episodes=25, final_matches=75)
+
+
+def test_an_actors_training_seed_skips_the_select_and_report_ranges() -> None:
+    from shared.seeds import training_env_seed
+
+    held_out = range(first_seed(SeedRole.SELECT), RANGES[SeedRole.REPORT].stop)
+    # the first draw where it is outside them: what a job's actors always used
+    plain = np.random.SeedSequence([0, 1])
+    assert training_env_seed(plain) == int(plain.generate_state(1)[0]) not in held_out
+    # find entropy whose first draw lands in the held-out ranges; the next draw is used
+    for k in range(200_000):
+        seq = np.random.SeedSequence([7, k])
+        if int(seq.generate_state(1)[0]) in held_out:
+            break
+    else:
+        pytest.fail("no first draw in the held-out ranges")
+    chosen = training_env_seed(seq)
+    assert chosen not in held_out and chosen == int(seq.generate_state(2)[1])
 
 
 def _zenrl(*argv: str) -> subprocess.CompletedProcess[str]:

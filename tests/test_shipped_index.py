@@ -12,7 +12,7 @@ import pytest
 
 from services.evaluator.shipped import policies_dir, resolve_shipped, shipped_index
 from shared.bus.messages import decode_message
-from shared.seeds import check_choice_seeds
+from shared.seeds import SeedRole, check_choice_seeds
 from shared.tasks import TASKS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,11 +37,13 @@ def test_no_shipped_policy_was_chosen_on_report_seeds(task: str) -> None:
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "policies").glob("*/*.msgpack")), ids=str)
-def test_no_tuned_file_was_tuned_on_report_seeds(path: Path) -> None:
+def test_every_tuned_file_was_tuned_on_select_seeds(path: Path) -> None:
     meta = decode_message(path.read_bytes()).meta
     if meta.get("family") == "controller":  # a `zenrl tune` file records its episodes
         tuning = meta["tuning"]
-        check_choice_seeds(tuning["seed"], tuning["episodes"], f"{path.name}'s grid search")
+        what = f"{path.name}'s grid search"
+        assert check_choice_seeds(tuning["seed"], tuning["episodes"], what) is SeedRole.SELECT
+        assert tuning["seed_role"] == "select"
 
 
 def test_shipped_plays_the_index_s_file() -> None:

@@ -753,7 +753,8 @@ def test_fig7_keeps_each_evaluated_policy_and_select_chooses_by_held_out_matches
     assert [c["policy"] for c in chosen["candidates"]] == candidates
     assert all(c["won"] + c["lost"] + c["drawn"] == 2 for c in chosen["candidates"])
     assert chosen["chosen"] == candidates[best_candidate(chosen["candidates"])]
-    assert chosen["seed"] == 5000 and chosen["rules"] == {"max_turns": 2}
+    assert chosen["seed"] == 1_000_000 and chosen["seed_role"] == "select"
+    assert chosen["rules"] == {"max_turns": 2}
     table = [
         "table1",
         "--experiment",
@@ -774,6 +775,10 @@ def test_fig7_keeps_each_evaluated_policy_and_select_chooses_by_held_out_matches
     assert "matches drawn" in (tmp_path / "tiny_table1.md").read_text()
     with pytest.raises(SystemExit, match="at least 1"):
         figures([*table, "--max-turns", "0"])
+    with pytest.raises(SystemExit, match="include report seeds"):  # a choice never reports
+        figures(
+            ["select", "--policies", candidates[0], "--seed", "2000000", "--out", str(tmp_path)]
+        )
     absent = str(tmp_path / "absent.msgpack")
     with pytest.raises(SystemExit, match="no policy file at .*absent.msgpack"):
         figures(

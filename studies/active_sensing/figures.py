@@ -17,7 +17,8 @@
     Fig. 3(c): with a randomly placed opponent that walks to the ball and kicks it, the fraction
     of episodes with the ball lost per batch: the no-opponent policy ``--policy`` (a level),
     LSPI warm-started from its A and b (embedded into the ``eq6_opponent`` features) and LSPI
-    from scratch. ``<tag>_opponent.csv`` / ``.png`` / ``.json``.
+    from scratch. ``<tag>_opponent.csv`` / ``.png`` / ``.json``, and each run's final policy,
+    ``<tag>_warm_start_policy.msgpack`` / ``<tag>_from_scratch_policy.msgpack``.
 ``zenrl figures active_sensing ceiling [--episodes 300] [--error-deg 2.5] [--task-arg K=V ...]``
     how well *any* sensing strategy could do: an oracle that knows its true pose error looks at
     the landmark nearest ahead (alternating with the second) whenever the heading error exceeds

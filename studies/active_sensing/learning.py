@@ -51,8 +51,16 @@ def _baselines(task: Any, names: str, episodes: int, seed: int, task_args: dict)
     return levels
 
 
-def _save_policy(learner: Any, experiment: Any, seed: int, args: argparse.Namespace) -> dict:
-    """The learned policy's file, recording what ``learned`` played on; its meta."""
+def _save_policy(
+    learner: Any,
+    experiment: Any,
+    seed: int,
+    args: argparse.Namespace,
+    tag: str,
+    task_args: dict[str, Any],
+) -> dict:
+    """The learned policy's file, ``<tag>_policy.msgpack``, recording the task arguments it
+    learned on (so that `zenrl eval` and `zenrl report` play it there); its meta."""
     params, meta = learner.variables()
     meta = dict(
         meta,
@@ -60,7 +68,7 @@ def _save_policy(learner: Any, experiment: Any, seed: int, args: argparse.Namesp
         experiment=experiment.name,
         seed=seed,
         episodes=args.episodes,
-        **{TASK_ARGS_META: dict(experiment.task_args)},
+        **{TASK_ARGS_META: dict(task_args)},
     )
     policy = Weights(
         job_id=f"figures-{experiment.name}",
@@ -70,7 +78,7 @@ def _save_policy(learner: Any, experiment: Any, seed: int, args: argparse.Namesp
         params=params,
         meta=meta,
     )
-    (Path(args.out) / f"{args.tag}_policy.msgpack").write_bytes(encode_message(policy))
+    (Path(args.out) / f"{tag}_policy.msgpack").write_bytes(encode_message(policy))
     return meta
 
 
@@ -117,7 +125,7 @@ def fig3(args: argparse.Namespace) -> dict[str, Any]:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(rows, out / f"{args.tag}_fig3.csv")
-    meta = _save_policy(learner, experiment, seed, args)
+    meta = _save_policy(learner, experiment, seed, args, args.tag, dict(experiment.task_args))
     _plot(rows, baselines, out / f"{args.tag}_fig3.png")
     summary = {
         "experiment": args.experiment,
@@ -174,11 +182,17 @@ def opponent(args: argparse.Namespace) -> dict[str, Any]:
         task_args,
     )
     level_lost = level.outcomes.get("lost", 0) / max(1, level.episodes)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     curves: dict[str, list[float]] = {}
     for label, extra in (("warm start", {"warm_start": path}), ("from scratch", {})):
-        trials, _ = learning_trials(
+        trials, learner = learning_trials(
             task, "lspi", dict(config, **extra), args.seed, args.episodes, task_args
         )
+        # Each run's final policy, so that a report can replay it on episodes of its own
+        # (docs/results/report.toml's secondary rows), beside the learning curve's trials.
+        tag = f"{args.tag}_{label.replace(' ', '_')}"
+        _save_policy(learner, experiment, args.seed, args, tag, task_args)
         curves[label] = [
             float(np.mean([t.outcome == "lost" for t in trials[i : i + batch]]))
             for i in range(0, len(trials), batch)
@@ -193,8 +207,6 @@ def opponent(args: argparse.Namespace) -> dict[str, Any]:
         }
         for i, (w, f) in enumerate(pairs)
     ]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     write_csv(rows, out / f"{args.tag}_opponent.csv")
     _plot_opponent(
         [r["episodes"] for r in rows], curves, level_lost, out / f"{args.tag}_opponent.png"

@@ -20,10 +20,10 @@
     Table I: full matches of the learned player against the analytical one
     (``zenrl match --task tetherball`` under the hood; ``--max-turns`` overrides the rules'
     turn limit of 40); ``<tag>_table1.json`` / ``.md``.
-``zenrl figures tetherball select --policies PATH... [--matches 25] [--seed 5000]``
+``zenrl figures tetherball select --policies PATH... [--matches 25] [--seed 1000000]``
     model selection: each policy (``fig7 --keep-evaluated`` writes one per evaluation) plays
-    its own matches, apart from Table I's, and the one with the most wins net of losses is
-    chosen; ``<tag>_select.json`` / ``.md``.
+    its own matches on select seeds (shared/seeds.py; report seeds are refused), and the one
+    with the most wins net of losses is chosen; ``<tag>_select.json`` / ``.md``.
 ``zenrl figures tetherball rally --policy PATH [--frames 16] [--stride 3]``
     a sequence of frames (side and top views) of one match's first turns; ``<tag>_rally.png``.
 ``zenrl figures tetherball openloop [--turns 60] [--demos 20] [--commit-s 0.5,0.75]``
@@ -39,6 +39,7 @@ import argparse
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from shared.seeds import SeedRole, first_seed
 from studies.tetherball.defaults import EXPERIMENT, OUT
 from studies.tetherball.fig7 import fig7
 from studies.tetherball.matches import select, table1
@@ -89,7 +90,7 @@ def _arguments(name: str, p: argparse.ArgumentParser) -> None:
     elif name == "fig7":
         _fig7_arguments(p)
     elif name == "select":
-        p.set_defaults(seed=5000)
+        p.set_defaults(seed=first_seed(SeedRole.SELECT))
         p.add_argument("--policies", nargs="+", required=True)
         p.add_argument("--matches", type=int, default=25)
         p.add_argument("--max-turns", type=int, default=None)

@@ -11,6 +11,7 @@ from typing import Any
 
 from services.evaluator.contenders import CHECKPOINT_PREFIX, PolicyNotFound, resolve_policy
 from shared.experiment import load_experiment
+from shared.seeds import check_choice_seeds
 from shared.tasks import get_task
 from studies.tetherball.defaults import TASK
 
@@ -132,9 +133,13 @@ def best_candidate(candidates: Sequence[Mapping[str, Any]]) -> int:
 
 def select(args: argparse.Namespace) -> dict[str, Any]:
     """Model selection on matches of their own: each of ``--policies`` plays ``--matches``
-    matches from ``--seed`` (by default 5000, apart from Table I's 0-24 and the 50 more from
-    1000) and :func:`best_candidate` is chosen. Table I then plays the chosen one on matches it
-    was not chosen on."""
+    matches from ``--seed`` (by default the first select seed; report seeds are refused) and
+    :func:`best_candidate` is chosen. Table I and ``zenrl report`` then play the chosen one on
+    matches it was not chosen on."""
+    try:
+        seed_role = check_choice_seeds(args.seed, args.matches, "zenrl figures tetherball select")
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
     experiment = load_experiment(args.experiment)
     rules = _rules(args)
     _require_files(args.policies)
@@ -167,6 +172,7 @@ def select(args: argparse.Namespace) -> dict[str, Any]:
     summary = {
         "matches": args.matches,
         "seed": args.seed,
+        "seed_role": seed_role.value,
         "experiment": args.experiment,
         "rules": rules,
         "candidates": candidates,
