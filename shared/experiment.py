@@ -72,10 +72,11 @@ class EvaluationSection(_Strict):
     episodes: int = Field(default=10, ge=1, description="episodes per periodic evaluation")
     final_episodes: int = Field(default=25, ge=1, description="episodes per policy, final match")
     seed: int = Field(
-        default=10_000,
+        default=1_000_000,
         ge=0,
-        description="first evaluation episode seed: train (or select) seeds, never report "
-        "ones (shared/seeds.py)",
+        description="first evaluation episode seed: the first select seed by default (a job's "
+        "evaluation chooses when a stop target stops it, and which run a sweep keeps); never "
+        "report seeds (shared/seeds.py)",
     )
     baselines: tuple[str, ...] = Field(
         default=(), description="hand-crafted controllers the final match plays against"
@@ -95,8 +96,8 @@ class EvaluationSection(_Strict):
 
     @model_validator(mode="after")
     def _no_report_seeds(self) -> EvaluationSection:
-        # A job's evaluation steers its training (stop targets) and is shown as a training
-        # figure, so it plays train (or select) seeds, never those a results table reports.
+        # A job's evaluation chooses (a stop target, a sweep's pick), so it plays select (or
+        # train) seeds, never those a results table reports.
         from shared.seeds import check_choice_seeds
 
         played = max(self.episodes, self.final_episodes, self.final_matches)

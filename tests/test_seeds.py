@@ -43,7 +43,7 @@ def test_a_jobs_evaluation_never_plays_report_seeds() -> None:
 
     from shared.experiment import EvaluationSection
 
-    assert EvaluationSection().seed in RANGES[SeedRole.TRAIN]
+    assert EvaluationSection().seed == first_seed(SeedRole.SELECT)
     EvaluationSection(seed=first_seed(SeedRole.SELECT), final_matches=75)
     with pytest.raises(ValidationError, match=r"evaluation\.seed.*include report seeds"):
         EvaluationSection(seed=first_seed(SeedRole.REPORT))
