@@ -437,12 +437,15 @@ class PpoLearnerOnBus:
 
     JOB = "job-1"
 
-    def __init__(self, tmp_path) -> None:
+    def __init__(self, tmp_path, algorithm: dict | None = None) -> None:
         self.bus = InMemoryBus()
         self.source = FakeJobSource(self.bus)
         self.statuses: list[LearnerStatus] = []
         self.bus.subscribe(keys.status(self.JOB), self._on_status)
-        self.source.add(self.JOB, tiny_cartpole_experiment(budget={"env_steps": 1_000_000}))
+        changes: dict = {"budget": {"env_steps": 1_000_000}}
+        if algorithm is not None:  # another learner of PPO's kind (APPO)
+            changes["algorithm"] = algorithm
+        self.source.add(self.JOB, tiny_cartpole_experiment(**changes))
         options = LearnerOptions(
             learner_id="learner-t", checkpoint_root=tmp_path, status_period_s=0.05, idle_poll_s=0.1
         )

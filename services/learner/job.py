@@ -24,6 +24,7 @@ from services.common.jobs import DropCounter, MemberCheck
 from services.learner.checkpoints import CheckpointDir
 from shared.algorithms.base import Learner
 from shared.algorithms.feed import LearnerFeed
+from shared.algorithms.policy_lag import LagHistogram, split_by_lag
 from shared.algorithms.registry import build_algorithm
 from shared.bus import keys, qos
 from shared.bus.codec import DecodeError
@@ -100,6 +101,8 @@ class JobLearner:
         self.final_version: int | None = None
         self.final_evaluated = False  # the evaluator's final match for this job has arrived
         self.pushed_version: int | None = None  # last version pushed (a delta's base)
+        self.lags = LagHistogram()  # an asynchronous learner's row lags (spec.max_policy_lag)
+        self.time_split = {"ingest": 0.0, "update": 0.0, "publish": 0.0}  # this run's seconds
         self._restore()
         self.data = Inbox(options.inbox_capacity)
         self.side = Inbox(256)  # control and evaluations: never behind bulk data
@@ -196,7 +199,11 @@ class JobLearner:
         if self.sequences.duplicates:
             dropped["duplicate"] = self.sequences.duplicates
         metrics = dict(self.metrics)
+        metrics.update(self.lags.metrics())
         metrics["time/elapsed_s"] = self._elapsed()
+        # Where this run's time went: decoding and feeding batches, the algorithm's updates,
+        # publishing (weights, checkpoints, status); the rest is waiting for data and the loop.
+        metrics.update({f"time/{name}_s": seconds for name, seconds in self.time_split.items()})
         if self.final_version is not None:
             metrics["final/weights_version"] = float(self.final_version)
         status = LearnerStatus(
@@ -219,6 +226,13 @@ class JobLearner:
     # -- ingesting --------------------------------------------------------------------------
     def ingest(self, key: str, payload: bytes) -> None:
         """Take one transition batch off the bus: decode, vet the sender, count, feed."""
+        started = time.perf_counter()
+        try:
+            self._ingest(key, payload)
+        finally:
+            self.time_split["ingest"] += time.perf_counter() - started
+
+    def _ingest(self, key: str, payload: bytes) -> None:
         channel = "transitions"
         try:
             batch = decode_message(payload, expected=TransitionBatch)
@@ -256,6 +270,11 @@ class JobLearner:
                 if not current.any():
                     return
                 batch = select_rows(batch, current)
+        elif self.spec.max_policy_lag is not None:
+            kept = self._within_lag(batch, channel, self.spec.max_policy_lag)
+            if kept is None:
+                return
+            batch = kept
         try:
             self.feed(batch)
         except ValueError as exc:
@@ -264,14 +283,40 @@ class JobLearner:
             reason = exc.reason if isinstance(exc, DecodeError) else "shape"
             self.drops.add(reason, channel=channel, detail=f"from {batch.actor_id}: {exc}")
 
+    def _within_lag(
+        self, batch: TransitionBatch, channel: str, max_lag: int
+    ) -> TransitionBatch | None:
+        """An asynchronous learner's rows within ``max_lag`` versions of this one: older rows
+        are dropped as ``lagged``, rows claiming a version not yet published as ``stale``; every
+        row's lag goes into the histogram. None when no row is left."""
+        lags, keep = split_by_lag(batch.policy_version, self.version, max_lag)
+        future = batch.policy_version > self.version
+        lagged = int(np.count_nonzero(~keep & ~future))
+        self.lags.add(lags[~future], lagged)
+        if lagged:
+            self.drops.add("lagged", lagged, channel=channel)
+        if future.any():
+            self.drops.add("stale", int(np.count_nonzero(future)), channel=channel)
+        if keep.all():
+            return batch
+        return select_rows(batch, keep) if keep.any() else None
+
     def ingest_pending(self, timeout_s: float) -> None:
         """Ingest what the inbox holds (up to 65 batches), waiting up to ``timeout_s`` for the
-        first; count the inbox's overflow."""
+        first; count the inbox's overflow. An asynchronous learner (``max_policy_lag``) stops as
+        soon as it is ready to update: what arrives after waits for the next update, rather than
+        growing this one and the lag of the rows behind it."""
         item = self.data.take(timeout_s)
         if item is not None:
             self.ingest(*item)
-            for key, payload in self.data.drain(64):
-                self.ingest(key, payload)
+            stop_when_ready = self.spec.max_policy_lag is not None
+            for _ in range(64):
+                if stop_when_ready and self.algorithm.ready():
+                    break
+                more = self.data.drain(1)
+                if not more:
+                    break
+                self.ingest(*more[0])
         if self.data.overflow:
             self.drops.add("overflow", self.data.overflow, channel="transitions")
             self.data.overflow = 0
@@ -366,13 +411,17 @@ class JobLearner:
                 return "done", f"wall-clock budget of {budget.wall_seconds:.0f} s spent"
             self.ingest_pending(0.05)
             if self.algorithm.ready():
+                started = time.perf_counter()
                 self.metrics = self.algorithm.update()
+                updated = time.perf_counter()
                 self.updates += 1
                 self.version += 1
                 self._publish_weights()
                 if self.updates % self.experiment.checkpoint.every_updates == 0:
                     self._checkpoint()
                 self._publish_status("running")
+                self.time_split["update"] += updated - started
+                self.time_split["publish"] += time.perf_counter() - updated
             elif time.monotonic() - self.last_status_at >= self.options.status_period_s:
                 self._publish_status("running")
 

@@ -33,6 +33,7 @@ from shared.bus.messages import EpisodeSummary, ServiceStats, encode_message
 from shared.experience import TransitionWriter
 from shared.experiment import Experiment
 from shared.policies.loading import Policy, acting_policy
+from shared.seeds import training_env_seed
 from shared.tasks import get_task
 
 if TYPE_CHECKING:  # only for annotations: actor.py imports this module
@@ -82,7 +83,12 @@ class JobRun:
         self.next_stats = 0.0  # the first report goes out at the first step
         self.limits = experiment.actors
         self.task = get_task(experiment.task)
-        self.env = self.task.make_env(**experiment.task_args)
+        # A vectorised actor steps K envs side by side; env 0 is the one a plain actor has.
+        self.envs = [
+            self.task.make_env(**experiment.task_args)
+            for _ in range(experiment.actors.envs_per_actor)
+        ]
+        self.env = self.envs[0]
         self.budget_steps = experiment.budget.env_steps
         entropy = [experiment.seed, zlib.crc32(actor.run_id.encode())]
         if resume.joins:  # a rejoin plays new episodes, not the first join's again
@@ -90,7 +96,10 @@ class JobRun:
         resume.joins += 1
         seed_seq = np.random.SeedSequence(entropy)
         self.rng = np.random.default_rng(seed_seq)
-        self.env_seed = int(seed_seq.generate_state(1)[0])
+        self.env_seeds = [training_env_seed(seed_seq)] + [
+            training_env_seed(np.random.SeedSequence([*entropy, 0x5EC, k]))
+            for k in range(1, len(self.envs))
+        ]
         obs_shape = self.env.observation_space.shape or ()
         action_space = self.env.action_space
         discrete = action_space.dtype is not None and action_space.dtype.kind in "iu"
@@ -120,9 +129,10 @@ class JobRun:
         self.version = weights.version
         # Curricula that depend on training progress (e.g. the emitter task's threshold
         # schedule) read the learner's global step count, not this actor's own.
-        set_progress = getattr(self.env.unwrapped, "set_training_progress", None)
-        if set_progress is not None:
-            set_progress(int(weights.meta.get("env_steps", 0)), self.budget_steps)
+        for env in self.envs:
+            set_progress = getattr(env.unwrapped, "set_training_progress", None)
+            if set_progress is not None:
+                set_progress(int(weights.meta.get("env_steps", 0)), self.budget_steps)
         self.rows_at_version = self.episodes_at_version = 0
         self.quota_amount: int | None = None  # rows or episodes per version, over all actors
         self.quota_in_episodes = False
@@ -210,11 +220,31 @@ class JobRun:
             return True
         return False
 
+    def _choose(self, obs: list[np.ndarray]) -> list[tuple[object, float]]:
+        """Each env's ``(action, logp)``: one batched call where the policy has one (an MLP),
+        else one call per env; one env is a plain actor's single call."""
+        batched = getattr(self.policy, "select_actions", None)
+        if len(obs) == 1 or batched is None:
+            return [self.policy.select_action(np.asarray(o, np.float32), self.rng) for o in obs]
+        actions, logps = batched(np.asarray(obs, np.float32), self.rng)
+        if actions.ndim == 1:
+            return [(int(a), float(lp)) for a, lp in zip(actions, logps, strict=True)]
+        return [(a, float(lp)) for a, lp in zip(actions, logps, strict=True)]
+
     def loop(self, stop: threading.Event) -> bool:
         """Act until the job ends or ``stop`` (False), or until the pool moves this actor to
-        another job (True)."""
-        obs, _ = self.env.reset(seed=self.env_seed)
-        episode_id, step_index, episode_return = self.resume.episode_id, 0, 0.0
+        another job (True). Each pass chooses every env's action and steps each env once."""
+        envs = self.envs
+        k = len(envs)
+        obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, self.env_seeds, strict=True)]
+        # An episode's id is taken at its first step, so a cut one is never reused and an env
+        # reset but never stepped uses none.
+        next_episode_id = self.resume.episode_id
+        episode_ids = [-1] * k
+        step_index, episode_return = [0] * k, [0.0] * k
+        # A plain actor ships at every episode's end (whole episodes reach the learner at once);
+        # a vectorised one ships full batches.
+        ship_at_episode_end = k == 1
         left = False
         clock, timing = time.perf_counter, self.actor.timing
         while not stop.is_set():
@@ -226,61 +256,67 @@ class JobRun:
                 left = True
                 break
             self._refresh_weights()
+            clip = getattr(self.policy, "clip_action", None)
             if time.monotonic() >= self.next_stats:
                 self._report_stats()
             polled = clock()
             # The bus's share of this stretch is what the wait for the next version did not take.
             timing.add("bus", polled - started - (timing.seconds["wait"] - waited))
-            action, logp = self.policy.select_action(np.asarray(obs, np.float32), self.rng)
-            clip = getattr(self.policy, "clip_action", None)
-            env_action = clip(action) if clip is not None else action
+            chosen = self._choose(obs)
             acted = clock()
             timing.add("policy", acted - polled)
-            next_obs, reward, terminated, truncated, info = self.env.step(env_action)
-            stepped = clock()
-            timing.add("env", stepped - acted)
-            reward = float(reward)
-            self.writer.add(
-                obs,
-                action,
-                reward,
-                next_obs,
-                terminated,
-                truncated,
-                episode_id,
-                step_index,
-                self.version,
-                logp=logp,
-            )
-            self.rows_at_version += 1
-            self.actor.env_steps += 1
-            episode_return += reward
-            step_index += 1
-            recorded = clock()
-            timing.add("record", recorded - stepped)
-            if self.writer.full:
-                self._ship()
-            if terminated or truncated:
-                self._ship()
-                self._report_episode(
-                    episode_id, episode_return, step_index, terminated, truncated, info
+            for j, env in enumerate(envs):
+                action, logp = chosen[j]
+                env_action = clip(action) if clip is not None else action
+                before_step = clock()
+                next_obs, reward, terminated, truncated, info = env.step(env_action)
+                stepped = clock()
+                timing.add("env", stepped - before_step)
+                if step_index[j] == 0:
+                    episode_ids[j], next_episode_id = next_episode_id, next_episode_id + 1
+                reward = float(reward)
+                self.writer.add(
+                    obs[j],
+                    action,
+                    reward,
+                    next_obs,
+                    terminated,
+                    truncated,
+                    episode_ids[j],
+                    step_index[j],
+                    self.version,
+                    logp=logp,
                 )
-                episode_id += 1
-                self.episodes_at_version += 1
-                step_index, episode_return = 0, 0.0
-                shipped = clock()
-                timing.add("bus", shipped - recorded)
-                obs, _ = self.env.reset()
-                timing.add("env", clock() - shipped)
-            else:
-                timing.add("bus", clock() - recorded)
-                obs = next_obs
+                self.rows_at_version += 1
+                self.actor.env_steps += 1
+                episode_return[j] += reward
+                step_index[j] += 1
+                recorded = clock()
+                timing.add("record", recorded - stepped)
+                if self.writer.full:
+                    self._ship()
+                if terminated or truncated:
+                    if ship_at_episode_end:
+                        self._ship()
+                    self._report_episode(
+                        episode_ids[j], episode_return[j], step_index[j], terminated, truncated,
+                        info,
+                    )  # fmt: skip
+                    self.episodes_at_version += 1
+                    step_index[j], episode_return[j] = 0, 0.0
+                    shipped = clock()
+                    timing.add("bus", shipped - recorded)
+                    obs[j], _ = env.reset()
+                    timing.add("env", clock() - shipped)
+                else:
+                    timing.add("bus", clock() - recorded)
+                    obs[j] = next_obs
         self._ship()
         self._report_stats()
-        self.env.close()
-        # A cut episode's id is not reused: a rejoin starts a new episode.
+        for env in envs:
+            env.close()
         self.resume.seq, self.resume.episode_seq = self.seq, self.episode_seq
-        self.resume.episode_id = episode_id + 1 if step_index else episode_id
+        self.resume.episode_id = next_episode_id
         return left
 
     def _report_stats(self) -> None:

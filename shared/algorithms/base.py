@@ -39,6 +39,9 @@ class LearnerSpec:
     - ``deltas``: :meth:`Learner.delta` gives the rows changed since the last call, which the
       host pushes instead of the whole weights (a large table).
     - ``extras``: the batch extras the learner needs (PPO: the behaviour policy's ``logp``).
+    - ``max_policy_lag``: an off-policy learner that corrects for the lag of the versions that
+      played its rows (APPO's V-trace): the host drops, and counts as ``lagged``, rows more than
+      this many versions behind, and keeps a histogram of every row's lag. None: no lag limit.
     """
 
     name: str
@@ -48,12 +51,15 @@ class LearnerSpec:
     per_version: int | None = None
     deltas: bool = False
     extras: tuple[str, ...] = ()
+    max_policy_lag: int | None = None
 
     def __post_init__(self) -> None:
         if (self.pacing is None) != (self.per_version is None):
             raise ValueError("pacing and per_version go together")
         if self.per_version is not None and self.per_version < 1:
             raise ValueError(f"per_version must be at least 1, got {self.per_version}")
+        if self.max_policy_lag is not None and (self.on_policy or self.max_policy_lag < 0):
+            raise ValueError("max_policy_lag is for off-policy learners, and at least 0")
 
     def pacing_meta(self) -> dict[str, int]:
         """The weights meta that paces the actors, if any."""

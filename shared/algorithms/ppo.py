@@ -195,6 +195,27 @@ class PPO:
             obs = normalize_obs(self.obs_stats, obs, self.config.obs_clip)
         return torch.as_tensor(obs, dtype=torch.float32)
 
+    def _targets(
+        self,
+        data: dict[str, np.ndarray],
+        obs: torch.Tensor,
+        values: np.ndarray,
+        next_values: np.ndarray,
+        chain_cut: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+        """``(advantages, value targets, metrics)`` for the ordered rows: GAE, on-policy (the
+        asynchronous learner, :class:`~shared.algorithms.appo.APPO`, uses V-trace)."""
+        advantages, value_targets = compute_gae(
+            data["reward"],
+            values,
+            next_values,
+            data["terminated"],
+            chain_cut,
+            self.config.gamma,
+            self.config.gae_lambda,
+        )
+        return advantages, value_targets, {}
+
     def update(self) -> dict[str, float]:
         """One PPO update over everything buffered; clears the buffer."""
         if not self._buffer:
@@ -211,14 +232,8 @@ class PPO:
         with torch.no_grad():
             values = self.model.value(obs).numpy()
             next_values = self.model.value(next_obs).numpy()
-        advantages, value_targets = compute_gae(
-            data["reward"],
-            values,
-            next_values,
-            data["terminated"],
-            chain_cut,
-            config.gamma,
-            config.gae_lambda,
+        advantages, value_targets, target_metrics = self._targets(
+            data, obs, values, next_values, chain_cut
         )
 
         learning_rate = config.learning_rate
@@ -271,6 +286,7 @@ class PPO:
         metrics = {key: total / max(steps, 1) for key, total in sums.items()}
         if steps == 0:  # stopped before the first step: report the losses as they stand
             metrics.update({key: float(value) for key, value in stats.items()})
+        metrics.update(target_metrics)
         metrics["losses/explained_variance"] = explained_variance(values, value_targets)
         metrics["charts/learning_rate"] = learning_rate
         metrics["charts/update_rows"] = float(n)

@@ -42,6 +42,12 @@ def _ppo() -> AlgorithmEntry:
     return AlgorithmEntry(PPOConfig, lambda config, obs, act, context: PPO(config, obs, act))
 
 
+def _appo() -> AlgorithmEntry:
+    from shared.algorithms.appo import APPO, APPOConfig
+
+    return AlgorithmEntry(APPOConfig, lambda config, obs, act, context: APPO(config, obs, act))
+
+
 def _replay_q() -> AlgorithmEntry:
     from shared.algorithms.replay_q import ReplayQConfig, build_replay_q
 
@@ -77,6 +83,8 @@ def _module_rl(config_name: str) -> Callable[[], AlgorithmEntry]:
 
 ALGORITHMS: dict[str, Callable[[], AlgorithmEntry]] = {
     "ppo": _ppo,
+    # PPO without waiting: asynchronous actors, V-trace against their policy lag.
+    "appo": _appo,
     "replay_q": _replay_q,
     "neural_q": _neural_q,
     # The model-based family (module-level switching, modular-rl-khepera): ADP, ARTDP, RTQL.

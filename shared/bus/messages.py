@@ -49,7 +49,8 @@ DROP_REASONS = (
     "too_large",  # payload above the size limit
     "checksum",  # weights whose sha256 does not match
     "overflow",  # a receive queue was full
-    "stale",  # on-policy data from an older policy version
+    "stale",  # on-policy data from an older policy version (or one never published)
+    "lagged",  # asynchronous-learner data more than max_policy_lag versions old
     "foreign",  # message for another job
     "sender",  # actor id in the payload is not the one in the key it came on
     "unusable",  # decodes, but its receiver cannot use it (weights no actor can act with)

@@ -28,6 +28,9 @@ class TrainingRun:
 
 RUNS: dict[str, TrainingRun] = {
     "ppo": TrainingRun("cartpole/ppo.toml", 40, {"n_steps": 256, "batch_size": 64, "n_epochs": 2}),
+    "appo": TrainingRun(
+        "cartpole/appo.toml", 40, {"n_steps": 256, "batch_size": 64, "n_epochs": 2}
+    ),
     "ppo_continuous": TrainingRun(
         "emitter/ppo.toml", 6, {"n_steps": 128, "batch_size": 64, "n_epochs": 2}
     ),
