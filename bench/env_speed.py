@@ -40,9 +40,13 @@ class _Stepper:
 
         self.env_id = env_id
         self.env = gym.make(env_id, **env_kwargs)
-        rng = np.random.default_rng(seed)
-        n_actions = int(self.env.action_space.n)  # type: ignore[attr-defined]
-        self.actions = rng.integers(n_actions, size=65_536)
+        space = self.env.action_space
+        if isinstance(space, gym.spaces.Discrete):
+            rng = np.random.default_rng(seed)
+            self.actions: Any = rng.integers(int(space.n), size=65_536)
+        else:  # a Box (tetherball's stroke parameters): the space's own seeded samples
+            space.seed(seed)
+            self.actions = [space.sample() for _ in range(65_536)]
         self.env.reset(seed=seed)
         for i in range(warmup_steps):
             _, _, terminated, truncated, _ = self.env.step(self.actions[i])
@@ -56,8 +60,10 @@ class _Stepper:
         env, actions = self.env, self.actions
         start = time.perf_counter()
         deadline = start + seconds
+        chunk = 1  # steps between looks at the clock: doubled up to 256 while they are fast
         while True:
-            for _ in range(256):
+            chunk_start = time.perf_counter()
+            for _ in range(chunk):
                 _, _, terminated, truncated, _ = env.step(actions[self.steps & 65_535])
                 self.steps += 1
                 if terminated or truncated:
@@ -67,6 +73,8 @@ class _Stepper:
             now = time.perf_counter()
             if now >= deadline:
                 break
+            if now - chunk_start < 0.01:
+                chunk = min(256, 2 * chunk)
         self.elapsed += now - start
 
     def result(self) -> dict[str, Any]:

@@ -26,10 +26,15 @@ BENCHMARKS = (
     "ingest",
     "weights",
     "ppo",
+    "product_path",
+    "actor_speed",
     "emitter_env",
     "sonar_env",
     "active_sensing_env",
     "khepera_env",
+    "cartpole_env",
+    "mountain_car_env",
+    "tetherball_env",
     "q_table_deltas",
     "tetherball_sim",
     "netns_bus",
@@ -64,6 +69,13 @@ ENV_BENCHMARKS = {
     "khepera_env": EnvBenchmark("zenrl/KheperaForaging-v0",
                                 "decisions/s, random modules (pybullet)", "decisions/s",
                                 15.0, quick_seconds=5.0),
+    "cartpole_env": EnvBenchmark("CartPole-v1", "steps/s, random actions (gymnasium)",
+                                 "steps/s", 5.0, quick_seconds=1.0),
+    "mountain_car_env": EnvBenchmark("zenrl/MountainCar-v0", "steps/s, random actions",
+                                     "steps/s", 5.0, quick_seconds=1.0),
+    # One step is one whole turn: the swing, the flight of the ball, the UKF (pybullet).
+    "tetherball_env": EnvBenchmark("zenrl/Tetherball-v0", "turns/s, random strokes",
+                                   "turns/s", 15.0, quick_seconds=5.0),
 }  # fmt: skip
 
 
@@ -244,12 +256,27 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
                 _fmt(tether["analytical_hit_rate"]),
             ),
         ]
-    for key in sorted(k for k in results["benchmarks"] if k.startswith("weights")):
+    for key in sorted(k for k in results["benchmarks"] if k.startswith("weights_raw")):
+        raw = results["benchmarks"][key]
+        name = f"raw zenoh 1 MiB -> {raw['actors']} actors (reference)"
+        rows += [
+            (name, "all actors received p50 / p99", f"{_fmt(raw['all_actors_ms']['p50'])} / "
+             f"{_fmt(raw['all_actors_ms']['p99'], 'ms')}"),
+        ]  # fmt: skip
+    for key in sorted(k for k in results["benchmarks"] if k.startswith("weights_")):
+        if key.startswith("weights_raw"):
+            continue
         weights = results["benchmarks"][key]
+        target = {2: 5, 4: 10}.get(weights["actors"])
         name = f"weights 1 MiB -> {weights['actors']} actors"
         rows += [
             (name, "all actors verified p50", _fmt(weights["all_actors_ms"]["p50"], "ms")),
             (name, "all actors verified p95", _fmt(weights["all_actors_ms"]["p95"], "ms")),
+            (
+                name,
+                "all actors verified p99" + (f" (target < {target} ms)" if target else ""),
+                _fmt(weights["all_actors_ms"]["p99"], "ms"),
+            ),
             (
                 name,
                 "ack round trip p50 / p95",
@@ -260,6 +287,19 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
         ]
     rows += netns_rows(results["benchmarks"].get("netns_bus"))
     rows += ray_rows(results["benchmarks"].get("ray_stack"))
+    rows += product_path_rows(results["benchmarks"].get("product_path"))
+    speed = results["benchmarks"].get("actor_speed")
+    for task, measured in (speed or {}).get("tasks", {}).items():
+        name = f"one {task} actor process, K envs, one core"
+        for k, row in measured["by_k"].items():
+            ratio = measured["ratio_to_k1"].get(k)
+            rows.append(
+                (
+                    name,
+                    f"K = {k}: env steps/s" + (f" (x{ratio:.2f} of K = 1)" if ratio else ""),
+                    f"{_fmt(row['steps_per_s'])}; policy {100 * row['shares']['policy']:.0f}%",
+                )
+            )
     ppo = results["benchmarks"].get("ppo")
     if ppo:
         name = f"ppo cartpole {ppo['budget_env_steps'] // 1000}k steps"
@@ -271,6 +311,52 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
             ]
         rows.append((name, "ratio zenrl/sb3 seconds", _fmt(ppo["ratio_zenrl_over_sb3"])))
     rows.append(("run", "duration", _fmt(results["duration_s"], "s")))
+    return rows
+
+
+def _split(shares: dict[str, float]) -> str:
+    return ", ".join(f"{name} {100 * share:.0f}%" for name, share in shares.items())
+
+
+def product_path_rows(product: dict[str, Any] | None) -> list[tuple[str, str, str]]:
+    """``zenrl train`` on the embedded stack against SB3, and the emitter's actor scaling."""
+    if not product:
+        return []
+    sb3 = product["sb3"]
+    name = f"zenrl train cartpole {product['budget_env_steps'] // 1000}k steps, 2 actors"
+    rows = [(name, "SB3 PPO, same settings: train seconds", _fmt(sb3["seconds"], "s"))]
+    for mode, r in product["zenrl"].items():
+        rows += [
+            (
+                name,
+                f"{mode}: seconds, final mean return",
+                f"{_fmt(r['seconds'], 's')}, {_fmt(r['final_mean_return'])}",
+            ),
+            (name, f"{mode}: ratio zenrl/SB3 seconds", _fmt(product["ratios_over_sb3"][mode])),
+            (name, f"{mode}: learner time split", _split(r["learner_shares"])),
+            (name, f"{mode}: actors' time split", _split(r["actor_mean_shares"])),
+        ]
+        if r["lag"]:
+            rows.append((name, f"{mode}: mean policy lag", _fmt(r["lag"]["lag/mean"])))
+    scaling = product.get("emitter_scaling")
+    if scaling:
+        name = f"emitter job, {scaling['budget_env_steps'] // 1000}k steps, no periodic eval"
+        for mode in ("ppo", "appo"):
+            one, two = scaling[mode]["actors_1"], scaling[mode]["actors_2"]
+            rows += [
+                (
+                    name,
+                    f"{mode}: env steps/s, 1 / 2 actors",
+                    f"{_fmt(one['env_steps_per_s'])} / {_fmt(two['env_steps_per_s'], 'steps/s')}"
+                    f" (x{scaling[mode]['speedup_2_over_1']:.2f}; target >= 1.6)",
+                ),
+                (
+                    name,
+                    f"{mode}: actors waiting, 1 / 2 actors",
+                    f"{100 * one['actor_mean_shares'].get('wait', 0):.0f}% / "
+                    f"{100 * two['actor_mean_shares'].get('wait', 0):.0f}%",
+                ),
+            ]
     return rows
 
 
@@ -365,9 +451,11 @@ def main(argv: list[str] | None = None) -> int:
     shm = args.shm == "on"
 
     from bench import (
+        actor_speed,
         ingest,
         netns_bus,
         ppo_wallclock,
+        product_path,
         q_table_deltas,
         ray_stack,
         weights_broadcast,
@@ -398,11 +486,18 @@ def main(argv: list[str] | None = None) -> int:
     if "ingest" in args.only:
         timed("ingest", ingest.run, quick=args.quick, shm=shm)
     if "weights" in args.only:
-        timed("weights_2_actors", weights_broadcast.run, actors=2, shm=shm)
-        if not args.quick:
-            timed("weights_4_actors", weights_broadcast.run, actors=4, shm=shm)
+        publishes = 50 if args.quick else 200  # p99 of 200 is their second largest
+        for actors in (2,) if args.quick else (2, 4):
+            for raw in (False, True):  # raw zenoh's round trip of the same bytes, same run
+                name = f"weights{'_raw' if raw else ''}_{actors}_actors"
+                timed(name, weights_broadcast.run, actors=actors, shm=shm, raw=raw,
+                      publishes=publishes)  # fmt: skip
     if "ppo" in args.only:
         timed("ppo", ppo_wallclock.run, quick=args.quick, torch_threads=args.torch_threads)
+    if "product_path" in args.only:
+        timed("product_path", product_path.run, quick=args.quick)
+    if "actor_speed" in args.only:
+        timed("actor_speed", actor_speed.run, quick=args.quick)
     for key, bench in ENV_BENCHMARKS.items():
         if key in args.only:
             timed(

@@ -61,8 +61,40 @@ def make_params(version: int) -> dict[str, np.ndarray]:
     return params
 
 
-def actor_main(index: int, router: str, shm: bool, ready: Event, stop: Event, results: Any) -> None:
-    """Follow the job's weights; ack each new version with the time it was verified."""
+def raw_key() -> str:
+    return f"zenrl/v1/bench/{JOB_ID}/raw"
+
+
+def raw_actor(bus: Any, actor_id: str, ready: Event, stop: Event, results: Any) -> None:
+    """Raw zenoh, the reference: take the same bytes on a plain subscriber (no decode, no
+    checksum) and ack each with the version its first 8 bytes carry."""
+    from shared.bus import qos
+
+    inbox: queue.SimpleQueue[tuple[int, bytes]] = queue.SimpleQueue()
+    handle = bus.subscribe(raw_key(), lambda key, p: inbox.put((time.monotonic_ns(), p[:8])))
+    acks = bus.publisher(ack_key(actor_id), qos.CONTROL)
+    if not acks.wait_for_subscribers(30.0):
+        raise TimeoutError("the publisher's ack subscriber never matched")
+    ready.set()
+    received = 0
+    while not stop.is_set():
+        try:
+            got_ns, head = inbox.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        version = int.from_bytes(head, "little")
+        acks.put(msgpack.packb({"actor": actor_id, "version": version, "t": got_ns}))
+        received += 1
+    results.put({"role": "actor", "actor": actor_id, "received": received, "drops": {}})
+    handle.close()
+    acks.close()
+
+
+def actor_main(
+    index: int, router: str, shm: bool, ready: Event, stop: Event, results: Any, raw: bool = False
+) -> None:
+    """Follow the job's weights; ack each new version with the time it was verified (``raw``:
+    :func:`raw_actor`)."""
     from services.common.jobs import DropCounter
     from services.common.weights import WeightsFollower
     from services.common.zenoh_bus import ZenohBus
@@ -72,6 +104,9 @@ def actor_main(index: int, router: str, shm: bool, ready: Event, stop: Event, re
     bus = ZenohBus(client_settings(router, shm))
     drops = DropCounter()
     try:
+        if raw:
+            raw_actor(bus, actor_id, ready, stop, results)
+            return
         follower = WeightsFollower(bus, JOB_ID, drops)
         acks = bus.publisher(ack_key(actor_id), qos.CONTROL)
         if not acks.wait_for_subscribers(30.0):
@@ -103,9 +138,11 @@ class _Broadcast:
         inbox: queue.SimpleQueue[tuple[int, bytes]],
         actors: int,
         ack_timeout_s: float,
+        raw: bool = False,
     ) -> None:
         self.pub, self.inbox = pub, inbox
         self.actors, self.ack_timeout_s = actors, ack_timeout_s
+        self.raw = raw  # the same bytes behind an 8-byte version, on a plain key
         self.payload_bytes = 0
 
     def publish(self, version: int) -> dict[str, Any]:
@@ -115,6 +152,8 @@ class _Broadcast:
         weights = Weights(JOB_ID, "bench-learner", version, version, make_params(version), META)
         encode_start = time.perf_counter()
         payload = encode_message(weights)  # includes the sha256 over the arrays
+        if self.raw:
+            payload = version.to_bytes(8, "little") + payload
         encode_s = time.perf_counter() - encode_start
         self.payload_bytes = len(payload)
         put_ns = time.monotonic_ns()
@@ -184,6 +223,7 @@ def publisher_main(
     ready: Event,
     go: Event,
     results: Any,
+    raw: bool = False,
 ) -> None:
     """Publish ``warmup + publishes`` versions, one at a time; report per-publish latencies."""
     from services.common.zenoh_bus import ZenohBus
@@ -195,12 +235,12 @@ def publisher_main(
         ack_handle = bus.subscribe(ack_key(), lambda key, p: inbox.put((time.monotonic_ns(), p)))
         # Followers take weights only from a learner holding the job's token, as a real one does.
         member = bus.declare_alive(keys.job_member(JOB_ID, "learner", "bench-learner"))
-        pub = bus.publisher(keys.weights(JOB_ID), qos.WEIGHTS)
+        pub = bus.publisher(raw_key() if raw else keys.weights(JOB_ID), qos.WEIGHTS)
         ready.set()
         go.wait()
         if not pub.wait_for_subscribers(30.0):
             raise TimeoutError("no actor subscribed to the weights")
-        broadcast = _Broadcast(pub, inbox, actors, ack_timeout_s)
+        broadcast = _Broadcast(pub, inbox, actors, ack_timeout_s, raw)
         warm_done = broadcast.warm_up(warmup, gap_s)
         measured = []
         for version in range(warm_done + 1, warm_done + publishes + 1):
@@ -230,9 +270,10 @@ def run(
     shm: bool = True,
     timeout_s: float = 120.0,
     placement: Placement = LOOPBACK,
+    raw: bool = False,
 ) -> dict[str, Any]:
     """The measurement; the publisher runs beside the router, actor ``i`` on
-    ``placement.actor(i)``."""
+    ``placement.actor(i)``; ``raw``: the same bytes over plain zenoh, acked on arrival."""
     endpoint, router, router_stop = start_router(shm, placement=placement)
     results = SPAWN.Queue()
     go, stop = SPAWN.Event(), SPAWN.Event()
@@ -240,14 +281,26 @@ def run(
     pub_ready = SPAWN.Event()
     publisher = process(
         publisher_main,
-        (endpoint, shm, actors, publishes, warmup, gap_s, ack_timeout_s, pub_ready, go, results),
+        (
+            endpoint,
+            shm,
+            actors,
+            publishes,
+            warmup,
+            gap_s,
+            ack_timeout_s,
+            pub_ready,
+            go,
+            results,
+            raw,
+        ),  # fmt: skip
         "bench-weights-publisher",
         placement.head_ns,
     )
     actor_procs = [
         process(
             actor_main,
-            (i, endpoint, shm, actor_ready[i], stop, results),
+            (i, endpoint, shm, actor_ready[i], stop, results, raw),
             f"bench-weights-actor-{i}",
             placement.actor(i),
         )
@@ -296,10 +349,11 @@ def _collect(
 
 def _stats(values: list[float]) -> dict[str, float]:
     if not values:
-        return {"p50": float("nan"), "p95": float("nan"), "max": float("nan")}
+        return {"p50": float("nan"), "p95": float("nan"), "p99": float("nan"), "max": float("nan")}
     return {
         "p50": percentile(values, 50),
         "p95": percentile(values, 95),
+        "p99": percentile(values, 99),
         "max": max(values),
     }
 

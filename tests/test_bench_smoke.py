@@ -32,12 +32,13 @@ def test_ingest_cpu_cost_runs_the_learner_path():
     assert cost["ingest_us_per_batch"] > 0
 
 
-def test_weights_broadcast_reaches_every_actor():
-    result = weights_broadcast.run(actors=2, publishes=5, warmup=1, gap_s=0.0)
+@pytest.mark.parametrize("raw", [False, True], ids=["follower", "raw zenoh"])
+def test_weights_broadcast_reaches_every_actor(raw):
+    result = weights_broadcast.run(actors=2, publishes=5, warmup=1, gap_s=0.0, raw=raw)
     assert result["complete_publishes"] == 5
     assert set(result["per_actor_p50_ms"]) == {"actor-0", "actor-1"}
     for key in ("all_actors_ms", "round_trip_ms"):
-        assert set(result[key]) == {"p50", "p95", "max"}
+        assert set(result[key]) == {"p50", "p95", "p99", "max"}
         assert result[key]["p50"] > 0
     assert result["payload_bytes"] > 1024 * 1024
     assert all(report["drops"] == {} for report in result["actor_reports"])
@@ -80,3 +81,45 @@ def test_env_speed_measures_a_variant_beside_the_default():
         against_default(0.05, 0, "zenrl/Emitter-v0", {"reward": "gain"}, rounds=0)
     with pytest.raises(TypeError, match="bogus"):  # the arguments do reach the env
         against_default(0.05, 0, "zenrl/Emitter-v0", {"bogus": 1})
+
+
+def test_actor_speed_measures_one_actor_per_k():
+    """bench.actor_speed: one SimActor process per K on the APPO job, never waiting."""
+    from bench import actor_speed
+
+    result = actor_speed.run(tasks=("cartpole",), ks=(1, 4), warmup_s=0.2, window_s=0.8)
+    assert set(result) == {"description", "warmup_s", "window_s", "tasks"}
+    cartpole = result["tasks"]["cartpole"]
+    assert set(cartpole) == {"experiment", "by_k", "steps_per_s", "ratio_to_k1"}
+    assert set(cartpole["by_k"]) == {"1", "4"} and set(cartpole["ratio_to_k1"]) == {"4"}
+    for k, row in cartpole["by_k"].items():
+        assert row["envs_per_actor"] == int(k)
+        assert row["env_steps"] > 0 and row["steps_per_s"] > 0 and row["batches_sent"] > 0
+        assert set(row["shares"]) == {"env", "policy", "record", "bus", "wait"}
+        assert abs(sum(row["shares"].values()) - 1.0) < 1e-3
+        assert row["bucket_seconds"]["wait"] == 0.0  # the rows window is never reached
+        assert 0 < row["measured_fraction"] <= 1.01
+    assert cartpole["ratio_to_k1"]["4"] > 0
+
+
+def test_the_product_path_bench_takes_out_the_stop_target_and_reads_the_actor_logs(tmp_path):
+    import tomllib
+
+    from bench import product_path
+    from shared.experiment import load_experiment
+
+    path = product_path._bench_experiment(
+        product_path.ROOT / "experiments/emitter/appo.toml", 1234, tmp_path, "x", quiet=True
+    )
+    experiment = load_experiment(path)  # still a valid experiment
+    assert experiment.budget.env_steps == 1234 and "stop" not in tomllib.loads(path.read_text())
+    assert experiment.evaluation.final_episodes == 10 and experiment.task_args == {"reward": "gain"}
+    assert experiment.algorithm.config["keep_pace"] is False
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (logs / "actor-1.log").write_text(
+        "x INFO actor a on job j, time spent: env 5%, policy 20%, record 1%, bus 3%, wait 71%\n"
+    )
+    (logs / "api.log").write_text("time spent: env 99%\n")  # not an actor's
+    [shares] = product_path.actor_shares(logs)
+    assert shares == {"env": 0.05, "policy": 0.2, "record": 0.01, "bus": 0.03, "wait": 0.71}

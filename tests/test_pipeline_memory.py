@@ -166,3 +166,38 @@ def test_an_actor_job_fills_its_time_buckets(tmp_path):
         assert all(seconds[b] > 0 for b in ("env", "policy", "record", "bus")), seconds
         assert actor.timing.total() < wall  # only the job loop is measured, never twice
     assert sum(a.env_steps for a in actors) >= 1500
+
+
+def test_a_vectorised_actor_steps_its_envs_side_by_side(tmp_path):
+    """Three envs per actor: one batched policy call per pass; every env's episodes are
+    distinct (ids unique per actor), and the learner moves through its versions."""
+    experiment = tiny_cartpole_experiment(budget={"env_steps": 3000})
+    experiment["actors"]["envs_per_actor"] = 3
+    episodes: list = []
+
+    def watch(bus, statuses):
+        bus.subscribe(keys.episodes("job-1"), lambda k, p: episodes.append(decode_message(p)))
+
+    services: list = []
+    statuses, evaluations = run_job(tmp_path, experiment, inject=watch, services_out=services)
+    assert statuses[-1].state == "done" and statuses[-1].env_steps >= 3000
+    assert statuses[-1].weights_version >= 5
+    for actor in ("actor-a", "actor-b"):
+        ids = [e.episode_id for e in episodes if e.actor_id == actor]
+        assert ids and len(ids) == len(set(ids)), f"{actor} reused an episode id"
+    assert sum(e.length for e in episodes) <= sum(a.env_steps for a in services[2:])
+    assert any(e.phase == "final" for e in evaluations)
+
+
+def test_an_appo_job_learns_without_stale_rows(tmp_path):
+    experiment = tiny_cartpole_experiment(budget={"env_steps": 3000})
+    experiment["algorithm"] = {
+        "name": "appo",
+        "config": {"n_steps": 256, "batch_size": 64, "n_epochs": 2, "max_policy_lag": 4},
+    }
+    statuses, evaluations = run_job(tmp_path, experiment)
+    last = statuses[-1]
+    assert last.state == "done" and last.env_steps >= 3000 and last.weights_version >= 3
+    assert "stale" not in last.dropped  # asynchronous: older rows are corrected, not dropped
+    assert 0 <= last.metrics["lag/mean"] <= 4 and "vtrace/mean_ratio" in last.metrics
+    assert any(e.phase == "final" for e in evaluations)

@@ -302,21 +302,15 @@ class JobLearner:
         return select_rows(batch, keep) if keep.any() else None
 
     def ingest_pending(self, timeout_s: float) -> None:
-        """Ingest what the inbox holds (up to 65 batches), waiting up to ``timeout_s`` for the
-        first; count the inbox's overflow. An asynchronous learner (``max_policy_lag``) stops as
-        soon as it is ready to update: what arrives after waits for the next update, rather than
-        growing this one and the lag of the rows behind it."""
+        """Ingest what the inbox holds (up to 65 batches; all of it for an asynchronous learner,
+        whose next update takes every row that came, so that no backlog ages in the inbox),
+        waiting up to ``timeout_s`` for the first; count the inbox's overflow."""
         item = self.data.take(timeout_s)
         if item is not None:
             self.ingest(*item)
-            stop_when_ready = self.spec.max_policy_lag is not None
-            for _ in range(64):
-                if stop_when_ready and self.algorithm.ready():
-                    break
-                more = self.data.drain(1)
-                if not more:
-                    break
-                self.ingest(*more[0])
+            limit = None if self.spec.max_policy_lag is not None else 64
+            for key, payload in self.data.drain(limit):
+                self.ingest(key, payload)
         if self.data.overflow:
             self.drops.add("overflow", self.data.overflow, channel="transitions")
             self.data.overflow = 0

@@ -9,10 +9,13 @@ reach the learner a few versions late. They stop only when they are ``window_row
 the learner's latest version, rows it would drop as too old (the weights' ``rows_per_version``
 carries the window). Its learner
 
-- trains on whatever arrived once ``n_steps`` rows are buffered;
+- trains on whatever arrived once ``n_steps`` rows are buffered: by default with as many
+  gradient steps per update as PPO takes on ``n_steps`` rows (more rows make bigger
+  minibatches), so that it keeps pace with actors faster than its updates (``keep_pace``);
 - computes V-trace value targets and advantages with the current networks, the truncated
   importance weights ``pi / mu`` coming from each row's behaviour log-probability (``logp``);
-- uses the same clipped surrogate as PPO, the ratio taken against the behaviour policy;
+- uses PPO's clipped surrogate, its ratio taken against the policy the update starts from
+  (the behaviour policy's lag is V-trace's to correct);
 - leaves rows more than ``max_policy_lag`` versions behind to the host, which drops and counts
   them (``lagged``) and keeps the lag histogram (:class:`~shared.algorithms.base.LearnerSpec`).
 """
@@ -41,6 +44,11 @@ class APPOConfig(PPOConfig):
     """c-bar: the truncation of the trace that carries TD errors back (times ``gae_lambda``)."""
     max_policy_lag: Annotated[int, Field(ge=0)] = 16
     """Rows played by a version more than this many behind the learner's are dropped."""
+    keep_pace: bool = True
+    """Each update makes as many gradient steps as PPO's on ``n_steps`` rows, whatever came:
+    more rows make bigger minibatches, so the learner keeps pace with faster actors (their rows
+    reused less). False: minibatches of ``batch_size`` rows over everything that came, PPO's
+    reuse of every row; a learner slower than its actors then makes them stop at the window."""
     rows_ahead: Annotated[int, Field(gt=0)] | None = None
     """Rows all actors together may play on one version before they stop for a newer one;
     None: ``n_steps * max(1, max_policy_lag // 2)``, so that the learner, taking ``n_steps``
@@ -72,6 +80,13 @@ class APPO(PPO):
             max_policy_lag=self.config.max_policy_lag,
         )
 
+    def _minibatches(self, rows: int) -> int:
+        if not self.config.keep_pace:
+            return super()._minibatches(rows)
+        # As many gradient steps per update as PPO makes on n_steps rows: rows that came faster
+        # make bigger minibatches, so the learner keeps pace with its actors.
+        return max(1, min(rows, self.config.n_steps) // self.config.batch_size)
+
     def _targets(
         self,
         data: dict[str, np.ndarray],
@@ -96,6 +111,12 @@ class APPO(PPO):
             config.vtrace_rho_clip,
             config.vtrace_c_clip,
         )
+        # The surrogate's ratio is taken against this update's starting policy (the proximal
+        # one), not the behaviour policy: V-trace's weights already correct the advantages for
+        # the lag, and a ratio against a version or two back would sit outside the clip range
+        # for most rows after one update (Hilton et al. 2021, "Batch size-invariance for
+        # policy optimization"; RLlib's APPO clips against its target policy the same way).
+        data["old_logp"] = logp.numpy().astype(np.float32)
         ratio = np.exp(log_rho)
         metrics = {
             "vtrace/mean_ratio": float(ratio.mean()),

@@ -204,7 +204,8 @@ class PPO:
         chain_cut: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
         """``(advantages, value targets, metrics)`` for the ordered rows: GAE, on-policy (the
-        asynchronous learner, :class:`~shared.algorithms.appo.APPO`, uses V-trace)."""
+        asynchronous learner, :class:`~shared.algorithms.appo.APPO`, uses V-trace, and may set
+        ``data["old_logp"]``, the surrogate ratio's denominator)."""
         advantages, value_targets = compute_gae(
             data["reward"],
             values,
@@ -215,6 +216,10 @@ class PPO:
             self.config.gae_lambda,
         )
         return advantages, value_targets, {}
+
+    def _minibatches(self, rows: int) -> int:
+        """Minibatches per epoch: rows of ``batch_size`` each."""
+        return max(1, rows // self.config.batch_size)
 
     def update(self) -> dict[str, float]:
         """One PPO update over everything buffered; clears the buffer."""
@@ -248,7 +253,7 @@ class PPO:
         old_value = torch.as_tensor(values, dtype=torch.float32)
         advantage = torch.as_tensor(advantages, dtype=torch.float32)
         value_target = torch.as_tensor(value_targets, dtype=torch.float32)
-        n_minibatches = max(1, n // config.batch_size)
+        n_minibatches = self._minibatches(n)
         sums: dict[str, float] = {}
         steps = 0
         stop = False
