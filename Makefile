@@ -8,7 +8,7 @@ UPLOT_VERSION := 1.6.32
 VENDOR := services/api/static/vendor
 SEEDS ?= 0 1 2
 
-.PHONY: demo test lint screenshot report record-runs chaos bench reproduce-cartpole reproduce-sonar reproduce-khepera reproduce-active-sensing reproduce-tetherball reproduce-mountain-car up clean vendor tools
+.PHONY: demo test lint screenshot report record-runs chaos bench reproduce-cartpole reproduce-cartpole-appo reproduce-sonar reproduce-khepera reproduce-active-sensing reproduce-tetherball reproduce-mountain-car up clean vendor tools
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -79,6 +79,11 @@ chaos: $(STAMP) vendor
 
 reproduce-cartpole: $(STAMP) vendor
 	$(PY) -m bench.reproduce_cartpole --seeds $(SEEDS)
+
+# The asynchronous mode (APPO, V-trace) on the same task and seeds.
+reproduce-cartpole-appo: $(STAMP) vendor
+	$(PY) -m bench.reproduce_cartpole --seeds $(SEEDS) --experiment experiments/cartpole/appo.toml \
+		--out bench/reproduce_cartpole_appo.json
 
 # The thesis's protocol (Tables 3-4, Figs. 16-18) for the four sonar learners, in the paper's
 # room, in random rooms, and with a person walking; docs/results/sonar_navigation.md reads it.

@@ -302,7 +302,7 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
             )
     ppo = results["benchmarks"].get("ppo")
     if ppo:
-        name = f"ppo cartpole {ppo['budget_env_steps'] // 1000}k steps"
+        name = f"PPO in process (no bus), cartpole {ppo['budget_env_steps'] // 1000}k steps"
         for side in ("zenrl", "sb3"):
             r = ppo[side]
             rows += [

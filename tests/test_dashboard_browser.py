@@ -320,6 +320,37 @@ def test_the_actors_table_and_the_policy_link(
     assert dashboard.errors == []
 
 
+def test_an_asynchronous_job_shows_its_policy_lag_histogram(
+    dashboard: Dashboard, stack: Stack, api: ApiClient, sweep: list[str]
+) -> None:
+    spec = experiment("browser_appo", 4000)
+    spec["algorithm"] = {
+        "name": "appo",
+        "config": {"n_steps": 256, "batch_size": 64, "n_epochs": 2, "max_policy_lag": 4},
+    }
+    job_id = str(api.submit(spec, seed=3)["id"])
+    settled(api, stack, job_id)
+    job = api.job(job_id)
+    shares = {k: v for k, v in job["metrics"].items() if k.startswith("lag/share/")}
+    assert shares and abs(sum(shares.values()) - 1.0) < 1e-6, job["metrics"]
+    open_job(dashboard, stack, job_id)
+    page = dashboard.page
+    sync_api.expect(page.locator("#lag")).to_be_visible()
+    bars = page.locator("#lag-bars .lag-row")
+    sync_api.expect(bars).to_have_count(len(shares))
+    shown = {
+        row.locator(".lag-bucket").inner_text(): row.locator(".lag-share").inner_text()
+        for row in bars.all()
+    }
+    assert shown == {k.removeprefix("lag/share/"): f"{100 * v:.1f}%" for k, v in shares.items()}
+    # a synchronous job has no lag: no histogram
+    page.goto("about:blank")  # the page reads the job from its address when it loads
+    open_job(dashboard, stack, sweep[0])
+    sync_api.expect(page.locator("#job-name")).to_contain_text(sweep[0])
+    sync_api.expect(page.locator("#lag")).to_be_hidden()
+    assert dashboard.errors == []
+
+
 # -- several jobs ---------------------------------------------------------------------------------
 def test_ticked_jobs_are_overlaid_with_their_mean_and_its_band(
     dashboard: Dashboard, stack: Stack, api: ApiClient, sweep: list[str]

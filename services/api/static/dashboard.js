@@ -124,8 +124,31 @@
       ["created", new Date(job.created_at).toLocaleString()],
     ]);
     facts($("metrics"), Object.entries(job.metrics).map(([k, v]) => [k, fmt(v, 4)]));
+    renderLag(job.metrics);
     renderFinal(job.final_evaluation && job.final_evaluation.rows,
       job.final_evaluation && job.final_evaluation.matches);
+  }
+
+  // An asynchronous learner's lag histogram (its lag/share/<bucket> metrics) as bars.
+  function renderLag(metrics) {
+    const prefix = "lag/share/";
+    const shares = Object.entries(metrics)
+      .filter(([key]) => key.startsWith(prefix))
+      .map(([key, share]) => [key.slice(prefix.length), share])
+      .sort((x, y) => parseInt(x[0], 10) - parseInt(y[0], 10));
+    $("lag").hidden = shares.length === 0;
+    const bars = $("lag-bars");
+    bars.replaceChildren();
+    for (const [bucket, share] of shares) {
+      const row = node("div", undefined, "lag-row");
+      const bar = node("span", undefined, "lag-bar");
+      bar.style.width = `${(100 * share).toFixed(1)}%`;
+      const track = node("span", undefined, "lag-track");
+      track.append(bar);
+      row.append(node("span", bucket, "lag-bucket"), track,
+        node("span", `${(100 * share).toFixed(1)}%`, "lag-share"));
+      bars.append(row);
+    }
   }
 
   function tableLine(table, cells, tag) {
