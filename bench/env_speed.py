@@ -48,10 +48,13 @@ class _Stepper:
             space.seed(seed)
             self.actions = [space.sample() for _ in range(65_536)]
         self.env.reset(seed=seed)
+        warm_until = time.perf_counter() + 1.0  # a slow env (a tetherball turn) warms for 1 s
         for i in range(warmup_steps):
             _, _, terminated, truncated, _ = self.env.step(self.actions[i])
             if terminated or truncated:
                 self.env.reset()
+            if time.perf_counter() > warm_until:
+                break
         self.env.reset(seed=seed + 1)
         self.steps = self.episodes = self.terminated_episodes = 0
         self.elapsed = 0.0
