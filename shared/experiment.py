@@ -98,10 +98,12 @@ class EvaluationSection(_Strict):
     def _no_report_seeds(self) -> EvaluationSection:
         # A job's evaluation chooses (a stop target, a sweep's pick), so it plays select (or
         # train) seeds, never those a results table reports.
-        from shared.seeds import check_choice_seeds
+        from shared.seeds import reaches_report_seeds
 
         played = max(self.episodes, self.final_episodes, self.final_matches)
-        check_choice_seeds(self.seed, played, "a job's evaluation (evaluation.seed)")
+        problem = reaches_report_seeds(self.seed, played)
+        if problem:
+            raise ValueError(f"a job's evaluation (evaluation.seed) {problem}")
         return self
 
 

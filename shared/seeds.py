@@ -60,18 +60,28 @@ def _describe(role: SeedRole) -> str:
     return f"{role.value} seeds are {seeds.start}..{seeds.stop - 1}"
 
 
+def reaches_report_seeds(seed: int, episodes: int) -> str | None:
+    """Why ``episodes`` episodes from ``seed`` may not choose: they include report seeds (the
+    reason, naming the ranges); None where they do not."""
+    last = last_seed(seed, episodes)
+    report = RANGES[SeedRole.REPORT]
+    if seed <= report.stop - 1 and last >= report.start:
+        return (
+            f"chooses, and seeds {seed}..{last} include report seeds "
+            f"({_describe(SeedRole.REPORT)}): choose on select seeds, e.g. --seed "
+            f"{first_seed(SeedRole.SELECT)}"
+        )
+    return None
+
+
 def check_choice_seeds(seed: int, episodes: int, what: str) -> SeedRole:
     """The role of the seeds a choice (``what``) plays; ``ValueError`` naming the ranges where
     any of them is a ``report`` seed, or they lie in no single role's range."""
     role = role_of(seed, episodes)
     last = last_seed(seed, episodes)
-    report = RANGES[SeedRole.REPORT]
-    if role is SeedRole.REPORT or (seed <= report.stop - 1 and last >= report.start):
-        raise ValueError(
-            f"{what} chooses, and seeds {seed}..{last} include report seeds "
-            f"({_describe(SeedRole.REPORT)}): choose on select seeds, e.g. --seed "
-            f"{first_seed(SeedRole.SELECT)}"
-        )
+    problem = reaches_report_seeds(seed, episodes)
+    if problem:
+        raise ValueError(f"{what} {problem}")
     if role is None:
         raise ValueError(
             f"{what}: seeds {seed}..{last} lie in no one role's range "

@@ -238,8 +238,9 @@ REJECTIONS = ["400", "401", "403", "404", "405", "406", "409", "415", "422", "42
 
 
 def _actors_min_within_count(_: schemathesis.HookContext, case: schemathesis.Case) -> Any:
-    """Teaches the generator the one rule of a valid experiment that a JSON Schema cannot state
-    (the document says it in words): actors.min <= actors.count, and <= the override of it."""
+    """Teaches the generator the rules of a valid experiment that a JSON Schema cannot state
+    (the document says them in words): actors.min <= actors.count, and <= the override of it;
+    a job's evaluation seeds stay out of the report range."""
     body = case.body
     experiment = body.get("experiment") if isinstance(body, dict) else None
     actors = experiment.get("actors") if isinstance(experiment, dict) else None
@@ -251,6 +252,15 @@ def _actors_min_within_count(_: schemathesis.HookContext, case: schemathesis.Cas
         return case  # a negative case stays as it was made: invalid
     counts = [n for n in (actors.get("count", 2), body.get("actors")) if n is not None]
     actors["min"] = min(actors.get("min", 1), *counts)
+    # and the other (said in evaluation.seed's description): a job's evaluation never plays
+    # report seeds, 2,000,000 to 2,999,999
+    evaluation = experiment.get("evaluation")
+    if isinstance(evaluation, dict):
+        counts = (("episodes", 10), ("final_episodes", 25), ("final_matches", 0))
+        played = max(int(evaluation.get(key, default)) for key, default in counts)
+        seed = evaluation.get("seed", 1_000_000)
+        if seed <= 2_999_999 and seed + played > 2_000_000:
+            evaluation["seed"] = 3_000_000  # above every range: no report seed however many
     return case
 
 
