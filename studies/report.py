@@ -348,7 +348,7 @@ def main(argv: Sequence[str]) -> int:
     except (OSError, tomllib.TOMLDecodeError, ValidationError) as exc:
         raise SystemExit(f"zenrl report: {args.spec}: {exc}") from None
     seed = spec.seed
-    last = max(e.episodes for e in [*spec.tasks, *spec.secondary])
+    last = max([e.episodes for e in spec.tasks] + [e.episodes for e in spec.secondary])
     if role_of(seed, last) is not SeedRole.REPORT:
         raise SystemExit(f"zenrl report: seeds {seed}..{seed + last - 1} are not report seeds")
     entries = [e for e in spec.tasks if not args.task or e.task in args.task]
