@@ -10,6 +10,7 @@ import pytest
 
 from services.evaluator.contenders import resolve_policy
 from shared.evaluation import matches_against
+from shared.experiment import EvaluationSection
 from shared.tasks import get_task
 from shared.tasks.tetherball import ENV_ID, TETHERBALL
 from shared.tasks.tetherball.demonstrations import (
@@ -242,7 +243,8 @@ def test_a_reps_job_runs_on_the_bus(tmp_path):
     task = get_task("tetherball")
     policy = f"checkpoint:{tmp_path / 'job-1' / 'policy-final.msgpack'}"
     opponents = {"analytical": resolve_policy(task, "analytical")}
-    again = matches_against(task, ("learned", resolve_policy(task, policy)), opponents, 2, 10_000)
+    seed = EvaluationSection().seed  # the job's evaluation seed, which the experiment left
+    again = matches_against(task, ("learned", resolve_policy(task, policy)), opponents, 2, seed)
     assert again == list(matches)
 
 
