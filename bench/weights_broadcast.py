@@ -65,16 +65,22 @@ def raw_key() -> str:
     return f"zenrl/v1/bench/{JOB_ID}/raw"
 
 
-def raw_actor(bus: Any, actor_id: str, ready: Event, stop: Event, results: Any) -> None:
-    """Raw zenoh, the reference: take the same bytes on a plain subscriber (no decode, no
-    checksum) and ack each with the version its first 8 bytes carry."""
+def ack_publisher(bus: Any, actor_id: str) -> Publisher:
+    """The actor's ack publisher, once the publisher's ack subscriber has matched it."""
     from shared.bus import qos
 
-    inbox: queue.SimpleQueue[tuple[int, bytes]] = queue.SimpleQueue()
-    handle = bus.subscribe(raw_key(), lambda key, p: inbox.put((time.monotonic_ns(), p[:8])))
     acks = bus.publisher(ack_key(actor_id), qos.CONTROL)
     if not acks.wait_for_subscribers(30.0):
         raise TimeoutError("the publisher's ack subscriber never matched")
+    return acks
+
+
+def raw_actor(bus: Any, actor_id: str, ready: Event, stop: Event, results: Any) -> None:
+    """Raw zenoh, the reference: take the same bytes on a plain subscriber (no decode, no
+    checksum) and ack each with the version its first 8 bytes carry."""
+    inbox: queue.SimpleQueue[tuple[int, bytes]] = queue.SimpleQueue()
+    handle = bus.subscribe(raw_key(), lambda key, p: inbox.put((time.monotonic_ns(), p[:8])))
+    acks = ack_publisher(bus, actor_id)
     ready.set()
     received = 0
     while not stop.is_set():
@@ -98,7 +104,6 @@ def actor_main(
     from services.common.jobs import DropCounter
     from services.common.weights import WeightsFollower
     from services.common.zenoh_bus import ZenohBus
-    from shared.bus import qos
 
     actor_id = f"actor-{index}"
     bus = ZenohBus(client_settings(router, shm))
@@ -108,9 +113,7 @@ def actor_main(
             raw_actor(bus, actor_id, ready, stop, results)
             return
         follower = WeightsFollower(bus, JOB_ID, drops)
-        acks = bus.publisher(ack_key(actor_id), qos.CONTROL)
-        if not acks.wait_for_subscribers(30.0):
-            raise TimeoutError("the publisher's ack subscriber never matched")
+        acks = ack_publisher(bus, actor_id)
         ready.set()
         received = 0
         while not stop.is_set():

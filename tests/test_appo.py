@@ -18,8 +18,9 @@ APPO_TINY = {
 
 
 def test_split_by_lag_keeps_rows_within_the_limit_and_no_future_ones() -> None:
-    lags, keep = split_by_lag(np.array([5, 4, 3, 2, 6]), current_version=5, max_lag=2)
+    lags, keep, future = split_by_lag(np.array([5, 4, 3, 2, 6]), current_version=5, max_lag=2)
     assert lags.tolist() == [0, 1, 2, 3, 0] and keep.tolist() == [True, True, True, False, False]
+    assert future.tolist() == [False, False, False, False, True]
 
 
 def test_the_histogram_buckets_by_powers_of_two() -> None:

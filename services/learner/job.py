@@ -289,8 +289,7 @@ class JobLearner:
         """An asynchronous learner's rows within ``max_lag`` versions of this one: older rows
         are dropped as ``lagged``, rows claiming a version not yet published as ``stale``; every
         row's lag goes into the histogram. None when no row is left."""
-        lags, keep = split_by_lag(batch.policy_version, self.version, max_lag)
-        future = batch.policy_version > self.version
+        lags, keep, future = split_by_lag(batch.policy_version, self.version, max_lag)
         lagged = int(np.count_nonzero(~keep & ~future))
         self.lags.add(lags[~future], lagged)
         if lagged:

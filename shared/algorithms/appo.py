@@ -63,7 +63,8 @@ class APPOConfig(PPOConfig):
 
 
 class APPO(PPO):
-    """PPO's shell with V-trace targets and no pacing: its actors never wait for a version."""
+    """PPO's shell with V-trace targets and a rows window instead of a barrier: its actors
+    stop only ``window_rows`` ahead of the learner's latest version."""
 
     name = "appo"
     config: APPOConfig

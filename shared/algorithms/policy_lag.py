@@ -62,11 +62,12 @@ class LagHistogram:
 
 def split_by_lag(
     policy_version: np.ndarray, current_version: int, max_lag: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(lags, keep)``: each row's lag behind ``current_version`` (a row claiming a later
-    version than the learner's has lag 0 but is not kept: no such weights were published)
-    and which rows are within ``max_lag``."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(lags, keep, future)``: each row's lag behind ``current_version``, which rows are
+    within ``max_lag``, and which claim a later version than the learner's (lag 0, not kept:
+    no such weights were published)."""
     versions = np.asarray(policy_version, dtype=np.int64)
     raw = current_version - versions
-    keep = (raw >= 0) & (raw <= max_lag)
-    return np.maximum(raw, 0), keep
+    future = raw < 0
+    keep = ~future & (raw <= max_lag)
+    return np.maximum(raw, 0), keep, future
