@@ -84,10 +84,29 @@ def client_settings(router: str, shm: bool) -> Settings:
     return Settings(mode="client", connect=(router,), shm=shm)
 
 
-def router_main(router: str, shm: bool, ready: Event, stop: Event) -> None:
-    """A zenoh router listening on ``router`` until ``stop`` is set."""
+def pin_to(cores: frozenset[int] | None) -> None:
+    """Keep this process (and the threads it starts from now on) on ``cores``; None: anywhere."""
+    if cores:
+        os.sched_setaffinity(0, cores)
+
+
+def core_split() -> tuple[frozenset[int], frozenset[int]] | None:
+    """``(receiver's core, everyone else's)``: the first core of this process's set for the
+    receiver, the rest for the others, as a learner has its machine to itself. None on a
+    one-core machine."""
+    allowed = sorted(os.sched_getaffinity(0))
+    if len(allowed) < 2:
+        return None
+    return frozenset(allowed[:1]), frozenset(allowed[1:])
+
+
+def router_main(
+    router: str, shm: bool, ready: Event, stop: Event, cores: frozenset[int] | None = None
+) -> None:
+    """A zenoh router listening on ``router`` until ``stop`` is set (on ``cores``, if given)."""
     from services.common.zenoh_bus import ZenohBus
 
+    pin_to(cores)
     bus = ZenohBus(Settings(mode="router", listen=(router,), shm=shm))
     try:
         ready.set()  # zenoh.open returns with its listeners bound
@@ -97,12 +116,16 @@ def router_main(router: str, shm: bool, ready: Event, stop: Event) -> None:
 
 
 def start_router(
-    shm: bool, timeout: float = 30.0, placement: Placement = LOOPBACK
+    shm: bool,
+    timeout: float = 30.0,
+    placement: Placement = LOOPBACK,
+    cores: frozenset[int] | None = None,
 ) -> tuple[str, SpawnProcess, Event]:
     """Start a router process on a free port; returns ``(endpoint, process, stop)``."""
     router = f"tcp/{placement.router_address}:{free_port()}"
     ready, stop = SPAWN.Event(), SPAWN.Event()
-    started = process(router_main, (router, shm, ready, stop), "bench-router", placement.head_ns)
+    args = (router, shm, ready, stop, cores)
+    started = process(router_main, args, "bench-router", placement.head_ns)
     started.start()
     wait_events([ready], timeout, [started])
     return router, started, stop

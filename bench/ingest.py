@@ -33,7 +33,9 @@ from bench._common import (
     SPAWN,
     Placement,
     client_settings,
+    core_split,
     median,
+    pin_to,
     process,
     reap,
     start_router,
@@ -66,11 +68,13 @@ def publisher_main(
     go: Event,
     stop: Event,
     results: Any,
+    cores: frozenset[int] | None = None,
 ) -> None:
     """One actor: publish encoded batches with EXPERIENCE QoS until ``stop`` (or the cap)."""
     from services.common.zenoh_bus import ZenohBus
     from shared.bus import qos
 
+    pin_to(cores)
     bus = ZenohBus(client_settings(router, shm))
     actor_id = f"actor-{index}"
     run_id = f"run{index}-{time.time_ns() % 10**9}"
@@ -117,6 +121,7 @@ def receiver_main(
     ready: Event,
     go: Event,
     results: Any,
+    cores: frozenset[int] | None = None,
 ) -> None:
     """The learner side: count what is accepted in ``[warmup, warmup + window]`` after ``go``.
 
@@ -125,6 +130,7 @@ def receiver_main(
     """
     from services.common.zenoh_bus import ZenohBus
 
+    pin_to(cores)
     bus = ZenohBus(client_settings(router, shm))
     checkpoint_root = Path(tempfile.mkdtemp(prefix="zenrl-bench-ingest-"))
     try:
@@ -271,12 +277,17 @@ def run_once(
     shm: bool = True,
     timeout_s: float = 120.0,
     placement: Placement = LOOPBACK,
+    own_core: bool = False,
 ) -> dict[str, Any]:
     """One measurement: router, receiver and publishers as fresh processes, placed by
-    ``placement`` (the receiver beside the router, publisher ``i`` on ``placement.actor(i)``)."""
+    ``placement`` (the receiver beside the router, publisher ``i`` on ``placement.actor(i)``).
+    ``own_core``: the receiver alone on one core, the router and publishers on the rest
+    (:func:`bench._common.core_split`), as a learner on its own machine."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}")
-    endpoint, router, router_stop = start_router(shm, placement=placement)
+    split = core_split() if own_core else None
+    receiver_cores, other_cores = split if split else (None, None)
+    endpoint, router, router_stop = start_router(shm, placement=placement, cores=other_cores)
     results = SPAWN.Queue()
     go, stop = SPAWN.Event(), SPAWN.Event()
     receiver_ready = SPAWN.Event()
@@ -293,6 +304,7 @@ def run_once(
             receiver_ready,
             go,
             results,
+            receiver_cores,
         ),
         f"bench-receiver-{mode}",
         placement.head_ns,
@@ -301,7 +313,7 @@ def run_once(
     pubs = [
         process(
             publisher_main,
-            (i, endpoint, shm, rows, max_messages, pubs_ready[i], go, stop, results),
+            (i, endpoint, shm, rows, max_messages, pubs_ready[i], go, stop, results, other_cores),
             f"bench-publisher-{i}",
             placement.actor(i),
         )
@@ -348,6 +360,14 @@ def run_once(
     return receiver_result
 
 
+# Where the processes run, and over what: (own_core, shm). "shared": every process anywhere on
+# the machine's cores, as the bench always ran; the receiver's work then takes CPU from the
+# publishers that feed it, which a learner on its own machine would not. "own_core": the
+# receiver alone on one core. "own_core_tcp": the same without shared memory, the path between
+# machines (and containers that do not share /dev/shm).
+LAYOUTS = {"shared": (False, True), "own_core": (True, True), "own_core_tcp": (True, False)}
+
+
 def run(
     quick: bool = False,
     repeats: int = 3,
@@ -358,19 +378,31 @@ def run(
     window_s: float | None = None,
     max_messages: int = 10**9,
 ) -> dict[str, Any]:
-    """The benchmark: ``repeats`` runs of each path, interleaved; medians and their ratio."""
+    """The benchmark: ``repeats`` runs of each path in each layout (:data:`LAYOUTS`; with
+    ``shm`` off, only the ones without shared memory), interleaved; medians and their ratios.
+    The top-level figures are the first layout's."""
     warmup_s = (0.5 if quick else 1.0) if warmup_s is None else warmup_s
     window_s = (1.5 if quick else 3.0) if window_s is None else window_s
-    runs: dict[str, list[dict[str, Any]]] = {mode: [] for mode in MODES}
-    for _ in range(repeats):
-        for mode in MODES:
-            runs[mode].append(
-                run_once(mode, rows, publishers, warmup_s, window_s, max_messages, shm)
-            )
+    layouts = {
+        name: (own_core, layout_shm)
+        for name, (own_core, layout_shm) in LAYOUTS.items()
+        if shm or not layout_shm
+    }
+    if core_split() is None:  # one core: no core of its own to give the receiver
+        layouts = {name: how for name, how in layouts.items() if not how[0]}
+    measured: dict[str, dict[str, Any]] = {}
+    for name, (own_core, layout_shm) in layouts.items():
+        runs: dict[str, list[dict[str, Any]]] = {mode: [] for mode in MODES}
+        for _ in range(repeats):
+            for mode in MODES:
+                runs[mode].append(
+                    run_once(mode, rows, publishers, warmup_s, window_s, max_messages,
+                             layout_shm, own_core=own_core)
+                )  # fmt: skip
+        measured[name] = _summary(runs, own_core, layout_shm)
     with concurrent.futures.ProcessPoolExecutor(1, mp_context=SPAWN) as pool:
         cpu_cost = pool.submit(ingest_cpu_cost, rows).result(timeout=300)
-    learner = median([r["rows_per_s"] for r in runs["learner"]])
-    raw = median([r["rows_per_s"] for r in runs["raw"]])
+    first = next(iter(measured.values()))
     return {
         "description": (
             f"{publishers} publisher processes -> 1 receiver process via a zenoh router "
@@ -378,23 +410,38 @@ def run(
             "EXPERIENCE QoS (BLOCK); learner = ZenohBus.subscribe_inbox -> Inbox -> "
             "JobLearner.ingest "
             "(decode_message + validation, SequenceTracker, counting algorithm); raw = zenoh "
-            "subscriber counting bytes"
+            "subscriber counting bytes; layouts: " + ", ".join(layouts)
         ),
         "rows_per_batch": rows,
         "publishers": publishers,
-        "payload_bytes": runs["raw"][0]["payload_bytes"],
-        "shm": shm,
+        "payload_bytes": first["runs"]["raw"][0]["payload_bytes"],
+        "shm": first["shm"],
         "warmup_s": warmup_s,
         "window_s": window_s,
         "repeats": repeats,
+        **{key: first[key] for key in ("learner_rows_per_s", "raw_rows_per_s", "ratio")},
+        "target_ratio": 0.8,
+        "learner_offered_messages_per_s": first["learner_offered_messages_per_s"],
+        "learner_inbox_overflow": first["learner_inbox_overflow"],
+        "layouts": measured,
+        "single_thread_cost": cpu_cost,
+    }
+
+
+def _summary(runs: dict[str, list[dict[str, Any]]], own_core: bool, shm: bool) -> dict[str, Any]:
+    learner = median([r["rows_per_s"] for r in runs["learner"]])
+    raw = median([r["rows_per_s"] for r in runs["raw"]])
+    return {
+        "own_core": own_core,
+        "shm": shm,
         "learner_rows_per_s": learner,
         "raw_rows_per_s": raw,
         "ratio": learner / raw if raw else float("nan"),
-        "target_ratio": 0.8,
         "learner_offered_messages_per_s": median(
             [r["offered_messages_per_s"] for r in runs["learner"]]
         ),
         "learner_inbox_overflow": [r["inbox_overflow"] for r in runs["learner"]],
-        "single_thread_cost": cpu_cost,
+        # Payloads that arrived unreadable (none is sent so): counted, never fed.
+        "learner_garbage": sum(r["drops"].get("garbage", 0) for r in runs["learner"]),
         "runs": runs,
     }

@@ -52,7 +52,8 @@ SUBNET = "10.213.9"  # not tests/test_netns.py's, so the two never meet
 HEAD_IP = f"{SUBNET}.1"
 ACTORS_PER_HOST = 2
 JOB_ID = "bench-netns"
-JOBS = {"cartpole": "cartpole/ppo.toml", "emitter": "emitter/ppo.toml"}  # in experiments/
+JOBS = {"cartpole": "cartpole/{}.toml", "emitter": "emitter/{}.toml"}  # in experiments/
+SCALE_HOSTS = (2, 4)  # the scale model's larger actor counts: 4 and 8 actors on their own hosts
 
 
 @contextlib.contextmanager
@@ -78,10 +79,13 @@ def loopback_twin(placement: Placement) -> Placement:
 # -- a real job: the learner service on the head, sim actors on the hosts --------------------
 
 
-def job_experiment(task: str, actors: int, env_steps: int) -> dict[str, Any]:
-    """The task's shipped PPO experiment, cut to ``env_steps`` on ``actors`` actors, with no
-    evaluation or checkpoint to speak of (the learner and the actors are what is measured)."""
-    with open(ROOT / "experiments" / JOBS[task], "rb") as handle:
+def job_experiment(
+    task: str, actors: int, env_steps: int, algorithm: str = "ppo"
+) -> dict[str, Any]:
+    """The task's shipped PPO (or APPO) experiment, cut to ``env_steps`` on ``actors`` actors,
+    with no evaluation or checkpoint to speak of (the learner and the actors are what is
+    measured)."""
+    with open(ROOT / "experiments" / JOBS[task].format(algorithm), "rb") as handle:
         experiment = tomllib.load(handle)
     experiment.pop("stop", None)  # run the whole budget
     experiment["name"] = "bench-netns"
@@ -98,9 +102,13 @@ def job_experiment(task: str, actors: int, env_steps: int) -> dict[str, Any]:
 
 
 def head_main(router: str, experiment: dict[str, Any], ready: Event, results: Any) -> None:
-    """Serve the job spec (as the API does) and run the learner service for that one job."""
+    """Serve the job spec (as the API does) and run the learner service for that one job, on
+    one torch thread (as bench.product_path's learner: the actors need the other core)."""
     import threading
 
+    import torch
+
+    torch.set_num_threads(1)
     from services.common.zenoh_bus import ZenohBus
     from services.learner.service import LearnerOptions, LearnerService
     from shared.bus import keys
@@ -148,14 +156,18 @@ def actor_main(router: str, actor_id: str, ready: Event, results: Any) -> None:
 
 
 def actor_time(
-    task: str, placement: Placement, env_steps: int, timeout_s: float = 300.0
+    task: str,
+    placement: Placement,
+    env_steps: int,
+    timeout_s: float = 300.0,
+    algorithm: str = "ppo",
 ) -> dict[str, Any]:
     """One job to its budget; the actors' summed time buckets and the job's steps per second."""
     actors = len(placement.actor_ns)
     endpoint, router, router_stop = start_router(False, placement=placement)
     results = SPAWN.Queue()
     ready = [SPAWN.Event() for _ in range(actors + 1)]
-    experiment = job_experiment(task, actors, env_steps)
+    experiment = job_experiment(task, actors, env_steps, algorithm)
     head = process(
         head_main, (endpoint, experiment, ready[0], results), "bench-head", placement.head_ns
     )
@@ -192,12 +204,16 @@ def actor_time(
     working = total - seconds["wait"]
     learner_seconds = next(c["seconds"] for c in collected if c["role"] == "learner")
     steps = sum(r["env_steps"] for r in reports)
+    # The actors' time in the job, without the processes' start and the job's discovery and
+    # linger (the learner's seconds count them): the rate bench.product_path's jobs report.
+    in_job = max(sum(r["seconds"].values()) for r in reports)
     return {
         "task": task,
         "actors": actors,
         "env_steps": steps,
         "job_seconds": learner_seconds,
         "steps_per_s": steps / learner_seconds,
+        "steps_per_s_in_job": steps / in_job if in_job > 0 else float("nan"),
         "actor_seconds": seconds,
         "shares": {name: value / total for name, value in seconds.items()},
         "bus_share_of_working_time": seconds["bus"] / working if working > 0 else float("nan"),
@@ -242,6 +258,12 @@ def run(quick: bool = False, repeats: int = 3) -> dict[str, Any]:
                     task: actor_time(task, placement, steps) for task, steps in job_steps.items()
                 }
         layouts[f"{hosts}_hosts"] = summarize(hosts, actors, runs)
+    # bench.product_path's APPO budgets, so that the rates compare with its loopback ones.
+    appo_counts = appo_actor_counts(
+        {"cartpole": 20_000, "emitter": 8_000}
+        if quick
+        else {"cartpole": 100_000, "emitter": 40_000}
+    )
     return {
         "description": (
             "actor hosts and a head as Linux network namespaces on one bridge (veth pairs), "
@@ -252,6 +274,31 @@ def run(quick: bool = False, repeats: int = 3) -> dict[str, Any]:
         ),
         "repeats": repeats,
         "layouts": layouts,
+        "appo_actor_counts": appo_counts,
+    }
+
+
+def appo_actor_counts(job_steps: dict[str, int]) -> dict[str, dict[str, Any]]:
+    """The scale model's check at its larger counts (docs/performance.md): each task's APPO job
+    with 2 actors on each of :data:`SCALE_HOSTS` hosts, beside the same processes on loopback
+    (one job each, loopback first). ``{task: {actors: {"loopback": ..., "netns": ...}}}``."""
+    out: dict[str, dict[str, Any]] = {task: {} for task in job_steps}
+    for hosts in SCALE_HOSTS:
+        with lab(hosts) as netns:
+            for task, steps in job_steps.items():
+                out[task][str(len(netns.actor_ns))] = {
+                    where: _job_summary(actor_time(task, placement, steps, algorithm="appo"))
+                    for where, placement in (("loopback", loopback_twin(netns)), ("netns", netns))
+                }
+    return out
+
+
+def _job_summary(job: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "steps_per_s": job["steps_per_s"],
+        "steps_per_s_in_job": job["steps_per_s_in_job"],
+        "actor_shares": job["shares"],
+        "actor_bus_share_of_working_time": job["bus_share_of_working_time"],
     }
 
 
@@ -263,14 +310,7 @@ def summarize(hosts: int, actors: int, runs: dict[str, dict[str, Any]]) -> dict[
             "weights_all_actors_ms": measured["weights"]["all_actors_ms"],
             "weights_complete": measured["weights"]["complete_publishes"],
             "weights_publishes": measured["weights"]["publishes"],
-            "jobs": {
-                task: {
-                    "steps_per_s": job["steps_per_s"],
-                    "actor_shares": job["shares"],
-                    "actor_bus_share_of_working_time": job["bus_share_of_working_time"],
-                }
-                for task, job in measured["jobs"].items()
-            },
+            "jobs": {task: _job_summary(job) for task, job in measured["jobs"].items()},
             "raw": measured,
         }
     loop, net = out["loopback"], out["netns"]

@@ -41,6 +41,11 @@ BENCHMARKS = (
     "ray_stack",
 )  # the *_env ones: ENV_BENCHMARKS
 DEFAULT_OUT = Path(__file__).resolve().parent / "results.json"
+INGEST_LAYOUTS = {  # bench.ingest.LAYOUTS, as the table names them
+    "shared": "all cores shared, shm",
+    "own_core": "receiver on its own core, shm",
+    "own_core_tcp": "receiver on its own core, tcp",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,17 +214,24 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
     ingest = results["benchmarks"].get("ingest")
     if ingest:
         name = f"ingest ({ingest['publishers']} pubs, {ingest['rows_per_batch']} rows/batch)"
-        rows += [
-            (name, "learner path (median of 3)", _fmt(ingest["learner_rows_per_s"], "rows/s")),
-            (name, "raw zenoh (median of 3)", _fmt(ingest["raw_rows_per_s"], "rows/s")),
-            (name, "ratio learner/raw (target >= 0.8)", _fmt(ingest["ratio"])),
-            (name, "learner inbox overflow (per run)", str(ingest["learner_inbox_overflow"])),
+        # An older results file has one layout, at the top level.
+        for layout, measured in ingest.get("layouts", {"shared": ingest}).items():
+            where = INGEST_LAYOUTS.get(layout, layout)
+            rows += [
+                (name, f"{where}: learner / raw zenoh (median of {ingest['repeats']})",
+                 f"{_fmt(measured['learner_rows_per_s'], 'rows/s')} / "
+                 f"{_fmt(measured['raw_rows_per_s'], 'rows/s')}"),
+                (name, f"{where}: ratio (target >= 0.8)", _fmt(measured["ratio"])),
+                (name, f"{where}: learner inbox overflow, garbage (per run)",
+                 f"{measured['learner_inbox_overflow']}, {measured.get('learner_garbage', 0)}"),
+            ]  # fmt: skip
+        rows.append(
             (
                 name,
                 "JobLearner.ingest alone, one thread",
                 _fmt(ingest["single_thread_cost"]["ingest_rows_per_s_ceiling"], "rows/s"),
-            ),
-        ]
+            )
+        )
     for key, bench in ENV_BENCHMARKS.items():
         measured = results["benchmarks"].get(key)
         if not measured:
@@ -409,6 +421,17 @@ def netns_rows(netns: dict[str, Any] | None) -> list[tuple[str, str, str]]:
                     f"{100 * job['actor_shares']['wait']:.0f}%",
                 ),
             ]
+    for task, by_n in netns.get("appo_actor_counts", {}).items():
+        for n, where in by_n.items():
+            loop, net = where["loopback"], where["netns"]
+            name = f"netns: {int(n) // 2} actor hosts, {n} actors"
+            rows += [
+                (name, f"{task} APPO job, steps/s of the actors' time, loopback / netns",
+                 pair(loop["steps_per_s_in_job"], net["steps_per_s_in_job"], "steps/s")),
+                (name, f"{task} APPO actor time waiting",
+                 f"{100 * loop['actor_shares']['wait']:.0f}% / "
+                 f"{100 * net['actor_shares']['wait']:.0f}%"),
+            ]  # fmt: skip
     return rows
 
 

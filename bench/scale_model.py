@@ -2,6 +2,8 @@
 docs/performance.md, computed from one ``make bench`` run's measurements (default
 ``bench/results.json``), beside the job rates measured at 1, 2, 4 and 8 actors in the same run.
 ``--sections``: also every table docs/performance.md quotes (the run's printed rows, grouped).
+The 4- and 8-actor jobs run again with their actors on namespace hosts (2 per host,
+:func:`bench.netns_bus.appo_actor_counts`), where the run has them.
 
 Per task, from the run:
 
@@ -75,6 +77,24 @@ def tables(results: dict[str, Any]) -> str:
                 f"| {task} | {n} | {row['env_steps_per_s']:,.0f} | {model:,.0f} "
                 f"| {100 * row['actor_wait_share']:.0f}% |"
             )
+    counts = bench.get("netns_bus", {}).get("appo_actor_counts")
+    if counts:
+        lines += [
+            "",
+            "| task (APPO) | actors | hosts | env steps/s, loopback / namespace hosts | model "
+            "| actor wait, loopback / namespace hosts |",
+            "|---|---|---|---|---|---|",
+        ]
+        for task, by_n in counts.items():
+            for n, where in by_n.items():
+                loop, net = where["loopback"], where["netns"]
+                model = predicted(costs[task], int(n), cores)
+                lines.append(
+                    f"| {task} | {n} | {int(n) // 2} | {loop['steps_per_s_in_job']:,.0f} / "
+                    f"{net['steps_per_s_in_job']:,.0f} | {model:,.0f} "
+                    f"| {100 * loop['actor_shares']['wait']:.0f}% / "
+                    f"{100 * net['actor_shares']['wait']:.0f}% |"
+                )
     return "\n".join(lines)
 
 

@@ -3,10 +3,12 @@ assertions (``python -m bench.run`` is where the figures come from)."""
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from bench import ingest, netns_bus, weights_broadcast
-from bench._common import Placement
+from bench._common import Placement, core_split
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -24,6 +26,19 @@ def test_ingest_counts_what_the_publishers_send(mode):
         assert result["messages"] + result["inbox_overflow"] == 300
         assert result["drops"] == {}
         assert result["env_steps"] == result["rows_total"]
+
+
+def test_ingest_with_the_receiver_on_its_own_core():
+    split = core_split()
+    if split is None:
+        pytest.skip("one core: no layout to test")
+    receiver, others = split
+    assert len(receiver) == 1 and others and not receiver & others
+    assert receiver | others == os.sched_getaffinity(0)
+    result = ingest.run_once(
+        "learner", rows=100, warmup_s=0.0, window_s=10.0, max_messages=150, own_core=True
+    )
+    assert result["messages"] + result["inbox_overflow"] == 300
 
 
 def test_ingest_cpu_cost_runs_the_learner_path():
@@ -56,15 +71,20 @@ def test_tetherball_sim_reports_its_real_time_factors_and_turns():
     assert 0.0 <= result["analytical_hit_rate"] <= 1.0
 
 
-def test_a_bench_job_reports_its_actors_time_on_loopback():
+@pytest.mark.parametrize("algorithm", ["ppo", "appo"])
+def test_a_bench_job_reports_its_actors_time_on_loopback(algorithm):
     """bench.netns_bus's real job (learner service and sim actors as processes), on loopback:
     the namespace lab needs root, the job and its accounting do not."""
     placement = Placement("127.0.0.1", None, (None, None))
-    job = netns_bus.actor_time("cartpole", placement, env_steps=2048, timeout_s=100.0)
+    job = netns_bus.actor_time(
+        "cartpole", placement, env_steps=2048, timeout_s=100.0, algorithm=algorithm
+    )
     assert job["actors"] == 2 and job["env_steps"] >= 2048
     assert abs(sum(job["shares"].values()) - 1.0) < 1e-9
     assert all(job["actor_seconds"][b] > 0 for b in ("env", "policy", "record", "bus"))
     assert 0 < job["bus_share_of_working_time"] < 1 and job["steps_per_s"] > 0
+    # The actors' time in the job leaves out the processes' start: a higher rate.
+    assert job["steps_per_s_in_job"] > job["steps_per_s"]
 
 
 def test_env_speed_measures_a_variant_beside_the_default():

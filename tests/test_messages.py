@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import msgpack
 import numpy as np
@@ -23,6 +24,7 @@ from shared.bus.messages import (
     decode_message,
     encode_message,
 )
+from shared.bus.schema import first_nonfinite
 
 
 def transition_batch(n: int = 5, obs_dim: int = 8, **changes) -> TransitionBatch:
@@ -172,6 +174,24 @@ def test_nan_and_inf_rejected():
     assert reason_of(encode_message(transition_batch(obs=obs))) == "nonfinite"
     episode = EpisodeSummary("j", "a", "r", 0, 0, math.nan, 1, "x", False, True, 0, 1)
     assert reason_of(encode_message(episode)) == "nonfinite"
+
+
+def test_finiteness_check_is_exact():
+    """The one-dot-product test of each column: huge finite values (whose squares overflow)
+    pass, a single NaN or inf anywhere fails, and it says which column; no warning either way."""
+    huge = np.full((5, 8), 3e38, np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        decoded = decode_message(encode_message(transition_batch(obs=huge, next_obs=huge)))
+        assert float(decoded.obs.max()) == pytest.approx(3e38)
+        for bad in (math.nan, math.inf, -math.inf):
+            next_obs = np.zeros((5, 8), np.float32)
+            next_obs[3, 7] = bad
+            with pytest.raises(DecodeError, match="next_obs holds NaN or inf"):
+                decode_message(encode_message(transition_batch(next_obs=next_obs)))
+        action = np.array([[0.5], [1e200], [0.0], [math.nan], [1.0]])
+        assert first_nonfinite([("ints", np.arange(3)), ("action", action)]) == "action"
+        assert first_nonfinite([("empty", np.zeros((0, 4), np.float32))]) is None
 
 
 def test_too_large():

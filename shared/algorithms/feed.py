@@ -20,6 +20,7 @@ import numpy as np
 from shared.algorithms.base import Learner
 from shared.bus.codec import DecodeError
 from shared.bus.messages import TransitionBatch
+from shared.bus.schema import first_nonfinite
 
 # Episodes still open at once (one per actor run, a few when batches cross); past this the
 # oldest is given up: its actor has gone, and would otherwise hold its rows for ever.
@@ -59,6 +60,7 @@ class BatchCheck:
         self._check_action(np.asarray(batch.action), n)
         for name in ("obs", "next_obs", "reward", "action"):
             _fits_float32(name, np.asarray(getattr(batch, name)))
+        extras = []
         for name in self.extras:
             if name not in batch.extras:
                 raise DecodeError("schema", f"the learner needs extras[{name!r}]")
@@ -66,9 +68,11 @@ class BatchCheck:
             if column.shape != (n,) or column.dtype.kind not in "fiu":
                 found = f"{column.dtype}{column.shape}"
                 raise ValueError(f"batch extras[{name!r}] is {found}, expected numbers ({n},)")
-            if not np.all(np.isfinite(column)):
-                raise ValueError(f"batch extras[{name!r}] has non-finite values")
             _fits_float32(f"extras[{name!r}]", column)
+            extras.append((name, column))
+        bad = first_nonfinite(extras)
+        if bad is not None:
+            raise ValueError(f"batch extras[{bad!r}] has non-finite values")
         return batch
 
     def _check_action(self, action: np.ndarray, n: int) -> None:
@@ -77,7 +81,7 @@ class BatchCheck:
             if action.shape != expected or action.dtype.kind != "f":
                 found = f"{action.dtype}{action.shape}"
                 raise ValueError(f"batch action has {found}, expected float {expected}")
-            if not np.all(np.isfinite(action)):
+            if first_nonfinite([("action", action)]) is not None:
                 raise ValueError("batch action has non-finite values")
             return
         if action.shape != (n,) or action.dtype.kind not in "iu":

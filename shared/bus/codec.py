@@ -8,7 +8,6 @@ encoding a 1,000-row batch that way costs milliseconds, the raw-bytes form micro
 from __future__ import annotations
 
 import hashlib
-import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -53,19 +52,24 @@ def decode_array(obj: Any, field: str) -> np.ndarray:
     """Decode the map made by :func:`encode_array`, checking that the bytes fit dtype and shape.
 
     The array is a read-only view of the payload (no copy). This runs for every column of every
-    batch, so it avoids numpy calls on scalars (``math.prod``, not ``np.prod``).
+    batch, so it makes no numpy call but the view, and tests types exactly (``type(x) is``).
     """
-    if not isinstance(obj, dict) or obj.keys() != _ARRAY_KEYS:
+    if type(obj) is not dict or obj.keys() != _ARRAY_KEYS:
         raise DecodeError("schema", f"{field}: not an array map")
     np_dtype = _NP_DTYPES.get(obj["dtype"])
     if np_dtype is None:
         raise DecodeError("schema", f"{field}: dtype {obj['dtype']!r} not allowed")
     shape, data = obj["shape"], obj["data"]
-    if not isinstance(shape, list) or not all(type(n) is int and n >= 0 for n in shape):
+    if type(shape) is not list:
         raise DecodeError("shape", f"{field}: bad shape {shape!r}")
-    if not isinstance(data, bytes):
+    size = np_dtype.itemsize
+    for n in shape:
+        if type(n) is not int or n < 0:
+            raise DecodeError("shape", f"{field}: bad shape {shape!r}")
+        size *= n
+    if type(data) is not bytes:
         raise DecodeError("schema", f"{field}: data is not binary")
-    if len(data) != math.prod(shape) * np_dtype.itemsize:
+    if len(data) != size:
         raise DecodeError(
             "shape", f"{field}: {len(data)} bytes for shape {shape} of {np_dtype.str}"
         )

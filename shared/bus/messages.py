@@ -30,6 +30,7 @@ from shared.bus.schema import (
     SentAs,
     all_finite,
     fields_of_type,
+    first_nonfinite,
     spec_problem,
     wire_fields,
 )
@@ -85,29 +86,34 @@ class TransitionBatch(Record):
 
     def check(self) -> None:
         """Every column has the rows of ``reward``, of the dtype it is declared with; the
-        float columns are finite."""
-        columns = {name: getattr(self, name) for name in self.ARRAYS}
+        float columns are finite. (This runs for every batch a learner takes: one pass over
+        the columns, one finiteness scope for all of them.)"""
         if self.reward.ndim != 1:
             raise DecodeError("shape", "reward must be one-dimensional")
         n = self.reward.shape[0]
-        for name, arr in [*columns.items(), *self.extras.items()]:
+        for name, arr in [
+            *((name, getattr(self, name)) for name in self.ARRAYS),
+            *self.extras.items(),
+        ]:
             if arr.ndim == 0 or arr.shape[0] != n:
                 raise DecodeError("shape", f"{name} has {arr.shape}, expected {n} rows")
         if self.obs.shape != self.next_obs.shape:
             raise DecodeError("shape", "obs and next_obs differ in shape")
         for name in ("terminated", "truncated"):
-            if columns[name].dtype != np.bool_ or columns[name].ndim != 1:
+            arr = getattr(self, name)
+            if arr.dtype != np.bool_ or arr.ndim != 1:
                 raise DecodeError("schema", f"{name} must be bool [n]")
         for name in ("episode_id", "step_index", "policy_version"):
-            if columns[name].dtype.kind not in "iu" or columns[name].ndim != 1:
+            arr = getattr(self, name)
+            if arr.dtype.kind not in "iu" or arr.ndim != 1:
                 raise DecodeError("schema", f"{name} must be int [n]")
-        for name in ("obs", "next_obs", "reward"):
-            if columns[name].dtype.kind != "f":
+        floats = [("obs", self.obs), ("next_obs", self.next_obs), ("reward", self.reward)]
+        for name, arr in floats:
+            if arr.dtype.kind != "f":
                 raise DecodeError("schema", f"{name} must be float")
-            if not all_finite(columns[name]):
-                raise DecodeError("nonfinite", f"{name} holds NaN or inf")
-        if self.action.dtype.kind == "f" and not all_finite(self.action):
-            raise DecodeError("nonfinite", "action holds NaN or inf")
+        bad = first_nonfinite([*floats, ("action", self.action)])  # a float action: checked too
+        if bad is not None:
+            raise DecodeError("nonfinite", f"{bad} holds NaN or inf")
 
 
 TransitionBatch.ARRAYS = fields_of_type(TransitionBatch, np.ndarray)

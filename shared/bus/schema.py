@@ -33,7 +33,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import types
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Annotated, Any, Self, get_args, get_origin, get_type_hints
 
@@ -206,13 +206,26 @@ def finite(value: float, name: str) -> float:
     return float(value)
 
 
-def all_finite(arr: np.ndarray) -> bool:
-    """No NaN or inf in a float array. The sum of finite values is finite unless it overflows,
-    so one reduction settles the common case; the exact (slower) test runs only after that."""
+def first_nonfinite(columns: Iterable[tuple[str, np.ndarray]]) -> str | None:
+    """The name of the first float array that holds NaN or inf, or None.
+
+    This runs on every column of every batch, so it is one BLAS call per array: a dot product
+    of the values with themselves is finite unless one is NaN or inf, or the squares overflow;
+    only then does the exact (slower) test run. One error-state scope serves all the arrays
+    (it costs as much as a dot product)."""
     with np.errstate(over="ignore", invalid="ignore"):
-        if math.isfinite(float(arr.sum(dtype=np.float64))):
-            return True
-    return bool(np.isfinite(arr).all())
+        for name, arr in columns:
+            if arr.dtype.kind != "f":
+                continue
+            flat = arr.reshape(-1)
+            if not math.isfinite(float(np.dot(flat, flat))) and not np.isfinite(flat).all():
+                return name
+    return None
+
+
+def all_finite(arr: np.ndarray) -> bool:
+    """No NaN or inf in a float array (any other array passes)."""
+    return first_nonfinite([("", arr)]) is None
 
 
 def check_json_like(value: Any, where: str, depth: int = 0) -> None:
