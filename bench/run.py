@@ -28,6 +28,7 @@ BENCHMARKS = (
     "ppo",
     "product_path",
     "actor_speed",
+    "learner_costs",
     "emitter_env",
     "sonar_env",
     "active_sensing_env",
@@ -312,6 +313,16 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
                     f"{_fmt(row['steps_per_s'])}; policy {100 * row['shares']['policy']:.0f}%",
                 )
             )
+    costs = results["benchmarks"].get("learner_costs")
+    for name, c in (costs or {}).get("experiments", {}).items():
+        rows.append(
+            (
+                f"per-row costs: {name}",
+                "a actor us/step, b learner us/row, a/b (updates)",
+                f"{1e6 * c['actor_s_per_step']:.1f}, {1e6 * c['learner_s_per_row']:.1f}, "
+                f"{c['actors_one_learner_feeds']:.2f} ({c['updates']})",
+            )
+        )
     ppo = results["benchmarks"].get("ppo")
     if ppo:
         name = f"PPO in process (no bus), cartpole {ppo['budget_env_steps'] // 1000}k steps"
@@ -476,6 +487,7 @@ def main(argv: list[str] | None = None) -> int:
     from bench import (
         actor_speed,
         ingest,
+        learner_costs,
         netns_bus,
         ppo_wallclock,
         product_path,
@@ -521,6 +533,8 @@ def main(argv: list[str] | None = None) -> int:
         timed("product_path", product_path.run, quick=args.quick)
     if "actor_speed" in args.only:
         timed("actor_speed", actor_speed.run, quick=args.quick)
+    if "learner_costs" in args.only:
+        timed("learner_costs", learner_costs.run, quick=args.quick)
     for key, bench in ENV_BENCHMARKS.items():
         if key in args.only:
             timed(

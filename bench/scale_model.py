@@ -3,7 +3,8 @@ docs/performance.md, computed from one ``make bench`` run's measurements (defaul
 ``bench/results.json``), beside the job rates measured at 1, 2, 4 and 8 actors in the same run.
 ``--sections``: also every table docs/performance.md quotes (the run's printed rows, grouped).
 The 4- and 8-actor jobs run again with their actors on namespace hosts (2 per host,
-:func:`bench.netns_bus.appo_actor_counts`), where the run has them.
+:func:`bench.netns_bus.appo_actor_counts`), and every learner family's ``a`` and ``b`` come
+from its shipped experiment in process (:mod:`bench.learner_costs`), where the run has them.
 
 Per task, from the run:
 
@@ -76,6 +77,20 @@ def tables(results: dict[str, Any]) -> str:
             lines.append(
                 f"| {task} | {n} | {row['env_steps_per_s']:,.0f} | {model:,.0f} "
                 f"| {100 * row['actor_wait_share']:.0f}% |"
+            )
+    families = bench.get("learner_costs", {}).get("experiments")
+    if families:
+        lines += [
+            "",
+            "| experiment (in process, no bus) | a: actor µs/step | b: learner µs/row "
+            "| actors one learner feeds (a / b) | updates in the run |",
+            "|---|---|---|---|---|",
+        ]
+        for name, c in families.items():
+            lines.append(
+                f"| {name} (`{c['experiment']}`) | {1e6 * c['actor_s_per_step']:,.1f} "
+                f"| {1e6 * c['learner_s_per_row']:,.1f} | {c['actors_one_learner_feeds']:.2f} "
+                f"| {c['updates']} |"
             )
     counts = bench.get("netns_bus", {}).get("appo_actor_counts")
     if counts:

@@ -143,3 +143,16 @@ def test_the_product_path_bench_takes_out_the_stop_target_and_reads_the_actor_lo
     (logs / "api.log").write_text("time spent: env 99%\n")  # not an actor's
     [shares] = product_path.actor_shares(logs)
     assert shares == {"env": 0.05, "policy": 0.2, "record": 0.01, "bus": 0.03, "wait": 0.71}
+
+
+def test_learner_costs_split_the_loop_between_actor_and_learner():
+    from bench import learner_costs
+
+    result = learner_costs.measure("experiments/cartpole/ppo.toml", seconds=0.5)
+    assert result["algorithm"] == "ppo" and result["env_steps"] > 0 and result["updates"] >= 1
+    assert 0 < result["learner_share"] < 1
+    assert result["actor_s_per_step"] > 0 and result["learner_s_per_row"] > 0
+    ratio = result["actor_s_per_step"] / result["learner_s_per_row"]
+    assert result["actors_one_learner_feeds"] == pytest.approx(ratio)
+    for path in learner_costs.EXPERIMENTS.values():  # every one names a shipped experiment
+        assert (learner_costs.ROOT / path).is_file()
