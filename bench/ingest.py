@@ -390,6 +390,8 @@ def run(
     }
     if core_split() is None:  # one core: no core of its own to give the receiver
         layouts = {name: how for name, how in layouts.items() if not how[0]}
+    if not layouts:  # one core and shared memory off
+        layouts = {"shared_tcp": (False, False)}
     measured: dict[str, dict[str, Any]] = {}
     for name, (own_core, layout_shm) in layouts.items():
         runs: dict[str, list[dict[str, Any]]] = {mode: [] for mode in MODES}

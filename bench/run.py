@@ -46,6 +46,7 @@ INGEST_LAYOUTS = {  # bench.ingest.LAYOUTS, as the table names them
     "shared": "all cores shared, shm",
     "own_core": "receiver on its own core, shm",
     "own_core_tcp": "receiver on its own core, tcp",
+    "shared_tcp": "all cores shared, tcp",
 }
 
 
