@@ -30,12 +30,18 @@ from shared.seeds import training_env_seed
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# name -> experiment file: every learner family zenrl ships, on the task it ships it for.
+# name -> experiment file: every learner family zenrl ships, on the task it ships it for
+# (a "name, numpy" or "name, torch" row: the same experiment with that backend for its PPO
+# learner; CartPole's APPO file steps in numpy already).
 EXPERIMENTS = {
     "cartpole ppo": "experiments/cartpole/ppo.toml",
-    "cartpole appo": "experiments/cartpole/appo.toml",
+    "cartpole ppo, numpy": "experiments/cartpole/ppo.toml",
+    "cartpole appo, torch": "experiments/cartpole/appo.toml",
+    "cartpole appo (numpy)": "experiments/cartpole/appo.toml",
     "emitter ppo": "experiments/emitter/ppo.toml",
+    "emitter ppo, numpy": "experiments/emitter/ppo.toml",
     "emitter appo": "experiments/emitter/appo.toml",
+    "emitter appo, numpy": "experiments/emitter/appo.toml",
     "sonar replay Q (teacher)": "experiments/sonar_nav/q_teacher.toml",
     "sonar neural Q": "experiments/sonar_nav/neural.toml",
     "active sensing LSPI": "experiments/active_sensing/lspi.toml",
@@ -89,13 +95,17 @@ class TimedLearner:
         self._learner.restore(state)
 
 
-def measure(path: str, seconds: float) -> dict[str, Any]:
-    """Train one experiment for about ``seconds``; its ``a``, ``b`` and what it played."""
+def measure(path: str, seconds: float, backend: str | None = None) -> dict[str, Any]:
+    """Train one experiment for about ``seconds`` (with ``backend`` for its PPO learner, if
+    given); its ``a``, ``b`` and what it played."""
     from shared.experiment import load_experiment
     from shared.tasks import get_task
     from studies.common.learners import build_learner
 
     experiment = load_experiment(ROOT / path)
+    config = dict(experiment.algorithm.config)
+    if backend is not None:
+        config["backend"] = backend
     task = get_task(experiment.task)
     env = task.make_env(**experiment.task_args)
     try:
@@ -104,7 +114,7 @@ def measure(path: str, seconds: float) -> dict[str, Any]:
                 task,
                 experiment.task_args,
                 experiment.algorithm.name,
-                experiment.algorithm.config,
+                config,
                 experiment.seed,
                 env.observation_space,
                 env.action_space,
@@ -128,6 +138,7 @@ def measure(path: str, seconds: float) -> dict[str, Any]:
     return {
         "experiment": path,
         "algorithm": experiment.algorithm.name,
+        "backend": backend,
         "seconds": total,
         "env_steps": steps,
         "episodes": episodes,
@@ -149,5 +160,13 @@ def run(quick: bool = False) -> dict[str, Any]:
             "ready, update, variables)"
         ),
         "seconds_each": seconds,
-        "experiments": {name: measure(path, seconds) for name, path in EXPERIMENTS.items()},
+        "experiments": {
+            name: measure(path, seconds, _backend(name)) for name, path in EXPERIMENTS.items()
+        },
     }
+
+
+def _backend(name: str) -> str | None:
+    """The backend a row's name asks for (its last word after a comma), or None."""
+    last = name.rsplit(", ", 1)[-1]
+    return last if last in ("numpy", "torch") else None

@@ -6,7 +6,8 @@ API, learner, evaluator and 2 actor processes, INFO logs, 1 torch thread):
 
 - ``ppo``: ``experiments/cartpole/ppo.toml`` (synchronous: actors stop after each version's
   share of ``n_steps`` rows);
-- ``appo``: ``experiments/cartpole/appo.toml`` (asynchronous, V-trace);
+- ``appo``: ``experiments/cartpole/appo.toml`` (asynchronous, V-trace; its gradient steps in
+  numpy), and ``appo_torch``, the same with the torch backend;
 
 each without its stop target, so that both run the whole 300,000-step budget as SB3 does. The
 clock runs from ``zenrl train EXPERIMENT --json`` starting (the stack already up) to its exit:
@@ -37,16 +38,27 @@ from bench import ppo_wallclock
 
 ROOT = Path(__file__).resolve().parents[1]
 MODES = {"ppo": "experiments/cartpole/ppo.toml", "appo": "experiments/cartpole/appo.toml"}
+# The CartPole jobs against SB3: (experiment, the PPO learner's backend if not the file's).
+CARTPOLE = {
+    "ppo": (MODES["ppo"], None),
+    "appo": (MODES["appo"], None),
+    "appo_torch": (MODES["appo"], "torch"),
+}
 ACTORS = 2
 SHARE = re.compile(r"time spent: (.*)$")
 
 
-def _bench_experiment(path: Path, budget: int, into: Path, name: str, quiet: bool) -> Path:
+def _bench_experiment(
+    path: Path, budget: int, into: Path, name: str, quiet: bool, backend: str | None = None
+) -> Path:
     """The experiment file as TOML without its ``[stop]`` table, with ``budget`` env steps;
-    ``quiet``: no periodic evaluation and a 10-episode final match (a throughput figure)."""
+    ``quiet``: no periodic evaluation and a 10-episode final match (a throughput figure);
+    ``backend``: the PPO learner's gradient backend, where not the file's."""
     experiment = tomllib.loads(path.read_text())
     experiment.pop("stop", None)
     experiment["budget"]["env_steps"] = budget
+    if backend is not None:
+        experiment["algorithm"].setdefault("config", {})["backend"] = backend
     if quiet:
         experiment["evaluation"].update(every_updates=10**6, final_episodes=10)
     out = into / f"{name}.toml"
@@ -100,12 +112,13 @@ def train_on_stack(
     name: str,
     actors: int = ACTORS,
     quiet: bool = False,
+    backend: str | None = None,
 ) -> dict[str, Any]:
     """``zenrl train`` of ``experiment_file`` (no stop target, ``budget`` env steps) on a fresh
     embedded stack of ``actors`` actors; its time, result and each role's time split."""
     from services.launcher import Stack
 
-    experiment = _bench_experiment(ROOT / experiment_file, budget, work, name, quiet)
+    experiment = _bench_experiment(ROOT / experiment_file, budget, work, name, quiet, backend)
     var_dir = work / f"var-{name}"
     stack = Stack(var_dir=var_dir, actors=actors, log_level="INFO")
     env = dict(os.environ, ZENRL_TORCH_THREADS="1")
@@ -150,6 +163,7 @@ def train_on_stack(
     buckets = shares[0].keys() if shares else ()
     return {
         "experiment": experiment_file,
+        "backend": backend,
         "actors": actors,
         "seconds": seconds,
         "stack_start_s": stack_start_s,
@@ -168,16 +182,28 @@ def train_on_stack(
 
 
 EMITTER = {"ppo": "experiments/emitter/ppo.toml", "appo": "experiments/emitter/appo.toml"}
+# The emitter scaling's jobs: (experiment, backend if not the file's). The shipped files keep
+# torch (the PPO one is the paper's reproduction; APPO on numpy beat myopic on fewer seeds,
+# docs/performance.md); the "_numpy" ones are the same jobs on the numpy backend.
+SCALING = {
+    "ppo": (EMITTER["ppo"], None),
+    "ppo_numpy": (EMITTER["ppo"], "numpy"),
+    "appo": (EMITTER["appo"], None),
+    "appo_numpy": (EMITTER["appo"], "numpy"),
+}
 
 
 def emitter_scaling(quick: bool, timeout_s: float, work: Path) -> dict[str, Any]:
-    """The emitter task's PPO and APPO jobs with 1 and 2 actors: env steps per second of the
-    learner's elapsed time (periodic evaluation off, as a throughput figure), and 2 over 1."""
+    """The emitter task's PPO (torch and numpy backends) and APPO jobs with 1 and 2 actors: env
+    steps per second of the learner's elapsed time (periodic evaluation off, as a throughput
+    figure), and 2 over 1."""
     budget = 8_000 if quick else 40_000
     out: dict[str, Any] = {"budget_env_steps": budget}
-    for mode, path in EMITTER.items():
+    for mode, (path, backend) in SCALING.items():
         runs = {
-            n: train_on_stack(path, budget, timeout_s, work, f"emitter-{mode}-{n}", n, quiet=True)
+            n: train_on_stack(
+                path, budget, timeout_s, work, f"emitter-{mode}-{n}", n, True, backend
+            )
             for n in (1, 2)
         }
         out[mode] = {
@@ -217,8 +243,8 @@ def run(quick: bool = False, timeout_s: float = 1800.0) -> dict[str, Any]:
     work = Path(tempfile.mkdtemp(prefix="zenrl-bench-product-"))
     try:
         zenrl = {
-            mode: train_on_stack(path, budget, timeout_s, work, f"cartpole-{mode}")
-            for mode, path in MODES.items()
+            mode: train_on_stack(path, budget, timeout_s, work, f"cartpole-{mode}", backend=backend)
+            for mode, (path, backend) in CARTPOLE.items()
         }
         scaling = emitter_scaling(quick, timeout_s, work)
         counts = actor_counts(quick, timeout_s, work)

@@ -365,7 +365,7 @@ def product_path_rows(product: dict[str, Any] | None) -> list[tuple[str, str, st
     scaling = product.get("emitter_scaling")
     if scaling:
         name = f"emitter job, {scaling['budget_env_steps'] // 1000}k steps, no periodic eval"
-        for mode in ("ppo", "appo"):
+        for mode in (m for m in ("ppo", "ppo_numpy", "appo", "appo_numpy") if m in scaling):
             one, two = scaling[mode]["actors_1"], scaling[mode]["actors_2"]
             rows += [
                 (

@@ -37,6 +37,7 @@ from shared.algorithms.ppo_math import (
     stream_order,
     update_obs_stats,
 )
+from shared.algorithms.ppo_numpy import NumpyPPOStep
 from shared.bus.messages import TransitionBatch
 
 STATE_FORMAT = "zenrl.ppo/1"
@@ -86,6 +87,10 @@ class PPOConfig:
     """Stop the update early once a minibatch's approximate KL exceeds this; None: never."""
     seed: Annotated[int, Field(ge=0)] = 0
     """Seeds the network initialisation and the minibatch shuffling."""
+    backend: Literal["torch", "numpy"] = "torch"
+    """Who takes the gradient steps: torch autograd, or the same loss, gradient and Adam in
+    numpy on the torch model's memory (:mod:`shared.algorithms.ppo_numpy`; Discrete actions
+    only), several times faster for small networks. Weights and checkpoints are the same."""
 
     @model_validator(mode="after")
     def _check(self) -> PPOConfig:
@@ -141,6 +146,11 @@ class PPO:
         )
         self.optimizer = torch.optim.Adam(
             self.model.parameters(), lr=config.learning_rate, eps=1e-5
+        )
+        self._numpy_step = (
+            NumpyPPOStep(self.model, self.optimizer, config.activation)
+            if config.backend == "numpy"
+            else None
         )
         self.obs_stats = ObsStats.initial(self.obs_dim)
         self.updates = 0
@@ -257,27 +267,16 @@ class PPO:
         sums: dict[str, float] = {}
         steps = 0
         stop = False
+        tensors = (obs, action, old_logp, old_value, advantage, value_target)
+        arrays = tuple(t.numpy() for t in tensors)  # the numpy backend's columns (no copy)
         for _ in range(config.n_epochs):
             for idx in np.array_split(self._np_rng.permutation(n), n_minibatches):
-                mb_idx = torch.as_tensor(idx)
-                mb = Minibatch(
-                    obs[mb_idx],
-                    action[mb_idx],
-                    old_logp[mb_idx],
-                    old_value[mb_idx],
-                    advantage[mb_idx],
-                    value_target[mb_idx],
-                )
-                loss, stats = ppo_loss(self.model, mb, config)
-                if config.target_kl is not None and stats["losses/approx_kl"] > config.target_kl:
+                stats, stepped = self._gradient_step(idx, tensors, arrays)
+                if not stepped:
                     stop = True
                     break
-                self.optimizer.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(self.model.parameters(), config.max_grad_norm)
-                self.optimizer.step()
                 for key, value in stats.items():
-                    sums[key] = sums.get(key, 0.0) + float(value)
+                    sums[key] = sums.get(key, 0.0) + value
                 steps += 1
             if stop:
                 break
@@ -297,6 +296,34 @@ class PPO:
         metrics["charts/update_rows"] = float(n)
         metrics["charts/gradient_steps"] = float(steps)
         return metrics
+
+    def _gradient_step(
+        self,
+        idx: np.ndarray,
+        tensors: tuple[torch.Tensor, ...],
+        arrays: tuple[np.ndarray, ...],
+    ) -> tuple[dict[str, float], bool]:
+        """One minibatch's diagnostics, and whether it stepped (not if ``target_kl`` stops it
+        first), with torch autograd or the numpy backend."""
+        config = self.config
+        if self._numpy_step is not None:
+            stats = self._numpy_step.forward_backward(*(a[idx] for a in arrays), config=config)
+        else:
+            mb_idx = torch.as_tensor(idx)
+            loss, torch_stats = ppo_loss(
+                self.model, Minibatch(*(t[mb_idx] for t in tensors)), config
+            )
+            stats = {key: float(value) for key, value in torch_stats.items()}
+        if config.target_kl is not None and stats["losses/approx_kl"] > config.target_kl:
+            return stats, False
+        if self._numpy_step is not None:
+            self._numpy_step.apply(config.max_grad_norm)
+        else:
+            self.optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(self.model.parameters(), config.max_grad_norm)
+            self.optimizer.step()
+        return stats, True
 
     # -- serving ----------------------------------------------------------------------------
 
@@ -382,6 +409,8 @@ class PPO:
                 raise ValueError(f"state has {name}={saved.get(name)!r}, this PPO {ours[name]!r}")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
+        if self._numpy_step is not None:  # the restored moments into its flat buffers
+            self._numpy_step.adopt_optimizer_state()
         stats = state["obs_stats"]
         self.obs_stats = ObsStats(
             stats["mean"].numpy().copy(), stats["var"].numpy().copy(), float(stats["count"])

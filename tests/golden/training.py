@@ -28,7 +28,13 @@ class TrainingRun:
 
 RUNS: dict[str, TrainingRun] = {
     "ppo": TrainingRun("cartpole/ppo.toml", 40, {"n_steps": 256, "batch_size": 64, "n_epochs": 2}),
+    # The shipped file steps in numpy: "appo" keeps torch's run, "appo_numpy" is the file's.
     "appo": TrainingRun(
+        "cartpole/appo.toml",
+        40,
+        {"n_steps": 256, "batch_size": 64, "n_epochs": 2, "backend": "torch"},
+    ),
+    "appo_numpy": TrainingRun(
         "cartpole/appo.toml", 40, {"n_steps": 256, "batch_size": 64, "n_epochs": 2}
     ),
     "ppo_continuous": TrainingRun(
