@@ -15,7 +15,7 @@ from torch import nn
 
 from shared.algorithms.ppo import PPO, PPOConfig
 from shared.algorithms.ppo_math import Minibatch, ppo_loss
-from tests.test_ppo import CARTPOLE_OBS, fed, random_batches, train_cartpole
+from tests.test_ppo import CARTPOLE_ACTIONS, CARTPOLE_OBS, fed, random_batches, train_cartpole
 
 OBS = gymnasium.spaces.Box(low=-np.inf, high=np.inf, shape=(5,), dtype=np.float32)
 ACTIONS = gymnasium.spaces.Discrete(8)  # the emitter's shape
@@ -113,6 +113,30 @@ def test_an_update_checkpoints_and_restores_with_the_numpy_backend() -> None:
         results.append((ppo.update(), copy.deepcopy(ppo.model.state_dict())))
     assert results[0][0] == results[1][0]
     assert all(torch.equal(results[0][1][k], results[1][1][k]) for k in results[0][1])
+
+
+@pytest.mark.parametrize("backends", [("numpy", "torch"), ("torch", "numpy")])
+def test_a_checkpoint_moves_between_backends(backends: tuple[str, str]) -> None:
+    """Trained on one backend, restored and trained on the other: Adam counts one step per
+    gradient step for every tensor, and the loss goes on from the restored weights."""
+    config = PPOConfig(n_steps=128, batch_size=32, n_epochs=3)
+    first = PPO(dataclasses.replace(config, backend=backends[0]), CARTPOLE_OBS, CARTPOLE_ACTIONS)
+    for batch in random_batches(0, 2, 64):
+        fed(first)(batch)
+    first.update()
+    blob = io.BytesIO()
+    torch.save(first.save(), blob)
+    blob.seek(0)
+    second = PPO(dataclasses.replace(config, backend=backends[1]), CARTPOLE_OBS, CARTPOLE_ACTIONS)
+    second.restore(torch.load(blob, weights_only=True))
+    for a, b in zip(first.model.parameters(), second.model.parameters(), strict=True):
+        assert torch.equal(a, b)
+    for batch in random_batches(1, 2, 64):
+        fed(second)(batch)
+    metrics = second.update()
+    assert metrics["charts/gradient_steps"] == 12 and np.isfinite(metrics["losses/policy"])
+    steps = [float(state["step"]) for state in second.optimizer.state.values()]
+    assert steps == [24.0] * len(list(second.model.parameters()))
 
 
 def test_box_actions_are_refused_by_the_numpy_backend() -> None:

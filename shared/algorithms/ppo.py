@@ -383,11 +383,16 @@ class PPO:
     def save(self) -> dict[str, Any]:
         """A snapshot of the learner (not the buffer): tensors and plain values only, so it
         round-trips through ``torch.save`` / ``torch.load(weights_only=True)``."""
+        optimizer = copy.deepcopy(self.optimizer.state_dict())
+        for entry in optimizer["state"].values():
+            # A step counter of its own per parameter, as torch's Adam keeps them: the numpy
+            # backend shares one, which torch's Adam, restoring this, would count up per tensor.
+            entry["step"] = entry["step"].clone()
         return {
             "format": STATE_FORMAT,
             "config": _config_dict(self.config),
             "model": copy.deepcopy(self.model.state_dict()),
-            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+            "optimizer": optimizer,
             "obs_stats": {
                 "mean": torch.tensor(self.obs_stats.mean),
                 "var": torch.tensor(self.obs_stats.var),
