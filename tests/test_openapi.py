@@ -243,17 +243,18 @@ def _actors_min_within_count(_: schemathesis.HookContext, case: schemathesis.Cas
     a job's evaluation seeds stay out of the report range."""
     body = case.body
     experiment = body.get("experiment") if isinstance(body, dict) else None
-    actors = experiment.get("actors") if isinstance(experiment, dict) else None
     if (
         case.meta is None
         or not case.meta.generation.mode.is_positive
-        or not isinstance(actors, dict)
+        or not isinstance(experiment, dict)
     ):
         return case  # a negative case stays as it was made: invalid
-    counts = [n for n in (actors.get("count", 2), body.get("actors")) if n is not None]
-    actors["min"] = min(actors.get("min", 1), *counts)
-    # and the other (said in evaluation.seed's description): a job's evaluation never plays
-    # report seeds, 2,000,000 to 2,999,999
+    actors = experiment.get("actors")
+    if isinstance(actors, dict):
+        counts = [n for n in (actors.get("count", 2), body.get("actors")) if n is not None]
+        actors["min"] = min(actors.get("min", 1), *counts)
+    # and the other (said in evaluation.seed's description), with or without an actors
+    # section: a job's evaluation never plays report seeds, 2,000,000 to 2,999,999
     evaluation = experiment.get("evaluation")
     if isinstance(evaluation, dict):
         counts = (("episodes", 10), ("final_episodes", 25), ("final_matches", 0))
