@@ -49,19 +49,15 @@ class _MLP:
         """Gradients ``[dW0, db0, dW1, ...]`` of the output gradient ``grad``."""
         grads: list[np.ndarray] = []
         for i in range(len(self.weights) - 1, -1, -1):
-            if i < len(self.weights) - 1:  # through the activation that made layer i's input
+            if i < len(self.weights) - 1:  # back through layer i's activation (output i + 1)
                 out = outputs[i + 1]
                 grad = grad * (1.0 - out * out) if self.tanh else grad * (out > 0)
-            grads.append(self.biases_grad(grad))
+            grads.append(grad.sum(axis=0))
             grads.append(grad.T @ outputs[i])
             if i:
                 grad = grad @ self.weights[i]
         grads.reverse()  # [dW0, db0, ...]: appended as (db, dW) from the last layer
         return grads
-
-    @staticmethod
-    def biases_grad(grad: np.ndarray) -> np.ndarray:
-        return grad.sum(axis=0)
 
     def params(self) -> list[np.ndarray]:
         return [p for pair in zip(self.weights, self.biases, strict=True) for p in pair]
