@@ -30,24 +30,23 @@ from shared.seeds import training_env_seed
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# name -> experiment file: every learner family zenrl ships, on the task it ships it for
-# (a "name, numpy" or "name, torch" row: the same experiment with that backend for its PPO
-# learner; CartPole's APPO file steps in numpy already).
-EXPERIMENTS = {
-    "cartpole ppo": "experiments/cartpole/ppo.toml",
-    "cartpole ppo, numpy": "experiments/cartpole/ppo.toml",
-    "cartpole appo, torch": "experiments/cartpole/appo.toml",
-    "cartpole appo (numpy)": "experiments/cartpole/appo.toml",
-    "emitter ppo": "experiments/emitter/ppo.toml",
-    "emitter ppo, numpy": "experiments/emitter/ppo.toml",
-    "emitter appo": "experiments/emitter/appo.toml",
-    "emitter appo, numpy": "experiments/emitter/appo.toml",
-    "sonar replay Q (teacher)": "experiments/sonar_nav/q_teacher.toml",
-    "sonar neural Q": "experiments/sonar_nav/neural.toml",
-    "active sensing LSPI": "experiments/active_sensing/lspi.toml",
-    "mountain car LSPI": "experiments/mountain_car/lspi.toml",
-    "khepera ADP": "experiments/khepera/adp.toml",
-    "tetherball REPS": "experiments/tetherball/reps.toml",
+# name -> (experiment file, the PPO learner's backend where not the file's): every learner
+# family zenrl ships, on the task it ships it for (CartPole's APPO file steps in numpy already).
+EXPERIMENTS: dict[str, tuple[str, str | None]] = {
+    "cartpole ppo": ("experiments/cartpole/ppo.toml", None),
+    "cartpole ppo, numpy": ("experiments/cartpole/ppo.toml", "numpy"),
+    "cartpole appo, torch": ("experiments/cartpole/appo.toml", "torch"),
+    "cartpole appo (numpy)": ("experiments/cartpole/appo.toml", None),
+    "emitter ppo": ("experiments/emitter/ppo.toml", None),
+    "emitter ppo, numpy": ("experiments/emitter/ppo.toml", "numpy"),
+    "emitter appo": ("experiments/emitter/appo.toml", None),
+    "emitter appo, numpy": ("experiments/emitter/appo.toml", "numpy"),
+    "sonar replay Q (teacher)": ("experiments/sonar_nav/q_teacher.toml", None),
+    "sonar neural Q": ("experiments/sonar_nav/neural.toml", None),
+    "active sensing LSPI": ("experiments/active_sensing/lspi.toml", None),
+    "mountain car LSPI": ("experiments/mountain_car/lspi.toml", None),
+    "khepera ADP": ("experiments/khepera/adp.toml", None),
+    "tetherball REPS": ("experiments/tetherball/reps.toml", None),
 }
 
 
@@ -161,12 +160,6 @@ def run(quick: bool = False) -> dict[str, Any]:
         ),
         "seconds_each": seconds,
         "experiments": {
-            name: measure(path, seconds, _backend(name)) for name, path in EXPERIMENTS.items()
+            name: measure(path, seconds, backend) for name, (path, backend) in EXPERIMENTS.items()
         },
     }
-
-
-def _backend(name: str) -> str | None:
-    """The backend a row's name asks for (its last word after a comma), or None."""
-    last = name.rsplit(", ", 1)[-1]
-    return last if last in ("numpy", "torch") else None

@@ -50,66 +50,64 @@ def predicted(costs: dict[str, float], actors: int, cores: int, a_key: str = "a"
     return min(actors / a, 1.0 / b, cores / (a + b))
 
 
+def _table(header: str, rows: list[str]) -> list[str]:
+    """A markdown table (``header`` a ``| a | b |`` row) after a blank line."""
+    return ["", header, "|" + "---|" * header.count(" | ") + "---|", *rows]
+
+
 def tables(results: dict[str, Any]) -> str:
     bench = results["benchmarks"]
     cores = int(results["machine"]["cores"])
     costs = per_row_costs(bench)
     lines = [
         f"Machine: {results['machine']['cpu_model']}, {cores} cores; run: `{results['command']}`.",
-        "",
-        "| task (APPO) | a: actor µs/step, K = 1 / 16 | b: learner µs/row | actors one "
-        "learner feeds (a / b), K = 1 / 16 |",
-        "|---|---|---|---|",
-    ]
-    for task, c in costs.items():
-        lines.append(
-            f"| {task} | {1e6 * c['a']:.1f} / {1e6 * c['a_k16']:.1f} | {1e6 * c['b']:.1f} "
-            f"| {c['a'] / c['b']:.2f} / {c['a_k16'] / c['b']:.2f} |"
-        )
-    lines += [
-        "",
-        "| task (APPO) | actors | measured env steps/s | model | measured actor wait |",
-        "|---|---|---|---|---|",
-    ]
-    for task, by_n in bench["product_path"]["actor_counts"].items():
-        for n, row in by_n.items():
-            model = predicted(costs[task], int(n), cores)
-            lines.append(
-                f"| {task} | {n} | {row['env_steps_per_s']:,.0f} | {model:,.0f} "
+        *_table(
+            "| task (APPO) | a: actor µs/step, K = 1 / 16 | b: learner µs/row | actors one "
+            "learner feeds (a / b), K = 1 / 16 |",
+            [
+                f"| {task} | {1e6 * c['a']:.1f} / {1e6 * c['a_k16']:.1f} | {1e6 * c['b']:.1f} "
+                f"| {c['a'] / c['b']:.2f} / {c['a_k16'] / c['b']:.2f} |"
+                for task, c in costs.items()
+            ],
+        ),
+        *_table(
+            "| task (APPO) | actors | measured env steps/s | model | measured actor wait |",
+            [
+                f"| {task} | {n} | {row['env_steps_per_s']:,.0f} "
+                f"| {predicted(costs[task], int(n), cores):,.0f} "
                 f"| {100 * row['actor_wait_share']:.0f}% |"
-            )
+                for task, by_n in bench["product_path"]["actor_counts"].items()
+                for n, row in by_n.items()
+            ],
+        ),
+    ]
     families = bench.get("learner_costs", {}).get("experiments")
     if families:
-        lines += [
-            "",
+        lines += _table(
             "| experiment (in process, no bus) | a: actor µs/step | b: learner µs/row "
             "| actors one learner feeds (a / b) | updates in the run |",
-            "|---|---|---|---|---|",
-        ]
-        for name, c in families.items():
-            lines.append(
+            [
                 f"| {name} (`{c['experiment']}`) | {1e6 * c['actor_s_per_step']:,.1f} "
                 f"| {1e6 * c['learner_s_per_row']:,.1f} | {c['actors_one_learner_feeds']:.2f} "
                 f"| {c['updates']} |"
-            )
+                for name, c in families.items()
+            ],
+        )
     counts = bench.get("netns_bus", {}).get("appo_actor_counts")
     if counts:
-        lines += [
-            "",
+        lines += _table(
             "| task (APPO) | actors | hosts | env steps/s, loopback / namespace hosts | model "
             "| actor wait, loopback / namespace hosts |",
-            "|---|---|---|---|---|---|",
-        ]
-        for task, by_n in counts.items():
-            for n, where in by_n.items():
-                loop, net = where["loopback"], where["netns"]
-                model = predicted(costs[task], int(n), cores)
-                lines.append(
-                    f"| {task} | {n} | {int(n) // 2} | {loop['steps_per_s_in_job']:,.0f} / "
-                    f"{net['steps_per_s_in_job']:,.0f} | {model:,.0f} "
-                    f"| {100 * loop['actor_shares']['wait']:.0f}% / "
-                    f"{100 * net['actor_shares']['wait']:.0f}% |"
-                )
+            [
+                f"| {task} | {n} | {int(n) // 2} | {w['loopback']['steps_per_s_in_job']:,.0f} / "
+                f"{w['netns']['steps_per_s_in_job']:,.0f} "
+                f"| {predicted(costs[task], int(n), cores):,.0f} "
+                f"| {100 * w['loopback']['actor_shares']['wait']:.0f}% / "
+                f"{100 * w['netns']['actor_shares']['wait']:.0f}% |"
+                for task, by_n in counts.items()
+                for n, w in by_n.items()
+            ],
+        )
     return "\n".join(lines)
 
 

@@ -154,5 +154,5 @@ def test_learner_costs_split_the_loop_between_actor_and_learner():
     assert result["actor_s_per_step"] > 0 and result["learner_s_per_row"] > 0
     ratio = result["actor_s_per_step"] / result["learner_s_per_row"]
     assert result["actors_one_learner_feeds"] == pytest.approx(ratio)
-    for path in learner_costs.EXPERIMENTS.values():  # every one names a shipped experiment
+    for path, _ in learner_costs.EXPERIMENTS.values():  # every one names a shipped experiment
         assert (learner_costs.ROOT / path).is_file()

@@ -203,6 +203,15 @@ def random_batches(
     return batches
 
 
+def through_checkpoint(ppo: PPO) -> dict:
+    """``ppo.save()`` as a checkpoint file gives it back: ``torch.save``, then
+    ``torch.load(weights_only=True)``."""
+    blob = io.BytesIO()
+    torch.save(ppo.save(), blob)
+    blob.seek(0)
+    return torch.load(blob, weights_only=True)
+
+
 def params_of(ppo: PPO) -> dict[str, torch.Tensor]:
     return {k: v.clone() for k, v in ppo.model.state_dict().items()}
 
@@ -356,12 +365,8 @@ def test_save_restore_round_trip(normalize_obs: bool) -> None:
         fed(first)(batch)
     first.update()
 
-    blob = io.BytesIO()
-    torch.save(first.save(), blob)
-    blob.seek(0)
-    state = torch.load(blob, weights_only=True)
     second = PPO(dataclasses.replace(config, seed=99), CARTPOLE_OBS, CARTPOLE_ACTIONS)
-    second.restore(state)
+    second.restore(through_checkpoint(first))
     snapshot = first.save()
 
     for seed in (1, 2):

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import io
 
 import gymnasium
 import numpy as np
@@ -15,7 +14,14 @@ from torch import nn
 
 from shared.algorithms.ppo import PPO, PPOConfig
 from shared.algorithms.ppo_math import Minibatch, ppo_loss
-from tests.test_ppo import CARTPOLE_ACTIONS, CARTPOLE_OBS, fed, random_batches, train_cartpole
+from tests.test_ppo import (
+    CARTPOLE_ACTIONS,
+    CARTPOLE_OBS,
+    fed,
+    random_batches,
+    through_checkpoint,
+    train_cartpole,
+)
 
 OBS = gymnasium.spaces.Box(low=-np.inf, high=np.inf, shape=(5,), dtype=np.float32)
 ACTIONS = gymnasium.spaces.Discrete(8)  # the emitter's shape
@@ -101,11 +107,8 @@ def test_an_update_checkpoints_and_restores_with_the_numpy_backend() -> None:
         fed(first)(batch)
     metrics = first.update()
     assert metrics["charts/gradient_steps"] == 3 * 4 and np.isfinite(metrics["losses/value"])
-    blob = io.BytesIO()
-    torch.save(first.save(), blob)
-    blob.seek(0)
     second = PPO(config, CARTPOLE_OBS, gymnasium.spaces.Discrete(2))
-    second.restore(torch.load(blob, weights_only=True))
+    second.restore(through_checkpoint(first))
     results = []
     for ppo in (first, second):
         for batch in random_batches(1, 2, 64):
@@ -124,11 +127,8 @@ def test_a_checkpoint_moves_between_backends(backends: tuple[str, str]) -> None:
     for batch in random_batches(0, 2, 64):
         fed(first)(batch)
     first.update()
-    blob = io.BytesIO()
-    torch.save(first.save(), blob)
-    blob.seek(0)
     second = PPO(dataclasses.replace(config, backend=backends[1]), CARTPOLE_OBS, CARTPOLE_ACTIONS)
-    second.restore(torch.load(blob, weights_only=True))
+    second.restore(through_checkpoint(first))
     for a, b in zip(first.model.parameters(), second.model.parameters(), strict=True):
         assert torch.equal(a, b)
     for batch in random_batches(1, 2, 64):
