@@ -9,11 +9,11 @@ learner can feed is ``a / b``, where
   ``variables`` (the weights it serves); the batch check, which the host runs, is in ``a``.
 
 Each experiment in :data:`EXPERIMENTS` trains in :class:`~shared.algorithms.loop.TrainingLoop`
-(the learner service's loop without the bus, one core) for about ``seconds``, from its own
-seed and training episode seeds. The bus's share is left out: :mod:`bench.ingest` and the
-product-path jobs measure it. Budgets are wall seconds, so a slow env plays few episodes: an
-episodic learner (LSPI's batches, REPS's turns) may make few updates in a short run, and the
-result says how many.
+(the learner service's loop without the bus, one core, the services' BLAS threads) for about
+``seconds``, from its own seed and training episode seeds. The bus's share is left out:
+:mod:`bench.ingest` and the product-path jobs measure it. Budgets are wall seconds, so a slow
+env plays few episodes: an episodic learner (LSPI's batches, REPS's turns) may make few updates
+in a short run, and the result says how many.
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from services.common.settings import Settings
+from services.common.threads import limit_blas_threads
 from shared.algorithms.loop import TrainingLoop
 from shared.bus.messages import TransitionBatch
 from shared.seeds import training_env_seed
@@ -48,6 +50,8 @@ EXPERIMENTS: dict[str, tuple[str, str | None]] = {
     "khepera ADP": ("experiments/khepera/adp.toml", None),
     "tetherball REPS": ("experiments/tetherball/reps.toml", None),
 }
+
+UNCAPPED = "cartpole appo (numpy)"  # also measured with the BLAS pools uncapped
 
 
 class TimedLearner:
@@ -151,6 +155,13 @@ def measure(path: str, seconds: float, backend: str | None = None) -> dict[str, 
 
 def run(quick: bool = False) -> dict[str, Any]:
     seconds = 2.0 if quick else 10.0
+    with limit_blas_threads(Settings().blas_threads):  # as a learner service has it
+        experiments = {
+            name: measure(path, seconds, backend) for name, (path, backend) in EXPERIMENTS.items()
+        }
+    # The cap's a/b: the numpy PPO step with the BLAS pools as the libraries start them.
+    path, backend = EXPERIMENTS[UNCAPPED]
+    uncapped = measure(path, seconds, backend)
     return {
         "description": (
             "each shipped experiment in shared.algorithms.loop.TrainingLoop (one process, no "
@@ -159,7 +170,7 @@ def run(quick: bool = False) -> dict[str, Any]:
             "ready, update, variables)"
         ),
         "seconds_each": seconds,
-        "experiments": {
-            name: measure(path, seconds, backend) for name, (path, backend) in EXPERIMENTS.items()
-        },
+        "blas_threads": Settings().blas_threads,
+        "experiments": experiments,
+        "blas_uncapped": {UNCAPPED: uncapped},
     }

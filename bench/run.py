@@ -314,8 +314,9 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
                     f"{_fmt(row['steps_per_s'])}; policy {100 * row['shares']['policy']:.0f}%",
                 )
             )
-    costs = results["benchmarks"].get("learner_costs")
-    for name, c in (costs or {}).get("experiments", {}).items():
+    costs = results["benchmarks"].get("learner_costs") or {}
+    uncapped = {f"{name}, BLAS uncapped": c for name, c in costs.get("blas_uncapped", {}).items()}
+    for name, c in {**costs.get("experiments", {}), **uncapped}.items():
         rows.append(
             (
                 f"per-row costs: {name}",

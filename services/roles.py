@@ -59,6 +59,9 @@ def open_service_bus(settings: Settings) -> Any:
 
 def _build(role: str, settings: Settings, instance_id: str) -> tuple[Any, Any]:
     """(the service, its bus) for a role that runs ``service.run(stop, max_jobs)``."""
+    from services.common.threads import limit_blas_threads
+
+    limit_blas_threads(settings.blas_threads)
     if role == "learner":
         from services.learner.service import LearnerOptions, LearnerService
 

@@ -84,3 +84,44 @@ def test_per_host_rules_confine_each_host_to_its_own_actor_ids():
     for bad in (["a-1"], ["a1", "a1"], ["a1\n"], []):
         with pytest.raises(ValueError):
             per_host_actor_rules(acl, bad)
+
+
+BLAS_AFTER_START = """
+import json, threading
+from threadpoolctl import threadpool_info
+from services.common.settings import load_settings
+from services.roles import start_role
+running = start_role("evaluator", load_settings())
+print(json.dumps([pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]))
+running.stop()
+"""
+
+
+@pytest.mark.parametrize(("setting", "threads"), [(None, 1), ("0", 2), ("2", 2)])
+def test_a_service_process_caps_numpys_blas_threads(setting, threads, tmp_path):
+    """A service caps numpy's BLAS pool at ZENRL_BLAS_THREADS (default 1): OpenBLAS's threads on
+    cores the other services use made the numpy PPO step 1.6x slower per row."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ZENRL_")}
+    # The library's own default is one thread per core: 2 here, on any machine.
+    env.update(OPENBLAS_NUM_THREADS="2", ZENRL_VAR_DIR=str(tmp_path))
+    if setting is not None:
+        env["ZENRL_BLAS_THREADS"] = setting
+    done = subprocess.run(
+        [sys.executable, "-c", BLAS_AFTER_START],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    pools = json.loads(done.stdout.strip().splitlines()[-1])
+    assert pools == [threads, threads]  # numpy's OpenBLAS and scipy's
+
+
+def test_negative_thread_counts_are_refused():
+    with pytest.raises(ValueError, match="ZENRL_BLAS_THREADS"):
+        load_settings({"ZENRL_BLAS_THREADS": "-1"})

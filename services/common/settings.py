@@ -16,7 +16,7 @@ from typing import Any
 
 _LIST_FIELDS = {"connect", "listen", "acl_actor_hosts"}
 _BOOL_FIELDS = {"shm", "multicast_scouting"}
-_INT_FIELDS = {"lease_ms", "api_port", "torch_threads", "api_max_body_bytes"}
+_INT_FIELDS = {"lease_ms", "api_port", "torch_threads", "blas_threads", "api_max_body_bytes"}
 
 
 @dataclass(frozen=True)
@@ -55,6 +55,12 @@ class Settings:
     # shared with busy actors, 1 can be much faster for small nets (neural_q measured 5-20x
     # slower per gradient step with 2 threads on 2 busy cores).
     torch_threads: int = 0
+    # numpy's and scipy's BLAS threads in a learner, evaluator or actor process (threadpoolctl).
+    # 1, as Ray gives its workers, because a service shares its cores with the others: for the
+    # small matrices of these nets, OpenBLAS's own threads cost more than they add (make bench's
+    # per-row costs of `cartpole appo (numpy)`, with and without the cap). 0 keeps the
+    # libraries' default, one thread per core.
+    blas_threads: int = 1
     zenoh_config: str = ""  # a zenoh json5 config file to start from (settings above override it)
     extra: Mapping[str, Any] = field(default_factory=dict)  # raw zenoh json5 overrides
 
@@ -127,6 +133,8 @@ def load_settings(environ: Mapping[str, str] | None = None) -> Settings:
         raise ValueError(
             "ZENRL_API_TLS_CERT and ZENRL_API_TLS_KEY go together: set both or neither"
         )
+    if settings.blas_threads < 0 or settings.torch_threads < 0:
+        raise ValueError("ZENRL_BLAS_THREADS and ZENRL_TORCH_THREADS must be 0 or more")
     if settings.mode not in ("peer", "client", "router"):
         raise ValueError(f"ZENRL_MODE must be peer, client or router, not {settings.mode!r}")
     return settings
