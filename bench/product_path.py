@@ -17,7 +17,8 @@ is timed apart. Each role's time split: the learner's ``time/ingest_s``, ``time/
 policy, record, bus, wait) from the line it logs when it leaves the job.
 
 SB3: :func:`bench.ppo_wallclock.train_sb3` in a fresh process (training time only, so the
-ratio is conservative for zenrl, whose clock also covers its evaluations).
+ratio is conservative for zenrl, whose clock also covers its evaluations), once before the
+CartPole jobs and once after; the ratios take the mean.
 """
 
 from __future__ import annotations
@@ -196,21 +197,32 @@ SCALING = {
 def emitter_scaling(quick: bool, timeout_s: float, work: Path) -> dict[str, Any]:
     """The emitter task's PPO (torch and numpy backends) and APPO jobs with 1 and 2 actors: env
     steps per second of the learner's elapsed time (periodic evaluation off, as a throughput
-    figure), and 2 over 1."""
+    figure), and 2 over 1. A job lasts seconds, so each count runs ``repeats`` times, 1 and 2
+    alternating (a slow spell of the machine then falls on both); each count's row is its
+    median run."""
     budget = 8_000 if quick else 40_000
-    out: dict[str, Any] = {"budget_env_steps": budget}
+    repeats = 1 if quick else 3
+    out: dict[str, Any] = {"budget_env_steps": budget, "repeats": repeats}
     for mode, (path, backend) in SCALING.items():
-        runs = {
-            n: train_on_stack(
-                path, budget, timeout_s, work, f"emitter-{mode}-{n}", n, True, backend
-            )
-            for n in (1, 2)
-        }
+        runs: dict[int, list[dict[str, Any]]] = {1: [], 2: []}
+        for rep in range(repeats):
+            for n in (1, 2):
+                name = f"emitter-{mode}-{n}-{rep}"
+                run = train_on_stack(path, budget, timeout_s, work, name, n, True, backend)
+                runs[n].append(run)
+        middle = {n: _median_run(r) for n, r in runs.items()}
         out[mode] = {
-            **{f"actors_{n}": r for n, r in runs.items()},
-            "speedup_2_over_1": runs[2]["env_steps_per_s"] / runs[1]["env_steps_per_s"],
+            **{f"actors_{n}": r for n, r in middle.items()},
+            **{f"actors_{n}_steps_per_s": [r["env_steps_per_s"] for r in runs[n]] for n in runs},
+            "speedup_2_over_1": middle[2]["env_steps_per_s"] / middle[1]["env_steps_per_s"],
         }
     return out
+
+
+def _median_run(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The run whose env steps/s is the median (the lower middle one of an even count)."""
+    ordered = sorted(runs, key=lambda r: r["env_steps_per_s"])
+    return ordered[(len(ordered) - 1) // 2]
 
 
 def actor_counts(quick: bool, timeout_s: float, work: Path) -> dict[str, Any]:
@@ -240,20 +252,31 @@ def actor_counts(quick: bool, timeout_s: float, work: Path) -> dict[str, Any]:
 
 def run(quick: bool = False, timeout_s: float = 1800.0) -> dict[str, Any]:
     budget = 30_000 if quick else 300_000
+    values = ppo_wallclock.ppo_config_values(0)
+
+    def sb3_run() -> dict[str, Any]:
+        return dict(
+            ppo_wallclock._in_fresh_process(
+                ppo_wallclock.train_sb3, budget, values, 1, timeout=timeout_s
+            )
+        )
+
+    # SB3 runs before and after the zenrl jobs, and the ratio takes the mean of the two: a slow
+    # spell of the machine during either side moves the ratio less.
+    sb3_before = sb3_run()
     work = Path(tempfile.mkdtemp(prefix="zenrl-bench-product-"))
     try:
         zenrl = {
             mode: train_on_stack(path, budget, timeout_s, work, f"cartpole-{mode}", backend=backend)
             for mode, (path, backend) in CARTPOLE.items()
         }
+        sb3_after = sb3_run()
         scaling = emitter_scaling(quick, timeout_s, work)
         counts = actor_counts(quick, timeout_s, work)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    values = ppo_wallclock.ppo_config_values(0)
-    sb3 = ppo_wallclock._in_fresh_process(
-        ppo_wallclock.train_sb3, budget, values, 1, timeout=timeout_s
-    )
+    runs = [sb3_before["seconds"], sb3_after["seconds"]]
+    sb3 = {**sb3_after, "seconds": sum(runs) / 2, "seconds_before_after": runs}
     return {
         "budget_env_steps": budget,
         "actors": ACTORS,

@@ -350,6 +350,13 @@ def product_path_rows(product: dict[str, Any] | None) -> list[tuple[str, str, st
     sb3 = product["sb3"]
     name = f"zenrl train cartpole {product['budget_env_steps'] // 1000}k steps, 2 actors"
     rows = [(name, "SB3 PPO, same settings: train seconds", _fmt(sb3["seconds"], "s"))]
+    if "seconds_before_after" in sb3:
+        before, after = sb3["seconds_before_after"]
+        rows[0] = (
+            name,
+            "SB3 PPO, same settings: train seconds, mean (before / after)",
+            f"{_fmt(sb3['seconds'], 's')} ({_fmt(before)} / {_fmt(after)})",
+        )
     for mode, r in product["zenrl"].items():
         rows += [
             (
@@ -366,6 +373,8 @@ def product_path_rows(product: dict[str, Any] | None) -> list[tuple[str, str, st
     scaling = product.get("emitter_scaling")
     if scaling:
         name = f"emitter job, {scaling['budget_env_steps'] // 1000}k steps, no periodic eval"
+        if scaling.get("repeats", 1) > 1:
+            name += f", median of {scaling['repeats']}"
         for mode in (m for m in ("ppo", "ppo_numpy", "appo", "appo_numpy") if m in scaling):
             one, two = scaling[mode]["actors_1"], scaling[mode]["actors_2"]
             rows += [
