@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from services.common.settings import Settings
+from services.common.settings import load_settings
 from services.common.threads import limit_blas_threads
 from shared.algorithms.loop import TrainingLoop
 from shared.bus.messages import TransitionBatch
@@ -155,7 +155,8 @@ def measure(path: str, seconds: float, backend: str | None = None) -> dict[str, 
 
 def run(quick: bool = False) -> dict[str, Any]:
     seconds = 2.0 if quick else 10.0
-    with limit_blas_threads(Settings().blas_threads):  # as a learner service has it
+    blas_threads = load_settings().blas_threads  # ZENRL_BLAS_THREADS, as a service reads it
+    with limit_blas_threads(blas_threads):
         experiments = {
             name: measure(path, seconds, backend) for name, (path, backend) in EXPERIMENTS.items()
         }
@@ -170,7 +171,7 @@ def run(quick: bool = False) -> dict[str, Any]:
             "ready, update, variables)"
         ),
         "seconds_each": seconds,
-        "blas_threads": Settings().blas_threads,
+        "blas_threads": blas_threads,
         "experiments": experiments,
         "blas_uncapped": {UNCAPPED: uncapped},
     }
