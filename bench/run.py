@@ -349,14 +349,12 @@ def product_path_rows(product: dict[str, Any] | None) -> list[tuple[str, str, st
         return []
     sb3 = product["sb3"]
     name = f"zenrl train cartpole {product['budget_env_steps'] // 1000}k steps, 2 actors"
-    rows = [(name, "SB3 PPO, same settings: train seconds", _fmt(sb3["seconds"], "s"))]
-    if "seconds_before_after" in sb3:
+    measure, figure = "SB3 PPO, same settings: train seconds", _fmt(sb3["seconds"], "s")
+    if "seconds_before_after" in sb3:  # a run that timed SB3 before and after zenrl's jobs
         before, after = sb3["seconds_before_after"]
-        rows[0] = (
-            name,
-            "SB3 PPO, same settings: train seconds, mean (before / after)",
-            f"{_fmt(sb3['seconds'], 's')} ({_fmt(before)} / {_fmt(after)})",
-        )
+        measure += ", mean (before / after)"
+        figure += f" ({_fmt(before)} / {_fmt(after)})"
+    rows = [(name, measure, figure)]
     for mode, r in product["zenrl"].items():
         rows += [
             (
