@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from shared.bus.messages import TransitionBatch
+from shared.seeds import training_seeds
 from shared.tasks.base import TaskSpec
 
 
@@ -98,13 +99,13 @@ def record_lessons(
             f"task {task.name!r} has no teacher {name!r}; controllers: {sorted(task.controllers)}"
         )
     env = task.make_env(**task_args)
-    seeds = np.random.SeedSequence([seed, 0x1E550]).generate_state(max(n_lessons, 1))
+    seeds = training_seeds(np.random.SeedSequence([seed, 0x1E550]), max(n_lessons, 1))
     try:
         controller = task.controllers[name](env)
         lessons = []
         for i in range(n_lessons):
             controller.reset()
-            lessons.append(play_episode(task, env, controller.act, int(seeds[i])))
+            lessons.append(play_episode(task, env, controller.act, seeds[i]))
         return lessons
     finally:
         env.close()

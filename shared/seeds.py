@@ -12,7 +12,8 @@ Each role owns one disjoint range of those numbers:
 
 A choice refuses ``report`` seeds; a report says which role its seeds had. A job's actors seed
 their first training episode with a 32-bit draw (:func:`training_env_seed`) that skips the
-``select`` and ``report`` ranges, so no training episode starts as a chosen or reported one.
+``select`` and ``report`` ranges, so no training episode starts as a chosen or reported one; the
+studies' online trials and training phases draw theirs the same way (:func:`training_seeds`).
 """
 
 from __future__ import annotations
@@ -90,14 +91,25 @@ def check_choice_seeds(seed: int, episodes: int, what: str) -> SeedRole:
     return role
 
 
+def training_seeds(seed_seq: np.random.SeedSequence, n: int) -> list[int]:
+    """``n`` 32-bit seeds for training episodes, drawn from ``seed_seq``: its first ``n`` draws,
+    each one that lies in the select or report range replaced by the next later draw that does
+    not. So a draw outside them keeps its place (the same seeds as a plain ``generate_state(n)``
+    wherever no draw was held out), and a rerun draws the same seeds."""
+    held_out = range(RANGES[SeedRole.SELECT].start, RANGES[SeedRole.REPORT].stop)
+    # Each draw lands in the held-out 2M of 2**32 with p < 0.0005: a few spares cover n draws.
+    spares = 8 + n // 256
+    while True:
+        draws = [int(d) for d in seed_seq.generate_state(n + spares)]
+        replacements = iter(d for d in draws[n:] if d not in held_out)
+        try:
+            return [d if d not in held_out else next(replacements) for d in draws[:n]]
+        except StopIteration:  # more held-out draws than spares (never seen): draw more
+            spares *= 2
+
+
 def training_env_seed(seed_seq: np.random.SeedSequence) -> int:
     """A 32-bit env seed for an actor's training episodes, drawn from ``seed_seq``: its first
     draw that lies in neither the select nor the report range (the draws are the same on a
     rerun, so a job stays reproducible)."""
-    held_out = range(RANGES[SeedRole.SELECT].start, RANGES[SeedRole.REPORT].stop)
-    draws = 1
-    while True:  # each draw lands in the held-out 2M of 2**32 with p < 0.0005
-        seed = int(seed_seq.generate_state(draws)[-1])
-        if seed not in held_out:
-            return seed
-        draws += 1
+    return training_seeds(seed_seq, 1)[0]

@@ -71,6 +71,30 @@ def test_an_actors_training_seed_skips_the_select_and_report_ranges() -> None:
     assert chosen not in held_out and chosen == int(seq.generate_state(2)[1])
 
 
+def test_training_seeds_keep_every_draw_outside_the_held_out_ranges_in_its_place() -> None:
+    from shared.seeds import training_env_seed, training_seeds
+
+    held_out = range(first_seed(SeedRole.SELECT), RANGES[SeedRole.REPORT].stop)
+    # entropy whose first 4,000 draws hold some in the select or report range
+    for k in range(1000):
+        seq = np.random.SeedSequence([11, k])
+        plain = [int(d) for d in seq.generate_state(4000)]
+        if sum(d in held_out for d in plain) >= 2:
+            break
+    else:
+        pytest.fail("no entropy with held-out draws")
+    seeds = training_seeds(seq, 4000)
+    assert len(seeds) == 4000 and not any(s in held_out for s in seeds)
+    kept = [i for i, d in enumerate(plain) if d not in held_out]
+    assert [seeds[i] for i in kept] == [plain[i] for i in kept]
+    # the replacements are the next later draws, in order, outside the ranges
+    later = [int(d) for d in seq.generate_state(4100)[4000:] if int(d) not in held_out]
+    replaced = [seeds[i] for i, d in enumerate(plain) if d in held_out]
+    assert replaced == later[: len(replaced)]
+    assert training_seeds(seq, 4000) == seeds  # a rerun draws the same
+    assert training_env_seed(seq) == seeds[0]
+
+
 def _zenrl(*argv: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "services.cli", *argv],

@@ -23,6 +23,7 @@ import numpy as np
 from shared.algorithms.loop import TrainingLoop
 from shared.evaluation import run_episode
 from shared.policies.loading import LearnedController, policy_from_weights
+from shared.seeds import training_seeds
 from shared.tasks.base import TaskSpec
 from studies.common.learners import build_learner
 
@@ -73,9 +74,8 @@ def run_experiment(
         )
         loop = TrainingLoop(env, learner, np.random.default_rng(seed), None, run_id="protocol")
         seeds = iter(
-            int(s)
-            for s in np.random.SeedSequence([seed, 0x5EED]).generate_state(
-                phases * (train_episodes + eval_episodes)
+            training_seeds(
+                np.random.SeedSequence([seed, 0x5EED]), phases * (train_episodes + eval_episodes)
             )
         )
         results = []

@@ -19,6 +19,7 @@ import numpy as np
 from shared.algorithms.loop import TrainingLoop
 from shared.evaluation import run_episode
 from shared.policies.loading import LearnedController, policy_from_weights
+from shared.seeds import training_seeds
 from shared.tasks.base import Controller, TaskSpec
 from studies.common.learners import build_learner
 
@@ -76,11 +77,11 @@ def learning_trials(
             task, task_args, algorithm, config, seed, env.observation_space, env.action_space
         )
         loop = TrainingLoop(env, learner, np.random.default_rng(seed), 1, run_id="trials")
-        seeds = np.random.SeedSequence([seed, 0x7E1A]).generate_state(trials)
+        seeds = training_seeds(np.random.SeedSequence([seed, 0x7E1A]), trials)
         results = []
         for trial in range(trials):
             # Each trial's actions come from a generator of its own seed, as in controller_trials.
-            played = loop.episode(int(seeds[trial]), np.random.default_rng(int(seeds[trial])))
+            played = loop.episode(seeds[trial], np.random.default_rng(seeds[trial]))
             outcome = task.outcome(
                 played.terminated, played.truncated, played.info, played.episode_return
             )
@@ -110,10 +111,10 @@ def controller_trials(
     """The same trials (same seeds) played by a fixed controller."""
     env = task.make_env(**dict(task_args or {}))
     try:
-        seeds = np.random.SeedSequence([seed, 0x7E1A]).generate_state(trials)
+        seeds = training_seeds(np.random.SeedSequence([seed, 0x7E1A]), trials)
         out = []
         for trial in range(trials):
-            result = run_episode(task, env, controller, int(seeds[trial]))
+            result = run_episode(task, env, controller, seeds[trial])
             out.append(
                 Trial(
                     trial,
