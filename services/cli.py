@@ -371,7 +371,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="on the zenrl cluster that `zenrl up --ray` started (default: this machine's Ray)",
     )
     p.set_defaults(func=cmd_train)
-    p = sub.add_parser("sweep", help="run a sweep of experiments (resumable) and write tables")
+    p = sub.add_parser(
+        "sweep",
+        help="run a sweep of experiments and write tables; rerun to resume (a run whose "
+        "experiment changed since it was recorded runs again)",
+    )
     p.add_argument("sweep")
     p.add_argument("--actors", type=int, default=2)
     p.add_argument("--seeds", type=int, nargs="*", default=None, help="override the seeds")

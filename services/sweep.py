@@ -2,7 +2,10 @@
 
 Each finished run is appended to ``<var>/sweeps/<name>/results.jsonl`` as soon as it ends, so an
 interrupted sweep (Ctrl-C, a killed machine) resumes where it stopped: runs already recorded are
-skipped. The tables are rewritten after every run.
+skipped. A record counts only for the experiment it was run on (its SHA-256 is kept with it): a
+run whose experiment has changed since (the sweep file, its base experiment, ``--set``) runs
+again, and the tables hold only records of the experiments as they are now. The tables are
+rewritten after every run.
 """
 
 from __future__ import annotations
@@ -22,7 +25,14 @@ from shared.sweep import Sweep, SweepRun, expand, load_sweep, markdown, set_path
 log = logging.getLogger(__name__)
 
 
+def experiment_digest(experiment: dict[str, Any]) -> str:
+    """SHA-256 of a run's experiment table (canonical JSON; a TOML date as its text)."""
+    text = json.dumps(experiment, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def read_results(path: Path) -> dict[str, dict[str, Any]]:
+    """The last record of each run id in ``path`` (none for a missing file)."""
     done: dict[str, dict[str, Any]] = {}
     if path.exists():
         for line in path.read_text().splitlines():
@@ -53,6 +63,7 @@ def run_one(client: ApiClient, run: SweepRun, timeout: float) -> dict[str, Any]:
     rows = (job.get("final_evaluation") or {}).get("rows") or []
     return {
         "run_id": run.run_id,
+        "experiment_sha256": experiment_digest(run.experiment),
         "labels": run.labels,
         "seed": run.seed,
         "job_id": job["id"],
@@ -112,12 +123,25 @@ def run_sweep(
     runs = expand(sweep, base)
     results_path = state_dir / sweep.name / "results.jsonl"
     results_path.parent.mkdir(parents=True, exist_ok=True)
-    done = read_results(results_path)
+    recorded = read_results(results_path)
+    done = {
+        run.run_id: recorded[run.run_id]
+        for run in runs
+        if run.run_id in recorded
+        and recorded[run.run_id].get("experiment_sha256") == experiment_digest(run.experiment)
+    }
+    changed = sum(1 for run in runs if run.run_id in recorded and run.run_id not in done)
     todo = [run for run in runs if run.run_id not in done]
     print(
         f"sweep {sweep.name}: {len(runs)} runs, {len(runs) - len(todo)} already done",
         file=sys.stderr,
     )
+    if changed:
+        print(
+            f"    {changed} recorded run(s) were made from an experiment that has changed since "
+            "(or before records named theirs): they run again",
+            file=sys.stderr,
+        )
     for i, run in enumerate(todo, 1):
         print(f"[{i}/{len(todo)}] {run.run_id}", file=sys.stderr, flush=True)
         record = run_one(client, run, timeout_per_run)

@@ -143,3 +143,39 @@ def test_a_reduced_variant_keeps_its_own_results(sweep_file, tmp_path):
     run_sweep(str(sweep_file), full, state, out)
     assert len(full.submitted) == 8  # nothing from the reduced variant counts as done
     assert (out / f"{variant}_tables.md").exists() and (out / "mini_tables.md").exists()
+
+
+def test_a_resumed_sweep_reruns_the_runs_whose_experiment_changed(sweep_file, tmp_path):
+    state, out = tmp_path / "state", tmp_path / "out"
+    run_sweep(str(sweep_file), FakeClient(), state, out)
+    unchanged = FakeClient()
+    run_sweep(str(sweep_file), unchanged, state, out)
+    assert unchanged.submitted == []  # the same experiments: every run counts as done
+    # The base experiment changes under the recorded runs: none of them counts any more.
+    (tmp_path / "base.toml").write_text(BASE_TOML.replace("[budget]", "note = 1\n[budget]"))
+    changed = FakeClient()
+    results = run_sweep(str(sweep_file), changed, state, out)
+    assert len(changed.submitted) == 8
+    assert {r["job_id"] for r in results} == {f"job-{i}" for i in range(1, 9)}
+    assert all(e["algorithm"]["note"] == 1 for e in changed.submitted)  # under [algorithm]
+    # One axis value changes in the sweep file: only that value's runs (2 labels x 2 seeds) rerun.
+    sweep_file.write_text(SWEEP_TOML.replace('activation" = "relu"', 'activation" = "gelu"'))
+    edited = FakeClient()
+    results = run_sweep(str(sweep_file), edited, state, out)
+    assert len(edited.submitted) == 4
+    assert all(e["algorithm"]["config"]["activation"] == "gelu" for e in edited.submitted)
+    assert len(results) == 8
+    assert (out / "mini_runs.csv").read_text().count("\n") == 9
+
+
+def test_records_that_name_no_experiment_run_again(sweep_file, tmp_path):
+    state, out = tmp_path / "state", tmp_path / "out"
+    run_sweep(str(sweep_file), FakeClient(), state, out)
+    results_path = state / "mini" / "results.jsonl"
+    records = [json.loads(line) for line in results_path.read_text().splitlines()]
+    for record in records[:3]:  # as a sweep wrote them before records named their experiment
+        del record["experiment_sha256"]
+    results_path.write_text("".join(json.dumps(r) + "\n" for r in records))
+    resumed = FakeClient()
+    run_sweep(str(sweep_file), resumed, state, out)
+    assert len(resumed.submitted) == 3
