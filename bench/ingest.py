@@ -146,7 +146,7 @@ def receiver_main(
                 counts["messages"] += 1
 
             subscriber = bus.session.declare_subscriber(keys.transitions(JOB_ID), on_sample)
-            result = _measure(
+            result = measure_window(
                 lambda: (counts["messages"] * rows, counts["messages"], counts["bytes"]),
                 lambda: counts["messages"],
                 expected_messages,
@@ -165,7 +165,7 @@ def receiver_main(
         shutil.rmtree(checkpoint_root, ignore_errors=True)
 
 
-def _measure(
+def measure_window(
     snapshot: Any,
     accounted: Any,
     expected_messages: int,
@@ -238,7 +238,7 @@ def _receive_learner(
         offered.append((time.perf_counter(), seen()))
         return algorithm.rows, algorithm.batches, 0  # bytes: the raw path reports them
 
-    result = _measure(
+    result = measure_window(
         snapshot,
         accounted,
         expected_messages,
@@ -278,12 +278,15 @@ def run_once(
     timeout_s: float = 120.0,
     placement: Placement = LOOPBACK,
     own_core: bool = False,
+    receiver_target: Any = None,
 ) -> dict[str, Any]:
     """One measurement: router, receiver and publishers as fresh processes, placed by
     ``placement`` (the receiver beside the router, publisher ``i`` on ``placement.actor(i)``).
     ``own_core``: the receiver alone on one core, the router and publishers on the rest
-    (:func:`bench._common.core_split`), as a learner on its own machine."""
-    if mode not in MODES:
+    (:func:`bench._common.core_split`), as a learner on its own machine. ``receiver_target``: a
+    receiver process function with :func:`receiver_main`'s arguments, which then takes ``mode``
+    as its own (:mod:`bench.ingest_paths`)."""
+    if receiver_target is None and mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}")
     split = core_split() if own_core else None
     receiver_cores, other_cores = split if split else (None, None)
@@ -292,7 +295,7 @@ def run_once(
     go, stop = SPAWN.Event(), SPAWN.Event()
     receiver_ready = SPAWN.Event()
     receiver = process(
-        receiver_main,
+        receiver_target or receiver_main,
         (
             mode,
             endpoint,

@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from bench import ingest, netns_bus, weights_broadcast
+from bench import ingest, ingest_paths, netns_bus, weights_broadcast
 from bench._common import Placement, core_split
 
 pytestmark = pytest.mark.timeout(120)
@@ -39,6 +39,17 @@ def test_ingest_with_the_receiver_on_its_own_core():
         "learner", rows=100, warmup_s=0.0, window_s=10.0, max_messages=150, own_core=True
     )
     assert result["messages"] + result["inbox_overflow"] == 300
+
+
+@pytest.mark.parametrize("path", ingest_paths.PATHS)
+def test_each_diagnosed_ingest_path_counts_what_the_publishers_send(path):
+    result = ingest.run_once(
+        path, rows=100, warmup_s=0.0, window_s=10.0, max_messages=150,
+        receiver_target=ingest_paths.paths_receiver,
+    )  # fmt: skip
+    assert result["mode"] == path and result["published_messages"] == 300
+    assert result["rows"] == result["messages"] * 100 and result["drops"] == {}
+    assert result["messages"] + result["overflow"] == 300
 
 
 def test_ingest_cpu_cost_runs_the_learner_path():
