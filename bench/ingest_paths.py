@@ -113,7 +113,6 @@ def paths_receiver(
         )
         close()
         result.update(role="receiver", mode=path, overflow=overflow(), drops=drops())
-
         results.put(result)
     finally:
         bus.close()
