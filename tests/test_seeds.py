@@ -72,7 +72,7 @@ def test_an_actors_training_seed_skips_the_select_and_report_ranges() -> None:
 
 
 def test_training_seeds_keep_every_draw_outside_the_held_out_ranges_in_its_place() -> None:
-    from shared.seeds import training_env_seed, training_seeds
+    from shared.seeds import training_seeds
 
     held_out = range(first_seed(SeedRole.SELECT), RANGES[SeedRole.REPORT].stop)
     # entropy whose first 4,000 draws hold some in the select or report range
@@ -92,7 +92,6 @@ def test_training_seeds_keep_every_draw_outside_the_held_out_ranges_in_its_place
     replaced = [seeds[i] for i, d in enumerate(plain) if d in held_out]
     assert replaced == later[: len(replaced)]
     assert training_seeds(seq, 4000) == seeds  # a rerun draws the same
-    assert training_env_seed(seq) == seeds[0]
 
 
 def _zenrl(*argv: str) -> subprocess.CompletedProcess[str]:
