@@ -116,8 +116,10 @@ def test_a_service_process_caps_numpys_blas_threads(setting, threads, tmp_path):
         capture_output=True,
         text=True,
         timeout=120,
-        check=True,
+        check=False,
     )
+    # Its stderr in the failure: once, under the full suite's load, this process died of SIGABRT.
+    assert done.returncode == 0, f"exit {done.returncode}: {done.stderr[-3000:]}"
     pools = json.loads(done.stdout.strip().splitlines()[-1])
     assert pools == [threads, threads]  # numpy's OpenBLAS and scipy's
 
