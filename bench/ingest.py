@@ -20,10 +20,12 @@ in a fixed window after a warm-up.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import queue
 import shutil
 import tempfile
 import time
+from collections.abc import Iterator
 from multiprocessing.synchronize import Event
 from pathlib import Path
 from typing import Any
@@ -128,12 +130,7 @@ def receiver_main(
     The window also ends once ``expected_messages`` are accounted for (accepted, overflowed or
     dropped), which is how a capped run (the smoke test) finishes early.
     """
-    from services.common.zenoh_bus import ZenohBus
-
-    pin_to(cores)
-    bus = ZenohBus(client_settings(router, shm))
-    checkpoint_root = Path(tempfile.mkdtemp(prefix="zenrl-bench-ingest-"))
-    try:
+    with receiver_session(router, shm, cores) as (bus, checkpoint_root):
         if mode == "learner":
             result = _receive_learner(
                 bus, checkpoint_root, expected_messages, warmup_s, window_s, ready, go
@@ -160,6 +157,21 @@ def receiver_main(
             raise ValueError(f"unknown mode {mode!r}")
         result.update(role="receiver", mode=mode)
         results.put(result)
+
+
+@contextlib.contextmanager
+def receiver_session(
+    router: str, shm: bool, cores: frozenset[int] | None
+) -> Iterator[tuple[Any, Path]]:
+    """A receiver process's setting: pinned to ``cores``, a zenoh client of ``router``, and a
+    scratch checkpoint folder for a ``JobLearner``; both closed and removed on the way out."""
+    from services.common.zenoh_bus import ZenohBus
+
+    pin_to(cores)
+    bus = ZenohBus(client_settings(router, shm))
+    checkpoint_root = Path(tempfile.mkdtemp(prefix="zenrl-bench-ingest-"))
+    try:
+        yield bus, checkpoint_root
     finally:
         bus.close()
         shutil.rmtree(checkpoint_root, ignore_errors=True)

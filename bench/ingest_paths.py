@@ -20,15 +20,12 @@ Prints each path's median rows/s and its ratio over raw's.
 from __future__ import annotations
 
 import argparse
-import shutil
-import tempfile
 import time
 from multiprocessing.synchronize import Event
-from pathlib import Path
 from typing import Any
 
-from bench._common import client_settings, median, pin_to
-from bench.ingest import measure_window, run_once
+from bench._common import median
+from bench.ingest import measure_window, receiver_session, run_once
 from bench.ingest_job import JOB_ID, make_job_learner
 from shared.bus import keys
 from shared.bus.inbox import Inbox
@@ -51,56 +48,9 @@ def paths_receiver(
     cores: frozenset[int] | None = None,
 ) -> None:
     """A receiver for :func:`bench.ingest.run_once` (its ``receiver_target``)."""
-    import zenoh
-
-    from services.common.zenoh_bus import ZenohBus
-
-    pin_to(cores)
-    bus = ZenohBus(client_settings(router, shm))
-    checkpoint_root = Path(tempfile.mkdtemp(prefix="zenrl-bench-paths-"))
-    counts = {"rows": 0, "messages": 0}
-    learner = make_job_learner(bus, checkpoint_root) if path == "polled_learner" else None
-
-    def drops() -> dict[str, int]:
-        return learner.drops.as_dict() if learner is not None else {}
-
-    def accept(key: str, payload: bytes) -> None:
-        if learner is None:
-            counts["rows"] += rows
-            counts["messages"] += 1
-        else:
-            learner.ingest(key, payload)
-            counts["rows"], counts["messages"] = learner.algorithm.rows, learner.algorithm.batches
-
-    try:
-        key = keys.transitions(JOB_ID)
-        if path == "handoff":
-            inbox = Inbox(capacity=256)
-            handle = bus.subscribe_inbox(key, inbox)
-
-            def step() -> None:
-                item = inbox.take(0.05)
-                if item is not None:
-                    accept(*item)
-                    for queued in inbox.drain(POLL_BATCH):
-                        accept(*queued)
-
-            close, overflow = handle.close, lambda: inbox.overflow
-        elif path in ("polled", "polled_learner"):
-            subscriber = bus.session.declare_subscriber(key, zenoh.handlers.FifoChannel(256))
-
-            def step() -> None:
-                for _ in range(POLL_BATCH):
-                    sample = subscriber.try_recv()
-                    if sample is None:
-                        time.sleep(0.0002)
-                        return
-                    accept(str(sample.key_expr), sample.payload.to_bytes())
-
-            # A full channel blocks zenoh's receive thread (back-pressure): nothing overflows.
-            close, overflow = subscriber.undeclare, lambda: 0
-        else:
-            raise ValueError(f"unknown path {path!r}")
+    with receiver_session(router, shm, cores) as (bus, checkpoint_root):
+        learner = make_job_learner(bus, checkpoint_root) if path == "polled_learner" else None
+        step, close, overflow, counts = _path(path, bus, learner, rows)
         result = measure_window(
             lambda: (counts["rows"], counts["messages"], 0),
             lambda: counts["messages"] + overflow(),
@@ -112,11 +62,53 @@ def paths_receiver(
             step,
         )
         close()
-        result.update(role="receiver", mode=path, overflow=overflow(), drops=drops())
+        drops = learner.drops.as_dict() if learner is not None else {}
+        result.update(role="receiver", mode=path, overflow=overflow(), drops=drops)
         results.put(result)
-    finally:
-        bus.close()
-        shutil.rmtree(checkpoint_root, ignore_errors=True)
+
+
+def _path(path: str, bus: Any, learner: Any, rows: int) -> tuple[Any, Any, Any, dict[str, int]]:
+    """The receive loop's step, its close, its overflow count and its counters, for ``path``:
+    each payload counted, or fed to ``learner`` when there is one."""
+    import zenoh
+
+    counts = {"rows": 0, "messages": 0}
+
+    def accept(key: str, payload: bytes) -> None:
+        if learner is None:
+            counts["rows"] += rows
+            counts["messages"] += 1
+        else:
+            learner.ingest(key, payload)
+            counts["rows"], counts["messages"] = learner.algorithm.rows, learner.algorithm.batches
+
+    key = keys.transitions(JOB_ID)
+    if path == "handoff":
+        inbox = Inbox(capacity=256)
+        handle = bus.subscribe_inbox(key, inbox)
+
+        def take() -> None:
+            item = inbox.take(0.05)
+            if item is not None:
+                accept(*item)
+                for queued in inbox.drain(POLL_BATCH):
+                    accept(*queued)
+
+        return take, handle.close, lambda: inbox.overflow, counts
+    if path in ("polled", "polled_learner"):
+        subscriber = bus.session.declare_subscriber(key, zenoh.handlers.FifoChannel(256))
+
+        def poll() -> None:
+            for _ in range(POLL_BATCH):
+                sample = subscriber.try_recv()
+                if sample is None:
+                    time.sleep(0.0002)
+                    return
+                accept(str(sample.key_expr), sample.payload.to_bytes())
+
+        # A full channel blocks zenoh's receive thread (back-pressure): nothing overflows.
+        return poll, subscriber.undeclare, lambda: 0, counts
+    raise ValueError(f"unknown path {path!r}")
 
 
 def main(argv: list[str] | None = None) -> int:
