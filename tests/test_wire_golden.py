@@ -3,7 +3,10 @@
 The bytes in ``tests/golden/wire/<case>.bin`` were recorded from the encoder as it stood before
 the schema was declared once in code, so a change to the codec that moves a single byte (field
 order, an int sent as a float, a default no longer sent) fails here. Each kind has one message
-with every field set and one that leaves its optional fields at their defaults.
+with every field set and one that leaves its optional fields at their defaults, as a msgpack
+map (the form every kind has; a receiver still takes transitions so). The transitions frame,
+the form senders use for transitions since the frame came, has its own two recordings
+(``transitions_frame_*``).
 
 Record again (only for a deliberate protocol change, with a new schema version):
 ``.venv/bin/python -m tests.test_wire_golden``.
@@ -34,6 +37,7 @@ from shared.bus.messages import (
     WeightsDelta,
     decode_message,
     encode_message,
+    encode_message_map,
 )
 
 WIRE = Path(__file__).parent / "golden" / "wire"
@@ -123,6 +127,12 @@ CASES: dict[str, Any] = {
 }
 
 
+FRAME_CASES = {
+    "transitions_frame_full": CASES["transitions_full"],
+    "transitions_frame_minimal": CASES["transitions_minimal"],
+}
+
+
 def _expected(message: Any) -> Any:
     """What the receiver holds: a sha256 left empty by the sender is filled in on the wire."""
     if isinstance(message, (Weights, WeightsDelta)) and not message.sha256:
@@ -153,21 +163,26 @@ def assert_same(got: Any, want: Any, where: str = "") -> None:
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
-def test_encoding_is_byte_identical_to_the_recorded_bytes(name):
-    assert encode_message(CASES[name]) == (WIRE / f"{name}.bin").read_bytes()
+def test_the_map_encoding_is_byte_identical_to_the_recorded_bytes(name):
+    assert encode_message_map(CASES[name]) == (WIRE / f"{name}.bin").read_bytes()
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
+@pytest.mark.parametrize("name", sorted(FRAME_CASES))
+def test_a_transition_frame_is_byte_identical_to_the_recorded_bytes(name):
+    assert encode_message(FRAME_CASES[name]) == (WIRE / f"{name}.bin").read_bytes()
+
+
+@pytest.mark.parametrize("name", sorted(CASES) + sorted(FRAME_CASES))
 def test_the_recorded_bytes_decode_to_the_message(name):
     decoded = decode_message((WIRE / f"{name}.bin").read_bytes())
-    assert_same(decoded, _expected(CASES[name]), name)
+    assert_same(decoded, _expected({**CASES, **FRAME_CASES}[name]), name)
 
 
 def test_every_kind_has_a_recorded_message():
     from shared.bus.messages import MESSAGE_TYPES
 
     assert {message.kind for message in CASES.values()} == set(MESSAGE_TYPES)
-    assert {path.stem for path in WIRE.glob("*.bin")} == set(CASES)
+    assert {path.stem for path in WIRE.glob("*.bin")} == set(CASES) | set(FRAME_CASES)
 
 
 def test_the_rows_alone_encode_as_inside_an_evaluation():
@@ -180,6 +195,9 @@ def test_the_rows_alone_encode_as_inside_an_evaluation():
 def record() -> None:
     WIRE.mkdir(parents=True, exist_ok=True)
     for name, message in CASES.items():
+        (WIRE / f"{name}.bin").write_bytes(encode_message_map(message))
+        print(f"recorded {name}.bin")
+    for name, message in FRAME_CASES.items():
         (WIRE / f"{name}.bin").write_bytes(encode_message(message))
         print(f"recorded {name}.bin")
 

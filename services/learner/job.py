@@ -40,6 +40,7 @@ from shared.bus.messages import (
     WeightsDelta,
     decode_message,
     encode_message,
+    transition_layouts,
 )
 from shared.experience import select_rows
 from shared.experiment import Experiment, parse_experiment
@@ -89,6 +90,7 @@ class JobLearner:
         self.checkpoints = CheckpointDir(options.checkpoint_root, self.job_id)
         self.drops = DropCounter()
         self.sequences = SequenceTracker()
+        self.transition_layouts = transition_layouts()  # frame layouts checked once each
         self.env_steps = self.episodes = self.updates = 0
         self.version = 0
         self.metrics: dict[str, float] = {}
@@ -235,7 +237,9 @@ class JobLearner:
     def _ingest(self, key: str, payload: bytes) -> None:
         channel = "transitions"
         try:
-            batch = decode_message(payload, expected=TransitionBatch)
+            batch = decode_message(
+                payload, expected=TransitionBatch, layouts=self.transition_layouts
+            )
         except DecodeError as exc:
             self.drops.add(exc.reason, channel=channel, detail=str(exc))
             self._skip_sequence(key, exc)

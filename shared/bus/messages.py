@@ -15,6 +15,7 @@ from typing import Annotated, Any, ClassVar, get_args
 import numpy as np
 
 from shared.bus.codec import DecodeError, arrays_digest, pack, unpack
+from shared.bus.frame import LayoutCache, encode_frame, is_frame, read_columns, split_frame
 
 # Defined with the schema's value checks; the API's request schema takes its limits from here.
 from shared.bus.schema import INT64_MAX as INT64_MAX
@@ -84,39 +85,54 @@ class TransitionBatch(Record):
     def __len__(self) -> int:
         return int(self.reward.shape[0])
 
+    def columns(self) -> list[tuple[str, np.ndarray]]:
+        """Every column, the declared ones in order, then the extras."""
+        return [*((name, getattr(self, name)) for name in self.ARRAYS), *self.extras.items()]
+
     def check(self) -> None:
-        """Every column has the rows of ``reward``, of the dtype it is declared with; the
-        float columns are finite. (This runs for every batch a learner takes: one pass over
+        """The columns' shapes and dtypes (:func:`check_transition_columns`); the float columns
+        are finite. (This runs for every batch a learner takes in the map form: one pass over
         the columns, one finiteness scope for all of them.)"""
-        if self.reward.ndim != 1:
-            raise DecodeError("shape", "reward must be one-dimensional")
-        n = self.reward.shape[0]
-        for name, arr in [
-            *((name, getattr(self, name)) for name in self.ARRAYS),
-            *self.extras.items(),
-        ]:
-            if arr.ndim == 0 or arr.shape[0] != n:
-                raise DecodeError("shape", f"{name} has {arr.shape}, expected {n} rows")
-        if self.obs.shape != self.next_obs.shape:
-            raise DecodeError("shape", "obs and next_obs differ in shape")
-        for name in ("terminated", "truncated"):
-            arr = getattr(self, name)
-            if arr.dtype != np.bool_ or arr.ndim != 1:
-                raise DecodeError("schema", f"{name} must be bool [n]")
-        for name in ("episode_id", "step_index", "policy_version"):
-            arr = getattr(self, name)
-            if arr.dtype.kind not in "iu" or arr.ndim != 1:
-                raise DecodeError("schema", f"{name} must be int [n]")
+        clash = sorted(set(self.extras) & set(self.ARRAYS))
+        if clash:
+            raise DecodeError("schema", f"extras named like a column: {clash}")
+        check_transition_columns({name: (arr.dtype, arr.shape) for name, arr in self.columns()})
         floats = [("obs", self.obs), ("next_obs", self.next_obs), ("reward", self.reward)]
-        for name, arr in floats:
-            if arr.dtype.kind != "f":
-                raise DecodeError("schema", f"{name} must be float")
         bad = first_nonfinite([*floats, ("action", self.action)])  # a float action: checked too
         if bad is not None:
             raise DecodeError("nonfinite", f"{bad} holds NaN or inf")
 
 
+def check_transition_columns(columns: dict[str, tuple[np.dtype[Any], tuple[int, ...]]]) -> None:
+    """A transition batch's rules on its columns' dtypes and shapes (rows first), for both
+    forms: the map's arrays, and the frame's layout (checked once per layout). Every declared
+    column is there, every column has the rows of ``reward``, and each has its dtype."""
+    for name in TransitionBatch.ARRAYS:
+        if name not in columns:
+            raise DecodeError("schema", f"missing field {name!r}")
+    if len(columns["reward"][1]) != 1:
+        raise DecodeError("shape", "reward must be one-dimensional")
+    n = columns["reward"][1][0]
+    for name, (_, shape) in columns.items():
+        if len(shape) == 0 or shape[0] != n:
+            raise DecodeError("shape", f"{name} has {shape}, expected {n} rows")
+    if columns["obs"][1] != columns["next_obs"][1]:
+        raise DecodeError("shape", "obs and next_obs differ in shape")
+    for name in ("terminated", "truncated"):
+        dtype, shape = columns[name]
+        if dtype != np.bool_ or len(shape) != 1:
+            raise DecodeError("schema", f"{name} must be bool [n]")
+    for name in ("episode_id", "step_index", "policy_version"):
+        dtype, shape = columns[name]
+        if dtype.kind not in "iu" or len(shape) != 1:
+            raise DecodeError("schema", f"{name} must be int [n]")
+    for name in ("obs", "next_obs", "reward"):
+        if columns[name][0].kind != "f":
+            raise DecodeError("schema", f"{name} must be float")
+
+
 TransitionBatch.ARRAYS = fields_of_type(TransitionBatch, np.ndarray)
+_ARRAY_NAMES = frozenset(TransitionBatch.ARRAYS)
 
 
 @dataclass(frozen=True)
@@ -334,20 +350,92 @@ _HEADER_FIELDS = ("job_id", "actor_id", "run_id", "seq")
 
 
 def encode_message(message: Message) -> bytes:
-    """Encode a message with its schema version and kind."""
+    """Encode a message with its schema version and kind: a transition batch as a frame
+    (:mod:`shared.bus.frame`), every other message as a msgpack map."""
+    if isinstance(message, TransitionBatch):
+        return _encode_transition_frame(message)
+    return encode_message_map(message)
+
+
+def encode_message_map(message: Message) -> bytes:
+    """A message as a msgpack map (a transition batch too: receivers take both forms)."""
     return pack({"v": SCHEMA_VERSION, "kind": message.kind, **message.to_map()})
+
+
+_FRAME_IDENTITY = frozenset(["v", "kind", *_HEADER_FIELDS])
+
+
+def _encode_transition_frame(batch: TransitionBatch) -> bytes:
+    clash = sorted(set(batch.extras) & set(TransitionBatch.ARRAYS))
+    if clash:
+        raise ValueError(f"extras named like a column: {clash}")
+    identity = {"v": SCHEMA_VERSION, "kind": batch.kind}
+    identity.update((name, getattr(batch, name)) for name in _HEADER_FIELDS)
+    return encode_frame(identity, batch.columns())
+
+
+def transition_layouts(capacity: int = 64) -> LayoutCache:
+    """A receiver's cache of the transition frame layouts it has checked (pass it to
+    :func:`decode_message`): a known layout is not checked again."""
+    return LayoutCache(check_transition_columns, capacity)
+
+
+def _decode_transition_frame(payload: bytes, layouts: LayoutCache | None) -> TransitionBatch:
+    identity, layout, data_at = split_frame(payload)
+    version = identity.get("v")
+    if version != SCHEMA_VERSION:
+        raise DecodeError("version", f"schema version {version!r}, this build speaks 1")
+    header = {k: identity[k] for k in _HEADER_FIELDS if k in identity}
+    try:
+        if identity.keys() != _FRAME_IDENTITY or identity["kind"] != TransitionBatch.kind:
+            raise DecodeError(
+                "schema", f"a frame's identity must be the map {sorted(_FRAME_IDENTITY)}"
+            )
+        job_id, actor_id, run_id, seq = (identity[k] for k in _HEADER_FIELDS)
+        if type(job_id) is not str or type(actor_id) is not str or type(run_id) is not str:
+            raise DecodeError("schema", "job_id, actor_id and run_id must be str")
+        if type(seq) is not int:
+            raise DecodeError("schema", "seq must be int")
+        cache = layouts if layouts is not None else transition_layouts(1)
+        columns = read_columns(payload, cache.get(layout), data_at)
+    except DecodeError as exc:
+        exc.header = header
+        raise
+    extras = {name: column for name, column in columns.items() if name not in _ARRAY_NAMES}
+    return TransitionBatch(  # positional, in field order: a third of the cost of keywords
+        job_id,
+        actor_id,
+        run_id,
+        seq,
+        *[columns[name] for name in TransitionBatch.ARRAYS],
+        extras,
+    )
 
 
 def decode_message(
     payload: bytes,
     expected: type[Message] | tuple[type[Message], ...] | None = None,
     max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES,
+    layouts: LayoutCache | None = None,
 ) -> Any:
     """Decode and validate a payload; raises ``DecodeError`` (never anything else) on bad input.
 
     The version is checked before anything else: a message of another schema version is
-    ``version`` whatever its fields, not ``schema``.
+    ``version`` whatever its fields, not ``schema``. A transition frame's layout is looked up
+    in ``layouts`` (:func:`transition_layouts`), checked and kept there when new.
     """
+    allowed = expected if isinstance(expected, tuple) else (expected,)
+    if is_frame(payload):
+        if len(payload) > max_bytes:
+            raise DecodeError("too_large", f"{len(payload)} bytes > limit {max_bytes}")
+        if expected is not None and TransitionBatch not in allowed:
+            raise DecodeError("schema", "kind 'transitions' (a frame) not expected here")
+        try:
+            return _decode_transition_frame(payload, layouts)
+        except (TypeError, ValueError, KeyError, AttributeError) as exc:
+            if isinstance(exc, DecodeError):
+                raise
+            raise DecodeError("schema", f"transitions frame: {exc}") from None
     obj = unpack(payload, max_bytes)
     version = obj.get("v")
     if version != SCHEMA_VERSION:
@@ -357,7 +445,6 @@ def decode_message(
     if cls is None:
         raise DecodeError("schema", f"unknown kind {kind!r}")
     if expected is not None:
-        allowed = expected if isinstance(expected, tuple) else (expected,)
         if cls not in allowed:
             raise DecodeError("schema", f"kind {kind!r} not expected here")
     body = {k: v for k, v in obj.items() if k not in ("v", "kind")}

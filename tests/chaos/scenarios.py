@@ -220,7 +220,8 @@ def _nan_or_foreign(job_id: str, key: str, kind: str, i: int) -> bytes:
             np.arange(n),
             np.zeros(n, np.int64),
         )
-        return encode_message(batch)
+        frame = encode_message(batch)  # NaN rewards: nonfinite; every other time cut short too
+        return frame if (i // 6) % 2 == 0 else frame[:-8]
     if kind == "episode":
         return encode_message(
             EpisodeSummary(job_id, "fuzzer", "fuzz-run", i, i, math.nan, 5, "x", False, True, 0, 5)
