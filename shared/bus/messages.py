@@ -1,9 +1,10 @@
 """Message types that travel on the bus, with their encoding and validation.
 
-Every message is a msgpack map with ``"v"`` (schema version) and ``"kind"``; the remaining fields
-are the fields of its dataclass below, declared once: :mod:`shared.bus.schema` derives both the
-encoding and the receiver's checks from the declarations (``docs/protocol.md`` lists them for
-clients in other languages). ``decode_message`` never raises anything but ``DecodeError``,
+Every message is a msgpack map with ``"v"`` (schema version) and ``"kind"`` (a transition batch
+also travels as a frame, :mod:`shared.bus.frame`, which is how actors send it); the remaining
+fields are the fields of its dataclass below, declared once: :mod:`shared.bus.schema` derives
+both the encoding and the receiver's checks from the declarations (``docs/protocol.md`` lists
+them for clients in other languages). ``decode_message`` never raises anything but ``DecodeError``,
 whose ``reason`` is the drop counter the receiver files it under.
 """
 
