@@ -78,7 +78,11 @@ def reason_of(payload: bytes, **kwargs) -> str:
         transition_batch(
             n=3,
             action=np.linspace(-1, 1, 6, dtype=np.float32).reshape(3, 2),
-            extras={"value": np.arange(3, dtype=np.float64), "mask": np.ones((3, 2), bool)},
+            extras={
+                "value": np.arange(3, dtype=np.float64),
+                "mask": np.ones((3, 2), bool),
+                "none": np.zeros((3, 0), np.float32),  # a column of no values
+            },
         ),
         transition_batch(  # no rows at all
             n=0,
@@ -155,6 +159,8 @@ def test_the_message_rules_hold_in_the_frame_as_in_the_map():
     assert reason_of(reframe(identity, layout, data[:-8])) == "shape"
     assert reason_of(reframe(identity, layout, data + bytes(8))) == "shape"
     assert reason_of(reframe(identity, {**layout, "extra": 1}, data)) == "schema"
+    assert reason_of(with_column("logp", dims=[2] * 17)) == "shape"  # too many dimensions
+    assert reason_of(with_column("logp", dims=[2**40])) == "shape"  # more than any payload
     many = [[f"x{i}", "|u1", []] for i in range(65)]
     assert reason_of(reframe(identity, {**layout, "columns": many}, data)) == "schema"
     clash = transition_batch(extras={"obs": np.zeros(5, np.float32)})

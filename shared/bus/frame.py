@@ -35,6 +35,8 @@ _LENGTHS = struct.Struct("<II")
 _PREFIX = len(FRAME_MAGIC) + _LENGTHS.size
 ALIGN = 8
 MAX_COLUMNS = 64  # a layout naming more is refused before any column is looked at
+MAX_DIMS = 16  # dimensions of a column after its rows
+MAX_DATA_BYTES = 2**31 - 1  # numpy's limit for one record; far above any payload taken
 _NP_DTYPES = {name: np.dtype(name) for name in ALLOWED_DTYPES}
 
 # Checks one layout's columns ({name: (dtype, shape)}, rows first) beyond the frame's own
@@ -132,12 +134,16 @@ def parse_layout(raw: bytes, check: LayoutCheck) -> Layout:
             raise DecodeError("schema", f"{name}: dtype {dtype_name!r} not allowed")
         if name in declared:
             raise DecodeError("schema", f"column {name!r} twice")
-        if type(dims) is not list or any(type(d) is not int or d < 0 for d in dims):
+        if type(dims) is not list or len(dims) > MAX_DIMS:
+            raise DecodeError("shape", f"{name}: dims must be a list of at most {MAX_DIMS}")
+        if any(type(d) is not int or d < 0 for d in dims):
             raise DecodeError("shape", f"{name}: bad dims {dims!r}")
         shape = (rows, *dims)
         declared[name] = (dtype, shape)
         fields.append((dtype, shape, offset))
         offset += _padded(math.prod(shape) * dtype.itemsize)
+        if offset > MAX_DATA_BYTES:
+            raise DecodeError("shape", f"frame columns of over {MAX_DATA_BYTES} bytes")
     check(declared)
     runs = _float_runs(fields)
     record = None

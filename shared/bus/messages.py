@@ -408,7 +408,15 @@ def _decode_transition_frame(payload: bytes, layouts: LayoutCache | None) -> Tra
         actor_id,
         run_id,
         seq,
-        *[columns[name] for name in TransitionBatch.ARRAYS],
+        columns["obs"],
+        columns["action"],
+        columns["reward"],
+        columns["next_obs"],
+        columns["terminated"],
+        columns["truncated"],
+        columns["episode_id"],
+        columns["step_index"],
+        columns["policy_version"],
         extras,
     )
 
