@@ -169,7 +169,11 @@ class Lab:
     def curl(
         self, host: str, method: str, url: str, body: Any = None, token: str = ""
     ) -> tuple[int, Any]:
-        """(HTTP status, decoded JSON or None) of a request made inside ``host``'s namespace."""
+        """(HTTP status, decoded JSON or None) of a request made inside ``host``'s namespace.
+
+        A GET is polled again by its caller, so 5 s bound it; anything else may not be sent twice
+        (a second POST /jobs is a second job), so it gets 30 s: on 2 cores shared by every
+        "host", the API once took over 5 s to accept a job while the actors started."""
         command = [
             "ip",
             "netns",
@@ -178,7 +182,7 @@ class Lab:
             "curl",
             "-sS",
             "--max-time",
-            "5",
+            "5" if method == "GET" else "30",
             "-X",
             method,
             "-H",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 
@@ -21,7 +22,12 @@ from shared.algorithms.ppo import (
     update_obs_stats,
 )
 from shared.bus.codec import DecodeError
-from shared.bus.messages import TransitionBatch, decode_message, encode_message
+from shared.bus.messages import (
+    TransitionBatch,
+    decode_message,
+    encode_message,
+    encode_message_map,
+)
 from shared.policies.mlp import MlpPolicy
 from tests.fakes import Fed
 
@@ -299,9 +305,15 @@ def test_malformed_messages_are_refused_by_the_decoder() -> None:
     }
     for reason, batches in cases.items():
         for batch in batches:
-            with pytest.raises(DecodeError) as refused:
-                decode_message(encode_message(batch), expected=TransitionBatch)
-            assert refused.value.reason == reason
+            payloads = [encode_message_map(batch)]
+            with contextlib.suppress(ValueError):  # unequal rows: a frame cannot even say it
+                payloads.append(encode_message(batch))
+            for payload in payloads:
+                with pytest.raises(DecodeError) as refused:
+                    decode_message(payload, expected=TransitionBatch)
+                assert refused.value.reason == reason
+    with pytest.raises(ValueError, match="rows"):
+        encode_message(cases["shape"][0])
 
 
 def test_box_actions_update_and_publish() -> None:
