@@ -20,6 +20,7 @@ import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBE = (
@@ -43,17 +44,6 @@ def _worktree(ref: str) -> Iterator[Path]:
             subprocess.run(["git", "worktree", "remove", "--force", str(other)], cwd=ROOT)
 
 
-def cost_in(tree: Path) -> float:
-    """Microseconds per batch, measured in a fresh process in ``tree``."""
-    done = subprocess.run(
-        [sys.executable, "-c", PROBE], cwd=tree, capture_output=True, text=True, timeout=300
-    )
-    if done.returncode != 0:
-        raise RuntimeError(f"the probe failed in {tree}: {done.stderr[-2000:]}")
-    line = [text for text in done.stdout.splitlines() if text.startswith("{")][-1]
-    return float(json.loads(line)["ingest_us_per_batch"])
-
-
 BUS_PROBE = (
     "import json, sys; sys.path.insert(0, '.'); "
     "from bench.ingest import run_once; "
@@ -61,19 +51,25 @@ BUS_PROBE = (
 )
 
 
-def bus_rate_in(tree: Path, mode: str) -> float:
-    """Rows per second over the bus (``mode`` ``learner`` or ``raw``), measured in ``tree``."""
+def _probe(tree: Path, code: str, *args: str) -> dict[str, Any]:
+    """The JSON line ``code`` prints, run in a fresh process in ``tree``."""
     done = subprocess.run(
-        [sys.executable, "-c", BUS_PROBE, mode],
-        cwd=tree,
-        capture_output=True,
-        text=True,
-        timeout=300,
+        [sys.executable, "-c", code, *args], cwd=tree, capture_output=True, text=True, timeout=300
     )
     if done.returncode != 0:
-        raise RuntimeError(f"the bus probe failed in {tree}: {done.stderr[-2000:]}")
+        raise RuntimeError(f"the probe failed in {tree}: {done.stderr[-2000:]}")
     line = [text for text in done.stdout.splitlines() if text.startswith("{")][-1]
-    return float(json.loads(line)["rows_per_s"])
+    return dict(json.loads(line))
+
+
+def cost_in(tree: Path) -> float:
+    """Microseconds per batch, measured in a fresh process in ``tree``."""
+    return float(_probe(tree, PROBE)["ingest_us_per_batch"])
+
+
+def bus_rate_in(tree: Path, mode: str) -> float:
+    """Rows per second over the bus (``mode`` ``learner`` or ``raw``), measured in ``tree``."""
+    return float(_probe(tree, BUS_PROBE, mode)["rows_per_s"])
 
 
 def main(argv: list[str] | None = None) -> int:
