@@ -33,19 +33,25 @@ class DecodeError(ValueError):
         self.header: dict[str, Any] | None = None
 
 
-def encode_array(array: np.ndarray) -> dict[str, Any]:
-    """Encode one array as ``{"dtype", "shape", "data"}`` (little-endian, C order)."""
+def wire_array(array: np.ndarray) -> np.ndarray:
+    """``array`` as its bytes travel: C order, little-endian, of an allowed dtype (else
+    ``TypeError``). The array itself when it already is so."""
     arr = np.ascontiguousarray(array)
     if arr.dtype.byteorder == ">":
         arr = arr.astype(arr.dtype.newbyteorder("<"))
-    dtype = arr.dtype.str
-    if dtype not in ALLOWED_DTYPES:
-        raise TypeError(f"dtype {dtype} cannot travel on the bus")
-    return {"dtype": dtype, "shape": list(arr.shape), "data": arr.tobytes()}
+    if arr.dtype.str not in ALLOWED_DTYPES:
+        raise TypeError(f"dtype {arr.dtype.str} cannot travel on the bus")
+    return arr
+
+
+def encode_array(array: np.ndarray) -> dict[str, Any]:
+    """Encode one array as ``{"dtype", "shape", "data"}`` (little-endian, C order)."""
+    arr = wire_array(array)
+    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.tobytes()}
 
 
 _ARRAY_KEYS = frozenset(["dtype", "shape", "data"])
-_NP_DTYPES = {name: np.dtype(name) for name in ALLOWED_DTYPES}
+NP_DTYPES = {name: np.dtype(name) for name in ALLOWED_DTYPES}
 
 
 def decode_array(obj: Any, field: str) -> np.ndarray:
@@ -56,7 +62,7 @@ def decode_array(obj: Any, field: str) -> np.ndarray:
     """
     if type(obj) is not dict or obj.keys() != _ARRAY_KEYS:
         raise DecodeError("schema", f"{field}: not an array map")
-    np_dtype = _NP_DTYPES.get(obj["dtype"])
+    np_dtype = NP_DTYPES.get(obj["dtype"])
     if np_dtype is None:
         raise DecodeError("schema", f"{field}: dtype {obj['dtype']!r} not allowed")
     shape, data = obj["shape"], obj["data"]

@@ -25,10 +25,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import msgpack
 import numpy as np
 
-from shared.bus.codec import ALLOWED_DTYPES, DecodeError
+from shared.bus.codec import NP_DTYPES, DecodeError, pack, unpack, wire_array
 
 FRAME_MAGIC = b"\xc1ZRF"
 _LENGTHS = struct.Struct("<II")
@@ -37,7 +36,6 @@ ALIGN = 8
 MAX_COLUMNS = 64  # a layout naming more is refused before any column is looked at
 MAX_DIMS = 16  # dimensions of a column after its rows
 MAX_DATA_BYTES = 2**31 - 1  # numpy's limit for one record; far above any payload taken
-_NP_DTYPES = {name: np.dtype(name) for name in ALLOWED_DTYPES}
 
 # Checks one layout's columns ({name: (dtype, shape)}, rows first) beyond the frame's own
 # rules: the message's required columns and their types. Raises DecodeError.
@@ -59,13 +57,11 @@ def encode_frame(identity: dict[str, Any], columns: Sequence[tuple[str, np.ndarr
     others: list[tuple[str, np.ndarray, str]] = []
     rows = None
     for name, column in columns:
-        arr = column if column.flags.c_contiguous else np.ascontiguousarray(column)
+        try:
+            arr = wire_array(column)
+        except TypeError as exc:
+            raise TypeError(f"{name}: {exc}") from None
         dtype = arr.dtype.str
-        if dtype[0] == ">":
-            arr = arr.astype(arr.dtype.newbyteorder("<"))
-            dtype = arr.dtype.str
-        if dtype not in ALLOWED_DTYPES:
-            raise TypeError(f"{name}: dtype {dtype} cannot travel on the bus")
         if arr.ndim == 0:
             raise ValueError(f"{name}: a column needs a row dimension")
         if rows is None:
@@ -74,11 +70,8 @@ def encode_frame(identity: dict[str, Any], columns: Sequence[tuple[str, np.ndarr
             raise ValueError(f"{name} has {arr.shape[0]} rows, another column {rows}")
         (floats if dtype[1] == "f" else others).append((name, arr, dtype))
     ordered = floats + others
-    layout = msgpack.packb(
-        {"rows": rows or 0, "columns": [[n, d, arr.shape[1:]] for n, arr, d in ordered]},
-        use_bin_type=True,
-    )
-    head = msgpack.packb(identity, use_bin_type=True)
+    layout = pack({"rows": rows or 0, "columns": [[n, d, arr.shape[1:]] for n, arr, d in ordered]})
+    head = pack(identity)
     start = _PREFIX + len(head) + len(layout)
     parts = [
         FRAME_MAGIC,
@@ -101,21 +94,17 @@ class Layout:
     one dtype (``r0``, ...), so that a frame is read by one ``frombuffer`` and a field per
     column, and tested for NaN and inf once per run."""
 
-    names: tuple[str, ...]  # the columns' names, in the frame's order (field ``c<i>``)
-    shapes: tuple[tuple[np.dtype[Any], tuple[int, ...]], ...]  # each column's dtype and shape
+    shapes: tuple[tuple[str, np.dtype[Any], tuple[int, ...]], ...]  # name, dtype, shape
     record: np.dtype[Any] | None  # None when the data part is empty
-    columns: tuple[tuple[str, str], ...]  # (name, field) of each column
+    columns: tuple[tuple[str, str], ...]  # (name, field ``c<i>``) of each column, in order
     runs: tuple[str, ...]  # the fields of the float runs
     data_bytes: int  # the data part's exact length, padding included
 
 
 def parse_layout(raw: bytes, check: LayoutCheck) -> Layout:
     """Check a layout's bytes; raises DecodeError (``garbage``, ``schema`` or ``shape``)."""
-    try:
-        obj = msgpack.unpackb(raw, raw=False, strict_map_key=True)
-    except Exception as exc:  # msgpack raises several unrelated types for garbage
-        raise DecodeError("garbage", f"frame layout is not msgpack: {type(exc).__name__}") from None
-    if type(obj) is not dict or obj.keys() != {"rows", "columns"}:
+    obj = unpack(raw, len(raw))  # garbage unless a msgpack map
+    if obj.keys() != {"rows", "columns"}:
         raise DecodeError("schema", "frame layout must be the map {rows, columns}")
     rows, entries = obj["rows"], obj["columns"]
     if type(rows) is not int or rows < 0:
@@ -123,13 +112,13 @@ def parse_layout(raw: bytes, check: LayoutCheck) -> Layout:
     if type(entries) is not list or len(entries) > MAX_COLUMNS:
         raise DecodeError("schema", f"frame columns must be a list of at most {MAX_COLUMNS}")
     declared: dict[str, tuple[np.dtype[Any], tuple[int, ...]]] = {}
-    fields: list[tuple[np.dtype[Any], tuple[int, ...], int]] = []  # dtype, shape, offset
+    fields: list[tuple[np.dtype[Any], tuple[int, ...], int, int]] = []  # dtype, shape, at, bytes
     offset = 0
     for entry in entries:
         if type(entry) is not list or len(entry) != 3 or type(entry[0]) is not str:
             raise DecodeError("schema", "a frame column must be [name, dtype, dims]")
         name, dtype_name, dims = entry
-        dtype = _NP_DTYPES.get(dtype_name) if type(dtype_name) is str else None
+        dtype = NP_DTYPES.get(dtype_name) if type(dtype_name) is str else None
         if dtype is None:
             raise DecodeError("schema", f"{name}: dtype {dtype_name!r} not allowed")
         if name in declared:
@@ -140,28 +129,28 @@ def parse_layout(raw: bytes, check: LayoutCheck) -> Layout:
             raise DecodeError("shape", f"{name}: bad dims {dims!r}")
         shape = (rows, *dims)
         declared[name] = (dtype, shape)
-        fields.append((dtype, shape, offset))
-        offset += _padded(math.prod(shape) * dtype.itemsize)
+        size = math.prod(shape) * dtype.itemsize
+        fields.append((dtype, shape, offset, size))
+        offset += _padded(size)
         if offset > MAX_DATA_BYTES:
             raise DecodeError("shape", f"frame columns of over {MAX_DATA_BYTES} bytes")
     check(declared)
     runs = _float_runs(fields)
     record = None
     if offset:
-        formats = [(dtype, shape) for dtype, shape, _ in fields]
+        formats = [(dtype, shape) for dtype, shape, _, _ in fields]
         formats += [(dtype, (count,)) for dtype, _, count in runs]
         record = np.dtype(
             {
                 "names": [f"c{i}" for i in range(len(fields))]
                 + [f"r{i}" for i in range(len(runs))],
                 "formats": formats,
-                "offsets": [at for *_, at in fields] + [at for _, at, _ in runs],
+                "offsets": [at for _, _, at, _ in fields] + [at for _, at, _ in runs],
                 "itemsize": offset,
             }
         )
     return Layout(
-        names=tuple(declared),
-        shapes=tuple(declared.values()),
+        shapes=tuple((name, dtype, shape) for name, (dtype, shape) in declared.items()),
         record=record,
         columns=tuple((name, f"c{i}") for i, name in enumerate(declared)),
         runs=tuple(f"r{i}" for i in range(len(runs))),
@@ -170,15 +159,15 @@ def parse_layout(raw: bytes, check: LayoutCheck) -> Layout:
 
 
 def _float_runs(
-    fields: list[tuple[np.dtype[Any], tuple[int, ...], int]],
+    fields: list[tuple[np.dtype[Any], tuple[int, ...], int, int]],
 ) -> list[tuple[np.dtype[Any], int, int]]:
     """Adjacent float columns of one dtype merged into runs: (dtype, offset, count), the
     padding between two columns inside the run."""
     runs: list[list[Any]] = []  # [dtype, offset, end]
-    for dtype, shape, offset in fields:
-        if dtype.kind != "f" or math.prod(shape) == 0:
+    for dtype, _, offset, size in fields:
+        if dtype.kind != "f" or size == 0:
             continue
-        end = offset + math.prod(shape) * dtype.itemsize
+        end = offset + size
         if runs and runs[-1][0] == dtype and _padded(runs[-1][2]) == offset:
             runs[-1][2] = end
         else:
@@ -214,14 +203,7 @@ def split_frame(payload: bytes) -> tuple[dict[str, Any], bytes, int]:
     end = layout_at + layout_len
     if end > len(payload):
         raise DecodeError("garbage", "frame lengths run past the payload")
-    try:
-        identity = msgpack.unpackb(payload[_PREFIX:layout_at], raw=False, strict_map_key=True)
-    except Exception as exc:
-        raise DecodeError(
-            "garbage", f"frame identity is not msgpack: {type(exc).__name__}"
-        ) from None
-    if type(identity) is not dict:
-        raise DecodeError("garbage", "frame identity is not a map")
+    identity = unpack(payload[_PREFIX:layout_at], identity_len)  # garbage unless a msgpack map
     return identity, payload[layout_at:end], _padded(end)
 
 
@@ -234,10 +216,7 @@ def read_columns(payload: bytes, layout: Layout, data_at: int) -> dict[str, np.n
             f"frame data of {len(payload) - data_at} bytes, its layout needs {layout.data_bytes}",
         )
     if layout.record is None:  # no data at all: every column is empty
-        return {
-            name: _read_only(np.empty(shape, dtype))
-            for name, (dtype, shape) in zip(layout.names, layout.shapes, strict=True)
-        }
+        return {name: _read_only(np.empty(shape, dtype)) for name, dtype, shape in layout.shapes}
     record = np.frombuffer(payload, layout.record, 1, data_at)[0]
     columns = {name: record[field] for name, field in layout.columns}
     for run in layout.runs:

@@ -86,6 +86,10 @@ class TransitionBatch(Record):
     def __len__(self) -> int:
         return int(self.reward.shape[0])
 
+    def extras_named_like_columns(self) -> list[str]:
+        """Extras that share a declared column's name (neither form can carry them)."""
+        return sorted(_ARRAY_NAMES.intersection(self.extras))
+
     def columns(self) -> list[tuple[str, np.ndarray]]:
         """Every column, the declared ones in order, then the extras."""
         return [*((name, getattr(self, name)) for name in self.ARRAYS), *self.extras.items()]
@@ -94,7 +98,7 @@ class TransitionBatch(Record):
         """The columns' shapes and dtypes (:func:`check_transition_columns`); the float columns
         are finite. (This runs for every batch a learner takes in the map form: one pass over
         the columns, one finiteness scope for all of them.)"""
-        clash = sorted(set(self.extras) & set(self.ARRAYS))
+        clash = self.extras_named_like_columns()
         if clash:
             raise DecodeError("schema", f"extras named like a column: {clash}")
         check_transition_columns({name: (arr.dtype, arr.shape) for name, arr in self.columns()})
@@ -367,7 +371,7 @@ _FRAME_IDENTITY = frozenset(["v", "kind", *_HEADER_FIELDS])
 
 
 def _encode_transition_frame(batch: TransitionBatch) -> bytes:
-    clash = sorted(set(batch.extras) & set(TransitionBatch.ARRAYS))
+    clash = batch.extras_named_like_columns()
     if clash:
         raise ValueError(f"extras named like a column: {clash}")
     identity = {"v": SCHEMA_VERSION, "kind": batch.kind}
