@@ -71,6 +71,43 @@ def test_inbox_is_bounded_and_counts_overflow():
     assert inbox.take(0.01) is None
 
 
+@pytest.mark.parametrize("transport", ["memory", "zenoh"])
+def test_a_ring_subscription_keeps_the_newest_and_waits_with_a_timeout(transport):
+    """``subscribe_ring``: polled, never blocking the sender; when full, the oldest goes."""
+    if transport == "memory":
+        bus = InMemoryBus()
+        ring = bus.subscribe_ring("t/ring", 3)
+        _ring_contract(bus, ring, delivered_within_s=0.0)
+        return
+    from tests.test_protocol_doc import _two_peers
+
+    with _two_peers() as (sender, receiver):
+        ring = receiver.subscribe_ring("t/ring", 3)
+        _ring_contract(sender, ring, delivered_within_s=1.0)
+
+
+def _ring_contract(sender, ring, delivered_within_s: float) -> None:
+    import time
+
+    started = time.monotonic()
+    assert ring.take(0.05) is None  # nothing sent: the wait ends at its timeout
+    assert time.monotonic() - started < 1.0
+    publisher = sender.publisher("t/ring", EXPERIENCE)
+    assert publisher.wait_for_subscribers(5.0)
+    if delivered_within_s:  # zenoh: the subscription's declaration reaches the sender first
+        time.sleep(0.2)
+    for i in range(5):
+        publisher.put(bytes([i]))
+    time.sleep(delivered_within_s)
+    assert ring.drain(1) == [("t/ring", b"\x02")]  # 0 and 1 were dropped, oldest first
+    assert ring.take(1.0) == ("t/ring", b"\x03")
+    assert ring.drain() == [("t/ring", b"\x04")]
+    ring.close()
+    publisher.put(b"late")
+    time.sleep(delivered_within_s)
+    assert ring.drain() == [] and ring.take(0.01) is None
+
+
 def test_sequence_tracker_counts_gaps_and_duplicates():
     tracker = SequenceTracker()
     assert tracker.observe("r1", 0)

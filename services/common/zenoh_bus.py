@@ -111,6 +111,63 @@ class _Publisher:
             pass
 
 
+class _Ring:
+    """A zenoh ring channel that the caller polls. Zenoh's receive thread pushes each sample in
+    without Python (no callback, no GIL per sample) and never waits: when the ring is full it
+    drops the oldest sample. A waiting ``take`` sleeps between polls, from 0.1 ms growing to
+    1 ms, so a sample is taken within about a millisecond and an idle loop wakes 1,000 times a
+    second at most."""
+
+    FIRST_PAUSE_S, MAX_PAUSE_S = 1e-4, 1e-3
+
+    def __init__(self, session: zenoh.Session, key: str, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError("capacity must be >= 1")
+        self._capacity = capacity
+        self._subscriber: Any = session.declare_subscriber(
+            key, zenoh.handlers.RingChannel(capacity)
+        )
+
+    def _next(self) -> tuple[str, bytes] | None:
+        subscriber = self._subscriber
+        sample = subscriber.try_recv() if subscriber is not None else None
+        return None if sample is None else (str(sample.key_expr), sample.payload.to_bytes())
+
+    def take(self, timeout: float) -> tuple[str, bytes] | None:
+        item = self._next()
+        if item is not None or self._subscriber is None:
+            return item
+        deadline = time.monotonic() + timeout
+        pause = self.FIRST_PAUSE_S
+        while item is None:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            time.sleep(min(pause, remaining))
+            pause = min(2 * pause, self.MAX_PAUSE_S)
+            item = self._next()
+        return item
+
+    def drain(self, limit: int | None = None) -> list[tuple[str, bytes]]:
+        # At most one ring's worth: senders faster than this loop must not hold it here forever.
+        limit = self._capacity if limit is None else min(limit, self._capacity)
+        items: list[tuple[str, bytes]] = []
+        while len(items) < limit:
+            item = self._next()
+            if item is None:
+                break
+            items.append(item)
+        return items
+
+    def close(self) -> None:
+        subscriber, self._subscriber = self._subscriber, None
+        if subscriber is not None:
+            try:
+                subscriber.undeclare()
+            except zenoh.ZError:
+                pass
+
+
 class _Declared:
     """Keeps a declared zenoh entity referenced (a dropped one is undeclared) until closed."""
 
@@ -171,6 +228,9 @@ class ZenohBus:
                 inbox.offer(str(sample.key_expr), sample.payload.to_bytes())
 
         return _Declared(self._session.declare_subscriber(key, on_sample))
+
+    def subscribe_ring(self, key: str, capacity: int) -> _Ring:
+        return _Ring(self._session, key, capacity)
 
     def serve(self, key: str, handler: QueryHandler) -> _Declared:
         def on_query(query: zenoh.Query) -> None:

@@ -29,7 +29,7 @@ from shared.algorithms.registry import build_algorithm
 from shared.bus import keys, qos
 from shared.bus.codec import DecodeError
 from shared.bus.inbox import Inbox, SequenceTracker
-from shared.bus.interface import Bus, BusTimeout
+from shared.bus.interface import Bus, BusTimeout, RingSubscription
 from shared.bus.messages import (
     Control,
     Evaluation,
@@ -62,7 +62,9 @@ class LearnerOptions:
     learner_id: str
     checkpoint_root: Path
     status_period_s: float = 1.0
-    inbox_capacity: int = 1024  # transition batches waiting to be ingested
+    # Transition batches kept for the loop, in a ring: when full the oldest is dropped, which
+    # its actor's sequence numbers show as a gap (Bus.subscribe_ring).
+    inbox_capacity: int = 1024
     # After training: keep serving the final weights until the final evaluation comes or the
     # job ends (a stop; the API ends a job whose evaluation never comes). Long, so that an
     # evaluator restarted meanwhile can still take the job over; bounded all the same.
@@ -106,7 +108,7 @@ class JobLearner:
         self.lags = LagHistogram()  # an asynchronous learner's row lags (spec.max_policy_lag)
         self.time_split = {"ingest": 0.0, "update": 0.0, "publish": 0.0}  # this run's seconds
         self._restore()
-        self.data = Inbox(options.inbox_capacity)
+        self.data: RingSubscription | None = None  # the transitions, from subscribe_data
         self.side = Inbox(256)  # control and evaluations: never behind bulk data
         self._is_evaluator = MemberCheck(bus, self.job_id, "evaluator")
 
@@ -304,19 +306,25 @@ class JobLearner:
             return batch
         return select_rows(batch, keep) if keep.any() else None
 
+    def subscribe_data(self) -> RingSubscription:
+        """Subscribe to the job's transitions: a ring the loop polls (no Python per sample on
+        the bus's receive thread), which ``ingest_pending`` takes from."""
+        self.data = self.bus.subscribe_ring(
+            keys.transitions(self.job_id), self.options.inbox_capacity
+        )
+        return self.data
+
     def ingest_pending(self, timeout_s: float) -> None:
-        """Ingest what the inbox holds (up to 65 batches; all of it for an asynchronous learner,
-        whose next update takes every row that came, so that no backlog ages in the inbox),
-        waiting up to ``timeout_s`` for the first; count the inbox's overflow."""
+        """Ingest what the ring holds (up to 65 batches; all of it for an asynchronous learner,
+        whose next update takes every row that came, so that no backlog ages there), waiting
+        up to ``timeout_s`` for the first."""
+        assert self.data is not None, "subscribe_data first"
         item = self.data.take(timeout_s)
         if item is not None:
             self.ingest(*item)
             limit = None if self.spec.max_policy_lag is not None else 64
             for key, payload in self.data.drain(limit):
                 self.ingest(key, payload)
-        if self.data.overflow:
-            self.drops.add("overflow", self.data.overflow, channel="transitions")
-            self.data.overflow = 0
 
     def _skip_sequence(self, key: str, exc: DecodeError) -> None:
         """A batch dropped as invalid still used up its sequence number, if it names its
@@ -358,7 +366,7 @@ class JobLearner:
         self.weights_pub = self.bus.publisher(keys.weights(job), qos.WEIGHTS)
         self.status_pub = self.bus.publisher(keys.status(job), qos.REPORTS)
         handles = [
-            self.bus.subscribe_inbox(keys.transitions(job), self.data),
+            self.subscribe_data(),
             self.bus.subscribe(keys.control(job), self._offer_side),
             self.bus.subscribe(keys.evaluations(job), self._offer_side),
         ]
@@ -445,7 +453,8 @@ class JobLearner:
             self._take_side()
             if self.stop_reason == "stopped":
                 break
-            self.data.drain()  # late experience is no longer needed
+            if self.data is not None:
+                self.data.drain()  # late experience is no longer needed
             if time.monotonic() - self.last_status_at >= self.options.status_period_s:
                 self._publish_status(state, message)
             time.sleep(0.05)

@@ -31,6 +31,20 @@ class Handle(Protocol):
     def close(self) -> None: ...
 
 
+class RingSubscription(Protocol):
+    """Samples of one subscription kept for a loop that polls them (``Bus.subscribe_ring``)."""
+
+    def take(self, timeout: float) -> tuple[str, bytes] | None:
+        """The oldest ``(key, payload)`` kept, waiting up to ``timeout`` seconds; None if none."""
+        ...
+
+    def drain(self, limit: int | None = None) -> list[tuple[str, bytes]]:
+        """What is kept now (the oldest ``limit`` at most), without waiting."""
+        ...
+
+    def close(self) -> None: ...
+
+
 class Publisher(Protocol):
     def put(self, payload: bytes) -> None: ...
 
@@ -50,6 +64,12 @@ class Bus(Protocol):
 
     def subscribe_inbox(self, key: str, inbox: Inbox) -> Handle:
         """Copy samples on ``key`` into ``inbox``; when it is full, count overflow, copy nothing."""
+        ...
+
+    def subscribe_ring(self, key: str, capacity: int) -> RingSubscription:
+        """Keep the newest ``capacity`` samples on ``key`` for the caller to poll: no callback
+        per sample, and the transport never waits for the caller. When full, the oldest sample
+        is dropped; a sender that numbers its messages shows it as a gap."""
         ...
 
     def serve(self, key: str, handler: QueryHandler) -> Handle:

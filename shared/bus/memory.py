@@ -10,7 +10,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from shared.bus.inbox import Inbox
+from shared.bus.inbox import Inbox, Ring
 from shared.bus.interface import AliveCallback, QueryHandler, SampleCallback
 from shared.bus.keyexpr import intersects
 from shared.bus.qos import QoS
@@ -29,6 +29,15 @@ class _Handle:
 
     def close(self) -> None:
         self._bus._remove(self._table, self._entry)
+
+
+class _RingSubscription:
+    def __init__(self, ring: Ring, handle: _Handle) -> None:
+        self._ring, self._handle = ring, handle
+        self.take, self.drain = ring.take, ring.drain
+
+    def close(self) -> None:
+        self._handle.close()
 
 
 class _TokenHandle:
@@ -81,6 +90,10 @@ class InMemoryBus:
             inbox.offer(sample_key, payload)
 
         return self.subscribe(key, offer)
+
+    def subscribe_ring(self, key: str, capacity: int) -> _RingSubscription:
+        ring = Ring(capacity)
+        return _RingSubscription(ring, self.subscribe(key, ring.offer))
 
     def serve(self, key: str, handler: QueryHandler) -> _Handle:
         return self._add(self._queryables, key, handler)
