@@ -3,9 +3,9 @@
 Two paths are measured with the same publishers and the same bytes, in separate runs:
 
 - ``learner``: the learner's real path. The receiver subscribes exactly as
-  :class:`services.learner.service.JobLearner` does (``JobLearner.subscribe_data``: a zenoh ring
-  channel, no Python per sample on zenoh's thread), and its main loop takes and drains the ring
-  as ``JobLearner._train`` does, calling ``JobLearner.ingest``
+  :class:`services.learner.service.JobLearner` does (``JobLearner.subscribe_data``: a zenoh FIFO
+  channel that the loop polls, no Python per sample on zenoh's thread), and its main loop takes
+  and drains it as ``JobLearner._train`` does, calling ``JobLearner.ingest``
   (``decode_message`` with full validation, job check, ``SequenceTracker``, on-policy version
   check) on a real ``JobLearner`` whose algorithm is replaced by one that only counts rows.
 - ``raw``: a plain zenoh subscriber on the same session type whose callback only counts bytes.
@@ -230,13 +230,12 @@ def _receive_learner(
 
     learner = make_job_learner(bus, checkpoint_root)
     algorithm: CountingAlgorithm = learner.algorithm
-    # The subscription JobLearner.run declares: a ring the learner's loop polls.
+    # The subscription JobLearner.run declares: a queue the learner's loop polls.
     handle = learner.subscribe_data()
 
-    def accounted() -> int:  # messages taken (accepted, refused or duplicate) or lost as gaps
-        drops = sum(learner.drops.as_dict().values())
-        sequences = learner.sequences
-        return algorithm.batches + drops + sequences.duplicates + sequences.gaps
+    def accounted() -> int:  # messages taken (accepted, refused, duplicate) or overflowed
+        drops = sum(learner.drops.as_dict().values())  # overflow included
+        return algorithm.batches + drops + learner.sequences.duplicates
 
     def step() -> None:  # one pass of JobLearner._train's ingest part
         learner.ingest_pending(0.05)
@@ -262,7 +261,8 @@ def _receive_learner(
     offered_per_s = (m1 - m0) / (t1 - t0) if len(offered) > 1 and t1 > t0 else float("nan")
     result.update(
         offered_messages_per_s=offered_per_s,
-        ring_capacity=learner.options.inbox_capacity,
+        inbox_overflow=learner.drops.as_dict().get("overflow", 0),
+        inbox_capacity=learner.options.inbox_capacity,
         drops=learner.drops.as_dict(),
         sequence_gaps=learner.sequences.gaps,
         duplicates=learner.sequences.duplicates,
@@ -420,7 +420,7 @@ def run(
         "description": (
             f"{publishers} publisher processes -> 1 receiver process via a zenoh router "
             f"(clients, tcp loopback), TransitionBatch of {rows} rows x {OBS_DIM}-dim float32 obs, "
-            "EXPERIENCE QoS (BLOCK); learner = JobLearner.subscribe_data (a polled ring) -> "
+            "EXPERIENCE QoS (BLOCK); learner = JobLearner.subscribe_data (a polled queue) -> "
             "JobLearner.ingest "
             "(decode_message + validation, SequenceTracker, counting algorithm); raw = zenoh "
             "subscriber counting bytes; layouts: " + ", ".join(layouts)
@@ -435,7 +435,7 @@ def run(
         **{key: first[key] for key in ("learner_rows_per_s", "raw_rows_per_s", "ratio")},
         "target_ratio": 0.8,
         "learner_offered_messages_per_s": first["learner_offered_messages_per_s"],
-        "learner_lost": first["learner_lost"],
+        "learner_inbox_overflow": first["learner_inbox_overflow"],
         "layouts": measured,
         "single_thread_cost": cpu_cost,
     }
@@ -453,8 +453,7 @@ def _summary(runs: dict[str, list[dict[str, Any]]], own_core: bool, shm: bool) -
         "learner_offered_messages_per_s": median(
             [r["offered_messages_per_s"] for r in runs["learner"]]
         ),
-        # Batches the full ring dropped, seen as sequence gaps.
-        "learner_lost": [r["sequence_gaps"] for r in runs["learner"]],
+        "learner_inbox_overflow": [r["inbox_overflow"] for r in runs["learner"]],
         # Payloads that arrived unreadable (none is sent so): counted, never fed.
         "learner_garbage": sum(r["drops"].get("garbage", 0) for r in runs["learner"]),
         "runs": runs,

@@ -10,9 +10,10 @@ with raw runs so that the machine's drift reaches both alike:
   :class:`~shared.bus.inbox.Inbox` that the main loop takes and drains (the learner's path
   before its ring; the other services' still), each payload counted and not decoded: what any
   decoder behind this hand-off could reach at best;
-- ``polled``: no callback; the ring the learner polls (``ZenohBus.subscribe_ring``), each
-  payload copied out and counted: the same bound without the hand-off between threads;
-- ``polled_learner``: the ring feeding the real ``JobLearner.ingest``, as ``JobLearner`` does.
+- ``polled``: no callback; the queue the learner polls (``ZenohBus.subscribe_polled``: a zenoh
+  FIFO channel with a guard), each payload copied out and counted: the same bound without the
+  hand-off between threads;
+- ``polled_learner``: that queue feeding the real ``JobLearner.ingest``, as ``JobLearner`` does.
 
 Prints each path's median rows/s and its ratio over raw's.
 """
@@ -93,17 +94,18 @@ def _path(path: str, bus: Any, learner: Any, rows: int) -> tuple[Any, Any, Any, 
 
         return take, handle.close, lambda: inbox.overflow, counts
     if path in ("polled", "polled_learner"):
-        ring = bus.subscribe_ring(key, 1024)
+        polled = bus.subscribe_polled(key, 1024)
+        overflow = [0]
 
         def poll() -> None:
-            item = ring.take(0.05)
+            item = polled.take(0.05)
             if item is not None:
                 accept(*item)
-                for queued in ring.drain(POLL_BATCH):
+                for queued in polled.drain(POLL_BATCH):
                     accept(*queued)
+            overflow[0] += polled.take_overflow()
 
-        # A full ring drops its oldest: those batches are lost, and counted as gaps.
-        return poll, ring.close, lambda: learner.sequences.gaps if learner else 0, counts
+        return poll, polled.close, lambda: overflow[0], counts
     raise ValueError(f"unknown path {path!r}")
 
 

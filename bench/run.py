@@ -126,17 +126,6 @@ def machine_info(shm: bool) -> dict[str, Any]:
     }
 
 
-def _lost_row(name: str, where: str, measured: dict[str, Any]) -> tuple[str, str, str]:
-    """Batches the learner lost to a full queue: its ring's gaps, or an older file's inbox
-    overflow."""
-    garbage = measured.get("learner_garbage", 0)
-    if "learner_lost" in measured:
-        lost = measured["learner_lost"]
-        return name, f"{where}: learner ring lost (gaps), garbage (per run)", f"{lost}, {garbage}"
-    overflow = measured["learner_inbox_overflow"]
-    return name, f"{where}: learner inbox overflow, garbage (per run)", f"{overflow}, {garbage}"
-
-
 def _fmt(value: Any, unit: str = "") -> str:
     if value is None:
         return "-"
@@ -235,7 +224,8 @@ def table_rows(results: dict[str, Any]) -> list[tuple[str, str, str]]:
                  f"{_fmt(measured['learner_rows_per_s'], 'rows/s')} / "
                  f"{_fmt(measured['raw_rows_per_s'], 'rows/s')}"),
                 (name, f"{where}: ratio (target >= 0.8)", _fmt(measured["ratio"])),
-                _lost_row(name, where, measured),
+                (name, f"{where}: learner inbox overflow, garbage (per run)",
+                 f"{measured['learner_inbox_overflow']}, {measured.get('learner_garbage', 0)}"),
             ]  # fmt: skip
         rows.append(
             (

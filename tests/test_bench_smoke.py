@@ -22,8 +22,8 @@ def test_ingest_counts_what_the_publishers_send(mode):
     assert result["rows_per_s"] > 0
     assert result["payload_bytes"] > 100 * 8 * 4
     if mode == "learner":
-        # Everything sent is accounted for: accepted, or lost from the full ring (a gap).
-        assert result["messages"] + result["sequence_gaps"] == 300
+        # Everything sent is accounted for: accepted or counted as an inbox overflow.
+        assert result["messages"] + result["inbox_overflow"] == 300
         assert result["drops"] == {}
         assert result["env_steps"] == result["rows_total"]
 
@@ -38,7 +38,7 @@ def test_ingest_with_the_receiver_on_its_own_core():
     result = ingest.run_once(
         "learner", rows=100, warmup_s=0.0, window_s=10.0, max_messages=150, own_core=True
     )
-    assert result["messages"] + result["sequence_gaps"] == 300
+    assert result["messages"] + result["inbox_overflow"] == 300
 
 
 @pytest.mark.parametrize("path", ingest_paths.PATHS)

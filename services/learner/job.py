@@ -29,7 +29,7 @@ from shared.algorithms.registry import build_algorithm
 from shared.bus import keys, qos
 from shared.bus.codec import DecodeError
 from shared.bus.inbox import Inbox, SequenceTracker
-from shared.bus.interface import Bus, BusTimeout, RingSubscription
+from shared.bus.interface import Bus, BusTimeout, PolledSubscription
 from shared.bus.messages import (
     Control,
     Evaluation,
@@ -62,9 +62,7 @@ class LearnerOptions:
     learner_id: str
     checkpoint_root: Path
     status_period_s: float = 1.0
-    # Transition batches kept for the loop, in a ring: when full the oldest is dropped, which
-    # its actor's sequence numbers show as a gap (Bus.subscribe_ring).
-    inbox_capacity: int = 1024
+    inbox_capacity: int = 1024  # transition batches waiting to be ingested (Bus.subscribe_polled)
     # After training: keep serving the final weights until the final evaluation comes or the
     # job ends (a stop; the API ends a job whose evaluation never comes). Long, so that an
     # evaluator restarted meanwhile can still take the job over; bounded all the same.
@@ -108,7 +106,7 @@ class JobLearner:
         self.lags = LagHistogram()  # an asynchronous learner's row lags (spec.max_policy_lag)
         self.time_split = {"ingest": 0.0, "update": 0.0, "publish": 0.0}  # this run's seconds
         self._restore()
-        self.data: RingSubscription | None = None  # the transitions, from subscribe_data
+        self.data: PolledSubscription | None = None  # the transitions: subscribe_data
         self.side = Inbox(256)  # control and evaluations: never behind bulk data
         self._is_evaluator = MemberCheck(bus, self.job_id, "evaluator")
 
@@ -306,18 +304,18 @@ class JobLearner:
             return batch
         return select_rows(batch, keep) if keep.any() else None
 
-    def subscribe_data(self) -> RingSubscription:
-        """Subscribe to the job's transitions: a ring the loop polls (no Python per sample on
-        the bus's receive thread), which ``ingest_pending`` takes from."""
-        self.data = self.bus.subscribe_ring(
+    def subscribe_data(self) -> PolledSubscription:
+        """Subscribe to the job's transitions, queued for ``ingest_pending`` to poll: no Python
+        per batch on the bus's receive thread."""
+        self.data = self.bus.subscribe_polled(
             keys.transitions(self.job_id), self.options.inbox_capacity
         )
         return self.data
 
     def ingest_pending(self, timeout_s: float) -> None:
-        """Ingest what the ring holds (up to 65 batches; all of it for an asynchronous learner,
-        whose next update takes every row that came, so that no backlog ages there), waiting
-        up to ``timeout_s`` for the first."""
+        """Ingest what is queued (up to 65 batches; all of it for an asynchronous learner, whose
+        next update takes every row that came, so that no backlog ages in the queue), waiting
+        up to ``timeout_s`` for the first; count the queue's overflow."""
         assert self.data is not None, "subscribe_data first"
         item = self.data.take(timeout_s)
         if item is not None:
@@ -325,6 +323,9 @@ class JobLearner:
             limit = None if self.spec.max_policy_lag is not None else 64
             for key, payload in self.data.drain(limit):
                 self.ingest(key, payload)
+        overflow = self.data.take_overflow()
+        if overflow:
+            self.drops.add("overflow", overflow, channel="transitions")
 
     def _skip_sequence(self, key: str, exc: DecodeError) -> None:
         """A batch dropped as invalid still used up its sequence number, if it names its

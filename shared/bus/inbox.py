@@ -3,9 +3,6 @@
 Bus callbacks run on the transport's receive thread and must never block: they copy the payload
 into an :class:`Inbox` and return. When the inbox is full the sample is counted as overflow and
 discarded, so a slow consumer shows up as a counter instead of stalling every publisher.
-
-A :class:`Ring` is the other hand-off, for bulk data whose receiver polls (``Bus.subscribe_ring``):
-when full it drops the oldest sample, which the sender's sequence numbers show as a gap.
 """
 
 from __future__ import annotations
@@ -44,6 +41,12 @@ class Inbox:
         with self._cond:
             self.overflow += 1
 
+    def take_overflow(self) -> int:
+        """The overflow counted since the last call, and the count back to 0."""
+        with self._cond:
+            overflow, self.overflow = self.overflow, 0
+            return overflow
+
     def take(self, timeout: float) -> tuple[str, bytes] | None:
         """Wait up to ``timeout`` seconds for one item; None if none came."""
         with self._cond:
@@ -64,33 +67,6 @@ class Inbox:
     def __len__(self) -> int:
         with self._cond:
             return len(self._items)
-
-
-class Ring:
-    """A bounded FIFO of ``(key, payload)`` pairs that drops the oldest when full: the in-process
-    form of the zenoh bus's ring channel (``Bus.subscribe_ring``)."""
-
-    def __init__(self, capacity: int) -> None:
-        if capacity < 1:
-            raise ValueError("capacity must be >= 1")
-        self._items: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=capacity)
-        self._cond = threading.Condition()
-
-    def offer(self, key: str, payload: bytes) -> None:
-        with self._cond:
-            self._items.append((key, payload))  # a full deque drops its oldest item
-            self._cond.notify()
-
-    def take(self, timeout: float) -> tuple[str, bytes] | None:
-        with self._cond:
-            if not self._items:
-                self._cond.wait(timeout)
-            return self._items.popleft() if self._items else None
-
-    def drain(self, limit: int | None = None) -> list[tuple[str, bytes]]:
-        with self._cond:
-            count = len(self._items) if limit is None else min(limit, len(self._items))
-            return [self._items.popleft() for _ in range(count)]
 
 
 @dataclass

@@ -10,7 +10,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from shared.bus.inbox import Inbox, Ring
+from shared.bus.inbox import Inbox
 from shared.bus.interface import AliveCallback, QueryHandler, SampleCallback
 from shared.bus.keyexpr import intersects
 from shared.bus.qos import QoS
@@ -31,10 +31,12 @@ class _Handle:
         self._bus._remove(self._table, self._entry)
 
 
-class _RingSubscription:
-    def __init__(self, ring: Ring, handle: _Handle) -> None:
-        self._ring, self._handle = ring, handle
-        self.take, self.drain = ring.take, ring.drain
+class _InboxSubscription:
+    """``subscribe_polled`` in one process: an inbox behind a subscription."""
+
+    def __init__(self, inbox: Inbox, handle: _Handle) -> None:
+        self._handle = handle
+        self.take, self.drain, self.take_overflow = inbox.take, inbox.drain, inbox.take_overflow
 
     def close(self) -> None:
         self._handle.close()
@@ -91,9 +93,9 @@ class InMemoryBus:
 
         return self.subscribe(key, offer)
 
-    def subscribe_ring(self, key: str, capacity: int) -> _RingSubscription:
-        ring = Ring(capacity)
-        return _RingSubscription(ring, self.subscribe(key, ring.offer))
+    def subscribe_polled(self, key: str, capacity: int) -> _InboxSubscription:
+        inbox = Inbox(capacity)
+        return _InboxSubscription(inbox, self.subscribe_inbox(key, inbox))
 
     def serve(self, key: str, handler: QueryHandler) -> _Handle:
         return self._add(self._queryables, key, handler)
