@@ -3,9 +3,9 @@
 Two paths are measured with the same publishers and the same bytes, in separate runs:
 
 - ``learner``: the learner's real path. The receiver subscribes exactly as
-  :class:`services.learner.service.JobLearner` does (``JobLearner.subscribe_data``: a zenoh FIFO
-  channel that the loop polls, no Python per sample on zenoh's thread), and its main loop takes
-  and drains it as ``JobLearner._train`` does, calling ``JobLearner.ingest``
+  :class:`services.learner.service.JobLearner` does (``ZenohBus.subscribe`` -> its zenoh callback
+  copies the payload into the learner's :class:`~shared.bus.inbox.Inbox`), and its main loop
+  takes and drains the inbox as ``JobLearner._train`` does, calling ``JobLearner.ingest``
   (``decode_message`` with full validation, job check, ``SequenceTracker``, on-policy version
   check) on a real ``JobLearner`` whose algorithm is replaced by one that only counts rows.
 - ``raw``: a plain zenoh subscriber on the same session type whose callback only counts bytes.
@@ -127,8 +127,8 @@ def receiver_main(
 ) -> None:
     """The learner side: count what is accepted in ``[warmup, warmup + window]`` after ``go``.
 
-    The window also ends once ``expected_messages`` are accounted for (accepted, dropped, or
-    lost from a full queue), which is how a capped run (the smoke test) finishes early.
+    The window also ends once ``expected_messages`` are accounted for (accepted, overflowed or
+    dropped), which is how a capped run (the smoke test) finishes early.
     """
     with receiver_session(router, shm, cores) as (bus, checkpoint_root):
         if mode == "learner":
@@ -230,20 +230,24 @@ def _receive_learner(
 
     learner = make_job_learner(bus, checkpoint_root)
     algorithm: CountingAlgorithm = learner.algorithm
-    # The subscription JobLearner.run declares: a queue the learner's loop polls.
-    handle = learner.subscribe_data()
+    # The subscription JobLearner.run declares: ZenohBus.subscribe_inbox into its data inbox.
+    handle = bus.subscribe_inbox(keys.transitions(JOB_ID), learner.data)
 
-    def accounted() -> int:  # messages taken (accepted, refused, duplicate) or overflowed
-        drops = sum(learner.drops.as_dict().values())  # overflow included
-        return algorithm.batches + drops + learner.sequences.duplicates
+    def seen() -> int:  # messages the callback saw: accepted, refused, dropped or still queued
+        drops = sum(learner.drops.as_dict().values())
+        return algorithm.batches + learner.data.overflow + len(learner.data) + drops
 
     def step() -> None:  # one pass of JobLearner._train's ingest part
         learner.ingest_pending(0.05)
 
-    offered: list[tuple[float, int]] = []  # (time, messages accounted for) per snapshot
+    def accounted() -> int:
+        drops = sum(learner.drops.as_dict().values())
+        return algorithm.batches + learner.data.overflow + drops + learner.sequences.duplicates
+
+    offered: list[tuple[float, int]] = []  # (time, messages the callback saw) per snapshot
 
     def snapshot() -> tuple[int, int, int]:
-        offered.append((time.perf_counter(), accounted()))
+        offered.append((time.perf_counter(), seen()))
         return algorithm.rows, algorithm.batches, 0  # bytes: the raw path reports them
 
     result = measure_window(
@@ -261,8 +265,8 @@ def _receive_learner(
     offered_per_s = (m1 - m0) / (t1 - t0) if len(offered) > 1 and t1 > t0 else float("nan")
     result.update(
         offered_messages_per_s=offered_per_s,
-        inbox_overflow=learner.drops.as_dict().get("overflow", 0),
-        inbox_capacity=learner.options.inbox_capacity,
+        inbox_overflow=learner.data.overflow,
+        inbox_capacity=learner.data.capacity,
         drops=learner.drops.as_dict(),
         sequence_gaps=learner.sequences.gaps,
         duplicates=learner.sequences.duplicates,
@@ -420,7 +424,7 @@ def run(
         "description": (
             f"{publishers} publisher processes -> 1 receiver process via a zenoh router "
             f"(clients, tcp loopback), TransitionBatch of {rows} rows x {OBS_DIM}-dim float32 obs, "
-            "EXPERIENCE QoS (BLOCK); learner = JobLearner.subscribe_data (a polled queue) -> "
+            "EXPERIENCE QoS (BLOCK); learner = ZenohBus.subscribe_inbox -> Inbox -> "
             "JobLearner.ingest "
             "(decode_message + validation, SequenceTracker, counting algorithm); raw = zenoh "
             "subscriber counting bytes; layouts: " + ", ".join(layouts)

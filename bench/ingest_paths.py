@@ -6,14 +6,13 @@ publishers (the ``own_core`` layout). Each path is its own run of fresh processe
 with raw runs so that the machine's drift reaches both alike:
 
 - ``raw``: :mod:`bench.ingest`'s raw path, a zenoh callback counting bytes;
-- ``handoff``: the callback hand-off, ``ZenohBus.subscribe_inbox`` into an
-  :class:`~shared.bus.inbox.Inbox` that the main loop takes and drains (the learner's path
-  before its ring; the other services' still), each payload counted and not decoded: what any
-  decoder behind this hand-off could reach at best;
-- ``polled``: no callback; the queue the learner polls (``ZenohBus.subscribe_polled``: a zenoh
-  FIFO channel with a guard), each payload copied out and counted: the same bound without the
-  hand-off between threads;
-- ``polled_learner``: that queue feeding the real ``JobLearner.ingest``, as ``JobLearner`` does.
+- ``handoff``: the learner's own hand-off, ``ZenohBus.subscribe_inbox`` into an
+  :class:`~shared.bus.inbox.Inbox` that the main loop takes and drains as
+  ``JobLearner.ingest_pending`` does, each payload counted and not decoded: what any decoder
+  behind this hand-off could reach at best;
+- ``polled``: no callback; a zenoh FIFO channel that the main loop polls (``try_recv``), each
+  payload copied out and counted: the same bound without the hand-off between threads;
+- ``polled_learner``: the polled channel feeding the real ``JobLearner.ingest``.
 
 Prints each path's median rows/s and its ratio over raw's.
 """
@@ -21,6 +20,7 @@ Prints each path's median rows/s and its ratio over raw's.
 from __future__ import annotations
 
 import argparse
+import time
 from multiprocessing.synchronize import Event
 from typing import Any
 
@@ -70,6 +70,8 @@ def paths_receiver(
 def _path(path: str, bus: Any, learner: Any, rows: int) -> tuple[Any, Any, Any, dict[str, int]]:
     """The receive loop's step, its close, its overflow count and its counters, for ``path``:
     each payload counted, or fed to ``learner`` when there is one."""
+    import zenoh
+
     counts = {"rows": 0, "messages": 0}
 
     def accept(key: str, payload: bytes) -> None:
@@ -94,18 +96,18 @@ def _path(path: str, bus: Any, learner: Any, rows: int) -> tuple[Any, Any, Any, 
 
         return take, handle.close, lambda: inbox.overflow, counts
     if path in ("polled", "polled_learner"):
-        polled = bus.subscribe_polled(key, 1024)
-        overflow = [0]
+        subscriber = bus.session.declare_subscriber(key, zenoh.handlers.FifoChannel(256))
 
         def poll() -> None:
-            item = polled.take(0.05)
-            if item is not None:
-                accept(*item)
-                for queued in polled.drain(POLL_BATCH):
-                    accept(*queued)
-            overflow[0] += polled.take_overflow()
+            for _ in range(POLL_BATCH):
+                sample = subscriber.try_recv()
+                if sample is None:
+                    time.sleep(0.0002)
+                    return
+                accept(str(sample.key_expr), sample.payload.to_bytes())
 
-        return poll, polled.close, lambda: overflow[0], counts
+        # A full channel blocks zenoh's receive thread (back-pressure): nothing overflows.
+        return poll, subscriber.undeclare, lambda: 0, counts
     raise ValueError(f"unknown path {path!r}")
 
 

@@ -71,45 +71,6 @@ def test_inbox_is_bounded_and_counts_overflow():
     assert inbox.take(0.01) is None
 
 
-@pytest.mark.parametrize("transport", ["memory", "zenoh"])
-def test_a_polled_subscription_is_bounded_ordered_and_waits_with_a_timeout(transport):
-    """``subscribe_polled``: what the loop has not taken is kept, oldest first, up to the
-    capacity; more is dropped and counted (on zenoh, once the loop has been away a while)."""
-    if transport == "memory":
-        bus = InMemoryBus()
-        _polled_contract(bus, bus.subscribe_polled("t/polled", 3), delivered_within_s=0.0)
-        return
-    from tests.test_protocol_doc import _two_peers
-
-    with _two_peers() as (sender, receiver):
-        _polled_contract(sender, receiver.subscribe_polled("t/polled", 3), delivered_within_s=1.0)
-
-
-def _polled_contract(sender, polled, delivered_within_s: float) -> None:
-    import time
-
-    started = time.monotonic()
-    assert polled.take(0.05) is None  # nothing sent: the wait ends at its timeout
-    assert time.monotonic() - started < 1.0
-    publisher = sender.publisher("t/polled", EXPERIENCE)
-    assert publisher.wait_for_subscribers(5.0)
-    if delivered_within_s:  # zenoh: the subscription's declaration reaches the sender first
-        time.sleep(0.2)
-    for i in range(5):
-        publisher.put(bytes([i]))
-    time.sleep(delivered_within_s)  # the loop away: on zenoh the guard moves them aside
-    assert polled.drain(1) == [("t/polled", b"\x00")]
-    assert polled.take(1.0) == ("t/polled", b"\x01")
-    assert polled.drain() == [("t/polled", b"\x02")]
-    assert polled.take_overflow() == 2 and polled.take_overflow() == 0
-    publisher.put(b"\x05")
-    assert polled.take(5.0) == ("t/polled", b"\x05")  # polled again: taken straight
-    polled.close()
-    publisher.put(b"late")
-    time.sleep(delivered_within_s)
-    assert polled.drain() == [] and polled.take(0.01) is None
-
-
 def test_sequence_tracker_counts_gaps_and_duplicates():
     tracker = SequenceTracker()
     assert tracker.observe("r1", 0)

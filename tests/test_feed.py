@@ -96,6 +96,55 @@ def test_a_good_batch_passes_unchanged_discrete_and_box() -> None:
     assert BatchCheck(OBS, DISCRETE)(empty) is empty  # no rows: no range to check
 
 
+LOGP = {"logp": np.zeros(3, np.float32)}
+
+
+@pytest.mark.parametrize(
+    ("changes", "reason", "match"),
+    [
+        ({"obs": np.zeros((3, 4), np.float32), "next_obs": np.zeros((3, 4), np.float32)},
+         "shape", "obs has shape"),
+        ({"action": np.zeros(3, np.float32)}, "shape", "expected int"),
+        ({"extras": {}}, "schema", "needs extras"),
+        ({"extras": {"logp": np.zeros((3, 2), np.float32)}}, "shape", "expected numbers"),
+    ],
+    ids=["obs", "action", "missing_extra", "extra_shape"],
+)  # fmt: skip
+def test_a_frame_layout_the_job_refuses_is_refused_at_decode_and_never_kept(
+    changes: dict[str, Any], reason: str, match: str
+) -> None:
+    """A learner's layout cache runs the columns half of its batch check once per new layout
+    (:func:`transition_layouts` with ``job_check``); a layout it refuses is checked again each
+    time, so no refused layout is kept."""
+    from shared.bus.messages import decode_message, encode_message, transition_layouts
+
+    check = BatchCheck(OBS, DISCRETE, extras=("logp",))
+    calls: list[int] = []
+
+    def counted(columns: Any) -> None:
+        calls.append(1)
+        check.check_columns(columns)
+
+    layouts = transition_layouts(job_check=counted)
+    good = dataclasses.replace(rows(3), extras=LOGP).as_batch()
+    for _ in range(3):
+        decoded = decode_message(encode_message(good), TransitionBatch, layouts=layouts)
+        check.check_values(decoded, floats_checked=True)
+    assert len(calls) == 1  # the good layout: checked once
+    bad = dataclasses.replace(good, **changes)
+    for _ in range(2):
+        with pytest.raises(DecodeError, match=match) as refused:
+            decode_message(encode_message(bad), TransitionBatch, layouts=layouts)
+        assert refused.value.reason == reason
+        assert refused.value.header["seq"] == 0  # the sender is named: its number is used up
+    assert len(calls) == 3  # refused twice, checked twice
+    out_of_range = dataclasses.replace(good, action=np.array([0, 4, 1]))  # the data's half
+    decoded = decode_message(encode_message(out_of_range), TransitionBatch, layouts=layouts)
+    with pytest.raises(ValueError, match=r"out of range \[0, 4\)"):
+        check.check_values(decoded, floats_checked=True)
+    assert len(calls) == 3
+
+
 @pytest.mark.parametrize("name", ["obs", "next_obs"])
 def test_observations_of_another_shape_are_refused(name: str) -> None:
     good = rows(3)

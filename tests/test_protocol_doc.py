@@ -534,9 +534,12 @@ def test_a_ppo_batch_without_logp_is_counted_as_schema(ppo_learner):
     learner = ppo_learner
     learner.send([0] * 16, extras={})
     learner.send([0] * 16, action=np.full(16, 5, np.int64))  # data PPO refuses: out of range
-    status = learner.wait_for(lambda s: s.env_steps == 32, "both batches")
+    learner.send([0] * 16)
+    status = learner.wait_for(lambda s: s.env_steps == 16, "the good batch")
     assert status.dropped.get("schema") == 1
     assert status.dropped.get("shape") == 1
+    assert "gap" not in status.dropped  # each refused batch used up its sequence number
+    # env_steps reached 16, not 48: a refused batch spends none of the job's budget.
 
 
 # -- the actor pool counts and picks by token instance ids -----------------------------------

@@ -8,7 +8,6 @@ zenoh's receive thread, so they receive plain ``bytes`` and must only enqueue.
 
 from __future__ import annotations
 
-import collections
 import json
 import logging
 import threading
@@ -112,108 +111,6 @@ class _Publisher:
             pass
 
 
-class _PolledFifo:
-    """Samples that wait in a zenoh FIFO channel for the owner's loop to poll: zenoh's receive
-    thread runs no Python per sample (no callback, no GIL, no hand-off between threads), and
-    while the loop polls, a full channel holds zenoh back, as a slow callback would.
-
-    A channel left full would hold zenoh's receive thread for as long as the loop is away (a
-    learner's update can take seconds): the session's other subscriptions would wait, and the
-    router would stall the senders' links (``python -m bench.fifo_stall``). So a guard thread
-    empties the channel into a bounded stash whenever the loop has not polled for ``GRACE_S``;
-    what does not fit there is dropped and counted, as an :class:`Inbox` does. The loop takes
-    the stash first: the order of the samples is kept."""
-
-    CHANNEL = 512  # samples: more than GRACE_S of batches at the fastest rate measured (30k/s)
-    GRACE_S = 0.01
-    FIRST_PAUSE_S, MAX_PAUSE_S = 1e-4, 1e-3  # a waiting take's sleeps between polls
-
-    def __init__(self, session: zenoh.Session, key: str, capacity: int) -> None:
-        if capacity < 1:
-            raise ValueError("capacity must be >= 1")
-        self._capacity = capacity
-        self._subscriber: Any = session.declare_subscriber(
-            key, zenoh.handlers.FifoChannel(self.CHANNEL)
-        )
-        self._stash: collections.deque[tuple[str, bytes]] = collections.deque()
-        self._overflow = 0
-        self._lock = threading.Lock()  # the channel and the stash: the loop's or the guard's
-        self._polled_at = time.monotonic()
-        self._closed = threading.Event()
-        self._guard = threading.Thread(
-            target=self._guard_loop, name="zenrl-poll-guard", daemon=True
-        )
-        self._guard.start()
-
-    def _next(self) -> tuple[str, bytes] | None:
-        """The oldest sample (the stash's first); under the lock."""
-        if self._stash:
-            return self._stash.popleft()
-        sample = self._subscriber.try_recv() if self._subscriber is not None else None
-        return None if sample is None else (str(sample.key_expr), sample.payload.to_bytes())
-
-    def take(self, timeout: float) -> tuple[str, bytes] | None:
-        deadline = time.monotonic() + timeout
-        pause = self.FIRST_PAUSE_S
-        while True:
-            with self._lock:
-                self._polled_at = time.monotonic()
-                item = self._next()
-            if item is not None or self._closed.is_set():
-                return item
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return None
-            time.sleep(min(pause, remaining))
-            pause = min(2 * pause, self.MAX_PAUSE_S)
-
-    def drain(self, limit: int | None = None) -> list[tuple[str, bytes]]:
-        # At most what the stash and the channel hold: senders faster than the loop must not
-        # keep it here.
-        most = self._capacity + self.CHANNEL
-        limit = most if limit is None else min(limit, most)
-        items: list[tuple[str, bytes]] = []
-        with self._lock:
-            self._polled_at = time.monotonic()
-            while len(items) < limit:
-                item = self._next()
-                if item is None:
-                    break
-                items.append(item)
-        return items
-
-    def take_overflow(self) -> int:
-        with self._lock:
-            overflow, self._overflow = self._overflow, 0
-            return overflow
-
-    def _guard_loop(self) -> None:
-        while not self._closed.wait(self.GRACE_S / 2):
-            if time.monotonic() - self._polled_at < self.GRACE_S:
-                continue  # the loop is polling: the channel is its to empty
-            with self._lock:
-                for _ in range(self.CHANNEL):  # one channel's worth per pass: bounded
-                    sample = self._subscriber.try_recv() if self._subscriber is not None else None
-                    if sample is None:
-                        break
-                    if len(self._stash) >= self._capacity:
-                        self._overflow += 1  # dropped without copying: overload stays cheap
-                    else:
-                        self._stash.append((str(sample.key_expr), sample.payload.to_bytes()))
-
-    def close(self) -> None:
-        self._closed.set()
-        self._guard.join(timeout=5.0)
-        with self._lock:
-            subscriber, self._subscriber = self._subscriber, None
-            self._stash.clear()
-        if subscriber is not None:
-            try:
-                subscriber.undeclare()
-            except zenoh.ZError:
-                pass
-
-
 class _Declared:
     """Keeps a declared zenoh entity referenced (a dropped one is undeclared) until closed."""
 
@@ -274,9 +171,6 @@ class ZenohBus:
                 inbox.offer(str(sample.key_expr), sample.payload.to_bytes())
 
         return _Declared(self._session.declare_subscriber(key, on_sample))
-
-    def subscribe_polled(self, key: str, capacity: int) -> _PolledFifo:
-        return _PolledFifo(self._session, key, capacity)
 
     def serve(self, key: str, handler: QueryHandler) -> _Declared:
         def on_query(query: zenoh.Query) -> None:

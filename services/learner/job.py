@@ -29,7 +29,7 @@ from shared.algorithms.registry import build_algorithm
 from shared.bus import keys, qos
 from shared.bus.codec import DecodeError
 from shared.bus.inbox import Inbox, SequenceTracker
-from shared.bus.interface import Bus, BusTimeout, PolledSubscription
+from shared.bus.interface import Bus, BusTimeout
 from shared.bus.messages import (
     Control,
     Evaluation,
@@ -40,6 +40,7 @@ from shared.bus.messages import (
     WeightsDelta,
     decode_message,
     encode_message,
+    is_frame,
     transition_layouts,
 )
 from shared.experience import select_rows
@@ -62,7 +63,7 @@ class LearnerOptions:
     learner_id: str
     checkpoint_root: Path
     status_period_s: float = 1.0
-    inbox_capacity: int = 1024  # transition batches waiting to be ingested (Bus.subscribe_polled)
+    inbox_capacity: int = 1024  # transition batches waiting to be ingested
     # After training: keep serving the final weights until the final evaluation comes or the
     # job ends (a stop; the API ends a job whose evaluation never comes). Long, so that an
     # evaluator restarted meanwhile can still take the job over; bounded all the same.
@@ -90,7 +91,8 @@ class JobLearner:
         self.checkpoints = CheckpointDir(options.checkpoint_root, self.job_id)
         self.drops = DropCounter()
         self.sequences = SequenceTracker()
-        self.transition_layouts = transition_layouts()  # frame layouts checked once each
+        # Frame layouts checked once each, the job's schema (the feed's layout check) included.
+        self.transition_layouts = transition_layouts(job_check=self.feed.layout_check)
         self.env_steps = self.episodes = self.updates = 0
         self.version = 0
         self.metrics: dict[str, float] = {}
@@ -106,7 +108,7 @@ class JobLearner:
         self.lags = LagHistogram()  # an asynchronous learner's row lags (spec.max_policy_lag)
         self.time_split = {"ingest": 0.0, "update": 0.0, "publish": 0.0}  # this run's seconds
         self._restore()
-        self.data: PolledSubscription | None = None  # the transitions: subscribe_data
+        self.data = Inbox(options.inbox_capacity)
         self.side = Inbox(256)  # control and evaluations: never behind bulk data
         self._is_evaluator = MemberCheck(bus, self.job_id, "evaluator")
 
@@ -262,30 +264,40 @@ class JobLearner:
             )
             self.sequences.forget(f"{batch.actor_id}/{previous_run}")
         self.run_ids[batch.actor_id] = batch.run_id
+        try:
+            # The job's schema and the data's ranges, before the batch counts: a refused batch
+            # spends none of the budget. A frame's layout passed the schema when it was first
+            # seen, and its decode found every float column finite.
+            self.feed.check_batch(batch, layout_checked=is_frame(payload))
+        except ValueError as exc:
+            self._refuse(batch, exc)
+            return
         rows = len(batch)
         self.env_steps += rows
         self.episodes += int(np.count_nonzero(batch.terminated | batch.truncated))
         if self.spec.on_policy:
             # On-policy: rows from any other version are dropped and counted (docs/protocol.md).
-            current = batch.policy_version == self.version
-            stale = rows - int(np.count_nonzero(current))
+            stale = int(np.count_nonzero(batch.policy_version != self.version))
             if stale:
                 self.drops.add("stale", stale, channel=channel)
-                if not current.any():
+                if stale == rows:
                     return
-                batch = select_rows(batch, current)
+                batch = select_rows(batch, batch.policy_version == self.version)
         elif self.spec.max_policy_lag is not None:
             kept = self._within_lag(batch, channel, self.spec.max_policy_lag)
             if kept is None:
                 return
             batch = kept
         try:
-            self.feed(batch)
-        except ValueError as exc:
-            # A DecodeError names its reason (a missing column is `schema`); any other refusal
-            # of the data is `shape`.
-            reason = exc.reason if isinstance(exc, DecodeError) else "shape"
-            self.drops.add(reason, channel=channel, detail=f"from {batch.actor_id}: {exc}")
+            self.feed(batch, checked=True)
+        except ValueError as exc:  # data the algorithm itself refuses (docs/protocol.md)
+            self._refuse(batch, exc)
+
+    def _refuse(self, batch: TransitionBatch, exc: ValueError) -> None:
+        # A DecodeError names its reason (a missing column is `schema`); any other refusal of
+        # the data is `shape`.
+        reason = exc.reason if isinstance(exc, DecodeError) else "shape"
+        self.drops.add(reason, channel="transitions", detail=f"from {batch.actor_id}: {exc}")
 
     def _within_lag(
         self, batch: TransitionBatch, channel: str, max_lag: int
@@ -304,28 +316,19 @@ class JobLearner:
             return batch
         return select_rows(batch, keep) if keep.any() else None
 
-    def subscribe_data(self) -> PolledSubscription:
-        """Subscribe to the job's transitions, queued for ``ingest_pending`` to poll: no Python
-        per batch on the bus's receive thread."""
-        self.data = self.bus.subscribe_polled(
-            keys.transitions(self.job_id), self.options.inbox_capacity
-        )
-        return self.data
-
     def ingest_pending(self, timeout_s: float) -> None:
-        """Ingest what is queued (up to 65 batches; all of it for an asynchronous learner, whose
-        next update takes every row that came, so that no backlog ages in the queue), waiting
-        up to ``timeout_s`` for the first; count the queue's overflow."""
-        assert self.data is not None, "subscribe_data first"
+        """Ingest what the inbox holds (up to 65 batches; all of it for an asynchronous learner,
+        whose next update takes every row that came, so that no backlog ages in the inbox),
+        waiting up to ``timeout_s`` for the first; count the inbox's overflow."""
         item = self.data.take(timeout_s)
         if item is not None:
             self.ingest(*item)
             limit = None if self.spec.max_policy_lag is not None else 64
             for key, payload in self.data.drain(limit):
                 self.ingest(key, payload)
-        overflow = self.data.take_overflow()
-        if overflow:
-            self.drops.add("overflow", overflow, channel="transitions")
+        if self.data.overflow:
+            self.drops.add("overflow", self.data.overflow, channel="transitions")
+            self.data.overflow = 0
 
     def _skip_sequence(self, key: str, exc: DecodeError) -> None:
         """A batch dropped as invalid still used up its sequence number, if it names its
@@ -367,7 +370,7 @@ class JobLearner:
         self.weights_pub = self.bus.publisher(keys.weights(job), qos.WEIGHTS)
         self.status_pub = self.bus.publisher(keys.status(job), qos.REPORTS)
         handles = [
-            self.subscribe_data(),
+            self.bus.subscribe_inbox(keys.transitions(job), self.data),
             self.bus.subscribe(keys.control(job), self._offer_side),
             self.bus.subscribe(keys.evaluations(job), self._offer_side),
         ]
@@ -454,8 +457,7 @@ class JobLearner:
             self._take_side()
             if self.stop_reason == "stopped":
                 break
-            if self.data is not None:
-                self.data.drain()  # late experience is no longer needed
+            self.data.drain()  # late experience is no longer needed
             if time.monotonic() - self.last_status_at >= self.options.status_period_s:
                 self._publish_status(state, message)
             time.sleep(0.05)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -32,7 +32,10 @@ class BatchCheck:
     """The job's batch schema: observation shape, action space and required extras.
 
     ``__call__`` returns the batch unchanged or raises ``ValueError`` naming the column (the
-    service counts it as ``shape``), or ``DecodeError("schema")`` for a missing extra.
+    service counts it as ``shape``), or ``DecodeError("schema")`` for a missing extra. It is two
+    halves: :meth:`check_columns`, which needs only the columns' dtypes and shapes (a frame's
+    layout: once per layout, :func:`shared.bus.messages.transition_layouts`), and
+    :meth:`check_values`, which reads the data (every batch).
     """
 
     def __init__(
@@ -51,45 +54,54 @@ class BatchCheck:
             raise ValueError(f"batches of {action_space} cannot be checked: Discrete or Box only")
 
     def __call__(self, batch: TransitionBatch) -> TransitionBatch:
-        n = len(batch)
-        for name in ("obs", "next_obs"):
-            arr = getattr(batch, name)
-            if arr.shape != (n, *self.obs_shape):
-                raise ValueError(
-                    f"batch {name} has shape {arr.shape}, expected {(n, *self.obs_shape)}"
-                )
-        self._check_action(np.asarray(batch.action), n)
-        for name in ("obs", "next_obs", "reward", "action"):
-            _fits_float32(name, np.asarray(getattr(batch, name)))
-        extras = []
-        for name in self.extras:
-            if name not in batch.extras:
-                raise DecodeError("schema", f"the learner needs extras[{name!r}]")
-            column = np.asarray(batch.extras[name])
-            if column.shape != (n,) or column.dtype.kind not in "fiu":
-                found = f"{column.dtype}{column.shape}"
-                raise ValueError(f"batch extras[{name!r}] is {found}, expected numbers ({n},)")
-            _fits_float32(f"extras[{name!r}]", column)
-            extras.append((name, column))
-        bad = first_nonfinite(extras)
-        if bad is not None:
-            raise ValueError(f"batch extras[{bad!r}] has non-finite values")
+        self.check_columns({name: (arr.dtype, arr.shape) for name, arr in batch.columns()})
+        self.check_values(batch)
         return batch
 
-    def _check_action(self, action: np.ndarray, n: int) -> None:
+    def check_columns(self, columns: dict[str, tuple[np.dtype[Any], tuple[int, ...]]]) -> None:
+        """The rules on dtypes and shapes, ``columns`` being each column's (rows first), the
+        extras by their own names; the batch's own rules (:func:`check_transition_columns`)
+        already hold."""
+        n = columns["reward"][1][0]
+        for name in ("obs", "next_obs"):
+            shape = columns[name][1]
+            if shape != (n, *self.obs_shape):
+                raise ValueError(f"batch {name} has shape {shape}, expected {(n, *self.obs_shape)}")
+        dtype, shape = columns["action"]
         if self.n_actions is None:
             expected = (n, *self.action_shape)
-            if action.shape != expected or action.dtype.kind != "f":
-                found = f"{action.dtype}{action.shape}"
-                raise ValueError(f"batch action has {found}, expected float {expected}")
-            if first_nonfinite([("action", action)]) is not None:
-                raise ValueError("batch action has non-finite values")
-            return
-        if action.shape != (n,) or action.dtype.kind not in "iu":
-            raise ValueError(f"batch action has {action.dtype}{action.shape}, expected int ({n},)")
-        low, high = self.action_start, self.action_start + self.n_actions
-        if n and (int(action.min()) < low or int(action.max()) >= high):
-            raise ValueError(f"batch action out of range [{low}, {high})")
+            if shape != expected or dtype.kind != "f":
+                raise ValueError(f"batch action has {dtype}{shape}, expected float {expected}")
+        elif shape != (n,) or dtype.kind not in "iu":
+            raise ValueError(f"batch action has {dtype}{shape}, expected int ({n},)")
+        for name in self.extras:
+            if name in TransitionBatch.ARRAYS or name not in columns:
+                raise DecodeError("schema", f"the learner needs extras[{name!r}]")
+            dtype, shape = columns[name]
+            if shape != (n,) or dtype.kind not in "fiu":
+                found = f"{dtype}{shape}"
+                raise ValueError(f"batch extras[{name!r}] is {found}, expected numbers ({n},)")
+
+    def check_values(self, batch: TransitionBatch, floats_checked: bool = False) -> None:
+        """The rules on the data of a batch whose columns passed :meth:`check_columns`: the
+        action in range, no float64 past float32's range, a float action and the extras
+        finite (``floats_checked``: a frame's decode tested every float column already)."""
+        action = batch.action
+        if self.n_actions is not None:
+            low, high = self.action_start, self.action_start + self.n_actions
+            if len(action) and (int(action.min()) < low or int(action.max()) >= high):
+                raise ValueError(f"batch action out of range [{low}, {high})")
+        elif not floats_checked and first_nonfinite([("action", action)]) is not None:
+            raise ValueError("batch action has non-finite values")
+        for name in ("obs", "next_obs", "reward", "action"):
+            _fits_float32(name, getattr(batch, name))
+        extras = [(name, batch.extras[name]) for name in self.extras]
+        for name, column in extras:
+            _fits_float32(f"extras[{name!r}]", column)
+        if not floats_checked:
+            bad = first_nonfinite(extras)
+            if bad is not None:
+                raise ValueError(f"batch extras[{bad!r}] has non-finite values")
 
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)
@@ -245,12 +257,29 @@ class LearnerFeed:
         self.check = BatchCheck(obs_space, action_space, self.spec.extras)
         self.episodes = EpisodeAssembler() if self.spec.data_kind == "episodes" else None
 
-    def __call__(self, batch: TransitionBatch) -> int:
+    def check_batch(self, batch: TransitionBatch, layout_checked: bool = False) -> None:
+        """The job's check of ``batch`` (:class:`BatchCheck`); ``ValueError`` if refused.
+        ``layout_checked``: the batch came in a frame whose layout this feed has checked
+        (:meth:`layout_check`), and whose float columns its decode found finite: only the
+        values half is left."""
+        if layout_checked:
+            self.check.check_values(batch, floats_checked=True)
+        else:
+            self.check(batch)
+
+    def layout_check(self, columns: dict[str, tuple[np.dtype[Any], tuple[int, ...]]]) -> None:
+        """The columns half of the check, for a frame layout's cache
+        (:func:`shared.bus.messages.transition_layouts`)."""
+        self.check.check_columns(columns)
+
+    def __call__(self, batch: TransitionBatch, checked: bool = False) -> int:
         """The rows the learner used; ``ValueError`` if the batch is refused (nothing kept).
+        ``checked``: :meth:`check_batch` has passed it already.
 
         An episodes learner takes each episode the batch completes on its own: one it refuses
         is lost, the others are kept, and the batch then counts as refused once."""
-        batch = self.check(batch)
+        if not checked:
+            self.check(batch)
         if self.episodes is None:
             return self.learner.observe(batch)
         used, refused = 0, []

@@ -41,12 +41,6 @@ class Inbox:
         with self._cond:
             self.overflow += 1
 
-    def take_overflow(self) -> int:
-        """The overflow counted since the last call, and the count back to 0."""
-        with self._cond:
-            overflow, self.overflow = self.overflow, 0
-            return overflow
-
     def take(self, timeout: float) -> tuple[str, bytes] | None:
         """Wait up to ``timeout`` seconds for one item; None if none came."""
         with self._cond:

@@ -31,25 +31,6 @@ class Handle(Protocol):
     def close(self) -> None: ...
 
 
-class PolledSubscription(Protocol):
-    """Samples of one subscription queued for a loop that polls them (``Bus.subscribe_polled``),
-    bounded like an :class:`~shared.bus.inbox.Inbox`: what does not fit is dropped and counted."""
-
-    def take(self, timeout: float) -> tuple[str, bytes] | None:
-        """The oldest ``(key, payload)`` queued, waiting up to ``timeout`` seconds; None if none."""
-        ...
-
-    def drain(self, limit: int | None = None) -> list[tuple[str, bytes]]:
-        """What is queued now (the oldest ``limit`` at most), without waiting."""
-        ...
-
-    def take_overflow(self) -> int:
-        """Samples dropped since the last call, queue full."""
-        ...
-
-    def close(self) -> None: ...
-
-
 class Publisher(Protocol):
     def put(self, payload: bytes) -> None: ...
 
@@ -69,12 +50,6 @@ class Bus(Protocol):
 
     def subscribe_inbox(self, key: str, inbox: Inbox) -> Handle:
         """Copy samples on ``key`` into ``inbox``; when it is full, count overflow, copy nothing."""
-        ...
-
-    def subscribe_polled(self, key: str, capacity: int) -> PolledSubscription:
-        """Queue samples on ``key`` for the caller's loop to poll (at most ``capacity``; more
-        are dropped and counted): for bulk data, where a Python callback per sample would cost
-        the receiver more than the data."""
         ...
 
     def serve(self, key: str, handler: QueryHandler) -> Handle:

@@ -31,17 +31,6 @@ class _Handle:
         self._bus._remove(self._table, self._entry)
 
 
-class _InboxSubscription:
-    """``subscribe_polled`` in one process: an inbox behind a subscription."""
-
-    def __init__(self, inbox: Inbox, handle: _Handle) -> None:
-        self._handle = handle
-        self.take, self.drain, self.take_overflow = inbox.take, inbox.drain, inbox.take_overflow
-
-    def close(self) -> None:
-        self._handle.close()
-
-
 class _TokenHandle:
     def __init__(self, bus: InMemoryBus, key: str) -> None:
         self._bus, self._key, self._closed = bus, key, False
@@ -92,10 +81,6 @@ class InMemoryBus:
             inbox.offer(sample_key, payload)
 
         return self.subscribe(key, offer)
-
-    def subscribe_polled(self, key: str, capacity: int) -> _InboxSubscription:
-        inbox = Inbox(capacity)
-        return _InboxSubscription(inbox, self.subscribe_inbox(key, inbox))
 
     def serve(self, key: str, handler: QueryHandler) -> _Handle:
         return self._add(self._queryables, key, handler)

@@ -16,7 +16,14 @@ from typing import Annotated, Any, ClassVar, get_args
 import numpy as np
 
 from shared.bus.codec import DecodeError, arrays_digest, pack, unpack
-from shared.bus.frame import LayoutCache, encode_frame, is_frame, read_columns, split_frame
+from shared.bus.frame import (
+    LayoutCache,
+    LayoutCheck,
+    encode_frame,
+    is_frame,
+    read_columns,
+    split_frame,
+)
 
 # Defined with the schema's value checks; the API's request schema takes its limits from here.
 from shared.bus.schema import INT64_MAX as INT64_MAX
@@ -379,10 +386,25 @@ def _encode_transition_frame(batch: TransitionBatch) -> bytes:
     return encode_frame(identity, batch.columns())
 
 
-def transition_layouts(capacity: int = 64) -> LayoutCache:
+def transition_layouts(capacity: int = 64, job_check: LayoutCheck | None = None) -> LayoutCache:
     """A receiver's cache of the transition frame layouts it has checked (pass it to
-    :func:`decode_message`): a known layout is not checked again."""
-    return LayoutCache(check_transition_columns, capacity)
+    :func:`decode_message`): a known layout is not checked again. ``job_check``: the
+    receiver's own rules on the columns (a learner's
+    :meth:`~shared.algorithms.feed.BatchCheck.check_columns`), run on each new layout after the
+    batch's own; a ``ValueError`` from it refuses the frame as ``shape``."""
+    if job_check is None:
+        return LayoutCache(check_transition_columns, capacity)
+
+    def check(columns: dict[str, tuple[np.dtype[Any], tuple[int, ...]]]) -> None:
+        check_transition_columns(columns)
+        try:
+            job_check(columns)
+        except DecodeError:
+            raise
+        except ValueError as exc:
+            raise DecodeError("shape", str(exc)) from None
+
+    return LayoutCache(check, capacity)
 
 
 def _decode_transition_frame(payload: bytes, layouts: LayoutCache | None) -> TransitionBatch:
@@ -390,7 +412,6 @@ def _decode_transition_frame(payload: bytes, layouts: LayoutCache | None) -> Tra
     version = identity.get("v")
     if version != SCHEMA_VERSION:
         raise DecodeError("version", f"schema version {version!r}, this build speaks 1")
-    header = {k: identity[k] for k in _HEADER_FIELDS if k in identity}
     try:
         if identity.keys() != _FRAME_IDENTITY or identity["kind"] != TransitionBatch.kind:
             raise DecodeError(
@@ -404,7 +425,7 @@ def _decode_transition_frame(payload: bytes, layouts: LayoutCache | None) -> Tra
         cache = layouts if layouts is not None else transition_layouts(1)
         columns = read_columns(payload, cache.get(layout), data_at)
     except DecodeError as exc:
-        exc.header = header
+        exc.header = {k: identity[k] for k in _HEADER_FIELDS if k in identity}
         raise
     extras = {name: column for name, column in columns.items() if name not in _ARRAY_NAMES}
     return TransitionBatch(  # positional, in field order: a third of the cost of keywords
