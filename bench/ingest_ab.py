@@ -3,7 +3,7 @@
 
 Each round runs :func:`bench.ingest_job.ingest_cpu_cost` once in each tree, each in a fresh
 process, alternating, so that the machine's drift reaches both alike; prints the medians and
-their ratio (this checkout over ``REF``). With ``--bus``, each round instead runs
+the minimums, and their ratios (this checkout over ``REF``). With ``--bus``, each round instead runs
 :func:`bench.ingest.run_once` over the bus (the receiver on its own core, shared memory): raw
 zenoh, then the learner's path in ``REF``'s tree, then in this one; prints each median and its
 ratio over raw's. ``REF``'s tree is a temporary git worktree, removed afterwards.
@@ -88,8 +88,14 @@ def main(argv: list[str] | None = None) -> int:
     medians = {name: statistics.median(values) for name, values in costs.items()}
     for name, values in costs.items():
         shown = ", ".join(f"{v:.1f}" for v in values)
-        print(f"{name}: median {medians[name]:.1f} us per batch ({shown})")
-    print(f"ratio this checkout / {args.ref}: {medians['this checkout'] / medians[args.ref]:.3f}")
+        print(f"{name}: median {medians[name]:.1f}, min {min(values):.1f} us per batch ({shown})")
+    # The min as well: on a machine whose neighbours take its cores by turns, the fastest
+    # round is the one least disturbed.
+    mine, theirs = costs["this checkout"], costs[args.ref]
+    print(
+        f"ratio this checkout / {args.ref}: {medians['this checkout'] / medians[args.ref]:.3f} "
+        f"(medians), {min(mine) / min(theirs):.3f} (mins)"
+    )
     return 0
 
 

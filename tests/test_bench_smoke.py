@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from bench import ingest, ingest_paths, netns_bus, weights_broadcast
+from bench import fifo_stall, ingest, ingest_paths, netns_bus, weights_broadcast
 from bench._common import Placement, core_split
 
 pytestmark = pytest.mark.timeout(120)
@@ -50,6 +50,13 @@ def test_each_diagnosed_ingest_path_counts_what_the_publishers_send(path):
     assert result["mode"] == path and result["published_messages"] == 300
     assert result["rows"] == result["messages"] * 100 and result["drops"] == {}
     assert result["messages"] + result["overflow"] == 300
+
+
+def test_the_fifo_stall_diagnosis_runs_and_reports_each_second(capsys):
+    assert fifo_stall.main(["--seconds", "2"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("arrived: control at the receiver") == 2
+    assert "a bulk sample sent afterwards arrives" in out
 
 
 def test_ingest_cpu_cost_runs_the_learner_path():
