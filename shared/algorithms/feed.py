@@ -3,7 +3,8 @@
 ``decode_message`` has already checked what a message can say on its own (dtypes, equal rows,
 finite floats), in either form of a batch (map or frame). What only the job knows - the
 observation shape, the action space, the extras its learner needs - is checked here, once per
-batch, by a :class:`BatchCheck` built once per job. A learner that takes whole episodes gets
+batch, by a :class:`BatchCheck` built once per job (for a frame, the half that needs only the
+columns' dtypes and shapes runs once per layout instead). A learner that takes whole episodes gets
 them from the one :class:`EpisodeAssembler`. :class:`LearnerFeed` does both, for the learner
 service and for the in-process loop alike, so each algorithm's ``observe`` keeps only its own
 logic.
