@@ -96,53 +96,45 @@ def test_a_good_batch_passes_unchanged_discrete_and_box() -> None:
     assert BatchCheck(OBS, DISCRETE)(empty) is empty  # no rows: no range to check
 
 
-LOGP = {"logp": np.zeros(3, np.float32)}
+def test_a_learner_checks_its_schema_once_per_frame_layout(tmp_path: Path) -> None:
+    """The job's batch check on frames (CartPole PPO's: obs (4,), Discrete(2), extras logp):
+    the columns half once per layout that passes, again each time for one that does not; the
+    data half on every batch; the reasons as for the map form, after the identity checks; a
+    refused batch spends none of the budget and uses up its sequence number."""
+    from bench.ingest_job import JOB_ID, encoded_batch, make_batch_arrays, make_job_learner
+    from shared.bus import keys
 
-
-@pytest.mark.parametrize(
-    ("changes", "reason", "match"),
-    [
-        ({"obs": np.zeros((3, 4), np.float32), "next_obs": np.zeros((3, 4), np.float32)},
-         "shape", "obs has shape"),
-        ({"action": np.zeros(3, np.float32)}, "shape", "expected int"),
-        ({"extras": {}}, "schema", "needs extras"),
-        ({"extras": {"logp": np.zeros((3, 2), np.float32)}}, "shape", "expected numbers"),
-    ],
-    ids=["obs", "action", "missing_extra", "extra_shape"],
-)  # fmt: skip
-def test_a_frame_layout_the_job_refuses_is_refused_at_decode_and_never_kept(
-    changes: dict[str, Any], reason: str, match: str
-) -> None:
-    """A learner's layout cache runs the columns half of its batch check once per new layout
-    (:func:`transition_layouts` with ``job_check``); a layout it refuses is checked again each
-    time, so no refused layout is kept."""
-    from shared.bus.messages import decode_message, encode_message, transition_layouts
-
-    check = BatchCheck(OBS, DISCRETE, extras=("logp",))
-    calls: list[int] = []
+    learner = make_job_learner(None, tmp_path)
+    checked: list[int] = []
+    layout_check = learner.feed.layout_check
 
     def counted(columns: Any) -> None:
-        calls.append(1)
-        check.check_columns(columns)
+        checked.append(1)
+        layout_check(columns)
 
-    layouts = transition_layouts(job_check=counted)
-    good = dataclasses.replace(rows(3), extras=LOGP).as_batch()
+    learner.feed.layout_check = counted  # type: ignore[method-assign]
+    good = make_batch_arrays(8, seed=0)
+    seq = iter(range(100))
+
+    def send(actor: str = "actor-0", **changes: Any) -> None:
+        number = next(seq) if actor == "actor-0" else 0  # another sender numbers its own
+        payload = encoded_batch(actor, "run0", number, {**good, **changes})
+        learner.ingest(keys.transitions(JOB_ID, "actor-0"), payload)
+
     for _ in range(3):
-        decoded = decode_message(encode_message(good), TransitionBatch, layouts=layouts)
-        check.check_values(decoded, floats_checked=True)
-    assert len(calls) == 1  # the good layout: checked once
-    bad = dataclasses.replace(good, **changes)
-    for _ in range(2):
-        with pytest.raises(DecodeError, match=match) as refused:
-            decode_message(encode_message(bad), TransitionBatch, layouts=layouts)
-        assert refused.value.reason == reason
-        assert refused.value.header["seq"] == 0  # the sender is named: its number is used up
-    assert len(calls) == 3  # refused twice, checked twice
-    out_of_range = dataclasses.replace(good, action=np.array([0, 4, 1]))  # the data's half
-    decoded = decode_message(encode_message(out_of_range), TransitionBatch, layouts=layouts)
-    with pytest.raises(ValueError, match=r"out of range \[0, 4\)"):
-        check.check_values(decoded, floats_checked=True)
-    assert len(calls) == 3
+        send()
+    assert (learner.env_steps, len(checked)) == (24, 1)  # the good layout: checked once
+    wide = np.zeros((8, 5), np.float32)
+    send(obs=wide, next_obs=wide)
+    send(obs=wide, next_obs=wide)
+    send(extras={})
+    send(actor="actor-1", obs=wide, next_obs=wide)  # another sender first: `sender`
+    send(action=np.full(8, 2, np.int64))  # the good layout, data out of range
+    send()
+    assert learner.drops.as_dict() == {"shape": 3, "schema": 1, "sender": 1}
+    assert len(checked) == 4  # the bad layouts each time they came, the good one once
+    assert learner.env_steps == 32 and learner.algorithm.batches == 4
+    assert learner.sequences.gaps == 0
 
 
 @pytest.mark.parametrize("name", ["obs", "next_obs"])

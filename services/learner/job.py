@@ -28,6 +28,7 @@ from shared.algorithms.policy_lag import LagHistogram, split_by_lag
 from shared.algorithms.registry import build_algorithm
 from shared.bus import keys, qos
 from shared.bus.codec import DecodeError
+from shared.bus.frame import Layout
 from shared.bus.inbox import Inbox, SequenceTracker
 from shared.bus.interface import Bus, BusTimeout
 from shared.bus.messages import (
@@ -39,8 +40,8 @@ from shared.bus.messages import (
     Weights,
     WeightsDelta,
     decode_message,
+    decode_transitions,
     encode_message,
-    is_frame,
     transition_layouts,
 )
 from shared.experience import select_rows
@@ -91,8 +92,10 @@ class JobLearner:
         self.checkpoints = CheckpointDir(options.checkpoint_root, self.job_id)
         self.drops = DropCounter()
         self.sequences = SequenceTracker()
-        # Frame layouts checked once each, the job's schema (the feed's layout check) included.
-        self.transition_layouts = transition_layouts(job_check=self.feed.layout_check)
+        self.transition_layouts = transition_layouts()  # frame layouts checked once each
+        # The layouts that passed the job's schema too (by id, the layout kept with its id so
+        # that the id cannot be reused), at most as many as the cache holds.
+        self.job_layouts: collections.OrderedDict[int, Layout] = collections.OrderedDict()
         self.env_steps = self.episodes = self.updates = 0
         self.version = 0
         self.metrics: dict[str, float] = {}
@@ -239,9 +242,7 @@ class JobLearner:
     def _ingest(self, key: str, payload: bytes) -> None:
         channel = "transitions"
         try:
-            batch = decode_message(
-                payload, expected=TransitionBatch, layouts=self.transition_layouts
-            )
+            batch, layout = decode_transitions(payload, self.transition_layouts)
         except DecodeError as exc:
             self.drops.add(exc.reason, channel=channel, detail=str(exc))
             self._skip_sequence(key, exc)
@@ -266,9 +267,13 @@ class JobLearner:
         self.run_ids[batch.actor_id] = batch.run_id
         try:
             # The job's schema and the data's ranges, before the batch counts: a refused batch
-            # spends none of the budget. A frame's layout passed the schema when it was first
-            # seen, and its decode found every float column finite.
-            self.feed.check_batch(batch, layout_checked=is_frame(payload))
+            # spends none of the budget. For a frame the schema is checked once per layout,
+            # and its decode found every float column finite.
+            if layout is None:
+                self.feed.check_batch(batch)
+            else:
+                self._check_layout(layout)
+                self.feed.check_batch(batch, layout_checked=True)
         except ValueError as exc:
             self._refuse(batch, exc)
             return
@@ -292,6 +297,16 @@ class JobLearner:
             self.feed(batch, checked=True)
         except ValueError as exc:  # data the algorithm itself refuses (docs/protocol.md)
             self._refuse(batch, exc)
+
+    def _check_layout(self, layout: Layout) -> None:
+        """The job's schema on a frame layout, once per layout; a refused one is checked again
+        each time (it is kept nowhere)."""
+        if self.job_layouts.get(id(layout)) is layout:
+            return
+        self.feed.layout_check({name: (dtype, shape) for name, dtype, shape in layout.shapes})
+        self.job_layouts[id(layout)] = layout
+        while len(self.job_layouts) > self.transition_layouts.capacity:
+            self.job_layouts.popitem(last=False)
 
     def _refuse(self, batch: TransitionBatch, exc: ValueError) -> None:
         # A DecodeError names its reason (a missing column is `schema`); any other refusal of

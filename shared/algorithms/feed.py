@@ -34,8 +34,8 @@ class BatchCheck:
 
     ``__call__`` returns the batch unchanged or raises ``ValueError`` naming the column (the
     service counts it as ``shape``), or ``DecodeError("schema")`` for a missing extra. It is two
-    halves: :meth:`check_columns`, which needs only the columns' dtypes and shapes (a frame's
-    layout: once per layout, :func:`shared.bus.messages.transition_layouts`), and
+    halves: :meth:`check_columns`, which needs only the columns' dtypes and shapes (for a
+    frame, once per layout: the learner keeps the layouts that passed), and
     :meth:`check_values`, which reads the data (every batch).
     """
 
@@ -269,8 +269,7 @@ class LearnerFeed:
             self.check(batch)
 
     def layout_check(self, columns: dict[str, tuple[np.dtype[Any], tuple[int, ...]]]) -> None:
-        """The columns half of the check, for a frame layout's cache
-        (:func:`shared.bus.messages.transition_layouts`)."""
+        """The columns half of the check, on a frame layout's columns (once per layout)."""
         self.check.check_columns(columns)
 
     def __call__(self, batch: TransitionBatch, checked: bool = False) -> int:

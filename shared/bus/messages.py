@@ -17,8 +17,8 @@ import numpy as np
 
 from shared.bus.codec import DecodeError, arrays_digest, pack, unpack
 from shared.bus.frame import (
+    Layout,
     LayoutCache,
-    LayoutCheck,
     encode_frame,
     is_frame,
     read_columns,
@@ -386,28 +386,15 @@ def _encode_transition_frame(batch: TransitionBatch) -> bytes:
     return encode_frame(identity, batch.columns())
 
 
-def transition_layouts(capacity: int = 64, job_check: LayoutCheck | None = None) -> LayoutCache:
+def transition_layouts(capacity: int = 64) -> LayoutCache:
     """A receiver's cache of the transition frame layouts it has checked (pass it to
-    :func:`decode_message`): a known layout is not checked again. ``job_check``: the
-    receiver's own rules on the columns (a learner's
-    :meth:`~shared.algorithms.feed.BatchCheck.check_columns`), run on each new layout after the
-    batch's own; a ``ValueError`` from it refuses the frame as ``shape``."""
-    if job_check is None:
-        return LayoutCache(check_transition_columns, capacity)
-
-    def check(columns: dict[str, tuple[np.dtype[Any], tuple[int, ...]]]) -> None:
-        check_transition_columns(columns)
-        try:
-            job_check(columns)
-        except DecodeError:
-            raise
-        except ValueError as exc:
-            raise DecodeError("shape", str(exc)) from None
-
-    return LayoutCache(check, capacity)
+    :func:`decode_message`): a known layout is not checked again."""
+    return LayoutCache(check_transition_columns, capacity)
 
 
-def _decode_transition_frame(payload: bytes, layouts: LayoutCache | None) -> TransitionBatch:
+def _decode_transition_frame(
+    payload: bytes, layouts: LayoutCache | None
+) -> tuple[TransitionBatch, Layout]:
     identity, layout, data_at = split_frame(payload)
     version = identity.get("v")
     if version != SCHEMA_VERSION:
@@ -423,12 +410,13 @@ def _decode_transition_frame(payload: bytes, layouts: LayoutCache | None) -> Tra
         if type(seq) is not int:
             raise DecodeError("schema", "seq must be int")
         cache = layouts if layouts is not None else transition_layouts(1)
-        columns = read_columns(payload, cache.get(layout), data_at)
+        checked = cache.get(layout)
+        columns = read_columns(payload, checked, data_at)
     except DecodeError as exc:
         exc.header = {k: identity[k] for k in _HEADER_FIELDS if k in identity}
         raise
     extras = {name: column for name, column in columns.items() if name not in _ARRAY_NAMES}
-    return TransitionBatch(  # positional, in field order: a third of the cost of keywords
+    batch = TransitionBatch(  # positional, in field order: a third of the cost of keywords
         job_id,
         actor_id,
         run_id,
@@ -444,6 +432,31 @@ def _decode_transition_frame(payload: bytes, layouts: LayoutCache | None) -> Tra
         columns["policy_version"],
         extras,
     )
+    return batch, checked
+
+
+def decode_transitions(
+    payload: bytes, layouts: LayoutCache, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
+) -> tuple[TransitionBatch, Layout | None]:
+    """A transition batch in either form, as :func:`decode_message` decodes it, and for a
+    frame the layout it was read with: a receiver may keep its own notes on each layout (the
+    learner checks its job's schema once per layout)."""
+    if is_frame(payload):
+        return _decode_frame(payload, max_bytes, layouts)
+    return decode_message(payload, TransitionBatch, max_bytes), None
+
+
+def _decode_frame(
+    payload: bytes, max_bytes: int, layouts: LayoutCache | None
+) -> tuple[TransitionBatch, Layout]:
+    if len(payload) > max_bytes:
+        raise DecodeError("too_large", f"{len(payload)} bytes > limit {max_bytes}")
+    try:
+        return _decode_transition_frame(payload, layouts)
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+        if isinstance(exc, DecodeError):
+            raise
+        raise DecodeError("schema", f"transitions frame: {exc}") from None
 
 
 def decode_message(
@@ -464,12 +477,7 @@ def decode_message(
             raise DecodeError("too_large", f"{len(payload)} bytes > limit {max_bytes}")
         if expected is not None and TransitionBatch not in allowed:
             raise DecodeError("schema", "kind 'transitions' (a frame) not expected here")
-        try:
-            return _decode_transition_frame(payload, layouts)
-        except (TypeError, ValueError, KeyError, AttributeError) as exc:
-            if isinstance(exc, DecodeError):
-                raise
-            raise DecodeError("schema", f"transitions frame: {exc}") from None
+        return _decode_frame(payload, max_bytes, layouts)[0]
     obj = unpack(payload, max_bytes)
     version = obj.get("v")
     if version != SCHEMA_VERSION:
