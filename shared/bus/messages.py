@@ -441,16 +441,14 @@ def decode_transitions(
     """A transition batch in either form, as :func:`decode_message` decodes it, and for a
     frame the layout it was read with: a receiver may keep its own notes on each layout (the
     learner checks its job's schema once per layout)."""
-    if is_frame(payload):
-        return _decode_frame(payload, max_bytes, layouts)
-    return decode_message(payload, TransitionBatch, max_bytes), None
-
-
-def _decode_frame(
-    payload: bytes, max_bytes: int, layouts: LayoutCache | None
-) -> tuple[TransitionBatch, Layout]:
+    if not is_frame(payload):
+        return decode_message(payload, TransitionBatch, max_bytes), None
     if len(payload) > max_bytes:
         raise DecodeError("too_large", f"{len(payload)} bytes > limit {max_bytes}")
+    return _decode_frame(payload, layouts)
+
+
+def _decode_frame(payload: bytes, layouts: LayoutCache | None) -> tuple[TransitionBatch, Layout]:
     try:
         return _decode_transition_frame(payload, layouts)
     except (TypeError, ValueError, KeyError, AttributeError) as exc:
@@ -477,7 +475,7 @@ def decode_message(
             raise DecodeError("too_large", f"{len(payload)} bytes > limit {max_bytes}")
         if expected is not None and TransitionBatch not in allowed:
             raise DecodeError("schema", "kind 'transitions' (a frame) not expected here")
-        return _decode_frame(payload, max_bytes, layouts)[0]
+        return _decode_frame(payload, layouts)[0]
     obj = unpack(payload, max_bytes)
     version = obj.get("v")
     if version != SCHEMA_VERSION:
