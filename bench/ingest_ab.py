@@ -3,8 +3,8 @@
 
 Each round runs :func:`bench.ingest_job.ingest_cpu_cost` once in each tree, each in a fresh
 process, alternating, so that the machine's drift reaches both alike; prints the medians and
-the minimums, and their ratios (this checkout over ``REF``). With ``--bus``, each round instead runs
-:func:`bench.ingest.run_once` over the bus (the receiver on its own core, shared memory): raw
+the minimums, and their ratios (this checkout over ``REF``). With ``--bus``, each round instead
+runs :func:`bench.ingest.run_once` over the bus (the receiver on its own core, shared memory): raw
 zenoh, then the learner's path in ``REF``'s tree, then in this one; prints each median and its
 ratio over raw's. ``REF``'s tree is a temporary git worktree, removed afterwards.
 """

@@ -106,13 +106,13 @@ def test_a_learner_checks_its_schema_once_per_frame_layout(tmp_path: Path) -> No
 
     learner = make_job_learner(None, tmp_path)
     checked: list[int] = []
-    layout_check = learner.feed.layout_check
+    check_columns = learner.feed.check.check_columns
 
     def counted(columns: Any) -> None:
         checked.append(1)
-        layout_check(columns)
+        check_columns(columns)
 
-    learner.feed.layout_check = counted  # type: ignore[method-assign]
+    learner.feed.check.check_columns = counted  # type: ignore[method-assign]
     good = make_batch_arrays(8, seed=0)
     seq = iter(range(100))
 

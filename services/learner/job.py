@@ -303,7 +303,9 @@ class JobLearner:
         each time (it is kept nowhere)."""
         if self.job_layouts.get(id(layout)) is layout:
             return
-        self.feed.layout_check({name: (dtype, shape) for name, dtype, shape in layout.shapes})
+        self.feed.check.check_columns(
+            {name: (dtype, shape) for name, dtype, shape in layout.shapes}
+        )
         self.job_layouts[id(layout)] = layout
         while len(self.job_layouts) > self.transition_layouts.capacity:
             self.job_layouts.popitem(last=False)

@@ -260,17 +260,13 @@ class LearnerFeed:
 
     def check_batch(self, batch: TransitionBatch, layout_checked: bool = False) -> None:
         """The job's check of ``batch`` (:class:`BatchCheck`); ``ValueError`` if refused.
-        ``layout_checked``: the batch came in a frame whose layout this feed has checked
-        (:meth:`layout_check`), and whose float columns its decode found finite: only the
-        values half is left."""
+        ``layout_checked``: the batch came in a frame whose layout passed the check's columns
+        half (:meth:`BatchCheck.check_columns`), and whose float columns its decode found
+        finite: only the values half is left."""
         if layout_checked:
             self.check.check_values(batch, floats_checked=True)
         else:
             self.check(batch)
-
-    def layout_check(self, columns: dict[str, tuple[np.dtype[Any], tuple[int, ...]]]) -> None:
-        """The columns half of the check, on a frame layout's columns (once per layout)."""
-        self.check.check_columns(columns)
 
     def __call__(self, batch: TransitionBatch, checked: bool = False) -> int:
         """The rows the learner used; ``ValueError`` if the batch is refused (nothing kept).
